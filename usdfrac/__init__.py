@@ -1,0 +1,20 @@
+"""usdfrac: prefracture tagged USD prims into physics-aware geometry collections.
+
+Importing usdfrac registers the UsdFracFractureAPI schema, so import it before opening any stage.
+
+    import usdfrac
+    report = usdfrac.process("scene.usda", seeds=[0, 1])   # or an open Usd.Stage
+    print(report.exit_code, report.to_json())
+"""
+__version__ = "0.1.0"
+
+from .schema import register as _register_schema
+
+SCHEMA_REGISTERED = _register_schema()
+
+from .author import tag  # noqa: E402  (after registration, on purpose)
+from .discover import inspect  # noqa: E402
+from .pipeline import process  # noqa: E402
+from .report import InputError, Issue, PrimResult, Report  # noqa: E402
+
+__all__ = ["process", "tag", "inspect", "Report", "PrimResult", "Issue", "InputError", "SCHEMA_REGISTERED"]

@@ -1,0 +1,172 @@
+"""Cluster: fine pieces -> per-seed group labels, post-processed as in the paper.
+
+Methods are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend:
+- `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i].
+- `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
+- `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
+Every method's labels then go through `split_disconnected` (a group's pieces that do not touch
+through the contact graph become separate groups), so every group is one connected fragment.
+Labels are renumbered by first piece, so equal partitions give equal arrays.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .fracture import Contacts, Fracture
+
+log = logging.getLogger(__name__)
+
+
+def split_disconnected(labels: np.ndarray, contacts: Contacts) -> np.ndarray:
+    """(n,) int labels -> labels where every group is connected through contacts, renumbered."""
+    n = len(labels)
+    a, b = contacts.pairs.T if len(contacts.pairs) else (np.zeros(0, int), np.zeros(0, int))
+    same = labels[a] == labels[b]
+    graph = coo_matrix((np.ones(same.sum()), (a[same], b[same])), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    return renumber(component)
+
+
+def renumber(labels: np.ndarray) -> np.ndarray:
+    """Relabel groups 0, 1, ... in order of their lowest piece index."""
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    return rank[inverse.ravel()]
+
+
+def _piece_arrays(fracture: Fracture) -> tuple[np.ndarray, np.ndarray]:
+    centroids = np.array([p.centroid for p in fracture.pieces], dtype=np.float64).reshape(-1, 3)
+    volumes = np.array([p.volume for p in fracture.pieces], dtype=np.float64)
+    return centroids, volumes
+
+
+def voronoi_labels(fracture: Fracture, group_count: int, *, seed: int) -> np.ndarray:
+    """K coarse sites drawn from the piece centroids with probability by volume (so uniform in
+    the solid at the pieces' resolution); each piece joins its nearest coarse site."""
+    centroids, volumes = _piece_arrays(fracture)
+    k = min(group_count, len(centroids))
+    rng = np.random.default_rng(seed)
+    sites = rng.choice(len(centroids), size=k, replace=False, p=volumes / volumes.sum())
+    return cKDTree(centroids[sites]).query(centroids)[1]
+
+
+def kmeans_labels(fracture: Fracture, group_count: int, *, seed: int, iterations: int = 50) -> np.ndarray:
+    """Volume-weighted k-means++ on piece centroids, then connectivity enforced like Unreal's
+    auto-cluster: stray components of a group join the neighbour they share most contact with."""
+    centroids, volumes = _piece_arrays(fracture)
+    k = min(group_count, len(centroids))
+    rng = np.random.default_rng(seed)
+    centres = _kmeans_plus_plus(centroids, volumes, k, rng)
+    labels = np.zeros(len(centroids), dtype=np.int64)
+    for _ in range(iterations):
+        labels = cKDTree(centres).query(centroids)[1]
+        weight = np.bincount(labels, weights=volumes, minlength=k)
+        moved = np.stack([np.bincount(labels, weights=volumes * centroids[:, d], minlength=k)
+                          for d in range(3)], axis=1)
+        filled = weight > 0
+        new = centres.copy()
+        new[filled] = moved[filled] / weight[filled, None]
+        if np.allclose(new, centres):
+            break
+        centres = new
+    return _enforce_connectivity(labels, volumes, fracture.contacts)
+
+
+def _kmeans_plus_plus(points, weights, k, rng):
+    chosen = [rng.choice(len(points), p=weights / weights.sum())]
+    distance = np.sum((points - points[chosen[0]]) ** 2, axis=1)
+    for _ in range(1, k):
+        score = distance * weights
+        if score.sum() <= 0:
+            break
+        chosen.append(rng.choice(len(points), p=score / score.sum()))
+        distance = np.minimum(distance, np.sum((points - points[chosen[-1]]) ** 2, axis=1))
+    return points[chosen]
+
+
+def _enforce_connectivity(labels, volumes, contacts: Contacts) -> np.ndarray:
+    """Reassign every component but the largest (by volume) of each group to the adjacent group it
+    shares most contact area with; isolated components stay (they are split afterwards)."""
+    labels = labels.copy()
+    pairs, area = contacts.pairs, contacts.area
+    for _ in range(len(labels)):
+        component = split_disconnected(labels, contacts)
+        component_volume = np.bincount(component, weights=volumes)
+        group_of = np.zeros(component.max() + 1, dtype=np.int64)
+        group_of[component] = labels
+        best = np.full(labels.max() + 1, -1)
+        for c in np.argsort(-component_volume, kind="stable"):  # largest component of each group first
+            if best[group_of[c]] < 0:
+                best[group_of[c]] = c
+        strays = [c for c in range(len(group_of)) if best[group_of[c]] != c]
+        changed = False
+        for c in strays:
+            members = component == c
+            touching = members[pairs[:, 0]] ^ members[pairs[:, 1]]
+            if not touching.any():
+                continue
+            other = np.where(members[pairs[touching, 0]], pairs[touching, 1], pairs[touching, 0])
+            shared = np.bincount(labels[other], weights=area[touching], minlength=labels.max() + 1)
+            labels[members] = int(np.argmax(shared))
+            changed = True
+            break  # recompute components after each move: moves can merge components
+        if not changed:
+            break
+    return labels
+
+
+def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int = 1) -> np.ndarray:
+    """(n, K) group probabilities from the shipped model (imports torch only when used)."""
+    try:
+        from .model import group_probabilities
+    except ImportError as error:
+        raise RuntimeError(f"clustering = neural needs PyTorch: pip install 'torch==2.13.0' ({error})") from error
+    return group_probabilities(fracture, group_count, threads=threads)
+
+
+def model_checksum(method: str) -> str:
+    """SHA-256 of the shipped weights when `method` uses them, else "" (part of the cache key)."""
+    if method != "neural":
+        return ""
+    from .model import shipped_checksum
+
+    return shipped_checksum()
+
+
+def sample_labels(probabilities: np.ndarray, *, seed: int) -> np.ndarray:
+    """One draw k ~ P[i] per piece (the paper samples rather than takes the argmax)."""
+    rng = np.random.default_rng(seed)
+    cumulative = np.cumsum(probabilities, axis=1)
+    draws = rng.random(len(probabilities))[:, None] * cumulative[:, -1:]
+    return np.minimum((cumulative < draws).sum(axis=1), probabilities.shape[1] - 1)
+
+
+METHODS: dict[str, Callable[..., np.ndarray]] = {
+    "voronoi": voronoi_labels,
+    "kmeans": kmeans_labels,
+}
+
+
+def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
+                  threads: int = 1) -> dict[int, np.ndarray]:
+    """Post-processed labels for every seed; the neural model runs once for all seeds."""
+    if method == "neural":
+        probabilities = neural_probabilities(fracture, group_count, threads=threads)
+        raw = {seed: sample_labels(probabilities, seed=seed) for seed in seeds}
+    elif method in METHODS:
+        raw = {seed: METHODS[method](fracture, group_count, seed=seed) for seed in seeds}
+    else:
+        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
+    return {seed: split_disconnected(labels, fracture.contacts) for seed, labels in raw.items()}
+
+
+def cluster_labels(fracture: Fracture, group_count: int, *, method: str, seed: int) -> np.ndarray:
+    """Post-processed labels (n,) for one seed."""
+    return cluster_seeds(fracture, group_count, method=method, seeds=[seed])[seed]

@@ -1,0 +1,338 @@
+"""Discover: a USD stage -> the prims tagged with UsdFracFractureAPI, their resolved parameters
+and their source meshes as plain arrays in the tagged prim's local frame.
+
+This and `author` are the only modules that import pxr. Everything is read from the composed
+stage (references, payloads, variant selections, inherits all apply); inactive prims and
+guide/proxy purposes are skipped.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pxr import Usd, UsdGeom, UsdShade
+
+from .report import ERROR, WARNING, InputError, Issue, PrimError
+from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME
+
+log = logging.getLogger(__name__)
+
+MAX_CELLS = 4096  # above this the contact graph and authoring dominate and memory grows quickly
+MAX_SEEDS = 64
+RENDERED_PURPOSES = (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
+
+
+@dataclass(frozen=True)
+class FractureParams:
+    cell_count: int
+    group_count: int
+    seeds: tuple[int, ...]
+    clustering: str
+    site_distribution: str
+    density: float  # kg/m^3
+    levels: int  # 1: fragments only, 2: fragments' fine pieces too
+    collision_approximation: str
+    interior_material: str | None  # prim path of the material bound to cut faces
+
+    def as_dict(self) -> dict:
+        return {
+            "cellCount": self.cell_count,
+            "groupCount": self.group_count,
+            "seeds": list(self.seeds),
+            "clustering": self.clustering,
+            "siteDistribution": self.site_distribution,
+            "density": self.density,
+            "levels": self.levels,
+            "collisionApproximation": self.collision_approximation,
+            "interiorMaterial": self.interior_material,
+        }
+
+
+@dataclass(frozen=True)
+class SourceMesh:
+    """One Mesh prim under a tagged prim, in the tagged prim's local frame.
+
+    points:       (n, 3) float64, transformed by the mesh's transform relative to the tagged prim
+    face_counts:  (f,) int64 vertices per face
+    face_indices: (c,) int64 point index per face corner
+    left_handed:  the effective winding (authored orientation, flipped by a mirroring transform)
+    uvs:          (c, 2) float64 per face corner (any interpolation expanded), or None
+    normals:      (c, 3) float64 per face corner, in the tagged frame, or None
+    """
+
+    path: str
+    points: np.ndarray
+    face_counts: np.ndarray
+    face_indices: np.ndarray
+    left_handed: bool
+    subdivision_scheme: str
+    uvs: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class TaggedPrim:
+    path: str
+    params: FractureParams
+    meshes: tuple[SourceMesh, ...]
+
+
+@dataclass(frozen=True)
+class StageInfo:
+    meters_per_unit: float
+    kilograms_per_unit: float
+    up_axis: str
+
+
+def open_stage(path: str) -> Usd.Stage:
+    """Open a stage, turning USD's errors into an InputError that names the file."""
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Exception as error:  # Tf.ErrorException carries USD's own message
+        raise InputError(f"cannot open {path}: {str(error).strip()}") from error
+    if stage is None:
+        raise InputError(f"cannot open {path}: not a USD layer")
+    return stage
+
+
+def stage_info(stage: Usd.Stage) -> StageInfo:
+    from pxr import UsdPhysics
+
+    return StageInfo(
+        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+        kilograms_per_unit=float(UsdPhysics.GetStageKilogramsPerUnit(stage)),
+        up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+    )
+
+
+def is_tagged(prim: Usd.Prim) -> bool:
+    # Works whether or not the schema is registered: the applied list composes either way.
+    return SCHEMA_NAME in prim.GetPrimTypeInfo().GetAppliedAPISchemas()
+
+
+def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
+    """Tagged prims that can be fractured, and issues for those that cannot (with what to tag)."""
+    prims, issues = [], []
+    predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
+    for prim in Usd.PrimRange.Stage(stage, predicate):
+        if not is_tagged(prim):
+            continue
+        path = str(prim.GetPath())
+        problem = _untaggable(prim)
+        if problem:
+            issues.append(Issue(ERROR, problem[0], path, problem[1]))
+        else:
+            prims.append(prim)
+    return prims, issues
+
+
+def _untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
+    if prim.IsA(UsdGeom.Mesh):
+        return ("tagged-mesh", f"is a Mesh; tag its parent Xform ({prim.GetParent().GetPath()}) "
+                "or the model root instead, so all its meshes fracture as one solid")
+    if prim.IsInstanceProxy():
+        root = prim.GetParent()
+        while root.IsInstanceProxy():
+            root = root.GetParent()
+        return ("tagged-instance-proxy", f"is inside the instance {root.GetPath()}, which cannot be edited "
+                "per instance; tag the prim in the referenced asset itself, or set "
+                f"instanceable = false on {root.GetPath()}")
+    if prim.IsInstance():
+        return ("tagged-instance", "is instanceable, so its meshes cannot be hidden per variant; set "
+                "instanceable = false on it or tag the root prim inside the referenced asset")
+    if not prim.IsA(UsdGeom.Xformable):
+        return ("tagged-not-xformable", f"is a {prim.GetTypeName() or 'typeless prim'}; tag an Xformable "
+                "prim (an Xform or a component model's root)")
+    ancestor = prim.GetParent()
+    while ancestor and not ancestor.IsPseudoRoot():
+        if is_tagged(ancestor):
+            return ("tagged-nested", f"is under the tagged prim {ancestor.GetPath()}, whose meshes already "
+                    "include it; remove one of the two tags")
+        ancestor = ancestor.GetParent()
+    return None
+
+
+def _value(prim: Usd.Prim, name: str):
+    attr = prim.GetAttribute(name)
+    if attr and attr.HasAuthoredValue():
+        return attr.Get()
+    return FALLBACKS[name]
+
+
+def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> FractureParams:
+    """Resolve the tag's parameters (fallbacks applied); all problems reported in one PrimError."""
+    path = str(prim.GetPath())
+    problems = []
+
+    def attr_path(name: str) -> str:
+        return f"{path}.{name}"
+
+    def integer(name: str, low: int, high: int) -> int:
+        value = _value(prim, name)
+        if not isinstance(value, int) or not low <= value <= high:
+            problems.append(f"{attr_path(name)} = {value!r} is outside {low}..{high}")
+            return low
+        return value
+
+    def token(name: str) -> str:
+        value = str(_value(prim, name))
+        if value not in ALLOWED_TOKENS[name]:
+            problems.append(f"{attr_path(name)} = {value!r} is not one of {', '.join(ALLOWED_TOKENS[name])}")
+        return value
+
+    cell_count = integer("usdfrac:cellCount", 1, MAX_CELLS)
+    group_count = integer("usdfrac:groupCount", 1, MAX_CELLS)
+    if group_count > cell_count:
+        problems.append(f"{attr_path('usdfrac:groupCount')} = {group_count} is more than "
+                        f"usdfrac:cellCount = {cell_count}")
+    if seeds is None:
+        seeds = tuple(int(s) for s in (_value(prim, "usdfrac:seeds") or ()))
+    if not seeds:
+        problems.append(f"{attr_path('usdfrac:seeds')} is empty; give at least one seed")
+    elif len(set(seeds)) != len(seeds):
+        problems.append(f"{attr_path('usdfrac:seeds')} = {list(seeds)} has duplicates")
+    elif len(seeds) > MAX_SEEDS or min(seeds) < 0:
+        problems.append(f"{attr_path('usdfrac:seeds')} needs 1..{MAX_SEEDS} seeds, each >= 0")
+    density = float(_value(prim, "usdfrac:density"))
+    if not (math.isfinite(density) and density > 0):
+        problems.append(f"{attr_path('usdfrac:density')} = {density} must be a positive number (kg/m^3)")
+    levels = integer("usdfrac:levels", 1, 2)
+    clustering = token("usdfrac:clustering")
+    site_distribution = token("usdfrac:siteDistribution")
+    collision = token("usdfrac:collisionApproximation")
+    interior_material = None
+    rel = prim.GetRelationship(INTERIOR_MATERIAL_REL)
+    targets = rel.GetForwardedTargets() if rel else []
+    if targets:
+        target = prim.GetStage().GetPrimAtPath(targets[0])
+        if not target or not target.IsA(UsdShade.Material):
+            problems.append(f"{path}.{INTERIOR_MATERIAL_REL} targets {targets[0]}, which is not a Material")
+        else:
+            interior_material = str(targets[0])
+    if problems:
+        raise PrimError("bad-parameter", path, "; ".join(problems))
+    return FractureParams(cell_count, group_count, tuple(seeds), clustering, site_distribution,
+                          density, levels, collision, interior_material)
+
+
+def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
+    """All rendered meshes under `prim` (itself excluded), in `prim`'s local frame."""
+    cache = UsdGeom.XformCache(time)
+    meshes = []
+    predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
+    for child in Usd.PrimRange(prim, predicate):
+        if not child.IsA(UsdGeom.Mesh):
+            continue
+        imageable = UsdGeom.Imageable(child)
+        if imageable.ComputePurpose() not in RENDERED_PURPOSES:
+            continue
+        if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
+            continue
+        meshes.append(_read_mesh(UsdGeom.Mesh(child), prim, cache, time))
+    return meshes
+
+
+def _read_mesh(mesh: UsdGeom.Mesh, root: Usd.Prim, cache: UsdGeom.XformCache, time) -> SourceMesh:
+    path = str(mesh.GetPath())
+    points = np.asarray(mesh.GetPointsAttr().Get(time) or [], dtype=np.float64).reshape(-1, 3)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], dtype=np.int64)
+    if mesh.GetPrim() == root:
+        matrix = np.eye(4)
+    else:
+        # Gf matrices act on row vectors: p' = p @ M.
+        relative, _ = cache.ComputeRelativeTransform(mesh.GetPrim(), root)
+        matrix = np.array(relative, dtype=np.float64)
+    linear = matrix[:3, :3]
+    world_points = points @ linear + matrix[3, :3]
+    mirrored = np.linalg.det(linear) < 0
+    left_handed = (mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded) != mirrored
+    uvs = _corner_primvar(mesh, "st", counts, indices, time, width=2)
+    normals = _corner_primvar(mesh, "normals", counts, indices, time, width=3)
+    if normals is None:
+        normals = _corner_values(mesh.GetNormalsAttr().Get(time), mesh.GetNormalsInterpolation(),
+                                 counts, indices, width=3)
+    if normals is not None:
+        # Normals transform by the inverse transpose; acting on rows that is inv(linear).T.
+        normals = normals @ np.linalg.inv(linear).T if abs(np.linalg.det(linear)) > 0 else None
+        if normals is not None:
+            length = np.linalg.norm(normals, axis=1, keepdims=True)
+            normals = np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+    return SourceMesh(path, world_points, counts, indices, bool(left_handed),
+                      str(mesh.GetSubdivisionSchemeAttr().Get()), uvs, normals)
+
+
+def _corner_primvar(mesh, name, counts, indices, time, *, width):
+    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
+    if not primvar or not primvar.HasValue():
+        return None
+    return _corner_values(primvar.ComputeFlattened(time), primvar.GetInterpolation(), counts, indices,
+                          width=width)
+
+
+def _corner_values(values, interpolation, counts, indices, *, width):
+    """Expand a primvar of any interpolation to one value per face corner, or None if unusable."""
+    if values is None or len(values) == 0:
+        return None
+    values = np.asarray(values, dtype=np.float64).reshape(-1, width)
+    if interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        if indices.size and indices.max() >= len(values):
+            return None
+        return values[indices]
+    if interpolation == UsdGeom.Tokens.faceVarying:
+        return values if len(values) == len(indices) else None
+    if interpolation == UsdGeom.Tokens.uniform:
+        return np.repeat(values, counts, axis=0) if len(values) == len(counts) else None
+    if interpolation == UsdGeom.Tokens.constant:
+        return np.repeat(values[:1], len(indices), axis=0)
+    return None
+
+
+def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
+             seeds: tuple[int, ...] | None = None) -> tuple[list[TaggedPrim], list[Issue]]:
+    """Every fracturable tagged prim with parameters and meshes, plus the issues found on the way."""
+    time = Usd.TimeCode.Default() if time is None else time
+    prims, issues = find_tagged_prims(stage)
+    tagged = []
+    for prim in prims:
+        path = str(prim.GetPath())
+        try:
+            params = read_params(prim, seeds=seeds)
+        except PrimError as error:
+            issues.append(error.issue)
+            continue
+        meshes = source_meshes(prim, time=time)
+        if not meshes:
+            issues.append(Issue(ERROR, "no-meshes", path, "has no visible render or default purpose Mesh "
+                                "under it; tag the prim that holds the object's meshes"))
+            continue
+        for mesh in meshes:
+            if mesh.subdivision_scheme not in ("none", ""):
+                issues.append(Issue(WARNING, "subdivision-cage", mesh.path,
+                                    f"subdivisionScheme = {mesh.subdivision_scheme}: the control cage is "
+                                    "fractured; fragments are polygonal (subdivisionScheme = none)"))
+        tagged.append(TaggedPrim(path, params, tuple(meshes)))
+    return tagged, issues
+
+
+
+
+def inspect(scene: str) -> list[dict]:
+    """Tagged prims with resolved parameters (or the problem) and existing fracture variants."""
+    stage = open_stage(scene)
+    prims, issues = find_tagged_prims(stage)
+    entries = [{"prim": issue.prim, "problem": f"[{issue.code}] {issue.message}"} for issue in issues]
+    for prim in prims:
+        entry = {"prim": str(prim.GetPath())}
+        try:
+            entry["parameters"] = read_params(prim).as_dict()
+        except PrimError as error:
+            entry["problem"] = f"[{error.issue.code}] {error.issue.message}"
+        variant_set = prim.GetVariantSets().GetVariantSet("fracture")
+        if prim.GetVariantSets().HasVariantSet("fracture"):
+            entry["variants"] = list(variant_set.GetVariantNames())
+            entry["selection"] = variant_set.GetVariantSelection()
+        entries.append(entry)
+    return sorted(entries, key=lambda e: e["prim"])

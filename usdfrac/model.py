@@ -1,0 +1,443 @@
+"""The Point Transformer U-Net that turns a cloud of piece centroids into per-piece group probabilities.
+
+After Zhao, Jiang, Jia, Torr, Koltun, "Point Transformer" (ICCV 2021), segmentation variant, as used by Kim, Park,
+Lee, "Neural Clustering for Prefractured Mesh Generation" (SIGGRAPH Asia 2024): one point per Voronoi piece, the
+requested number of groups concatenated to every point's input, a softmax over K group slots per point.
+
+Read top to bottom:
+
+1. `ModelConfig`: the shipped small configuration (`SMALL`) and the paper's reference default (`REFERENCE`).
+2. Neighbourhoods, computed OUTSIDE the network with scipy's k-d tree, once per level: farthest point sampling from
+   a canonical start (the point farthest from the centroid, so nothing depends on point order), kNN within each
+   level, kNN grouping for the down transitions and 3-NN inverse-distance weights for the up transitions. Point
+   counts are clamped and short neighbourhoods masked, so clouds of 1 point work. Clouds of any size are packed one
+   after another (offsets), like Pointcept's point_transformer_seg.py.
+3. The blocks, named after the paper: PointTransformerLayer, PointTransformerBlock (residual), TransitionDown,
+   TransitionUp, and the U-Net with a per-point head over `k_max` slots masked to the requested K.
+   LayerNorm everywhere a BatchNorm sat in the reference: one small cloud per batch must work.
+4. Checkpoints: config + weights; `load_model` verifies the SHA-256 recorded in the model card (`model.json`) beside
+   the weights and raises `ModelLoadError` on any mismatch, never falling back silently.
+5. `group_probabilities`: what `usdfrac.cluster` calls for `clustering = neural`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from scipy.spatial import cKDTree
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "usdfrac-model/1"
+WEIGHTS_NAME = "model.pt"
+CARD_NAME = "model.json"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 1. configuration
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of the U-Net. Level 0 holds every point; level l keeps about 1/strides[l] of level l-1."""
+
+    in_features: int  # per-point features besides the xyz and the group count (see usdfrac.features)
+    k_max: int = 32  # group slots of the head; a request for K uses the first K
+    widths: tuple[int, ...] = (32, 64, 128, 256)  # channels per level
+    blocks: tuple[int, ...] = (1, 2, 2, 2)  # PointTransformerBlocks per encoder level (after its TransitionDown)
+    strides: tuple[int, ...] = (1, 4, 4, 4)  # down-sampling factor of each level (level 0 must be 1)
+    neighbours: tuple[int, ...] = (8, 16, 16, 16)  # kNN size per level (attention and grouping)
+    share_planes: int = 8  # channels that share one attention weight (vector attention with channel sharing)
+    decoder_blocks: int = 1  # PointTransformerBlocks per decoder stage (after its TransitionUp)
+    min_points: int = 4  # a level keeps at least this many points (or all of its parent's, if fewer)
+
+    def __post_init__(self):
+        n = len(self.widths)
+        if not (len(self.blocks) == len(self.strides) == len(self.neighbours) == n):
+            raise ValueError("widths, blocks, strides and neighbours need one entry per level")
+        if self.strides[0] != 1:
+            raise ValueError("level 0 keeps every point: strides[0] must be 1")
+        if any(w % self.share_planes for w in self.widths):
+            raise ValueError("every width must be a multiple of share_planes")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def small_config(in_features: int, **overrides) -> ModelConfig:
+    """The configuration sized for our clouds (about 30-2,000 pieces): 4 levels, widths 32-256."""
+    return ModelConfig(in_features=in_features, **overrides)
+
+
+def reference_config(in_features: int, **overrides) -> ModelConfig:
+    """The paper's default segmentation net (Pointcept's PointTransformerSeg50): 5 levels, widths 32-512."""
+    base = dict(widths=(32, 64, 128, 256, 512), blocks=(1, 2, 3, 5, 2), strides=(1, 4, 4, 4, 4),
+                neighbours=(8, 16, 16, 16, 16))
+    return ModelConfig(in_features=in_features, **{**base, **overrides})
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 2. neighbourhoods (numpy + scipy, outside the network)
+
+
+def farthest_point_sampling(xyz: np.ndarray, m: int) -> np.ndarray:
+    """(m,) int64 indices into xyz (n, 3): greedy farthest points, starting at the point farthest from the centroid.
+
+    The start depends only on the geometry, so the chosen *set* does not depend on the order of the points.
+    """
+    n = len(xyz)
+    chosen = np.empty(m, dtype=np.int64)
+    chosen[0] = np.argmax(((xyz - xyz.mean(axis=0)) ** 2).sum(axis=1))
+    dist = ((xyz - xyz[chosen[0]]) ** 2).sum(axis=1)  # (n,) squared distance to the chosen set
+    for i in range(1, min(m, n)):
+        chosen[i] = np.argmax(dist)
+        dist = np.minimum(dist, ((xyz - xyz[chosen[i]]) ** 2).sum(axis=1))
+    return chosen
+
+
+def _knn(tree: cKDTree, n_tree: int, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """k nearest tree points of each query, padded to k by repeating the nearest: (indices, distances, valid mask)."""
+    kk = min(k, n_tree)
+    dist, idx = tree.query(queries, k=kk)
+    dist, idx = dist.reshape(len(queries), kk), idx.reshape(len(queries), kk)  # k=1 returns 1-d arrays
+    valid = np.ones((len(queries), k), dtype=bool)
+    if kk < k:
+        pad = k - kk
+        idx = np.concatenate([idx, np.repeat(idx[:, :1], pad, axis=1)], axis=1)
+        dist = np.concatenate([dist, np.repeat(dist[:, :1], pad, axis=1)], axis=1)
+        valid[:, kk:] = False
+    return idx.astype(np.int64), dist, valid
+
+
+def level_sizes(n: int, config: ModelConfig) -> list[int]:
+    """Points per level for a cloud of n points: n // stride each level, clamped to [min_points, parent's count]."""
+    sizes = [n]
+    for stride in config.strides[1:]:
+        parent = sizes[-1]
+        sizes.append(min(parent, max(config.min_points, parent // stride)))
+    return sizes
+
+
+def neighbourhoods(xyz: np.ndarray, config: ModelConfig) -> list[dict[str, np.ndarray]]:
+    """Everything the network needs to know about one cloud's geometry, level by level.
+
+    xyz: (n, 3) float, n >= 1. Returns one dict per level l with (indices local to the cloud):
+      xyz (n_l, 3) float32; knn (n_l, k_l) int64 and knn_valid (n_l, k_l) bool: neighbours within the level, self first;
+      for l >= 1: parent (n_l,) index of each point in level l-1; group (n_l, k_l): its neighbours in level l-1
+      (padded by repetition, harmless for a max-pool); interp (n_{l-1}, 3) and interp_weight (n_{l-1}, 3): the 3
+      nearest level-l points of every level-(l-1) point with inverse-distance weights (0 for padding), summing to 1.
+    """
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:
+        raise ValueError(f"expected an (n, 3) cloud with n >= 1, got shape {xyz.shape}")
+    levels = []
+    points = xyz
+    tree = cKDTree(points)
+    for l, (size, k) in enumerate(zip(level_sizes(len(xyz), config), config.neighbours)):
+        level = {}
+        if l > 0:
+            parent_points, parent_tree = points, tree
+            parent = farthest_point_sampling(parent_points, size)
+            points = parent_points[parent]
+            tree = cKDTree(points)
+            level["parent"] = parent
+            level["group"], _, _ = _knn(parent_tree, len(parent_points), points, k)
+            interp, dist, valid = _knn(tree, size, parent_points, 3)
+            weight = np.where(valid, 1.0 / (dist + 1e-8), 0.0)
+            level["interp"] = interp
+            level["interp_weight"] = (weight / weight.sum(axis=1, keepdims=True)).astype(np.float32)
+        level["xyz"] = points.astype(np.float32)
+        level["knn"], _, level["knn_valid"] = _knn(tree, size, points, k)
+        levels.append(level)
+    return levels
+
+
+@dataclass
+class Level:
+    """One level of a packed batch of clouds; every index points into the packed arrays (see `pack`)."""
+
+    xyz: torch.Tensor  # (n, 3) float32
+    batch: torch.Tensor  # (n,) int64: which cloud each point belongs to
+    knn: torch.Tensor  # (n, k) int64
+    knn_valid: torch.Tensor  # (n, k) bool
+    parent: torch.Tensor | None = None  # (n,) int64 into the finer level
+    group: torch.Tensor | None = None  # (n, k) int64 into the finer level
+    interp: torch.Tensor | None = None  # (n_finer, 3) int64 into this level
+    interp_weight: torch.Tensor | None = None  # (n_finer, 3) float32
+
+
+def pack(clouds: list[list[dict[str, np.ndarray]]]) -> list[Level]:
+    """Concatenate the neighbourhoods of several clouds into one batch, shifting indices by each cloud's offset."""
+    n_levels = len(clouds[0])
+    packed = []
+    for l in range(n_levels):
+        sizes = np.array([len(c[l]["xyz"]) for c in clouds])
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        fields = {"xyz": np.concatenate([c[l]["xyz"] for c in clouds]),
+                  "batch": np.repeat(np.arange(len(clouds)), sizes),
+                  "knn": np.concatenate([c[l]["knn"] + o for c, o in zip(clouds, offsets)]),
+                  "knn_valid": np.concatenate([c[l]["knn_valid"] for c in clouds])}
+        if l > 0:
+            finer = np.concatenate([[0], np.cumsum([len(c[l - 1]["xyz"]) for c in clouds])[:-1]])
+            fields["parent"] = np.concatenate([c[l]["parent"] + o for c, o in zip(clouds, finer)])
+            fields["group"] = np.concatenate([c[l]["group"] + o for c, o in zip(clouds, finer)])
+            fields["interp"] = np.concatenate([c[l]["interp"] + o for c, o in zip(clouds, offsets)])
+            fields["interp_weight"] = np.concatenate([c[l]["interp_weight"] for c in clouds])
+        packed.append(Level(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}))
+    return packed
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 3. the network
+
+
+class PointTransformerLayer(nn.Module):
+    """Vector self-attention over each point's kNN (Zhao et al., eq. 3):
+
+    y_i = Σ_j softmax_j( γ(φ(x_i) − ψ(x_j) + δ) ) ⊙ (α(x_j) + δ),   δ = θ(p_i − p_j)
+
+    with q = φ, k = ψ, v = α linear; θ and γ small MLPs; γ outputs one weight per group of `share_planes` channels.
+    (The reference code's sign convention: w = k_j − q_i + δ with δ from p_j − p_i; same family of functions.)
+    """
+
+    def __init__(self, dim: int, share_planes: int):
+        super().__init__()
+        self.share_planes = share_planes
+        self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        # the reference normalises the 3-vector with BatchNorm; a per-point norm of 3 values would erase its scale
+        self.pos = nn.Sequential(nn.Linear(3, 3), nn.ReLU(inplace=True), nn.Linear(3, dim))
+        self.attn = nn.Sequential(nn.LayerNorm(dim), nn.ReLU(inplace=True), nn.Linear(dim, dim // share_planes),
+                                  nn.LayerNorm(dim // share_planes), nn.ReLU(inplace=True),
+                                  nn.Linear(dim // share_planes, dim // share_planes))
+
+    def forward(self, x: torch.Tensor, level: Level) -> torch.Tensor:
+        n, c = x.shape
+        k, s = level.knn.shape[1], self.share_planes
+        q, key, v = self.q(x), self.k(x), self.v(x)  # (n, c) each
+        delta = self.pos(level.xyz[level.knn] - level.xyz[:, None])  # (n, k, c): θ(p_j − p_i)
+        w = self.attn(key[level.knn] - q[:, None] + delta)  # (n, k, c/s)
+        w = w.masked_fill(~level.knn_valid[:, :, None], float("-inf")).softmax(dim=1)  # (n, k, c/s) over neighbours
+        y = (v[level.knn] + delta).view(n, k, s, c // s) * w[:, :, None]  # (n, k, s, c/s)
+        return y.sum(dim=1).reshape(n, c)  # (n, c)
+
+
+class PointTransformerBlock(nn.Module):
+    """The residual block: linear → PointTransformerLayer → linear, with a skip connection."""
+
+    def __init__(self, dim: int, share_planes: int):
+        super().__init__()
+        self.linear1, self.norm1 = nn.Linear(dim, dim, bias=False), nn.LayerNorm(dim)
+        self.transformer, self.norm2 = PointTransformerLayer(dim, share_planes), nn.LayerNorm(dim)
+        self.linear3, self.norm3 = nn.Linear(dim, dim, bias=False), nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, level: Level) -> torch.Tensor:
+        y = F.relu(self.norm1(self.linear1(x)))  # (n, c)
+        y = F.relu(self.norm2(self.transformer(y, level)))  # (n, c)
+        y = self.norm3(self.linear3(y))  # (n, c)
+        return F.relu(x + y)
+
+
+class TransitionDown(nn.Module):
+    """Level 0: a per-point linear. Deeper: FPS points (precomputed) gather their kNN in the finer level,
+    concatenate the relative positions, linear + norm + ReLU, and max-pool over the neighbours."""
+
+    def __init__(self, c_in: int, c_out: int, *, first: bool):
+        super().__init__()
+        self.first = first
+        self.linear = nn.Linear(c_in if first else 3 + c_in, c_out, bias=False)
+        self.norm = nn.LayerNorm(c_out)
+
+    def forward(self, x: torch.Tensor, finer: Level | None, level: Level) -> torch.Tensor:
+        if self.first:
+            return F.relu(self.norm(self.linear(x)))  # (n, c_out)
+        rel = finer.xyz[level.group] - level.xyz[:, None]  # (m, k, 3)
+        y = F.relu(self.norm(self.linear(torch.cat([rel, x[level.group]], dim=-1))))  # (m, k, c_out)
+        return y.max(dim=1).values  # (m, c_out)
+
+
+class TransitionUp(nn.Module):
+    """Coarsest level (c_out None): concatenate each point with a transform of its cloud's mean (the reference's
+    global-mean trick). Otherwise: skip features of the finer level + 3-NN inverse-distance interpolation."""
+
+    def __init__(self, c_in: int, c_out: int | None = None):
+        super().__init__()
+        self.coarsest = c_out is None
+        if self.coarsest:
+            self.linear1 = nn.Sequential(nn.Linear(2 * c_in, c_in), nn.LayerNorm(c_in), nn.ReLU(inplace=True))
+            self.linear2 = nn.Sequential(nn.Linear(c_in, c_in), nn.ReLU(inplace=True))
+        else:
+            self.linear1 = nn.Sequential(nn.Linear(c_out, c_out), nn.LayerNorm(c_out), nn.ReLU(inplace=True))
+            self.linear2 = nn.Sequential(nn.Linear(c_in, c_out), nn.LayerNorm(c_out), nn.ReLU(inplace=True))
+
+    def forward(self, x: torch.Tensor, level: Level, *, skip: torch.Tensor | None = None,
+                n_clouds: int = 1) -> torch.Tensor:
+        if self.coarsest:
+            total = x.new_zeros(n_clouds, x.shape[1]).index_add_(0, level.batch, x)  # (B, c)
+            count = torch.bincount(level.batch, minlength=n_clouds).clamp_min(1)[:, None]  # (B, 1)
+            mean = self.linear2(total / count)[level.batch]  # (n, c)
+            return self.linear1(torch.cat([x, mean], dim=1))  # (n, c)
+        coarse = self.linear2(x)  # (m, c_out)
+        up = (coarse[level.interp] * level.interp_weight[:, :, None]).sum(dim=1)  # (n_finer, c_out)
+        return self.linear1(skip) + up  # (n_finer, c_out)
+
+
+class PointTransformerUNet(nn.Module):
+    """Per-point group logits from piece centroids, features and the requested group count."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        widths, s = config.widths, config.share_planes
+        c_in = 3 + config.in_features + 1  # xyz, features, K / k_max
+        self.encoder = nn.ModuleList()
+        for l, (width, n_blocks) in enumerate(zip(widths, config.blocks)):
+            down = TransitionDown(c_in if l == 0 else widths[l - 1], width, first=l == 0)
+            self.encoder.append(nn.ModuleList([down] + [PointTransformerBlock(width, s) for _ in range(n_blocks)]))
+        self.decoder = nn.ModuleList()
+        for l, width in enumerate(widths):
+            up = TransitionUp(width) if l == len(widths) - 1 else TransitionUp(widths[l + 1], width)
+            blocks = [PointTransformerBlock(width, s) for _ in range(config.decoder_blocks)]
+            self.decoder.append(nn.ModuleList([up] + blocks))
+        self.head = nn.Sequential(nn.Linear(widths[0], widths[0]), nn.LayerNorm(widths[0]), nn.ReLU(inplace=True),
+                                  nn.Linear(widths[0], config.k_max))
+
+    def forward(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level]) -> torch.Tensor:
+        """features (n, in_features) for the packed points of level 0; group_count (B,) int64, 1 <= K <= k_max.
+        Returns logits (n, k_max), -inf in the slots at or beyond each cloud's K."""
+        n_clouds = len(group_count)
+        k_of_point = group_count[levels[0].batch]  # (n,)
+        k_feature = (k_of_point.to(features.dtype) / self.config.k_max)[:, None]  # (n, 1)
+        x = torch.cat([levels[0].xyz, features, k_feature], dim=1)  # (n, 3 + F + 1)
+        skips = []
+        for l, (down, *blocks) in enumerate(self.encoder):
+            x = down(x, levels[l - 1] if l else None, levels[l])  # (n_l, c_l)
+            for block in blocks:
+                x = block(x, levels[l])
+            skips.append(x)
+        for l in reversed(range(len(self.decoder))):
+            up, *blocks = self.decoder[l]
+            if l == len(self.decoder) - 1:
+                x = up(skips[l], levels[l], n_clouds=n_clouds)  # (n_L, c_L)
+            else:
+                x = up(x, levels[l + 1], skip=skips[l])  # (n_l, c_l)
+            for block in blocks:
+                x = block(x, levels[l])
+        logits = self.head(x)  # (n, k_max)
+        slots = torch.arange(self.config.k_max, device=logits.device)
+        return logits.masked_fill(slots[None, :] >= k_of_point[:, None], float("-inf"))  # (n, k_max)
+
+
+def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int) -> np.ndarray:
+    """(n, group_count) float64 probabilities for one cloud: xyz (n, 3) unit-cube frame, features (n, F)."""
+    if not 1 <= group_count <= model.config.k_max:
+        raise ValueError(f"the model handles 1 to {model.config.k_max} groups, {group_count} were requested")
+    levels = pack([neighbourhoods(xyz, model.config)])
+    with torch.no_grad():
+        logits = model(torch.from_numpy(np.asarray(features, dtype=np.float32)),
+                       torch.tensor([group_count]), levels)  # (n, k_max)
+        probs = logits[:, :group_count].softmax(dim=1)  # (n, K)
+    return probs.double().numpy()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 4. checkpoints
+
+
+class ModelLoadError(RuntimeError):
+    """The model weights are missing, corrupt, or do not match their model card."""
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def save_model(model: PointTransformerUNet, path: Path) -> str:
+    """Write config + weights to path; returns the file's SHA-256 (for the model card)."""
+    path = Path(path)
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    torch.save({"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "state_dict": state}, path)
+    return sha256_file(path)
+
+
+def load_model(path: Path | str, *, card: Path | str | None = None) -> PointTransformerUNet:
+    """Load weights, verifying their SHA-256 against the model card (default: model.json beside the weights).
+
+    Raises ModelLoadError on a missing card, a checksum mismatch, an unreadable file or a config that disagrees.
+    """
+    path = Path(path)
+    card = Path(card) if card is not None else path.with_name(CARD_NAME)
+    try:
+        meta = json.loads(card.read_text())
+        expected = meta["sha256"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ModelLoadError(f"cannot read the model card {card}: {exc}") from exc
+    try:
+        actual = sha256_file(path)
+    except OSError as exc:
+        raise ModelLoadError(f"cannot read the model weights {path}: {exc}") from exc
+    if actual != expected:
+        raise ModelLoadError(f"checksum mismatch for {path}: the card {card.name} records {expected[:12]}…, "
+                             f"the file is {actual[:12]}… (corrupt or replaced weights)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        if ckpt.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"unknown checkpoint format {ckpt.get('format')!r}")
+        config = ModelConfig.from_dict(ckpt["config"])
+        model = PointTransformerUNet(config)
+        model.load_state_dict(ckpt["state_dict"])
+    except Exception as exc:  # torch raises many unrelated types on a bad file; all mean "unusable weights"
+        raise ModelLoadError(f"cannot load the model weights {path}: {exc}") from exc
+    if "config" in meta and ModelConfig.from_dict(meta["config"]) != config:
+        raise ModelLoadError(f"the model card {card} describes a different architecture than {path}")
+    model.eval()
+    return model
+
+
+@functools.lru_cache(maxsize=1)
+def shipped_model() -> PointTransformerUNet:
+    """The model shipped in usdfrac/model/ (loaded once per process, never downloaded)."""
+    folder = resources.files("usdfrac") / "model"
+    with resources.as_file(folder / WEIGHTS_NAME) as weights, resources.as_file(folder / CARD_NAME) as card:
+        return load_model(weights, card=card)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 5. the runtime entry point
+
+
+def group_probabilities(fracture, group_count: int, *, model: PointTransformerUNet | None = None,
+                        threads: int = 1) -> np.ndarray:
+    """(n, group_count) float64: per piece of `fracture` (usdfrac.fracture.Fracture), the probability of each group.
+
+    Rows sum to 1. Deterministic (no sampling here; the caller samples per seed). Uses `threads` torch threads and
+    restores the previous setting.
+    """
+    from usdfrac.features import features_from_fracture
+
+    model = model if model is not None else shipped_model()
+    xyz, features = features_from_fracture(fracture)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        model.eval()
+        return predict(model, xyz, features, group_count)
+    finally:
+        torch.set_num_threads(previous)

@@ -1,0 +1,205 @@
+"""Pipeline: orchestration of the stages for a whole stage, with caching, jobs and the report.
+
+    discover -> extract -> fracture -> cluster -> collection -> author
+
+The fine pieces are cut once per prim (they do not depend on the seed); each seed groups them
+differently. Payloads are cached by a content hash of everything that determines them, so a CI
+re-run rebuilds only what changed. Work per prim is independent and may run in worker processes;
+results are gathered in prim order, so output bytes do not depend on the number of jobs.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import platform
+import time as clock
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from . import __version__
+from .report import ERROR, Issue, InputError, PrimError, PrimResult, Report
+
+log = logging.getLogger(__name__)
+
+SITE_SEED = 0  # the fine tessellation is fixed per prim content; seeds vary the grouping
+
+
+def default_output(scene: Path) -> Path:
+    """props.usda -> props.fractured.usda beside it."""
+    return scene.with_name(f"{scene.stem}.fractured.usda")
+
+
+def payload_folder(output: Path) -> Path:
+    """props.fractured.usda -> props.fractured_payloads/ beside it."""
+    return output.with_name(f"{output.stem}_payloads")
+
+
+def tool_versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {"usdfrac": __version__, "python": platform.python_version()}
+    for package in ("usd-core", "manifold3d", "numpy", "scipy", "torch"):
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = None
+    return versions
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def content_hash(solid, params, seed: int, model_checksum: str) -> str:
+    """Hash of everything that determines one payload file."""
+    digest = hashlib.sha256()
+    digest.update(json.dumps({"usdfrac": __version__, "params": {**params.as_dict(), "seeds": None},
+                              "seed": seed, "siteSeed": SITE_SEED, "model": model_checksum},
+                             sort_keys=True).encode())
+    for array in (solid.positions, solid.triangles, solid.corner_uvs, solid.corner_normals):
+        if array is not None:
+            digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | None = None,
+            dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
+            progress: Callable[[str], None] | None = None) -> Report:
+    """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
+
+    Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
+    InputError when the scene cannot be opened or the options are unusable.
+    """
+    from pxr import Usd
+
+    from . import author, discover
+
+    say = progress or (lambda message: None)
+    if isinstance(scene, Usd.Stage):
+        stage = scene
+        root = stage.GetRootLayer()
+        if root.anonymous and output is None:
+            raise InputError("the stage's root layer is anonymous: pass output= to say where to write")
+        scene_path = Path(root.realPath) if root.realPath else None
+    else:
+        scene_path = Path(scene)
+        if not scene_path.exists():
+            raise InputError(f"{scene_path}: no such file")
+        stage = discover.open_stage(str(scene_path))
+    if jobs < 1:
+        raise InputError(f"jobs must be at least 1 (got {jobs})")
+    output_path = Path(output) if output is not None else default_output(scene_path)
+    if scene_path is not None and output_path.resolve() == scene_path.resolve():
+        raise InputError(f"output {output_path} would overwrite the input; choose another path")
+
+    report = Report(tool=tool_versions(), output=str(output_path))
+    for layer in sorted(stage.GetUsedLayers(), key=lambda l: l.identifier):
+        if layer.realPath and Path(layer.realPath).is_file():
+            report.inputs.append({"path": layer.realPath, "sha256": file_sha256(Path(layer.realPath))})
+    info = discover.stage_info(stage)
+    time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
+    tagged, issues = discover.discover(stage, time=time_code, seeds=tuple(seeds) if seeds else None)
+    report.issues.extend(issue for issue in issues if issue.prim not in {t.path for t in tagged})
+    failed_early = {issue.prim for issue in issues if issue.severity == ERROR}
+    for path in sorted(failed_early):
+        report.prims.append(PrimResult(prim=path, status="failed",
+                                       issues=[i for i in issues if i.prim == path]))
+    report.issues = [issue for issue in report.issues if issue.prim not in failed_early]
+    say(f"{len(tagged)} tagged prim(s) to fracture")
+
+    folder = payload_folder(output_path)
+    tasks = [(prim, info, folder, dry_run, force) for prim in tagged]
+    if jobs > 1 and len(tasks) > 1:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
+            outcomes = list(pool.map(_process_prim, *zip(*tasks)))
+    else:
+        outcomes = []
+        for task in tasks:
+            say(f"fracturing {task[0].path}")
+            outcomes.append(_process_prim(*task))
+    prim_outputs = []
+    for prim, (result, prim_output) in zip(tagged, outcomes):
+        result.issues = [i for i in issues if i.prim == prim.path or i.prim.startswith(prim.path + "/")] \
+            + result.issues
+        report.prims.append(result)
+        if prim_output is not None:
+            prim_outputs.append(prim_output)
+    report.prims.sort(key=lambda r: r.prim)
+    if not dry_run and prim_outputs:
+        author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
+        say(f"wrote {output_path}")
+    return report
+
+
+def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
+    """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
+    from . import author
+    from .cluster import cluster_seeds, model_checksum
+    from .collection import build_collection
+    from .extract import extract_solid
+    from .fracture import fracture, sample_sites
+
+    params = prim.params
+    result = PrimResult(prim=prim.path, parameters=params.as_dict())
+    timings = result.timings
+    try:
+        started = clock.perf_counter()
+        solid = extract_solid(prim.meshes, prim=prim.path)
+        timings["extract"] = clock.perf_counter() - started
+        checksum = model_checksum(params.clustering)
+        hashes = {seed: content_hash(solid, params, seed, checksum) for seed in params.seeds}
+        result.content_hash = content_hash(solid, replace(params, seeds=()), -1, checksum)
+        files = {seed: folder / author.payload_file_name(prim.path, seed) for seed in params.seeds}
+        if dry_run:
+            result.status = "planned"
+            result.outputs = [str(files[seed]) for seed in params.seeds]
+            return result, None
+        records = {seed: author.read_payload_record(files[seed]) for seed in params.seeds}
+        if not force and all(records[s].get("contentHash") == hashes[s] for s in params.seeds):
+            result.status = "cached"
+            groups = {seed: int(records[seed]["groups"]) for seed in params.seeds}
+            result.pieces = int(records[params.seeds[0]]["pieces"])
+        else:
+            started = clock.perf_counter()
+            pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
+            timings["fracture"] = clock.perf_counter() - started
+            started = clock.perf_counter()
+            labels = cluster_seeds(pieces, params.group_count, method=params.clustering, seeds=params.seeds)
+            timings["cluster"] = clock.perf_counter() - started
+            groups = {}
+            started = clock.perf_counter()
+            for seed in params.seeds:
+                collection = build_collection(pieces, labels[seed], seed=seed, density=params.density,
+                                              meters_per_unit=info.meters_per_unit,
+                                              kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
+                author.write_payload(collection, pieces, files[seed], params=params, info=info,
+                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
+                groups[seed] = len(collection.groups)
+            timings["author"] = clock.perf_counter() - started
+            result.pieces = len(pieces.pieces)
+            result.status = "done"
+        result.groups = {author.variant_name(seed): count for seed, count in groups.items()}
+        result.outputs = [str(files[seed]) for seed in params.seeds]
+        hidden = [mesh.path for mesh in prim.meshes]
+        return result, author.PrimOutput(prim.path, [(s, files[s], groups[s]) for s in params.seeds], hidden,
+                                         params.interior_material, params.levels)
+    except PrimError as error:
+        result.status = "failed"
+        result.issues.append(error.issue)
+    except Exception as error:  # a bug: keep going with the other prims, report it as internal
+        log.debug("internal error on %s", prim.path, exc_info=True)
+        result.status = "failed"
+        result.issues.append(Issue(ERROR, "internal-error", prim.path,
+                                   f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=5)}"))
+    return result, None
+

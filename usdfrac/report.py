@@ -1,0 +1,89 @@
+"""What a run found and did: issues, per-prim results, the run report and its exit code.
+
+Stages raise `PrimError` for a problem that stops one prim; the pipeline turns it into an `Issue`
+and goes on with the other prims. Exit codes are stable (documented in the README).
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+EXIT_OK = 0  # all prims done (warnings allowed)
+EXIT_PRIM_FAILED = 1  # some prims failed, the others were written
+EXIT_INPUT_ERROR = 2  # usage error, unreadable input file or corrupt model weights
+EXIT_INTERNAL_ERROR = 3  # a bug: please report it with the JSON report
+
+ERROR = "error"
+WARNING = "warning"
+
+
+@dataclass(frozen=True)
+class Issue:
+    severity: str  # "error" or "warning"
+    code: str  # stable, machine-readable, e.g. "open-boundary"
+    prim: str  # prim path ("" for stage-level issues)
+    message: str
+
+
+class PrimError(Exception):
+    """A problem that stops one prim; carries the stable issue code."""
+
+    def __init__(self, code: str, prim: str, message: str):
+        super().__init__(f"{prim}: {message}")
+        self.issue = Issue(ERROR, code, prim, message)
+
+
+class InputError(Exception):
+    """A problem with the whole input (unreadable file, bad option): exit code 2."""
+
+
+@dataclass
+class PrimResult:
+    prim: str
+    status: str = "pending"  # "done", "cached", "failed", "planned" (dry run)
+    parameters: dict = field(default_factory=dict)
+    content_hash: str = ""
+    pieces: int = 0
+    groups: dict[str, int] = field(default_factory=dict)  # variant name -> group count
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    outputs: list[str] = field(default_factory=list)
+    issues: list[Issue] = field(default_factory=list)
+
+
+@dataclass
+class Report:
+    tool: dict = field(default_factory=dict)  # usdfrac and dependency versions
+    inputs: list[dict] = field(default_factory=list)  # {"path", "sha256"}
+    output: str = ""
+    prims: list[PrimResult] = field(default_factory=list)
+    issues: list[Issue] = field(default_factory=list)  # stage-level issues
+
+    @property
+    def all_issues(self) -> list[Issue]:
+        return self.issues + [issue for prim in self.prims for issue in prim.issues]
+
+    @property
+    def exit_code(self) -> int:
+        issues = self.all_issues
+        if any(issue.code == "internal-error" for issue in issues):
+            return EXIT_INTERNAL_ERROR
+        if any(issue.severity == ERROR for issue in issues):
+            return EXIT_PRIM_FAILED
+        return EXIT_OK
+
+    def to_json(self, *, timings: bool = True) -> str:
+        data = asdict(self)
+        if not timings:  # for byte-comparable reports
+            for prim in data["prims"]:
+                prim["timings"] = {}
+        data["exit_code"] = self.exit_code
+        return json.dumps(data, indent=2, sort_keys=True) + "\n"
+
+    def write(self, path: str | Path) -> None:
+        """Write the JSON report atomically (temporary file, then rename)."""
+        path = Path(path)
+        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        temporary.write_text(self.to_json())
+        os.replace(temporary, path)
