@@ -13,14 +13,15 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, Vt
 
-from .collection import GeometryCollection
-from .discover import FractureParams, StageInfo
-from .fracture import Contacts, Fracture, Piece
+if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
+    from .collection import GeometryCollection
+    from .discover import FractureParams, StageInfo
+    from .fracture import Contacts, Fracture, Piece
 
 VARIANT_SET = "fracture"
 INTACT = "intact"
