@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fracture import Contacts, Fracture, Piece, merge_pieces
+from .fracture import Contacts, Fracture, Piece
 
 
 @dataclass(frozen=True)
@@ -106,12 +106,12 @@ def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, densi
     groups = []
     for g in range(labels.max() + 1):
         members = np.flatnonzero(labels == g)
-        pieces = [fracture.pieces[i] for i in members]
         if levels == 1:
-            mesh = merge_pieces(pieces)
+            mesh = fracture.merge(members)
             positions, triangles = mesh.positions, mesh.triangles
         else:  # the pieces are authored themselves; their closed meshes together give the mass
             mesh = None
+            pieces = [fracture.pieces[i] for i in members]
             offsets = np.cumsum([0] + [len(p.positions) for p in pieces])
             positions = np.concatenate([p.positions for p in pieces])
             triangles = np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)])

@@ -1,0 +1,187 @@
+"""End to end: usdfrac.process on real USD scenes, output layout, determinism, caching, bad input."""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from manifold3d import Manifold
+from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation
+
+import usdfrac
+from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED
+
+from conftest import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
+
+
+def build_props(tmp_path, *, cells=16, groups=3, seeds=(0, 1)):
+    from build_samples import build_scene
+
+    return build_scene(tmp_path / "props.usda", cell_count=cells, group_count=groups, seeds=seeds)
+
+
+def validation_messages(stage):
+    context = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
+    return {f"{e.GetName()}: {e.GetMessage()}" for e in context.Validate(stage)}
+
+
+def folder_bytes(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def processed(tmp_path_factory):
+    """The four sample props, fractured once for the tests that only read the result."""
+    folder = tmp_path_factory.mktemp("props")
+    scene = build_props(folder)
+    report = usdfrac.process(scene)
+    return folder, scene, report
+
+
+def test_samples_process_and_output_layout(processed):
+    folder, scene, report = processed
+    assert report.exit_code == EXIT_OK, report.to_json()
+    output = folder / "props.fractured.usda"
+    assert report.output == str(output) and output.exists()
+    assert sorted(p.name for p in folder.iterdir()) == ["props.fractured.usda", "props.fractured_payloads",
+                                                         "props.usda"]
+    assert [r.status for r in report.prims] == ["done"] * 4
+    for result in report.prims:
+        assert result.pieces >= 16 and set(result.groups) == {"seed_0", "seed_1"}
+        assert all(count >= 1 for count in result.groups.values())
+    stage = Usd.Stage.Open(str(output))
+    prim = stage.GetPrimAtPath("/World/Hourglass")
+    variant_set = prim.GetVariantSets().GetVariantSet("fracture")
+    assert variant_set.GetVariantNames() == ["intact", "seed_0", "seed_1"]
+    assert variant_set.GetVariantSelection() == "intact"
+    geom = UsdGeom.Imageable(stage.GetPrimAtPath("/World/Hourglass/Geom"))
+    assert geom.ComputeVisibility() == UsdGeom.Tokens.inherited
+    assert not stage.GetPrimAtPath("/World/Hourglass/Fracture")
+    variant_set.SetVariantSelection("seed_0")
+    assert geom.ComputeVisibility() == UsdGeom.Tokens.invisible
+    root = stage.GetPrimAtPath("/World/Hourglass/Fracture")
+    assert root.GetAttribute("usdfrac:level").Get() == 0 and root.GetAttribute("usdfrac:seed").Get() == 0
+    groups = [c for c in root.GetChildren() if c.GetName().startswith("Group_")]
+    assert len(groups) == report.prims[1].groups["seed_0"]
+    for group in groups:
+        assert group.HasAPI(UsdPhysics.RigidBodyAPI) and group.HasAPI(UsdPhysics.MassAPI)
+        fragment = group.GetChild("Fragment")
+        assert fragment.HasAPI(UsdPhysics.CollisionAPI) and fragment.HasAPI(UsdPhysics.MeshCollisionAPI)
+        assert UsdPhysics.MeshCollisionAPI(fragment).GetApproximationAttr().Get() == "convexHull"
+        subset = UsdGeom.Subset(fragment.GetChild("interior"))
+        assert subset.GetFamilyNameAttr().Get() == "materialBind" and len(subset.GetIndicesAttr().Get()) > 0
+        assert UsdGeom.PrimvarsAPI(fragment).GetPrimvar("st").GetInterpolation() == "faceVarying"
+    pairs = root.GetAttribute("usdfrac:bonds:pairs").Get()
+    assert len(pairs) >= len(groups) - 1  # a connected object: groups are bonded into one tree at least
+
+
+def test_output_is_validator_clean(processed):
+    folder, scene, _ = processed
+    before = validation_messages(Usd.Stage.Open(str(scene)))
+    stage = Usd.Stage.Open(str(folder / "props.fractured.usda"))
+    for name in ("Hourglass", "Table", "Mug", "Creature"):
+        stage.GetPrimAtPath(f"/World/{name}").GetVariantSets().SetSelection("fracture", "seed_1")
+    assert validation_messages(stage) - before == set()
+    payload = next((folder / "props.fractured_payloads").iterdir())
+    assert validation_messages(Usd.Stage.Open(str(payload))) == set()
+
+
+def test_masses_follow_density_and_units(processed):
+    """Samples are in centimetres: mass = volume (cm^3) * 1e-6 * 1000 kg/m^3 = volume / 1000 kg."""
+    from build_samples import table
+
+    folder, _, _ = processed
+    stage = Usd.Stage.Open(str(folder / "props.fractured.usda"))
+    stage.GetPrimAtPath("/World/Table").GetVariantSets().SetSelection("fracture", "seed_0")
+    root = stage.GetPrimAtPath("/World/Table/Fracture")
+    masses = [UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in root.GetChildren()]
+    assert sum(masses) == pytest.approx(table().volume() / 1000, rel=1e-5)
+
+
+def test_rerun_is_byte_identical_cached_and_jobs_independent(tmp_path):
+    scene = build_props(tmp_path, cells=12, groups=2, seeds=(3,))
+    first = usdfrac.process(scene)
+    snapshot = folder_bytes(tmp_path)
+    second = usdfrac.process(scene)
+    assert [r.status for r in second.prims] == ["cached"] * 4
+    assert folder_bytes(tmp_path) == snapshot
+    assert second.to_json(timings=False).replace("cached", "done") == first.to_json(timings=False)
+    forced = usdfrac.process(scene, force=True, jobs=2)
+    assert [r.status for r in forced.prims] == ["done"] * 4
+    assert folder_bytes(tmp_path) == snapshot
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "props.fractured.usda"))
+    assert layer.GetPrimAtPath("/World/Mug").variantSets["fracture"].variants.keys() == ["intact", "seed_3"]
+
+
+def test_seed_override_and_dry_run(tmp_path):
+    scene = build_props(tmp_path, cells=8, groups=2)
+    report = usdfrac.process(scene, seeds=[5], dry_run=True)
+    assert [r.status for r in report.prims] == ["planned"] * 4
+    assert all(r.parameters["seeds"] == [5] for r in report.prims)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["props.usda"]
+
+
+def test_open_mesh_among_good_ones(tmp_path, cube_arrays):
+    """A clear message for the bad prim, the others processed, exit code 1, nothing half-written."""
+    points, triangles = cube_arrays
+    stage = new_stage(tmp_path / "scene.usda")
+    for name, faces in (("Good", triangles), ("Open", triangles[:-2]), ("AlsoGood", triangles)):
+        prop = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
+        tag_prim(prop, cellCount=6, groupCount=2)
+        add_mesh(stage, f"/World/{name}/Geom", points, faces)
+    stage.Save()
+    report = usdfrac.process(tmp_path / "scene.usda")
+    assert report.exit_code == EXIT_PRIM_FAILED
+    status = {r.prim: r.status for r in report.prims}
+    assert status == {"/World/AlsoGood": "done", "/World/Good": "done", "/World/Open": "failed"}
+    (issue,) = report.all_issues
+    assert (issue.code, issue.prim) == ("open-boundary", "/World/Open")
+    assert "open boundary edges" in issue.message and "/World/Open/Geom" in issue.message
+    files = [p.name for p in tmp_path.rglob("*")]
+    assert not [name for name in files if ".tmp" in name]
+    out = Usd.Stage.Open(str(tmp_path / "scene.fractured.usda"))
+    assert out.GetPrimAtPath("/World/Good").GetVariantSets().HasVariantSet("fracture")
+    assert not out.GetPrimAtPath("/World/Open").GetVariantSets().HasVariantSet("fracture")
+
+
+def test_existing_variant_sets_are_kept_and_open_stage_accepted(tmp_path, cube_arrays):
+    points, triangles = cube_arrays
+    stage = new_stage(tmp_path / "scene.usda")
+    prop = UsdGeom.Xform.Define(stage, "/World/Prop").GetPrim()
+    tag_prim(prop, cellCount=6, groupCount=2)
+    look = prop.GetVariantSets().AddVariantSet("look")
+    look.AddVariant("red")
+    look.SetVariantSelection("red")
+    add_mesh(stage, "/World/Prop/Geom", points, triangles)
+    stage.Save()
+    report = usdfrac.process(stage, output=tmp_path / "out" / "result.usda")  # a stage a DCC holds open
+    assert report.exit_code == EXIT_OK
+    result = Usd.Stage.Open(str(tmp_path / "out" / "result.usda"))
+    sets = result.GetPrimAtPath("/World/Prop").GetVariantSets()
+    assert sets.GetNames() == ["fracture", "look"] or sorted(sets.GetNames()) == ["fracture", "look"]
+    assert sets.GetVariantSelection("look") == "red"
+    assert (tmp_path / "out" / "result_payloads").is_dir()
+
+
+def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
+    """The USD working group's Teapot: a payload, modelVariants, missing textures."""
+    shutil.copytree(DATA / "Teapot", tmp_path / "Teapot")
+    reports = {}
+    for variant in ("Fancy", "Utah"):
+        layer = Sdf.Layer.CreateNew(str(tmp_path / f"{variant}.usda"))
+        layer.subLayerPaths.append("./Teapot/Teapot.usd")
+        layer.defaultPrim = "Teapot"
+        spec = Sdf.CreatePrimInLayer(layer, "/Teapot")
+        spec.variantSelections["modelVariant"] = variant
+        layer.Save()
+        usdfrac.tag(str(tmp_path / f"{variant}.usda"), "/Teapot", cell_count=24, group_count=4, seeds=[0])
+        reports[variant] = usdfrac.process(tmp_path / f"{variant}.usda")
+    fancy, utah = reports["Fancy"], reports["Utah"]
+    assert fancy.exit_code == EXIT_OK and fancy.prims[0].status == "done", fancy.to_json()
+    assert {i.code for i in fancy.all_issues} <= {"subdivision-cage"}
+    assert utah.exit_code == EXIT_PRIM_FAILED
+    (error,) = [i for i in utah.all_issues if i.severity == "error"]
+    assert error.prim == "/Teapot" and error.code == "open-boundary"
+    assert "holes" in error.message and "/Teapot/" in error.message
+    report = json.loads(utah.to_json())
+    assert report["exit_code"] == 1 and report["inputs"] and all(len(i["sha256"]) == 64 for i in report["inputs"])
