@@ -26,6 +26,10 @@ if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
 VARIANT_SET = "fracture"
 INTACT = "intact"
 FRACTURE_PRIM = "Fracture"
+# Materials inside each payload that fragments bind to. They are empty there (a payload cannot
+# target prims outside itself); the output layer makes them reference the source's material and
+# usdfrac:interiorMaterial, which it can see through its sublayer.
+LOOKS, EXTERIOR, INTERIOR = "Looks", "Exterior", "Interior"
 
 
 def variant_name(seed: int) -> str:
@@ -92,6 +96,9 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
     _set(root, "usdfrac:clustering", Sdf.ValueTypeNames.Token, payload.clustering)
     _set(root, "usdfrac:modelChecksum", Sdf.ValueTypeNames.String, payload.model_checksum)
     _set(root, "usdfrac:pieceGroup", Sdf.ValueTypeNames.IntArray, Vt.IntArray(collection.piece_group.tolist()))
+    looks = UsdGeom.Scope.Define(stage, root.GetPath().AppendChild(LOOKS)).GetPath()
+    exterior = UsdShade.Material.Define(stage, looks.AppendChild(EXTERIOR))
+    interior = UsdShade.Material.Define(stage, looks.AppendChild(INTERIOR))
     _write_bonds(root, "usdfrac:bonds", collection.group_bonds)
     _write_bonds(root, "usdfrac:pieceBonds", fracture.contacts)
     for g, group in enumerate(collection.groups):
@@ -105,12 +112,14 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
         mass.CreateDiagonalInertiaAttr(Gf.Vec3f(*group.mass.diagonal_inertia))
         mass.CreatePrincipalAxesAttr(Gf.Quatf(*group.mass.principal_axes))
         if group.mesh is not None:
-            _write_mesh(stage, group_prim.GetPath().AppendChild("Fragment"), group.mesh, params, level=1)
+            _write_mesh(stage, group_prim.GetPath().AppendChild("Fragment"), group.mesh, params, level=1,
+                        materials=(exterior, interior))
         else:
             pieces_path = group_prim.GetPath().AppendChild("Pieces")
             UsdGeom.Scope.Define(stage, pieces_path)
             for i in group.pieces:
-                _write_mesh(stage, pieces_path.AppendChild(f"Piece_{i:04d}"), fracture.pieces[i], params, level=2)
+                _write_mesh(stage, pieces_path.AppendChild(f"Piece_{i:04d}"), fracture.pieces[i], params, level=2,
+                            materials=(exterior, interior))
     atomic_export(layer, path)
 
 
@@ -132,7 +141,8 @@ def _write_bonds(prim: Usd.Prim, namespace: str, bonds: Contacts) -> None:
          Vt.Vec3fArray.FromNumpy(bonds.normal.astype(np.float32).reshape(-1, 3)))
 
 
-def _write_mesh(stage: Usd.Stage, path: Sdf.Path, piece: Piece, params: FractureParams, *, level: int) -> None:
+def _write_mesh(stage: Usd.Stage, path: Sdf.Path, piece: Piece, params: FractureParams, *, level: int,
+                materials: tuple[UsdShade.Material, UsdShade.Material]) -> None:
     mesh = UsdGeom.Mesh.Define(stage, path)
     points = piece.positions.astype(np.float32)
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
@@ -158,7 +168,8 @@ def _write_mesh(stage: Usd.Stage, path: Sdf.Path, piece: Piece, params: Fracture
     subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(interior))
     subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
     UsdGeom.Subset.SetFamilyType(mesh, UsdShade.Tokens.materialBind, UsdGeom.Tokens.nonOverlapping)
-    UsdShade.MaterialBindingAPI.Apply(subset.GetPrim())
+    UsdShade.MaterialBindingAPI.Apply(prim).Bind(materials[0])
+    UsdShade.MaterialBindingAPI.Apply(subset.GetPrim()).Bind(materials[1])
 
 
 @dataclass(frozen=True)
@@ -168,8 +179,8 @@ class PrimOutput:
     prim: str
     payloads: Sequence[tuple[int, Path, int]]  # (seed, payload file, group count)
     hidden: Sequence[str]  # source mesh paths hidden in the seed variants
+    exterior_material: str | None  # the material bound to the source meshes
     interior_material: str | None
-    levels: int
 
 
 def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[PrimOutput], *,
@@ -187,7 +198,7 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
         spec.variantSetNameList.prependedItems.append(VARIANT_SET)
         spec.variantSelections[VARIANT_SET] = INTACT
         Sdf.CreatePrimInLayer(layer, prim_path.AppendVariantSelection(VARIANT_SET, INTACT))
-        for seed, payload_path, group_count in item.payloads:
+        for seed, payload_path in item.payloads:
             variant = prim_path.AppendVariantSelection(VARIANT_SET, variant_name(seed))
             fracture_spec = Sdf.CreatePrimInLayer(layer, variant.AppendChild(FRACTURE_PRIM))
             fracture_spec.specifier = Sdf.SpecifierDef
@@ -198,20 +209,12 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
                 over = Sdf.CreatePrimInLayer(layer, variant.AppendPath(relative))
                 visibility = Sdf.AttributeSpec(over, "visibility", Sdf.ValueTypeNames.Token)
                 visibility.default = UsdGeom.Tokens.invisible
-            if item.interior_material:
-                _bind_interior(layer, variant.AppendChild(FRACTURE_PRIM), group_count, item)
+            looks = variant.AppendChild(FRACTURE_PRIM).AppendChild(LOOKS)
+            for name, material in ((EXTERIOR, item.exterior_material), (INTERIOR, item.interior_material)):
+                if material:
+                    look = Sdf.CreatePrimInLayer(layer, looks.AppendChild(name))
+                    look.referenceList.prependedItems.append(Sdf.Reference(primPath=material))
     atomic_export(layer, output)
-
-
-def _bind_interior(layer: Sdf.Layer, fracture_path: Sdf.Path, group_count: int, item: PrimOutput) -> None:
-    """Bind the interior material from the output layer: a payload cannot target a prim outside it."""
-    if item.levels != 1:
-        return  # level-2 pieces: bound per piece would bloat the layer; engines bind by subset name
-    for g in range(group_count):
-        subset = Sdf.CreatePrimInLayer(layer, fracture_path.AppendChild(group_name(g))
-                                       .AppendChild("Fragment").AppendChild("interior"))
-        binding = Sdf.RelationshipSpec(subset, "material:binding")
-        binding.targetPathList.explicitItems.append(Sdf.Path(item.interior_material))
 
 
 def _relative(target: str, folder: Path) -> str:

@@ -77,6 +77,7 @@ class TaggedPrim:
     path: str
     params: FractureParams
     meshes: tuple[SourceMesh, ...]
+    exterior_material: str | None = None  # the material bound to the source meshes, if one
 
 
 @dataclass(frozen=True)
@@ -313,7 +314,10 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
                 issues.append(Issue(WARNING, "subdivision-cage", mesh.path,
                                     f"subdivisionScheme = {mesh.subdivision_scheme}: the control cage is "
                                     "fractured; fragments are polygonal (subdivisionScheme = none)"))
-        tagged.append(TaggedPrim(path, params, tuple(meshes)))
+        material, material_issue = _exterior_material(stage, meshes, path)
+        if material_issue:
+            issues.append(material_issue)
+        tagged.append(TaggedPrim(path, params, tuple(meshes), material))
     return tagged, issues
 
 
@@ -336,3 +340,23 @@ def inspect(scene: str) -> list[dict]:
             entry["selection"] = variant_set.GetVariantSelection()
         entries.append(entry)
     return sorted(entries, key=lambda e: e["prim"])
+
+
+def _exterior_material(stage: Usd.Stage, meshes: list[SourceMesh], prim: str) -> tuple[str | None, Issue | None]:
+    """The material the fragments' exterior faces get: the one bound to the source meshes.
+    Per-face materials (GeomSubsets) are not carried through the fracture: warn and use the first."""
+    found = []
+    for mesh in meshes:
+        mesh_prim = stage.GetPrimAtPath(mesh.path)
+        material, _ = UsdShade.MaterialBindingAPI(mesh_prim).ComputeBoundMaterial()
+        if material:
+            found.append(str(material.GetPath()))
+        subsets = UsdShade.MaterialBindingAPI(mesh_prim).GetMaterialBindSubsets()
+        found += [str(m.GetPath()) for m in (UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial()[0]
+                                            for s in subsets) if m]
+    distinct = list(dict.fromkeys(found))
+    if len(distinct) > 1:
+        return distinct[0], Issue(WARNING, "several-materials", prim,
+                                  f"its meshes use {len(distinct)} materials; fragments' exterior faces all get "
+                                  f"{distinct[0]}")
+    return (distinct[0] if distinct else None), None

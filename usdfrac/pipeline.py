@@ -191,8 +191,8 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
         result.groups = {author.variant_name(seed): count for seed, count in groups.items()}
         result.outputs = [str(files[seed]) for seed in params.seeds]
         hidden = [mesh.path for mesh in prim.meshes]
-        return result, author.PrimOutput(prim.path, [(s, files[s], groups[s]) for s in params.seeds], hidden,
-                                         params.interior_material, params.levels)
+        return result, author.PrimOutput(prim.path, [(s, files[s]) for s in params.seeds], hidden,
+                                         prim.exterior_material, params.interior_material)
     except PrimError as error:
         result.status = "failed"
         result.issues.append(error.issue)
