@@ -94,7 +94,8 @@ def test_masses_follow_density_and_units(processed):
     stage = Usd.Stage.Open(str(folder / "props.fractured.usda"))
     stage.GetPrimAtPath("/World/Table").GetVariantSets().SetSelection("fracture", "seed_0")
     root = stage.GetPrimAtPath("/World/Table/Fracture")
-    masses = [UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in root.GetChildren()]
+    masses = [UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in root.GetChildren() if g.HasAPI(UsdPhysics.MassAPI)]
+    assert len(masses) >= 2
     assert sum(masses) == pytest.approx(table().volume() / 1000, rel=1e-5)
 
 
@@ -110,7 +111,7 @@ def test_rerun_is_byte_identical_cached_and_jobs_independent(tmp_path):
     assert [r.status for r in forced.prims] == ["done"] * 4
     assert folder_bytes(tmp_path) == snapshot
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "props.fractured.usda"))
-    assert layer.GetPrimAtPath("/World/Mug").variantSets["fracture"].variants.keys() == ["intact", "seed_3"]
+    assert list(layer.GetPrimAtPath("/World/Mug").variantSets["fracture"].variants.keys()) == ["intact", "seed_3"]
 
 
 def test_seed_override_and_dry_run(tmp_path):
@@ -175,10 +176,12 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
         spec.variantSelections["modelVariant"] = variant
         layer.Save()
         usdfrac.tag(str(tmp_path / f"{variant}.usda"), "/Teapot", cell_count=24, group_count=4, seeds=[0])
-        reports[variant] = usdfrac.process(tmp_path / f"{variant}.usda")
+        # Strict: the Utah teapot's holes are repaired by default (tests/test_repair.py).
+        reports[variant] = usdfrac.process(tmp_path / f"{variant}.usda", strict=variant == "Utah")
     fancy, utah = reports["Fancy"], reports["Utah"]
     assert fancy.exit_code == EXIT_OK and fancy.prims[0].status == "done", fancy.to_json()
-    assert {i.code for i in fancy.all_issues} <= {"subdivision-cage"}
+    # The lid overlaps the body; the textures are missing from the asset.
+    assert {i.code for i in fancy.all_issues} <= {"subdivision-cage", "unioned-shells", "missing-texture"}
     assert utah.exit_code == EXIT_PRIM_FAILED
     (error,) = [i for i in utah.all_issues if i.severity == "error"]
     assert error.prim == "/Teapot" and error.code == "open-boundary"

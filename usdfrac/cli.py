@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 import traceback
 
@@ -27,6 +28,11 @@ def _seed_list(ctx, param, value):
     if not seeds:
         raise click.BadParameter("give at least one seed")
     return seeds
+
+
+def _interrupt(number, frame):
+    """SIGTERM (a CI job cancelled, a kill) unwinds like Ctrl-C, so temporary files are removed."""
+    raise KeyboardInterrupt(number)
 
 
 def _fail(message: str, code: int = EXIT_INPUT_ERROR):
@@ -56,16 +62,28 @@ def main(verbose: int) -> None:
               help="Prims processed in parallel (output is identical for any value).")
 @click.option("--time", "time_code", type=float, help="Time code for animated points (default: the default time).")
 @click.option("--force", is_flag=True, help="Rebuild payloads even when the cache says they are current.")
-def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force):
+@click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
+@click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
+              help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
+def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         report = pipeline.process(scene, output=output, seeds=seeds, dry_run=dry_run, jobs=jobs,
-                             time=time_code, force=force, progress=progress)
+                             time=time_code, force=force, strict=strict,
+                             memory_limit=None if max_memory is None else int(max_memory * 2**30),
+                             progress=progress)
     except InputError as error:
         _fail(str(error))
+    except KeyboardInterrupt as stop:
+        number = stop.args[0] if stop.args else signal.SIGINT
+        _fail("interrupted: the input is untouched and no file is half-written; run again to finish",
+              128 + number)
     except Exception:  # a bug: say so with the traceback, and use the internal-error code
         _fail(f"internal error, please report it:\n{traceback.format_exc()}", EXIT_INTERNAL_ERROR)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if report_path == "-":
         click.echo(report.to_json(), nl=False)
     elif report_path:

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Usd, UsdGeom, UsdShade
+from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from .report import ERROR, WARNING, InputError, Issue, PrimError
 from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME
@@ -35,6 +35,7 @@ class FractureParams:
     levels: int  # 1: fragments only, 2: fragments' fine pieces too
     collision_approximation: str
     interior_material: str | None  # prim path of the material bound to cut faces
+    repair: str = "repair"  # "repair": fix what is safe and report it; "strict": any defect is an error
 
     def as_dict(self) -> dict:
         return {
@@ -47,6 +48,7 @@ class FractureParams:
             "levels": self.levels,
             "collisionApproximation": self.collision_approximation,
             "interiorMaterial": self.interior_material,
+            "repair": self.repair,
         }
 
 
@@ -203,6 +205,7 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     clustering = token("usdfrac:clustering")
     site_distribution = token("usdfrac:siteDistribution")
     collision = token("usdfrac:collisionApproximation")
+    repair = token("usdfrac:repair")
     interior_material = None
     rel = prim.GetRelationship(INTERIOR_MATERIAL_REL)
     targets = rel.GetForwardedTargets() if rel else []
@@ -215,7 +218,7 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     if problems:
         raise PrimError("bad-parameter", path, "; ".join(problems))
     return FractureParams(cell_count, group_count, tuple(seeds), clustering, site_distribution,
-                          density, levels, collision, interior_material)
+                          density, levels, collision, interior_material, repair)
 
 
 def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
@@ -296,6 +299,7 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
     """Every fracturable tagged prim with parameters and meshes, plus the issues found on the way."""
     time = Usd.TimeCode.Default() if time is None else time
     prims, issues = find_tagged_prims(stage)
+    issues = composition_issues(stage) + issues
     tagged = []
     for prim in prims:
         path = str(prim.GetPath())
@@ -304,7 +308,12 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
         except PrimError as error:
             issues.append(error.issue)
             continue
-        meshes = source_meshes(prim, time=time)
+        prim_time = _mesh_time(prim, time)
+        if prim_time != time:
+            issues.append(Issue(WARNING, "animated-points", path, "its mesh points are time-sampled with no default "
+                                f"value: used time {prim_time.GetValue():g}, the first sample; pass --time to "
+                                "choose another"))
+        meshes = source_meshes(prim, time=prim_time)
         if not meshes:
             issues.append(Issue(ERROR, "no-meshes", path, "has no visible render or default purpose Mesh "
                                 "under it; tag the prim that holds the object's meshes"))
@@ -317,8 +326,52 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
         material, material_issue = _exterior_material(stage, meshes, path)
         if material_issue:
             issues.append(material_issue)
+        issues += missing_textures(stage, prim, meshes)
         tagged.append(TaggedPrim(path, params, tuple(meshes), material))
     return tagged, issues
+
+
+_LAYER_PROBLEMS = {"ErrorInvalidSublayerPath": "missing-sublayer", "ErrorInvalidAssetPath": "unreadable-layer"}
+
+
+def composition_issues(stage: Usd.Stage) -> list[Issue]:
+    """Layers that could not be loaded (missing or corrupt sublayers, references, payloads), as
+    stage-level warnings: what they held is simply absent, and the prims that needed it say so."""
+    return [Issue(WARNING, _LAYER_PROBLEMS.get(type(error).__name__, "composition-error"), "",
+                  " ".join(str(error).split()).rstrip("."))
+            for error in stage.GetCompositionErrors()]
+
+
+def missing_textures(stage: Usd.Stage, prim: Usd.Prim, meshes: list[SourceMesh]) -> list[Issue]:
+    """Warnings for asset paths (textures, cards) on the tagged prim, its meshes and their bound
+    materials that do not resolve: the fragments keep the references, which render as missing."""
+    roots = [prim] + [m.GetPrim() for m in (UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(mesh.path))
+                                            .ComputeBoundMaterial()[0] for mesh in meshes) if m]
+    found = {}
+    for root in roots:
+        for child in Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
+            for attribute in child.GetAttributes():
+                if attribute.GetTypeName() != Sdf.ValueTypeNames.Asset:
+                    continue
+                value = attribute.Get()
+                if value and value.path and not value.resolvedPath:
+                    found[str(attribute.GetPath())] = value.path
+    return [Issue(WARNING, "missing-texture", str(prim.GetPath()), f"{name} = @{asset}@ does not resolve; the "
+                  "fragments keep the reference") for name, asset in sorted(found.items())]
+
+
+def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:
+    """The time to read meshes at: `time`, unless it is the default time and some mesh's points are
+    only time-sampled (no default value), then the first time sample."""
+    if not time.IsDefault():
+        return time
+    firsts = []
+    for child in Usd.PrimRange(prim, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
+        if child.IsA(UsdGeom.Mesh):
+            points = UsdGeom.Mesh(child).GetPointsAttr()
+            if points.GetNumTimeSamples() and points.Get(Usd.TimeCode.Default()) is None:
+                firsts.append(points.GetTimeSamples()[0])
+    return Usd.TimeCode(min(firsts)) if firsts else time
 
 
 

@@ -1,9 +1,9 @@
 """Extract: the source meshes of one tagged prim -> one closed, outward, manifold `Solid`.
 
 Plain arrays in, plain arrays out (no pxr): triangulate n-gons, honour leftHanded winding, weld
-duplicate vertices with a tolerance relative to the object's size, then require a closed
-manifold solid. Each problem raises a PrimError naming the mesh and the numbers, so an artist
-knows what to fix. Repairing almost-closed meshes is deliberately not done here.
+duplicate vertices with a tolerance relative to the object's size, repair what is safe to repair
+(`usdfrac.repair`, unless strict), then require a closed manifold solid. Each problem raises a
+PrimError naming the mesh and the numbers, so an artist knows what to fix.
 """
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
+from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, probes_inside, repair_surface,
+                     winding_numbers)
 from .report import PrimError
 from .solid import Solid
 
@@ -78,8 +80,20 @@ def weld(positions: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarra
     return positions[first[order]], new_index[label]
 
 
-def extract_solid(meshes: Sequence[SourceMesh], *, prim: str) -> Solid:
-    """Join the meshes of one tagged prim into one validated Solid, or raise PrimError."""
+def extract_solid(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = False) -> Solid:
+    """Join the meshes of one tagged prim into one validated Solid, or raise PrimError.
+
+    Strict by default (as `usdfrac:repair = "strict"`); `extract` also says what was repaired."""
+    return extract(meshes, prim=prim, repair=repair)[0]
+
+
+def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True,
+            limits: RepairLimits = RepairLimits()) -> tuple[Solid, list[Repair]]:
+    """The meshes of one tagged prim as one closed, outward, manifold Solid, and the repairs made.
+
+    With repair=False nothing is changed beyond welding coincident vertices (and dropping the faces
+    that welding collapses): any other problem raises PrimError. With repair=True the problems that
+    are safe to fix are fixed (see usdfrac.repair) and listed; the others raise PrimError."""
     parts = [_mesh_triangles(mesh, prim) for mesh in meshes]
     offsets = np.cumsum([0] + [len(m.points) for m in meshes])
     positions = np.concatenate([m.points for m in meshes])
@@ -90,22 +104,31 @@ def extract_solid(meshes: Sequence[SourceMesh], *, prim: str) -> Solid:
     names = ", ".join(m.path for m in meshes)
     if len(triangles) == 0:
         raise PrimError("empty-mesh", prim, f"its meshes ({names}) have no faces")
-    extent = np.linalg.norm(positions.max(axis=0) - positions.min(axis=0))
+    extent = float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0)))
     if extent == 0:
         raise PrimError("zero-volume", prim, f"all points of {names} coincide")
+    if not np.isfinite(extent):
+        raise PrimError("non-finite-points", prim, f"{names} span more than the float range")
     positions, remap = weld(positions, WELD_TOLERANCE * extent)
-    triangles = remap[triangles]
-    keep = (triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (
-        triangles[:, 2] != triangles[:, 0])
-    if not keep.all():
-        log.debug("%s: welding collapsed %d triangles", prim, (~keep).sum())
-    triangles, owner = triangles[keep], owner[keep]
-    uvs = None if uvs is None else uvs[keep]
-    normals = None if normals is None else normals[keep]
-    _check_edges(positions, triangles, owner, meshes, prim)
-    solid = Solid(positions, triangles.astype(np.int64), uvs, normals)
+    surface = Surface(positions, remap[triangles].astype(np.int64), owner.astype(np.int64), uvs, normals)
+    surface, collapsed = drop_collapsed(surface)
+    repairs = []
+    if collapsed:
+        log.debug("%s: welding collapsed %d triangles", prim, collapsed)
+        if repair:
+            repairs.append(Repair("dropped-degenerate-faces", collapsed, f"dropped {collapsed} faces that "
+                                  "collapsed to an edge or a point when coincident vertices were welded"))
+    paths = [m.path for m in meshes]
+    if repair:
+        if len(surface.triangles) == 0:
+            raise PrimError("zero-volume", prim, f"every face of {names} is degenerate")
+        surface, more = repair_surface(surface, prim=prim, mesh_paths=paths, size=extent, limits=limits)
+        repairs += more
+    _check_edges(surface, paths, prim)
+    used, triangles = np.unique(surface.triangles, return_inverse=True)
+    solid = Solid(surface.positions[used], triangles.reshape(-1, 3).astype(np.int64), surface.uvs, surface.normals)
     _check_volume_and_overlaps(solid, prim, names)
-    return solid
+    return solid, repairs
 
 
 def _join_corner_attribute(values, sizes, width):
@@ -115,33 +138,31 @@ def _join_corner_attribute(values, sizes, width):
     return np.concatenate([v if v is not None else np.zeros((n, 3, width)) for v, n in zip(values, sizes)])
 
 
-def _check_edges(positions, triangles, owner, meshes, prim):
+def _check_edges(surface: Surface, mesh_paths: Sequence[str], prim: str) -> None:
     """Closed and manifold: every edge has exactly two faces, traversed in opposite directions."""
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    edge_owner = np.repeat(owner, 3)
-    undirected = np.sort(directed, axis=1)
-    keys, inverse, uses = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    forward = np.zeros(len(keys), dtype=np.int64)
-    np.add.at(forward, inverse, (directed[:, 0] < directed[:, 1]).astype(np.int64))
+    census = edge_census(surface.triangles)
+    edge_owner = np.repeat(surface.owner, 3)
 
     def where(mask_per_edge, what, code, hint):
         bad = np.flatnonzero(mask_per_edge)
-        edge_rows = np.flatnonzero(mask_per_edge[inverse])
-        culprits = sorted({meshes[i].path for i in edge_owner[edge_rows]})
-        at = positions[keys[bad[0]]].mean(axis=0)
+        edge_rows = np.flatnonzero(mask_per_edge[census.inverse])
+        culprits = sorted({mesh_paths[i] for i in edge_owner[edge_rows]})
+        at = surface.positions[census.keys[bad[0]]].mean(axis=0)
         raise PrimError(code, prim, f"{len(bad)} {what} in {', '.join(culprits)} (first near "
                         f"({at[0]:.4g}, {at[1]:.4g}, {at[2]:.4g})); {hint}")
 
+    if len(surface.triangles) == 0:
+        raise PrimError("zero-volume", prim, f"every face of {', '.join(mesh_paths)} is degenerate")
+    uses = census.uses
     if (uses == 1).any():
-        holes = _count_loops(keys[uses == 1])
+        holes = _count_loops(census.keys[uses == 1])
         where(uses == 1, f"open boundary edges ({holes} holes)", "open-boundary",
               "the mesh is not closed: close the holes in the DCC or tag a closed mesh")
     if (uses > 2).any():
         where(uses > 2, "non-manifold edges (shared by more than two faces)", "non-manifold-edge",
               "separate the touching shells or remove internal faces")
-    if (forward != 1).any():
-        where(forward != 1, "edges whose two faces have opposite winding", "inconsistent-winding",
+    if (census.forward != 1).any():
+        where(census.forward != 1, "edges whose two faces have opposite winding", "inconsistent-winding",
               "some faces are flipped: unify the normals in the DCC")
 
 
@@ -168,7 +189,8 @@ def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
     # not probed, because the probe costs (probes x triangles) and one shell rarely folds over.
     if _shell_count(solid.triangles, len(solid.positions)) < 2:
         return
-    winding = _winding_just_inside(solid)
+    probes = probes_inside(solid.positions, solid.triangles, WINDING_SAMPLES, 1e-5 * solid.size)
+    winding = winding_numbers(probes, solid.positions, solid.triangles)
     if (np.abs(winding - 1) > 0.5).any():
         raise PrimError("self-intersection", prim, f"{names} intersect themselves or hold overlapping "
                         f"shells (winding number {winding.max():.0f} found inside); union the shells "
@@ -176,36 +198,15 @@ def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
 
 
 def _shell_count(triangles: np.ndarray, vertex_count: int) -> int:
+    """Shells through shared vertices; vertices no face uses are not shells."""
     rows = np.repeat(triangles[:, 0], 2)
     cols = triangles[:, 1:].ravel()
     graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(vertex_count, vertex_count))
-    return connected_components(graph, directed=False)[0]
+    unused = vertex_count - len(np.unique(triangles))
+    return connected_components(graph, directed=False)[0] - unused
 
 
 def to_manifold(solid: Solid) -> manifold3d.Manifold:
     mesh = manifold3d.Mesh64(np.ascontiguousarray(solid.positions, dtype=np.float64),
                              np.ascontiguousarray(solid.triangles, dtype=np.uint64))
     return manifold3d.Manifold(mesh)
-
-
-def _winding_just_inside(solid: Solid) -> np.ndarray:
-    """Generalized winding numbers at points just below the surface: 1 everywhere for a clean solid,
-    2 inside overlapping shells. Probes deterministic triangles (largest first)."""
-    a, b, c = (solid.positions[solid.triangles[:, k]] for k in range(3))
-    cross = np.cross(b - a, c - a)
-    area2 = np.linalg.norm(cross, axis=1)
-    picks = np.argsort(-area2, kind="stable")[: WINDING_SAMPLES // 2]
-    spread = np.linspace(0, len(area2) - 1, WINDING_SAMPLES // 2).astype(np.int64)
-    picks = np.unique(np.concatenate([picks, spread]))
-    picks = picks[area2[picks] > 0]
-    centre = (a[picks] + b[picks] + c[picks]) / 3
-    probes = centre - 1e-5 * solid.size * cross[picks] / area2[picks, None]
-    total = np.zeros(len(probes))
-    for start in range(0, len(a), 20000):  # chunked: (probes x triangles) memory
-        pa, pb, pc = (v[None, start:start + 20000] - probes[:, None] for v in (a, b, c))
-        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (pa, pb, pc))
-        numerator = np.einsum("ijk,ijk->ij", pa, np.cross(pb, pc))
-        denominator = (la * lb * lc + np.einsum("ijk,ijk->ij", pa, pb) * lc
-                       + np.einsum("ijk,ijk->ij", pb, pc) * la + np.einsum("ijk,ijk->ij", pc, pa) * lb)
-        total += 2 * np.arctan2(numerator, denominator).sum(axis=1)
-    return total / (4 * np.pi)

@@ -100,12 +100,14 @@ def farthest_point_sampling(xyz: np.ndarray, m: int) -> np.ndarray:
     The start depends only on the geometry, so the chosen *set* does not depend on the order of the points.
     """
     n = len(xyz)
+    x, y, z = (np.ascontiguousarray(xyz[:, d], dtype=np.float64) for d in range(3))  # columns: faster updates
     chosen = np.empty(m, dtype=np.int64)
-    chosen[0] = np.argmax(((xyz - xyz.mean(axis=0)) ** 2).sum(axis=1))
-    dist = ((xyz - xyz[chosen[0]]) ** 2).sum(axis=1)  # (n,) squared distance to the chosen set
+    chosen[0] = np.argmax((x - x.mean()) ** 2 + (y - y.mean()) ** 2 + (z - z.mean()) ** 2)
+    dist = np.full(n, np.inf)  # (n,) squared distance to the chosen set
     for i in range(1, min(m, n)):
+        c = chosen[i - 1]
+        np.minimum(dist, (x - x[c]) ** 2 + (y - y[c]) ** 2 + (z - z[c]) ** 2, out=dist)
         chosen[i] = np.argmax(dist)
-        dist = np.minimum(dist, ((xyz - xyz[chosen[i]]) ** 2).sum(axis=1))
     return chosen
 
 

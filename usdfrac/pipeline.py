@@ -12,7 +12,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
+import os
 import platform
+import re
 import time as clock
 import traceback
 from concurrent.futures import ProcessPoolExecutor
@@ -23,7 +26,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import __version__
-from .report import ERROR, Issue, InputError, PrimError, PrimResult, Report
+from .report import ERROR, WARNING, Issue, InputError, PrimError, PrimResult, Report
 
 log = logging.getLogger(__name__)
 
@@ -72,10 +75,74 @@ def content_hash(solid, params, seed: int, model_checksum: str) -> str:
     return digest.hexdigest()
 
 
+# Peak memory per triangle of a prim's job: about 350 bytes per output triangle were measured at
+# the fracture stage (manifold3d 3.5.5, 5k-45k triangles, 64-512 cells); three times that is kept
+# as the margin for extraction, merging and authoring.
+BYTES_PER_TRIANGLE = 1024
+
+
+def estimate_memory(prim) -> int:
+    """Estimated peak bytes of fracturing one tagged prim, from its triangle count and parameters."""
+    params = prim.params
+    triangles = sum(int(np.maximum(mesh.face_counts - 2, 0).sum()) for mesh in prim.meshes)
+    # Cut faces grow with the number of cells and with the mesh's resolution across each cut.
+    output = triangles + params.cell_count * (60 + 1.5 * triangles ** 0.5)
+    authored = output * len(params.seeds) if params.levels == 2 else output
+    return int(BYTES_PER_TRIANGLE * (triangles + 2 * output + authored))
+
+
+def default_memory_limit() -> int | None:
+    """Three quarters of this machine's physical memory, or None where that cannot be read."""
+    try:
+        return int(0.75 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _too_large(prim, limit: int, default: bool) -> str:
+    triangles = sum(int(np.maximum(mesh.face_counts - 2, 0).sum()) for mesh in prim.meshes)
+    where = "3/4 of this machine's memory" if default else "the memory limit"
+    return (f"needs an estimated {estimate_memory(prim) / 2**30:.1f} GiB ({triangles:,} triangles, "
+            f"usdfrac:cellCount = {prim.params.cell_count}), more than {where} ({limit / 2**30:.1f} GiB); "
+            "lower usdfrac:cellCount, decimate the mesh, or raise the limit (--max-memory)")
+
+
+_TEMPORARY = re.compile(r"^\..+\.(?P<pid>\d+)\.tmp(\.\w+)?$")  # author.atomic_export, Report.write
+
+
+def sweep_temporaries(folder: Path) -> list[Path]:
+    """Remove the temporary files that a killed run (SIGKILL, power loss) left in `folder`: only
+    names of our own pattern whose process is gone. Returns what was removed."""
+    removed = []
+    for path in sorted(folder.glob(".*.tmp*")) if folder.is_dir() else []:
+        match = _TEMPORARY.match(path.name)
+        if match and path.is_file() and not _alive(int(match["pid"])):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    if removed:
+        log.info("removed %d temporary files of an interrupted run in %s", len(removed), folder)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):  # exists but not ours, or cannot tell: leave its files alone
+        return True
+    return True
+
+
 def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | None = None,
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
+            strict: bool = False, memory_limit: int | None = None,
             progress: Callable[[str], None] | None = None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
+
+    `strict` turns mesh repair off for every prim (as usdfrac:repair = "strict" does for one).
+    A prim whose estimated peak memory exceeds `memory_limit` bytes (default: 3/4 of this
+    machine's memory) is refused before any work starts.
 
     Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
     InputError when the scene cannot be opened or the options are unusable.
@@ -109,18 +176,28 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     info = discover.stage_info(stage)
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
     tagged, issues = discover.discover(stage, time=time_code, seeds=tuple(seeds) if seeds else None)
-    report.issues.extend(issue for issue in issues if issue.prim not in {t.path for t in tagged})
-    failed_early = {issue.prim for issue in issues if issue.severity == ERROR}
-    for path in sorted(failed_early):
-        report.prims.append(PrimResult(prim=path, status="failed",
-                                       issues=[i for i in issues if i.prim == path]))
-    report.issues = [issue for issue in report.issues if issue.prim not in failed_early]
+    if strict:
+        tagged = [replace(prim, params=replace(prim.params, repair="strict")) for prim in tagged]
+    owned, failed = _sort_issues(issues, [prim.path for prim in tagged])
+    report.issues = owned.pop("", [])
+    report.prims = [PrimResult(prim=path, status="failed", issues=found) for path, found in failed.items()]
+    limit = memory_limit if memory_limit is not None else default_memory_limit()
+    for prim in [prim for prim in tagged if limit and estimate_memory(prim) > limit]:
+        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, memory_limit is None))
+        report.prims.append(PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict(),
+                                       issues=owned.get(prim.path, []) + [issue]))
+        tagged.remove(prim)
     say(f"{len(tagged)} tagged prim(s) to fracture")
 
     folder = payload_folder(output_path)
+    if not dry_run:
+        for stale in (folder, output_path.parent):
+            sweep_temporaries(stale)
     tasks = [(prim, info, folder, dry_run, force) for prim in tagged]
     if jobs > 1 and len(tasks) > 1:
-        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
+        # spawn, not fork: forking a process whose TBB and USD threads are running can deadlock.
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context) as pool:
             outcomes = list(pool.map(_process_prim, *zip(*tasks)))
     else:
         outcomes = []
@@ -129,8 +206,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
             outcomes.append(_process_prim(*task))
     prim_outputs = []
     for prim, (result, prim_output) in zip(tagged, outcomes):
-        result.issues = [i for i in issues if i.prim == prim.path or i.prim.startswith(prim.path + "/")] \
-            + result.issues
+        result.issues = owned.get(prim.path, []) + result.issues
         report.prims.append(result)
         if prim_output is not None:
             prim_outputs.append(prim_output)
@@ -141,12 +217,28 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     return report
 
 
+def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list[Issue]], dict[str, list[Issue]]]:
+    """Issues by the tagged prim they concern (a mesh's issue goes to its tagged ancestor; "" holds
+    stage-level warnings), and the errors of prims that could not even be discovered."""
+    owned: dict[str, list[Issue]] = {}
+    failed: dict[str, list[Issue]] = {}
+    for issue in issues:
+        owner = next((path for path in tagged if issue.prim == path or issue.prim.startswith(path + "/")), None)
+        if owner is not None:
+            owned.setdefault(owner, []).append(issue)
+        elif issue.severity == ERROR:
+            failed.setdefault(issue.prim, []).append(issue)
+        else:
+            owned.setdefault("", []).append(issue)
+    return owned, failed
+
+
 def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
     from . import author
     from .cluster import cluster_seeds, model_checksum
     from .collection import build_collection
-    from .extract import extract_solid
+    from .extract import extract
     from .fracture import fracture, sample_sites
 
     params = prim.params
@@ -154,7 +246,8 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     timings = result.timings
     try:
         started = clock.perf_counter()
-        solid = extract_solid(prim.meshes, prim=prim.path)
+        solid, repairs = extract(prim.meshes, prim=prim.path, repair=params.repair == "repair")
+        result.issues += [Issue(WARNING, r.code, prim.path, r.message) for r in repairs]
         timings["extract"] = clock.perf_counter() - started
         checksum = model_checksum(params.clustering)
         hashes = {seed: content_hash(solid, params, seed, checksum) for seed in params.seeds}

@@ -28,6 +28,7 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:density": 1000.0,
     "usdfrac:levels": 1,
     "usdfrac:collisionApproximation": "convexHull",
+    "usdfrac:repair": "repair",
 }
 ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
     "usdfrac:clustering": ("neural", "kmeans", "voronoi"),
@@ -40,6 +41,7 @@ ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
         "meshSimplification",
         "none",
     ),
+    "usdfrac:repair": ("repair", "strict"),
 }
 INTERIOR_MATERIAL_REL = "usdfrac:interiorMaterial"
 

@@ -1,0 +1,87 @@
+"""Neural clustering inference per prim: the shipped configuration beside the paper's reference default.
+
+For N = 100, 500, 1,000, 2,000 points (a random cloud with random features: time does not depend on the weights),
+one thread, median of several runs: the neighbourhoods (FPS + k-d tree, numpy/scipy), the network forward, and the
+total; then the ratio reference / shipped. Peak memory (max RSS) is measured in a fresh subprocess per
+configuration, so one configuration's peak does not hide the other's.
+
+    python benchmarks/cluster.py [--repeats 7]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+import torch
+
+from usdfrac import model as M
+from usdfrac.features import FEATURE_NAMES
+
+SIZES = (100, 500, 1000, 2000)
+
+
+def configs() -> dict[str, M.ModelConfig]:
+    try:
+        shipped = M.shipped_model().config
+    except M.ModelLoadError:
+        shipped = M.small_config(len(FEATURE_NAMES))
+    return {"shipped": shipped, "reference": M.reference_config(len(FEATURE_NAMES), k_max=shipped.k_max)}
+
+
+def time_config(config: M.ModelConfig, n: int, repeats: int) -> dict[str, float]:
+    """Median seconds for the neighbourhoods, the forward pass and both, on one random cloud of n points."""
+    torch.manual_seed(0)
+    net = M.PointTransformerUNet(config).eval()
+    rng = np.random.default_rng(n)
+    xyz, feats = rng.random((n, 3)), torch.from_numpy(rng.standard_normal((n, config.in_features)).astype("f4"))
+    prep, forward = [], []
+    for _ in range(repeats + 1):  # the first run warms up allocators and is dropped
+        t0 = time.perf_counter()
+        levels = M.pack([M.neighbourhoods(xyz, config)])
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            net(feats, torch.tensor([8]), levels)
+        t2 = time.perf_counter()
+        prep.append(t1 - t0)
+        forward.append(t2 - t1)
+    prep, forward = np.median(prep[1:]), np.median(forward[1:])
+    return {"neighbourhoods": prep, "forward": forward, "total": prep + forward}
+
+
+def peak_memory_mib(name: str) -> float:
+    """Max RSS of a fresh process that runs the config at the largest N."""
+    out = subprocess.run([sys.executable, __file__, "--peak", name], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)["peak_mib"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--peak", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if args.peak:
+        time_config(configs()[args.peak], max(SIZES), 1)
+        print(json.dumps({"peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+        return
+    cfgs = configs()
+    params = {k: sum(p.numel() for p in M.PointTransformerUNet(c).parameters()) for k, c in cfgs.items()}
+    print(f"torch {torch.__version__}, 1 thread; shipped {cfgs['shipped'].widths} {params['shipped'] / 1e6:.2f}M "
+          f"params, reference {cfgs['reference'].widths} {params['reference'] / 1e6:.2f}M params")
+    print(f"{'N':>5} | {'shipped ms (nbhd + fwd)':>24} | {'reference ms (nbhd + fwd)':>26} | ref/shipped")
+    for n in SIZES:
+        s, r = (time_config(cfgs[k], n, args.repeats) for k in ("shipped", "reference"))
+        cell = lambda t: f"{t['total'] * 1e3:7.1f} ({t['neighbourhoods'] * 1e3:5.1f} + {t['forward'] * 1e3:6.1f})"  # noqa: E731
+        print(f"{n:>5} | {cell(s):>24} | {cell(r):>26} | {r['total'] / s['total']:6.2f}x")
+    mem = {k: peak_memory_mib(k) for k in cfgs}
+    print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']:.0f} MiB, reference {mem['reference']:.0f} MiB "
+          f"({mem['reference'] / mem['shipped']:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,145 @@
+"""The Point Transformer U-Net: shapes, tiny clouds, point-order independence, masking, checkpoints."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from usdfrac import model as M
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: one thread is faster and does not fight colleagues' jobs for the cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+CONFIG = M.small_config(4, k_max=8, widths=(16, 32, 32, 64), blocks=(1, 1, 1, 1))
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return M.PointTransformerUNet(CONFIG).eval()
+
+
+def cloud(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.random((n, 3)), rng.standard_normal((n, 4)).astype(np.float32)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 17, 40])
+def test_tiny_clouds_give_finite_rows_on_the_simplex(net, n):
+    xyz, feats = cloud(n)
+    probs = M.predict(net, xyz, feats, 3)
+    assert probs.shape == (n, 3)
+    assert np.isfinite(probs).all()
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_level_sizes_are_clamped():
+    assert M.level_sizes(1, CONFIG) == [1, 1, 1, 1]
+    assert M.level_sizes(30, CONFIG) == [30, 7, 4, 4]
+    assert M.level_sizes(1000, CONFIG) == [1000, 250, 62, 15]
+
+
+def test_outputs_follow_the_points_when_they_are_reordered(net):
+    xyz, feats = cloud(120, seed=1)
+    perm = np.random.default_rng(2).permutation(120)
+    a = M.predict(net, xyz, feats, 5)
+    b = M.predict(net, xyz[perm], feats[perm], 5)
+    np.testing.assert_allclose(b, a[perm], atol=1e-5)
+
+
+def test_farthest_point_sampling_starts_far_from_the_centroid_and_is_order_free():
+    xyz, _ = cloud(200, seed=3)
+    chosen = M.farthest_point_sampling(xyz, 20)
+    assert chosen[0] == np.argmax(((xyz - xyz.mean(0)) ** 2).sum(1))
+    perm = np.random.default_rng(4).permutation(200)
+    again = M.farthest_point_sampling(xyz[perm], 20)
+    np.testing.assert_array_equal(perm[again], chosen)
+
+
+def test_head_is_masked_to_the_requested_group_count(net):
+    xyz, feats = cloud(30)
+    levels = M.pack([M.neighbourhoods(xyz, CONFIG)])
+    with torch.no_grad():
+        logits = net(torch.from_numpy(feats), torch.tensor([3]), levels)
+    assert logits.shape == (30, CONFIG.k_max)
+    assert torch.isinf(logits[:, 3:]).all() and torch.isfinite(logits[:, :3]).all()
+    with pytest.raises(ValueError, match="1 to 8 groups"):
+        M.predict(net, xyz, feats, 9)
+
+
+def test_packed_batch_matches_clouds_one_by_one(net):
+    clouds = [cloud(n, seed=n) for n in (1, 7, 50)]
+    ks = [2, 4, 3]
+    levels = M.pack([M.neighbourhoods(x, CONFIG) for x, _ in clouds])
+    with torch.no_grad():
+        logits = net(torch.from_numpy(np.concatenate([f for _, f in clouds])), torch.tensor(ks), levels)
+    start = 0
+    for (xyz, feats), k in zip(clouds, ks):
+        alone = M.predict(net, xyz, feats, k)
+        together = logits[start:start + len(xyz), :k].softmax(1).double().numpy()
+        np.testing.assert_allclose(together, alone, atol=1e-5)
+        start += len(xyz)
+
+
+def test_reference_config_has_the_papers_size():
+    net = M.PointTransformerUNet(M.reference_config(4))
+    assert 7.5e6 < sum(p.numel() for p in net.parameters()) < 8.1e6
+
+
+def write_card(folder, sha, config):
+    (folder / M.CARD_NAME).write_text(json.dumps({"sha256": sha, "config": config.to_dict()}))
+
+
+def test_save_load_round_trip(net, tmp_path):
+    path = tmp_path / M.WEIGHTS_NAME
+    write_card(tmp_path, M.save_model(net, path), net.config)
+    loaded = M.load_model(path)
+    assert loaded.config == net.config
+    xyz, feats = cloud(25)
+    np.testing.assert_array_equal(M.predict(loaded, xyz, feats, 4), M.predict(net, xyz, feats, 4))
+
+
+def test_corrupt_weights_raise_model_load_error(net, tmp_path):
+    path = tmp_path / M.WEIGHTS_NAME
+    write_card(tmp_path, M.save_model(net, path), net.config)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(M.ModelLoadError, match="checksum mismatch"):
+        M.load_model(path)
+
+
+def test_missing_card_or_wrong_architecture_raise_model_load_error(net, tmp_path):
+    path = tmp_path / M.WEIGHTS_NAME
+    sha = M.save_model(net, path)
+    with pytest.raises(M.ModelLoadError, match="model card"):
+        M.load_model(path)
+    write_card(tmp_path, sha, M.small_config(4))
+    with pytest.raises(M.ModelLoadError, match="different architecture"):
+        M.load_model(path)
+
+
+def test_group_probabilities_on_a_fracture_like_object(net):
+    from types import SimpleNamespace
+
+    def box_piece(lo, hi, interior):
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        tris = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+        return SimpleNamespace(positions=corners, triangles=tris, interior=np.asarray(interior),
+                               volume=float(np.prod(np.subtract(hi, lo))),
+                               centroid=(np.asarray(lo) + np.asarray(hi)) / 2)
+
+    pieces = [box_piece((i, 0, 0), (i + 1, 1, 1), [False] * 10 + [True] * 2) for i in range(6)]
+    contacts = SimpleNamespace(pairs=np.array([[i, i + 1] for i in range(5)]), area=np.ones(5))
+    fracture = SimpleNamespace(pieces=pieces, contacts=contacts)
+    before = torch.get_num_threads()
+    probs = M.group_probabilities(fracture, 2, model=net, threads=1)
+    assert probs.shape == (6, 2) and torch.get_num_threads() == before
+    np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-6)

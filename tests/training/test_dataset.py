@@ -1,0 +1,72 @@
+"""Dataset files: the documented arrays, byte-identical across runs, and a killed run resumes to the same files."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from usdfrac_training import dataset as D
+
+
+def _tree(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_examples_hold_the_documented_arrays(tiny_dataset):
+    examples = list(D.iter_dataset(tiny_dataset, min_labellings=0))
+    assert len(examples) == 4
+    ex = examples[0]
+    n = len(ex.cloud.volume)
+    assert ex.cloud.centroid.shape == (n, 3) and np.abs(ex.cloud.centroid).max() <= 0.5 + 1e-9
+    assert ex.cloud.pairs.shape[1] == 2 and len(ex.cloud.contact_area) == len(ex.cloud.pairs)
+    assert ex.labels.labels.shape[1] == n and ex.labels.labels.dtype == np.int16
+    for key in ("shape_id", "family", "split", "shape_seed", "shape_params", "cells", "site_seed",
+                "generator_version", "tessellation"):
+        assert key in ex.meta
+    physics = D.load_physics(tiny_dataset / "shapes" / f"{ex.shape_id}.npz")
+    assert physics.fractures.labels.shape[1] == len(physics.mesh.tets)
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    assert D.GeneratorConfig.from_json(manifest["config"]) == D.GeneratorConfig(**manifest["config"] | {
+        "impacts": D.ImpactConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                     for k, v in manifest["config"]["impacts"].items()}),
+        "families": tuple(manifest["config"]["families"]), "cells": tuple(manifest["config"]["cells"])})
+
+
+def test_resumed_generation_equals_an_uninterrupted_one(tmp_path, tiny_config, tiny_dataset, monkeypatch):
+    out = tmp_path / "resumed"
+    save = D.save_example
+    calls = []
+
+    def save_then_die(path, *args):
+        if len(calls) == 3:  # killed in the middle of the second shape, with a half-written file left behind
+            (path.parent / f".{path.name}.tmp-999").write_bytes(b"partial")
+            raise KeyboardInterrupt
+        calls.append(path)
+        save(path, *args)
+
+    monkeypatch.setattr(D, "save_example", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        D.generate(out, 2, config=tiny_config)
+    monkeypatch.setattr(D, "save_example", save)
+    assert D.generate(out, 2, config=tiny_config) == 1  # only the unfinished shape is made again
+    assert _tree(out) == _tree(tiny_dataset)
+    assert D.generate(out, 2, config=tiny_config) == 0
+
+
+def test_a_folder_made_with_another_configuration_is_refused(tmp_path, tiny_config, tiny_dataset):
+    import dataclasses
+    import shutil
+
+    shutil.copytree(tiny_dataset, tmp_path / "copy")
+    with pytest.raises(D.DatasetError, match="another configuration"):
+        D.generate(tmp_path / "copy", 2, config=dataclasses.replace(tiny_config, seed=1))
+
+
+def test_splits_are_by_shape():
+    splits = [D.split_of(j) for j in range(16)]
+    assert splits.count("test") == 4 and splits.count("val") == 2
+    config = D.GeneratorConfig()
+    plans = [D.plan(i, config) for i in range(40)]
+    assert len({p.shape_id for p in plans}) == 40
+    assert {p.family for p in plans if p.split == "test"} == set(config.families)

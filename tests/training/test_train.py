@@ -1,0 +1,47 @@
+"""The training loop: deterministic given a seed, and a killed run resumes exactly."""
+import numpy as np
+import pytest
+import torch
+
+from usdfrac_training import train as T
+
+
+def toy_clouds():
+    rng = np.random.default_rng(0)
+    clouds = []
+    for s in range(6):
+        n = int(rng.integers(12, 30))
+        x = rng.random((n, 3)) * [3, 1, 1]
+        pairs = np.array([[i, j] for i in range(n) for j in range(i + 1, n) if np.linalg.norm(x[i] - x[j]) < 0.8])
+        labellings = np.stack([(x[:, 0] > 1.5).astype(int), np.digitize(x[:, 0], [1, 2])])
+        clouds.append(T.Cloud(f"shape{s}", "bar" if s % 2 else "rod", "val" if s == 5 else "train", x / 3,
+                              rng.standard_normal((n, 4)).astype(np.float32), pairs, labellings))
+    return clouds
+
+
+ARGS = T.TrainArgs(steps=4, batch=2, warmup=2, eval_every=4, eval_clouds=2, checkpoint_every=2)
+
+
+def test_a_killed_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    straight = torch.load(T.train(toy_clouds(), tmp_path / "a", ARGS), weights_only=False)
+    save = T._atomic_save
+
+    def save_then_die(obj, path):
+        save(obj, path)
+        if obj["step"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(T, "_atomic_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(toy_clouds(), tmp_path / "b", ARGS)
+    monkeypatch.setattr(T, "_atomic_save", save)
+    resumed = torch.load(T.train(toy_clouds(), tmp_path / "b", ARGS), weights_only=False)
+    assert resumed["step"] == straight["step"] == 4
+    for key, value in straight["model"].items():
+        assert torch.equal(value, resumed["model"][key]), key
+    assert straight["history"][-1]["coverage"] == resumed["history"][-1]["coverage"]
+
+
+def test_adjusted_rand_index_known_values():
+    assert T.adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([5, 5, 2, 2])) == 1.0
+    assert abs(T.adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])) + 0.5) < 1e-12

@@ -1,0 +1,125 @@
+"""`usdfrac-train`: generate the physics dataset, summarise it, and score clustering methods against it.
+
+Each command parses its options, makes one library call, and turns library errors into messages and exit codes
+(0 ok, 1 a library error such as a mismatched dataset folder, 2 bad usage).
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+
+import click
+
+from .dataset import DatasetError, GeneratorConfig, generate
+
+
+@click.group()
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+def main(verbose: int) -> None:
+    """Physics-based training data and evaluation for usdfrac's clustering."""
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(verbose, 2)],
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+@main.command("gen-data")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder.")
+@click.option("--shapes", default=80, show_default=True, type=click.IntRange(min=1),
+              help="Number of shapes (families in turn).")
+@click.option("--jobs", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes.")
+@click.option("--tessellations", default=GeneratorConfig.tessellations, show_default=True,
+              type=click.IntRange(min=1), help="Voronoi tessellations (examples) per shape.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Base seed of the whole dataset.")
+@click.option("--families", default=",".join(GeneratorConfig.families), show_default=True,
+              help="Comma-separated shape families.")
+def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str) -> None:
+    """Generate (or resume) a dataset: shapes -> fracture modes -> impacts -> labelled Voronoi pieces.
+
+    A killed run continues where it stopped when started again with the same options.
+    """
+    config = GeneratorConfig(seed=seed, families=tuple(f.strip() for f in families.split(",") if f.strip()),
+                             tessellations=tessellations)
+    start = time.perf_counter()
+
+    def progress(done: int, total: int, summary: dict) -> None:
+        elapsed = time.perf_counter() - start
+        click.echo(f"[{done}/{total}] {summary['shape_id']}: {summary['fractures']} fractures, "
+                   f"{summary['labellings']} labellings, {summary['seconds']:.1f} s (elapsed {elapsed / 60:.1f} min)",
+                   err=True)
+
+    try:
+        made = generate(out, shapes, config=config, jobs=jobs, progress=progress)
+    except (DatasetError, KeyError) as error:
+        click.echo(f"error: {error}", err=True)
+        sys.exit(1)
+    click.echo(f"made {made} shapes in {(time.perf_counter() - start) / 60:.1f} min into {out}", err=True)
+
+
+@main.command("eval")
+@click.option("--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False),
+              help="Dataset folder (from gen-data).")
+@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test", "all"]),
+              help="Held-out split to score (by shape).")
+@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes-graph-random,oracle",
+              show_default=True, help="Comma-separated methods (add 'neural' to score the shipped model).")
+@click.option("--samples", default=10, show_default=True, type=click.IntRange(min=2), help="Seeds per cell.")
+@click.option("--ks-per-example", default=3, show_default=True, type=click.IntRange(min=1),
+              help="Group counts K scored per example.")
+@click.option("--limit", default=0, type=click.IntRange(min=0), help="Score at most this many examples (0: all).")
+@click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the tables as markdown here.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+              help="Write the per-cell scores as JSON here.")
+def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_example: int, limit: int,
+                 report: str | None, json_path: str | None) -> None:
+    """Score clustering methods against the physics labels: set-level plausibility, coverage, diversity."""
+    import dataclasses
+    import itertools
+    import json
+    from pathlib import Path
+
+    from .dataset import iter_dataset
+    from .evaluate import ORACLE, evaluate, markdown_table, methods, summarise
+
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    table = methods(neural="neural" in wanted)
+    unknown = [n for n in wanted if n not in table and n != ORACLE]
+    if unknown:
+        raise click.UsageError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(table)}, {ORACLE}")
+    table = {n: table[n] for n in wanted if n != ORACLE}
+    examples = iter_dataset(data_dir, split=None if split == "all" else split)
+    if limit:
+        examples = itertools.islice(examples, limit)
+    start = time.perf_counter()
+    try:
+        cells = evaluate(examples, table, samples=samples, ks_per_example=ks_per_example, oracle=ORACLE in wanted)
+    except (DatasetError, RuntimeError) as error:
+        click.echo(f"error: {error}", err=True)
+        sys.exit(1)
+    if not cells:
+        click.echo(f"error: no scorable examples in {data_dir} (split {split})", err=True)
+        sys.exit(1)
+    summary = summarise(cells)
+    text = [f"Scored {len({c.shape_id for c in cells})} shapes, {summary['overall'][wanted[0]]['cells']} cells "
+            f"(example x K), {samples} samples each, split '{split}', in {time.perf_counter() - start:.0f} s.", ""]
+    for group in summary:
+        text += [f"### {group}", "", markdown_table(summary, group), ""]
+    click.echo("\n".join(text))
+    if report:
+        Path(report).write_text("\n".join(text))
+    if json_path:
+        Path(json_path).write_text(json.dumps([dataclasses.asdict(c) for c in cells], indent=1))
+
+
+@main.command("stats")
+@click.option("--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False))
+def stats_command(data_dir: str) -> None:
+    """Counts and histograms of a dataset: examples per family and split, fragment counts, groups per labelling."""
+    from .dataset import dataset_stats
+
+    click.echo(dataset_stats(data_dir))
+
+
+from .train import export_command, train_command  # noqa: E402  (issue 4: the neural model's commands)
+
+main.add_command(train_command)
+main.add_command(export_command)

@@ -1,0 +1,136 @@
+"""Scalar fracture modes (Breaking Good, Sellán et al. 2023) as linear programs, and the atoms they define.
+
+Cells (tets, or Voronoi pieces for the piece-graph baseline) carry one value each, so the field may jump across
+every shared face. Mode k minimises the total jump weighted by face area,
+
+    E(u) = sum_f A_f |u_p - u_q|        subject to  u^T M u_j = 0 (j < k),  u^T M c = 1,
+
+with M the diagonal of cell volumes and c a starting guess, then c <- u / |u|_M and again, a few times, until c
+stops changing. With u free and the jumps split into positive and negative parts s+ - s- = D u this is a linear
+program; HiGHS' dual simplex returns a vertex, i.e. an exactly piecewise-constant field that jumps across the
+cheapest (smallest) cross-sections: necks, handles, legs. Mode 0 is the constant.
+
+Starting guesses are the smallest generalised eigenvectors of the finite-volume Laplacian on the dual graph
+(weights A_f / |x_p - x_q|, the per-cell analogue of the cotangent Laplacian) against M. When an LP fails (HiGHS
+occasionally reports a numerical failure), the solve is retried with the interior-point method; if that fails too,
+the previous iterate is kept, or for a first iterate the guess is dropped and the next eigenvector used.
+
+Modes are scaled to unit M-weighted RMS (u^T M u = sum M), so segmentation thresholds do not depend on the
+object's volume.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linprog
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import eigsh
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Modes:
+    """values: (k, n) float64, one row per mode (row 0 constant), M-orthogonal, unit M-weighted RMS
+    energy:    (k,) float64, E(u) of each mode
+    failures:  how many LP solves failed (and were handled by the fallback)"""
+
+    values: np.ndarray
+    energy: np.ndarray
+    failures: int = 0
+
+
+def dual_laplacian(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray) -> sp.csr_matrix:
+    """(n, n) positive semi-definite finite-volume Laplacian with edge weights weight_f / |x_p - x_q|."""
+    n = len(volume)
+    w = weight / np.maximum(np.linalg.norm(centroid[pairs[:, 0]] - centroid[pairs[:, 1]], axis=1), 1e-12)
+    i, j = pairs[:, 0], pairs[:, 1]
+    off = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
+    return (off + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))).tocsr()
+
+
+def starting_guesses(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray,
+                     count: int) -> np.ndarray:
+    """(count, n) smallest generalised eigenvectors of the dual Laplacian against M, constant first."""
+    n = len(volume)
+    count = min(count, n - 1)
+    lap = dual_laplacian(volume, pairs, weight, centroid)
+    mass = sp.diags(volume)
+    shift = -1e-6 * lap.diagonal().mean() / volume.mean()
+    v0 = np.random.default_rng(0).standard_normal(n)  # fixed start vector: ARPACK is otherwise seeded randomly
+    vals, vecs = eigsh(lap, k=count, M=mass, sigma=shift, which="LM", v0=v0)
+    return vecs[:, np.argsort(vals)].T
+
+
+def _rms_normalise(u: np.ndarray, volume: np.ndarray) -> np.ndarray:
+    return u * np.sqrt(volume.sum() / float(u @ (volume * u)))
+
+
+def _solve(objective, a_eq, b_eq, n) -> np.ndarray | None:
+    bounds = [(None, None)] * n + [(0, None)] * (len(objective) - n)
+    for method in ("highs-ds", "highs-ipm"):
+        res = linprog(objective, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method=method)
+        if res.status == 0:
+            return res.x[:n]
+        log.warning("fracture-mode LP failed with %s (status %d: %s)", method, res.status, res.message)
+    return None
+
+
+def fracture_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray, *,
+                   count: int = 20, iterations: int = 3, tolerance: float = 1e-6) -> Modes:
+    """The first `count` scalar fracture modes of a cell graph.
+
+    volume:   (n,) cell volumes (the diagonal of M)
+    pairs:    (m, 2) int, cells sharing a face
+    weight:   (m,) shared face areas
+    centroid: (n, 3) cell centroids (only for the Laplacian of the starting guesses)
+    """
+    n, m = len(volume), len(pairs)
+    diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
+                                                           np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
+    jumps = sp.hstack([diff, -sp.eye(m), sp.eye(m)])  # D u - s+ + s- = 0
+    objective = np.r_[np.zeros(n), weight, weight]
+    guesses = starting_guesses(volume, pairs, weight, centroid, min(n - 1, count + 6))
+    modes = [np.ones(n)]
+    failures = 0
+    for guess in guesses[1:]:
+        if len(modes) == count:
+            break
+        basis = np.array(modes)
+        c = guess - basis.T @ ((basis @ (volume * guess)) / (basis ** 2 @ volume))  # M-orthogonalise
+        c = _rms_normalise(c, volume)
+        u = None
+        for _ in range(iterations):
+            rows = np.vstack([basis * volume, (c * volume)[None]])
+            a_eq = sp.vstack([jumps, sp.hstack([sp.csr_matrix(rows), sp.csr_matrix((len(rows), 2 * m))])]).tocsc()
+            b_eq = np.r_[np.zeros(m + len(basis)), volume.sum()]
+            x = _solve(objective, a_eq, b_eq, n)
+            if x is None:
+                failures += 1
+                break
+            u = _rms_normalise(x, volume)
+            if float((u - c) ** 2 @ volume) < tolerance * volume.sum():
+                break
+            c = u
+        if u is None:
+            log.warning("dropping a starting guess whose first LP failed")
+            continue
+        modes.append(u)
+    values = np.array(modes)
+    energy = np.abs(values[:, pairs[:, 0]] - values[:, pairs[:, 1]]) @ weight
+    return Modes(values, energy, failures)
+
+
+def segment(values: np.ndarray, pairs: np.ndarray, *, threshold: float = 0.1) -> np.ndarray:
+    """(n,) int labels: connected components of the cells joined across faces where every row of the (k, n)
+    `values` (or the single (n,) field) differs by less than `threshold`. For all modes at once these are the
+    atoms: the common refinement of the modes' segmentations, the smallest possible fragments."""
+    values = np.atleast_2d(values)
+    n = values.shape[1]
+    join = (np.abs(values[:, pairs[:, 0]] - values[:, pairs[:, 1]]) < threshold).all(0)
+    kept = pairs[join]
+    graph = sp.coo_matrix((np.ones(len(kept)), (kept[:, 0], kept[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]

@@ -1,0 +1,319 @@
+"""Procedural shape families with structural weak spots, and closed meshes from disk, as unit-cube Solids.
+
+Every family is a function `family(rng) -> (Manifold, params, landmarks)` built from manifold3d primitives with
+proportions drawn from `rng`, so each call gives a different member with thin necks, legs, stems or handles where
+fracture should happen. `make_shape` normalises the result into the unit-cube frame used everywhere in training
+(bounding box centred at the origin, longest side 1, as in Breaking Bad) and carries the landmarks (named points
+such as the neck of an hourglass, used by the weak-spot check) into that frame.
+
+Sizes below are in build units (objects are roughly 1 unit tall). Thin parts are kept at least ~0.07 units thick
+so the coarse tetrahedral mesh (voxel size ~0.03-0.04 after normalisation) still resolves them.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import manifold3d as m3d
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+from usdfrac.solid import Solid
+
+log = logging.getLogger(__name__)
+
+SEGMENTS = 32  # circular segments: enough for the tet mesh's resolution, few triangles for the winding test
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A solid in the unit-cube frame with how it was made.
+
+    family:    family name ("dumbbell", ..., or "mesh" for a file)
+    params:    the drawn proportions (JSON-serialisable), for the dataset's provenance
+    solid:     the closed triangle solid, bounding box centred at the origin, longest side 1
+    landmarks: name -> (3,) float64 point in the same frame (e.g. "neck")
+    """
+
+    family: str
+    params: dict
+    solid: Solid
+    landmarks: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------- building blocks
+
+
+def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(rng.uniform(lo, hi))
+
+
+def _revolve(heights: list[float], radii: list[float], *, samples: int = 40) -> m3d.Manifold:
+    """Solid of revolution about z through a smooth monotone (PCHIP) profile r(z) of the given control points."""
+    z = np.linspace(heights[0], heights[-1], samples)
+    r = np.maximum(PchipInterpolator(heights, radii)(z), 1e-3)
+    outline = [(0.0, heights[0])] + list(zip(r.tolist(), z.tolist())) + [(0.0, heights[-1])]
+    return m3d.Manifold.revolve(m3d.CrossSection([outline]), SEGMENTS)
+
+
+def _rotation_to(direction: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation taking +z onto `direction` (Rodrigues)."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    z = np.array([0.0, 0.0, 1.0])
+    v, c = np.cross(z, d), float(z @ d)
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def _rod(start, end, r0: float, r1: float | None = None) -> m3d.Manifold:
+    """A cylinder (or cone when r1 is given) from `start` to `end`."""
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    axis = end - start
+    rod = m3d.Manifold.cylinder(float(np.linalg.norm(axis)), r0, r0 if r1 is None else r1, SEGMENTS)
+    affine = np.hstack([_rotation_to(axis), start[:, None]])
+    return rod.transform(affine)
+
+
+def _ball(centre, radius: float, scale=(1.0, 1.0, 1.0)) -> m3d.Manifold:
+    return m3d.Manifold.sphere(radius, SEGMENTS).scale(tuple(scale)).translate(tuple(map(float, centre)))
+
+
+def _box(lo, hi) -> m3d.Manifold:
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return m3d.Manifold.cube(tuple(hi - lo)).translate(tuple(lo))
+
+
+def _union(parts: list[m3d.Manifold]) -> m3d.Manifold:
+    return m3d.Manifold.batch_boolean(parts, m3d.OpType.Add)
+
+
+# ---------------------------------------------------------------------------------------------------- families
+
+
+def hourglass(rng: np.random.Generator):
+    """Two bulbs joined by a narrow waist; the 'vase' style has a small flared top instead of a second bulb."""
+    style = "vase" if rng.random() < 0.4 else "hourglass"
+    rb, rn = _u(rng, 0.28, 0.4), _u(rng, 0.07, 0.13)
+    zn = _u(rng, 0.35, 0.65) if style == "hourglass" else _u(rng, 0.6, 0.75)
+    rt = _u(rng, 0.25, 0.4) if style == "hourglass" else _u(rng, rn + 0.05, rn + 0.12)
+    heights = [0.0, zn * 0.45, zn, zn + (1 - zn) * 0.55, 1.0]
+    radii = [rb * 0.75, rb, rn, rt, rt * (0.75 if style == "hourglass" else 1.1)]
+    params = dict(style=style, bottom_radius=rb, neck_radius=rn, neck_height=zn, top_radius=rt)
+    return _revolve(heights, radii), params, {"neck": [0.0, 0.0, zn]}
+
+
+def dumbbell(rng: np.random.Generator):
+    """Two (possibly unequal, squashed) balls on a bar: the bar is the weak spot."""
+    r1, r2 = _u(rng, 0.18, 0.3), _u(rng, 0.18, 0.3)
+    length = _u(rng, 0.55, 0.95)
+    rbar = _u(rng, 0.25, 0.45) * min(r1, r2)
+    squash = _u(rng, 0.75, 1.0)
+    parts = [_ball((0, 0, 0), r1, (1, 1, squash)), _ball((length, 0, 0), r2, (1, 1, squash)),
+             _rod((0, 0, 0), (length, 0, 0), rbar)]
+    params = dict(radius_a=r1, radius_b=r2, length=length, bar_radius=rbar, squash=squash)
+    mid = (r1 + length - r2) / 2
+    return _union(parts), params, {"neck": [mid, 0.0, 0.0]}
+
+
+def _legs(rng, width, depth, height, thickness, inset, round_legs):
+    legs = []
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            x, y = sx * (width / 2 - inset), sy * (depth / 2 - inset)
+            if round_legs:
+                legs.append(_rod((x, y, 0), (x, y, height + 1e-3), thickness / 2))
+            else:
+                legs.append(_box((x - thickness / 2, y - thickness / 2, 0), (x + thickness / 2, y + thickness / 2,
+                                                                             height + 1e-3)))
+    return legs
+
+
+def table(rng: np.random.Generator):
+    """A slab on four legs: the legs snap off."""
+    w, d, h = _u(rng, 0.8, 1.2), _u(rng, 0.5, 0.9), _u(rng, 0.45, 0.8)
+    top, leg, inset = _u(rng, 0.06, 0.11), _u(rng, 0.08, 0.13), _u(rng, 0.08, 0.15)
+    round_legs = bool(rng.random() < 0.5)
+    parts = [_box((-w / 2, -d / 2, h), (w / 2, d / 2, h + top))] + _legs(rng, w, d, h, leg, inset, round_legs)
+    params = dict(width=w, depth=d, height=h, top=top, leg=leg, inset=inset, round_legs=round_legs)
+    return _union(parts), params, {"leg_top": [w / 2 - inset, d / 2 - inset, h]}
+
+
+def chair(rng: np.random.Generator):
+    """A seat on four legs with a backrest on two posts: legs and posts are the weak spots."""
+    w, d, h = _u(rng, 0.45, 0.6), _u(rng, 0.45, 0.6), _u(rng, 0.4, 0.55)
+    seat, leg, inset = _u(rng, 0.07, 0.1), _u(rng, 0.07, 0.1), _u(rng, 0.05, 0.08)
+    back_h, post = _u(rng, 0.35, 0.6), _u(rng, 0.07, 0.1)
+    parts = [_box((-w / 2, -d / 2, h), (w / 2, d / 2, h + seat))] + _legs(rng, w, d, h, leg, inset, False)
+    gap = _u(rng, 0.1, 0.25) * back_h
+    y0 = d / 2 - post
+    for sx in (-1, 1):
+        x = sx * (w / 2 - inset)
+        parts.append(_box((x - post / 2, y0, h + seat - 1e-3), (x + post / 2, d / 2, h + seat + gap + 1e-3)))
+    parts.append(_box((-w / 2, y0, h + seat + gap), (w / 2, d / 2, h + seat + back_h)))
+    params = dict(width=w, depth=d, height=h, seat=seat, leg=leg, inset=inset, back_height=back_h, post=post,
+                  back_gap=gap)
+    return _union(parts), params, {"leg_top": [w / 2 - inset, -(d / 2 - inset), h]}
+
+
+def mug(rng: np.random.Generator):
+    """A cylindrical body with a ring handle on its side: the handle breaks off."""
+    r, h = _u(rng, 0.25, 0.38), _u(rng, 0.55, 0.95)
+    major, minor = _u(rng, 0.14, 0.22) * h / 0.75, _u(rng, 0.04, 0.06)
+    zc = _u(rng, 0.4, 0.6) * h
+    body = _revolve([0.0, h], [r, r * _u(rng, 0.95, 1.1)], samples=4)
+    ring = m3d.Manifold.revolve(m3d.CrossSection.circle(minor, SEGMENTS).translate((major, 0.0)), SEGMENTS)
+    handle = ring.rotate((90.0, 0.0, 0.0)).translate((r, 0.0, zc))
+    params = dict(radius=r, height=h, handle_major=major, handle_minor=minor, handle_height=zc)
+    return _union([body, handle]), params, {"handle": [r + major, 0.0, zc]}
+
+
+def wineglass(rng: np.random.Generator):
+    """A foot, a thin stem and a solid bowl: the stem is the weak spot."""
+    rf, tf = _u(rng, 0.22, 0.32), _u(rng, 0.05, 0.07)
+    rs, ls = _u(rng, 0.045, 0.065), _u(rng, 0.25, 0.45)
+    rb, hb = _u(rng, 0.22, 0.32), _u(rng, 0.3, 0.45)
+    z1 = tf + ls
+    heights = [0.0, tf, tf + 0.04, z1 * 0.6, z1, z1 + hb * 0.5, z1 + hb]
+    radii = [rf, rf * 0.9, rs * 1.4, rs, rs * 1.4, rb, rb * _u(rng, 0.8, 1.0)]
+    params = dict(foot_radius=rf, foot=tf, stem_radius=rs, stem_length=ls, bowl_radius=rb, bowl_height=hb)
+    return _revolve(heights, radii, samples=60), params, {"neck": [0.0, 0.0, tf + ls * 0.6]}
+
+
+def bottle(rng: np.random.Generator):
+    """A wine bottle: wide body, shoulder, long narrow neck and a lip."""
+    rb, hb = _u(rng, 0.2, 0.3), _u(rng, 0.5, 0.7)
+    rn, ln = _u(rng, 0.06, 0.1), _u(rng, 0.2, 0.35)
+    sh = _u(rng, 0.08, 0.18)
+    heights = [0.0, hb, hb + sh, hb + sh + ln * 0.5, hb + sh + ln, hb + sh + ln + 0.05]
+    radii = [rb, rb, rn * 1.3, rn, rn, rn * 1.3]
+    params = dict(body_radius=rb, body_height=hb, shoulder=sh, neck_radius=rn, neck_length=ln)
+    return _revolve(heights, radii), params, {"neck": [0.0, 0.0, hb + sh + ln * 0.5]}
+
+
+def ring(rng: np.random.Generator):
+    """A torus band, squashed into an ellipse, with a gem on top: the band breaks on both sides."""
+    major, minor = _u(rng, 0.32, 0.42), _u(rng, 0.06, 0.1)
+    squash = _u(rng, 0.7, 1.0)
+    band = m3d.Manifold.revolve(m3d.CrossSection.circle(minor, SEGMENTS).translate((major, 0.0)), SEGMENTS)
+    band = band.scale((1.0, squash, 1.0)).rotate((90.0, 0.0, 0.0))
+    gem_r = _u(rng, 0.1, 0.16)
+    gem = _ball((0, 0, major + gem_r * 0.6), gem_r) if rng.random() < 0.5 else \
+        _box((-gem_r, -gem_r, major - minor), (gem_r, gem_r, major + gem_r * 1.4))
+    params = dict(major=major, minor=minor, squash=squash, gem_radius=gem_r)
+    return _union([band, gem]), params, {"band": [major, 0.0, 0.0]}
+
+
+def creature(rng: np.random.Generator):
+    """A quadruped: ellipsoid body, four legs, a neck with a head and a tail."""
+    a, b, c = _u(rng, 0.3, 0.45), _u(rng, 0.14, 0.22), _u(rng, 0.14, 0.2)
+    leg_r, leg_l = _u(rng, 0.045, 0.07), _u(rng, 0.25, 0.45)
+    neck_r, neck_l = _u(rng, 0.045, 0.075), _u(rng, 0.2, 0.35)
+    head_r = _u(rng, 0.09, 0.14)
+    tilt = np.deg2rad(_u(rng, 30, 70))
+    parts = [_ball((0, 0, 0), 1.0, (a, b, c))]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            top = np.array([sx * a * 0.6, sy * b * 0.5, -c * 0.4])
+            splay = np.array([sx * _u(rng, 0, 0.1), sy * _u(rng, 0, 0.1), -1.0])
+            parts.append(_rod(top, top + leg_l * splay / np.linalg.norm(splay), leg_r))
+    base = np.array([a * 0.75, 0, c * 0.3])
+    tip = base + neck_l * np.array([np.cos(tilt), 0, np.sin(tilt)])
+    parts += [_rod(base, tip, neck_r), _ball(tip, head_r)]
+    tail_base = np.array([-a * 0.85, 0, c * 0.2])
+    parts.append(_rod(tail_base, tail_base + _u(rng, 0.15, 0.3) * np.array([-0.8, 0, 0.6]), neck_r * 0.9,
+                      neck_r * 0.6))
+    params = dict(body=[a, b, c], leg_radius=leg_r, leg_length=leg_l, neck_radius=neck_r, neck_length=neck_l,
+                  head_radius=head_r, neck_tilt=float(np.rad2deg(tilt)))
+    return _union(parts), params, {"neck": ((base + tip) / 2).tolist()}
+
+
+def tree(rng: np.random.Generator):
+    """A trunk that forks twice into tapering branches with a knob at each tip."""
+    trunk_r, trunk_l = _u(rng, 0.06, 0.09), _u(rng, 0.35, 0.55)
+    parts: list[m3d.Manifold] = []
+    tips = [(np.zeros(3), np.array([0.0, 0.0, 1.0]), trunk_l, trunk_r)]
+    for depth in range(3):
+        next_tips = []
+        for start, direction, length, radius in tips:
+            end = start + direction * length
+            parts += [_rod(start - direction * radius * 0.5, end, radius, radius * 0.8), _ball(end, radius * 0.8)]
+            if depth == 2:
+                parts.append(_ball(end, _u(rng, 1.3, 2.0) * radius))
+                continue
+            for _ in range(int(rng.integers(2, 4))):
+                polar, azimuth = np.deg2rad(_u(rng, 25, 55)), _u(rng, 0, 2 * np.pi)
+                local = np.array([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)])
+                child = _rotation_to(direction) @ local
+                next_tips.append((end, child, length * _u(rng, 0.55, 0.8), max(radius * 0.8, 0.035)))
+        tips = next_tips
+    params = dict(trunk_radius=trunk_r, trunk_length=trunk_l)
+    return _union(parts), params, {"fork": [0.0, 0.0, trunk_l]}
+
+
+FAMILIES: dict[str, Callable] = {
+    "hourglass": hourglass,
+    "dumbbell": dumbbell,
+    "table": table,
+    "chair": chair,
+    "mug": mug,
+    "wineglass": wineglass,
+    "bottle": bottle,
+    "ring": ring,
+    "creature": creature,
+    "tree": tree,
+}
+
+
+# ---------------------------------------------------------------------------------------------- normalisation
+
+
+def solid_from_manifold(manifold: m3d.Manifold) -> Solid:
+    """Solid from a manifold3d Manifold (its triangles are already counter-clockwise seen from outside)."""
+    if manifold.status() != m3d.Error.NoError or manifold.is_empty():
+        raise ValueError(f"invalid manifold: {manifold.status()}")
+    mesh = manifold.to_mesh64()
+    positions = np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3]
+    return Solid(np.ascontiguousarray(positions), np.asarray(mesh.tri_verts, dtype=np.int64))
+
+
+def normalise(solid: Solid) -> tuple[Solid, np.ndarray, float]:
+    """Move the bounding box's centre to the origin and scale its longest side to 1.
+
+    Returns the normalised solid and the (offset (3,), scale) that map a point p to (p - offset) * scale.
+    """
+    lo, hi = solid.bounds
+    offset, scale = (lo + hi) / 2, 1.0 / float((hi - lo).max())
+    return Solid((solid.positions - offset) * scale, solid.triangles, solid.corner_uvs, solid.corner_normals), \
+        offset, scale
+
+
+def make_shape(family: str, seed: int) -> Shape:
+    """A member of `family` drawn with `seed`, in the unit-cube frame."""
+    if family not in FAMILIES:
+        raise KeyError(f"unknown shape family {family!r}; known: {', '.join(FAMILIES)}")
+    manifold, params, landmarks = FAMILIES[family](np.random.default_rng(seed))
+    solid, offset, scale = normalise(solid_from_manifold(manifold))
+    landmarks = {k: (np.asarray(v, float) - offset) * scale for k, v in landmarks.items()}
+    return Shape(family, params, solid, landmarks)
+
+
+def load_mesh(path: str | Path) -> Shape:
+    """A closed triangle mesh from a file trimesh can read (.obj, .stl, .ply, ...), in the unit-cube frame.
+
+    The mesh is passed through manifold3d, which rejects open or non-manifold input with a clear error.
+    """
+    import trimesh
+
+    mesh = trimesh.load(str(path), force="mesh", process=True)
+    manifold = m3d.Manifold(m3d.Mesh(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32)))
+    if manifold.status() != m3d.Error.NoError or manifold.is_empty():
+        raise ValueError(f"{path}: not a closed manifold mesh ({manifold.status()})")
+    solid = solid_from_manifold(manifold)
+    if solid.volume < 0:
+        solid = Solid(solid.positions, solid.triangles[:, ::-1].copy())
+    solid, _, _ = normalise(solid)
+    return Shape("mesh", {"path": Path(path).name}, solid)

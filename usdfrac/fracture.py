@@ -1,0 +1,790 @@
+"""Voronoi fracture: a closed solid and a set of sites → pieces, their contact graph, and group merges.
+
+Public API::
+
+    sites = sample_sites(solid, 256, seed=0)         # (c, 3) sites inside the solid
+    result = fracture(solid, sites)                  # Fracture(sites, pieces, contacts)
+    fragment = result.merge([0, 3, 4])               # one closed Piece for a group of pieces
+    piece_to_manifold(fragment).status()             # manifold3d view of a piece, for checks
+
+How it works (all in double precision):
+
+1. Cells. scipy's Voronoi of the sites plus their mirror images over the faces of the padded bounding box gives one
+   bounded convex cell per site (only sites whose cells reach a face need mirroring over it). Every ridge (the face two cells share) is fan-triangulated once and used, with
+   opposite orientations, by both of its cells, so neighbouring cells share exact vertices and triangles. Every cell
+   triangle carries its own manifold3d face ID; face IDs survive booleans, so each cut triangle of an output names
+   the cell triangle it lies on, hence its cell and its ridge (bisector plane).
+2. Batches. A manifold3d boolean costs about the size of the whole solid however small the cutter, so the cells are
+   graph-coloured (two cells of a colour share no Voronoi vertex, hence no face, edge or vertex) and the solid is
+   intersected once per colour with the compound of that colour's cells.
+3. Pieces. Each connected component (island) of a batch's output is one piece, so a cell cut into several islands
+   gives several pieces. Its cell is read from the face IDs of its cut triangles (for an island without any, from the
+   nearest site). Triangles that come from the solid are exterior. Attributes stay out of manifold3d (no vertex
+   properties, so no seams to merge): each solid triangle's face ID is its index, so an exterior output triangle
+   names its source triangle and interpolates that triangle's UVs and normals. Interior triangles get the flat
+   bisector normal and a planar UV projection on the bisector plane, in units of the solid's size.
+4. Contacts. Each cut triangle's partner is the piece on the other side of its ridge: the only one there, or, where
+   that side holds several islands of its cell, the one whose triangle covers the cut triangle's centroid. Contacts
+   sum the cut areas per pair of partners.
+
+Merging (``Fracture.merge``): neighbouring cells share their ridge triangles bit for bit, and each cell triangle has
+its own face ID so manifold3d never re-triangulates it; the cut faces on the two sides of a ridge then come out of
+their two batches with bit-identical vertices. A group's pieces are merged by dropping the cut faces between pieces
+of the group and welding the vertices of each dropped pair of faces by exact position; manifold3d checks the result.
+(A boolean union of the cells does not do: it left some coincident triangle pairs as internal sheets.)
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import manifold3d
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import QhullError, Voronoi, cKDTree
+
+from usdfrac.solid import Solid
+
+log = logging.getLogger(__name__)
+
+# Voronoi vertices closer than this (times the solid's size) are one vertex: qhull returns such near-duplicates for
+# degenerate (e.g. grid-like) sites, and cells touching at either of them must count as touching.
+_VERTEX_MERGE_TOLERANCE = 1e-9
+# Sites closer than this (times the solid's size) are duplicates: qhull gives one of them no cell.
+_SITE_DUPLICATE_TOLERANCE = 1e-9
+# Contacts whose shared area is below this (times the solid's size squared) are floating-point noise.
+_CONTACT_AREA_TOLERANCE = 1e-12
+# Vertices of two pieces' shared faces closer than this (times the group's extent) are one vertex when merging.
+_WELD_TOLERANCE = 1e-9
+_MAX_SAMPLING_ROUNDS = 64
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One closed piece of a fractured solid (or a merge of several).
+
+    positions:      (v, 3) float64, in the solid's frame and units
+    triangles:      (t, 3) int64 into positions, counter-clockwise seen from outside
+    interior:       (t,) bool, True for cut faces (faces that lie on a Voronoi bisector plane)
+    corner_uvs:     (t, 3, 2) float64 or None (None when the solid has none): the solid's UVs on exterior faces,
+                    a planar projection on the cut plane (in units of the solid's size) on interior faces
+    corner_normals: (t, 3, 3) float64 or None (None when the solid has none): the solid's normals on exterior
+                    faces, the flat outward cut-plane normal on interior faces
+    cell:           index of the Voronoi site whose cell the piece lies in; -1 for a merge of several pieces
+    volume:         enclosed volume, in the solid's units cubed
+    centroid:       (3,) float64 center of mass at uniform density
+    """
+
+    positions: np.ndarray
+    triangles: np.ndarray
+    interior: np.ndarray
+    corner_uvs: np.ndarray | None
+    corner_normals: np.ndarray | None
+    cell: int
+    volume: float
+    centroid: np.ndarray
+
+
+@dataclass(frozen=True)
+class Contacts:
+    """The contact graph: one row per unordered pair of pieces that share cut-face area.
+
+    pairs:    (e, 2) int64 piece indices, pairs[:, 0] < pairs[:, 1], rows sorted lexicographically
+    area:     (e,) float64 shared cut-face area, in the solid's units squared
+    centroid: (e, 3) float64 area-weighted centroid of the shared face
+    normal:   (e, 3) float64 unit normal of the shared face, pointing from piece pairs[:, 0] to piece pairs[:, 1]
+    """
+
+    pairs: np.ndarray
+    area: np.ndarray
+    centroid: np.ndarray
+    normal: np.ndarray
+
+
+@dataclass(frozen=True)
+class Fracture:
+    """The result of `fracture`.
+
+    sites:    (c, 3) float64, the Voronoi sites as given
+    pieces:   the pieces, ordered by cell, then by centroid (x, then y, then z) among the islands of a cell
+    contacts: the contact graph between the pieces
+
+    _partners is what `merge` needs: per piece, (t,) int64 the piece across each triangle (-1 for exterior faces).
+    """
+
+    sites: np.ndarray
+    pieces: list[Piece]
+    contacts: Contacts
+    _partners: list[np.ndarray] = field(repr=False, compare=False)
+
+    def merge(self, piece_indices: Sequence[int]) -> Piece:
+        """Merge pieces that share faces into one closed manifold piece without the shared internal faces.
+
+        piece_indices: indices into `pieces`; the pieces must be connected through `contacts`.
+        Returns a Piece with cell = -1 (the piece itself for a single index) whose volume is the sum of the pieces'
+        volumes; exterior faces keep their UVs and normals, interior faces are the cuts to pieces outside the group.
+        Raises ValueError for empty, out-of-range or unconnected indices.
+        """
+        indices = np.unique(np.asarray(piece_indices, dtype=np.int64))
+        if len(indices) == 0 or indices[0] < 0 or indices[-1] >= len(self.pieces):
+            raise ValueError(f"piece indices must be a non-empty subset of 0..{len(self.pieces) - 1}")
+        if len(indices) == 1:
+            return self.pieces[int(indices[0])]
+        _check_connected(indices, self.contacts.pairs)
+        return _merge([self.pieces[i] for i in indices], [self._partners[i] for i in indices], indices)
+
+
+def piece_to_manifold(piece: Piece | Solid) -> manifold3d.Manifold:
+    """A manifold3d view of a piece's (or a solid's) positions and triangles, without attributes.
+
+    Check `.status()` (manifold3d.Error.NoError for a valid closed manifold), `.genus()`, `.volume()`.
+    """
+    mesh = manifold3d.Mesh64(np.array(piece.positions, dtype=np.float64),
+                             np.array(piece.triangles, dtype=np.uint64))
+    return manifold3d.Manifold(mesh)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Sites
+
+
+def sample_sites(solid: Solid, count: int, *, seed: int, min_spacing: float = 0.1) -> np.ndarray:
+    """(count, 3) float64 sites drawn uniformly inside the solid, deterministic from `seed`.
+
+    Rejection sampling in the bounding box with a point-in-solid test (ray parity, majority of three axis rays).
+    A candidate closer than `min_spacing` times the mean site spacing, (volume / count) ** (1/3), to an earlier one is
+    dropped too: near-duplicate sites make sliver pieces.
+    """
+    if count < 1:
+        raise ValueError(f"count must be at least 1, got {count}")
+    rng = np.random.default_rng(seed)
+    lo, hi = solid.bounds
+    manifold = piece_to_manifold(solid)
+    min_distance = min_spacing * (abs(solid.volume) / count) ** (1.0 / 3.0)
+    sites = np.empty((0, 3))
+    batch = 2 * count + 16
+    for _ in range(_MAX_SAMPLING_ROUNDS):
+        candidates = rng.uniform(lo, hi, size=(batch, 3))
+        candidates = candidates[_contains(manifold, candidates, hi + solid.size)]
+        candidates = _drop_crowded(candidates, sites, min_distance)
+        sites = np.vstack([sites, candidates[:count - len(sites)]])
+        if len(sites) == count:
+            return sites
+        # Thin solids fill little of their box: grow the batch instead of looping many times.
+        batch = min(4 * batch, 1 << 20)
+    raise ValueError(f"could place only {len(sites)} of {count} sites inside the solid; is it closed and non-empty?")
+
+
+def _contains(manifold: manifold3d.Manifold, points: np.ndarray, beyond: np.ndarray) -> np.ndarray:
+    """(n,) bool: points inside `manifold` by the parity of ray crossings, majority of +x, +y and +z rays.
+
+    Axis-aligned segments because manifold3d's ray cast is far faster for them (thin segment bounding boxes).
+    `beyond` is a point past the bounding box's max corner, where each ray ends.
+    """
+    votes = np.zeros(len(points), dtype=np.int64)
+    for axis in range(3):
+        ends = points.copy()
+        ends[:, axis] = beyond[axis]
+        votes += np.fromiter((len(manifold.ray_cast(p, e)) % 2 for p, e in zip(points, ends)),
+                             dtype=np.int64, count=len(points))
+    return votes >= 2
+
+
+def _drop_crowded(candidates: np.ndarray, sites: np.ndarray, min_distance: float) -> np.ndarray:
+    """Candidates farther than min_distance from every site and from every earlier candidate."""
+    if min_distance <= 0 or len(candidates) == 0:
+        return candidates
+    keep = np.ones(len(candidates), dtype=bool)
+    if len(sites):
+        distance, _ = cKDTree(sites).query(candidates)
+        keep &= distance >= min_distance
+    pairs = cKDTree(candidates).query_pairs(min_distance, output_type="ndarray")
+    keep[pairs[:, 1]] = False  # pairs are (i, j) with i < j: the later one goes
+    return candidates[keep]
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Fracture
+
+
+def fracture(solid: Solid, sites: np.ndarray, *, padding: float = 0.05) -> Fracture:
+    """Cut a closed solid into the pieces of the Voronoi cells of `sites`.
+
+    solid:   a valid closed solid (validated by `extract`)
+    sites:   (c, 3) float64 Voronoi sites, distinct, within the bounding box grown by `padding` (c >= 1)
+    padding: margin of the box that bounds the outer cells, as a fraction of the solid's size (bounding-box diagonal)
+    Returns the pieces, ordered by cell then by centroid, and their contact graph.
+    Raises ValueError for bad sites or padding.
+    """
+    if not padding > 0:
+        raise ValueError(f"padding must be positive, got {padding}")
+    lo, hi = solid.bounds
+    margin = padding * solid.size
+    sites = _checked_sites(sites, lo - margin, hi + margin, solid.size)
+    cells = _voronoi_cells(sites, lo - margin, hi + margin, _VERTEX_MERGE_TOLERANCE * solid.size)
+    solid_manifold = _SolidManifold.build(solid)
+
+    parts: list[Piece] = []
+    cut_faces: list[_CutFaces] = []
+    offsets: list[int] = []
+    for colour in range(cells.colour.max() + 1):
+        cell_ids = np.flatnonzero(cells.colour == colour)
+        output = solid_manifold.manifold ^ _cells_manifold(cells, cell_ids)
+        if output.is_empty():
+            continue
+        soup = _Soup.read(output, solid_manifold, cells)
+        labels, count = _islands(soup)
+        island_cell = _island_cells(soup, labels, count, cells, cell_ids)
+        pieces, cuts = _pieces_from_soup(soup, labels, island_cell, cells, solid_manifold)
+        cut_faces.append(cuts)
+        offsets.append(len(parts))
+        parts.extend(pieces)
+    log.debug("fractured %d triangles with %d sites in %d batches into %d pieces",
+              len(solid.triangles), len(sites), cells.colour.max() + 1, len(parts))
+
+    order = np.lexsort(np.array([[p.centroid[2], p.centroid[1], p.centroid[0], p.cell] for p in parts]).T
+                       ) if parts else np.empty(0, dtype=np.int64)
+    rank = np.empty(len(parts), dtype=np.int64)
+    rank[order] = np.arange(len(parts))
+    pieces = [parts[i] for i in order]
+    cuts = _CutFaces.concatenate(cut_faces, offsets)
+    cuts = replace(cuts, piece=rank[cuts.piece])
+    partner = _partners(cuts, cells)
+    return Fracture(sites=sites, pieces=pieces, contacts=_contacts(cuts, partner, cells, solid.size),
+                    _partners=_per_piece(pieces, cuts, partner))
+
+
+def _checked_sites(sites: np.ndarray, lo: np.ndarray, hi: np.ndarray, size: float) -> np.ndarray:
+    """(c, 3) float64 copy of the sites, or ValueError saying what is wrong with them."""
+    sites = np.array(sites, dtype=np.float64)
+    if sites.ndim != 2 or sites.shape[1] != 3 or len(sites) < 1:
+        raise ValueError(f"sites must be a (c, 3) array with c >= 1, got shape {sites.shape}")
+    if not np.isfinite(sites).all():
+        raise ValueError(f"sites must be finite; rows {np.flatnonzero(~np.isfinite(sites).all(axis=1))[:5]} are not")
+    outside = np.flatnonzero(((sites <= lo) | (sites >= hi)).any(axis=1))
+    if len(outside):
+        raise ValueError(f"{len(outside)} sites lie outside the solid's padded bounding box {lo} .. {hi}, "
+                         f"for example site {outside[0]} at {sites[outside[0]]}")
+    pairs = cKDTree(sites).query_pairs(_SITE_DUPLICATE_TOLERANCE * size, output_type="ndarray")
+    if len(pairs):
+        raise ValueError(f"{len(pairs)} pairs of sites coincide, for example sites {pairs[0, 0]} and {pairs[0, 1]}")
+    return sites
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Cells
+
+
+@dataclass(frozen=True)
+class _Cells:
+    """Bounded Voronoi cells as triangles over shared vertices.
+
+    sites:          (c, 3) the sites
+    vertices:       (w, 3) Voronoi vertices (near-duplicates merged)
+    ridge_sites:    (r, 2) int64 sites on either side of each ridge; -1 for a mirror site (a padded-box face)
+    ridge_normal:   (r, 3) unit normal pointing from side 0 to side 1
+    ridge_tangents: (r, 2, 3) orthonormal basis of the ridge plane, counter-clockwise about ridge_normal
+    triangles:      (k, 3) int64 into vertices, oriented outward of their cell
+    ridge_side:     (k,) int64 2 * ridge + side, side being the cell's side of the ridge
+    owner:          (k,) int64 the cell each triangle bounds
+    colour:         (c,) int64 batch of each cell; cells of one colour share no vertex
+    """
+
+    sites: np.ndarray
+    vertices: np.ndarray
+    ridge_sites: np.ndarray
+    ridge_normal: np.ndarray
+    ridge_tangents: np.ndarray
+    triangles: np.ndarray
+    ridge_side: np.ndarray
+    owner: np.ndarray
+    colour: np.ndarray
+
+
+def _voronoi_cells(sites: np.ndarray, lo: np.ndarray, hi: np.ndarray, tolerance: float) -> _Cells:
+    """The Voronoi cells of `sites`, bounded by the box lo..hi through mirrored sites."""
+    n = len(sites)
+    voronoi, points = _bounded_voronoi(sites, lo, hi, tolerance)
+    kept = np.flatnonzero((voronoi.ridge_points < n).any(axis=1))
+    ridge_points = voronoi.ridge_points[kept]
+    normal = points[ridge_points[:, 1]] - points[ridge_points[:, 0]]
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    tangents = _plane_bases(normal)
+    ridge_sites = np.where(ridge_points < n, ridge_points, -1).astype(np.int64)
+
+    vertex_id, vertices = _merge_close(voronoi.vertices, tolerance)
+    lengths = np.fromiter((len(voronoi.ridge_vertices[r]) for r in kept), dtype=np.int64, count=len(kept))
+    flat = np.concatenate([voronoi.ridge_vertices[r] for r in kept]).astype(np.int64)
+    if (flat < 0).any():
+        raise RuntimeError("a bounded Voronoi cell has a vertex at infinity")
+    polygon_triangles, polygon_ridge = _fan_triangulate(np.repeat(np.arange(len(kept)), lengths), vertex_id[flat],
+                                                        vertices, tangents)
+    triangles, ridge_side, owner = [], [], []
+    for side in (0, 1):
+        owners = ridge_sites[polygon_ridge, side]
+        real = owners >= 0
+        # Fan triangles face along the ridge normal, i.e. out of the side-0 cell; side 1 uses them reversed.
+        oriented = polygon_triangles[real] if side == 0 else polygon_triangles[real][:, ::-1]
+        triangles.append(oriented)
+        ridge_side.append(2 * polygon_ridge[real] + side)
+        owner.append(owners[real])
+    triangles, ridge_side, owner = (np.concatenate(a) for a in (triangles, ridge_side, owner))
+    colour = _colour(_touching(owner, triangles, n, len(vertices)))
+    log.debug("%d cells, %d ridges, %d colours", n, len(kept), colour.max() + 1)
+    return _Cells(sites, vertices, ridge_sites, normal, tangents, triangles, ridge_side, owner, colour)
+
+
+def _bounded_voronoi(sites: np.ndarray, lo: np.ndarray, hi: np.ndarray, tolerance: float) -> tuple[Voronoi, np.ndarray]:
+    """The Voronoi diagram of the sites and of mirror images of them over the faces of the box lo..hi, whose cells
+    of the sites are their Voronoi cells clipped to the box; and its points (the sites first).
+
+    Inside the box a mirror image never beats its own site, so only the cells that reach a face need their site
+    mirrored. Mirroring just the sites near a face keeps qhull's input small; the sites whose cells still leave the
+    box are then mirrored over all six faces, which bounds their cells by the box (more points only shrink cells).
+    """
+    spacing = (np.prod(hi - lo) / len(sites)) ** (1.0 / 3.0)
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+    faces = [(axis, plane) for axis in range(3) for plane in (lo[axis], hi[axis])]
+    mirrored = [np.abs(sites[:, axis] - plane) < 2 * spacing for axis, plane in faces]
+    for _ in range(2):
+        points = np.vstack([sites] + [_mirror(sites[m], axis, plane) for m, (axis, plane) in zip(mirrored, faces)])
+        try:
+            voronoi = Voronoi(points)
+        except QhullError:  # too few or flat points: mirror everything
+            leaking = np.ones(len(sites), dtype=bool)
+        else:
+            leaking = np.array([min(region, default=-1) < 0 or
+                                (np.abs(voronoi.vertices[region] - centre) > half + tolerance).any()
+                                for region in (voronoi.regions[r] for r in voronoi.point_region[:len(sites)])])
+            if not leaking.any():
+                return voronoi, points
+        mirrored = [m | leaking for m in mirrored]
+    raise RuntimeError("could not bound the Voronoi cells of the sites by their box")
+
+
+def _mirror(points: np.ndarray, axis: int, plane: float) -> np.ndarray:
+    """Mirror images of (n, 3) points over the plane `axis` = `plane`."""
+    image = points.copy()
+    image[:, axis] = 2 * plane - image[:, axis]
+    return image
+
+
+def _plane_bases(normal: np.ndarray) -> np.ndarray:
+    """(r, 2, 3) orthonormal tangents t1, t2 for unit normals (r, 3), with t1 x t2 = normal."""
+    axis = np.eye(3)[np.argmin(np.abs(normal), axis=1)]
+    t1 = np.cross(normal, axis)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return np.stack([t1, np.cross(normal, t1)], axis=1)
+
+
+def _merge_close(points: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cluster points closer than tolerance: (n,) cluster id per point and (m, 3) position of each cluster."""
+    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
+    _, cluster = connected_components(graph, directed=False)
+    _, first = np.unique(cluster, return_index=True)
+    return cluster.astype(np.int64), points[first]
+
+
+def _fan_triangulate(ridge: np.ndarray, vertex: np.ndarray, vertices: np.ndarray,
+                     tangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fan-triangulate convex ridge polygons given as (ridge, vertex) rows in any order.
+
+    Vertices are sorted by angle about the polygon's mean, counter-clockwise about the ridge normal, so every
+    triangle faces along it. Repeated vertices are dropped; polygons left with fewer than three vanish.
+    Returns (k, 3) triangles and (k,) their ridge.
+    """
+    key = np.unique(ridge * len(vertices) + vertex)
+    ridge, vertex = key // len(vertices), key % len(vertices)
+    count = np.bincount(ridge, minlength=len(tangents))
+    centre = np.stack([np.bincount(ridge, vertices[vertex, k], len(tangents)) for k in range(3)], axis=1)
+    centre /= np.maximum(count, 1)[:, None]
+    offset = vertices[vertex] - centre[ridge]
+    angle = np.arctan2(np.einsum("ij,ij->i", offset, tangents[ridge, 1]),
+                       np.einsum("ij,ij->i", offset, tangents[ridge, 0]))
+    order = np.lexsort((angle, ridge))
+    vertex = vertex[order]
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    fans = np.maximum(count - 2, 0)
+    tri_ridge = np.repeat(np.arange(len(count)), fans)
+    step = np.arange(len(tri_ridge)) - np.repeat(np.cumsum(fans) - fans, fans) + 1
+    first = start[tri_ridge]
+    triangles = np.stack([vertex[first], vertex[first + step], vertex[first + step + 1]], axis=1)
+    return triangles, tri_ridge
+
+
+def _touching(owner: np.ndarray, triangles: np.ndarray, cell_count: int, vertex_count: int):
+    """(c, c) sparse matrix, nonzero where two distinct cells share a vertex (so a face, an edge or a vertex)."""
+    incidence = coo_matrix((np.ones(triangles.size), (np.repeat(owner, 3), triangles.ravel())),
+                           shape=(cell_count, vertex_count)).tocsr()
+    incidence.data[:] = 1
+    touching = (incidence @ incidence.T).tocsr()
+    touching.setdiag(0)
+    touching.eliminate_zeros()
+    return touching
+
+
+def _colour(touching) -> np.ndarray:
+    """(c,) int64 greedy graph colouring, most-connected cells first (DSATUR buys little on Voronoi graphs)."""
+    colour = np.full(touching.shape[0], -1, dtype=np.int64)
+    for cell in np.argsort(-np.diff(touching.indptr), kind="stable"):
+        used = colour[touching.indices[touching.indptr[cell]:touching.indptr[cell + 1]]]
+        taken = np.zeros(len(used) + 1, dtype=bool)
+        taken[used[(used >= 0) & (used < len(taken))]] = True
+        colour[cell] = np.argmin(taken)
+    return colour
+
+
+def _cells_manifold(cells: _Cells, cell_ids: Sequence[int]) -> manifold3d.Manifold:
+    """One manifold holding the given cells (disjoint, or touching only if merged by a later boolean)."""
+    mask = np.isin(cells.owner, cell_ids)
+    used, triangles = np.unique(cells.triangles[mask], return_inverse=True)
+    mesh = manifold3d.Mesh64(np.ascontiguousarray(cells.vertices[used]),
+                             triangles.reshape(-1, 3).astype(np.uint64),
+                             face_id=np.flatnonzero(mask).astype(np.uint64))
+    manifold = manifold3d.Manifold(mesh)
+    if manifold.status() != manifold3d.Error.NoError:
+        raise RuntimeError(f"Voronoi cells {list(cell_ids)[:8]} do not form a manifold: {manifold.status()}")
+    return manifold
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The solid and boolean outputs as arrays
+
+
+@dataclass(frozen=True)
+class _SolidManifold:
+    """The solid as a manifold3d Manifold, plus what is needed to carry its attributes through booleans.
+
+    Attributes stay out of manifold3d: every solid triangle has its own index as face ID, which booleans keep, so an
+    exterior output triangle names its source triangle and its corners' UVs and normals are interpolated from it.
+
+    manifold:    the solid, face ID = triangle index
+    original_id: manifold3d run ID of the solid's triangles: output triangles with it are exterior
+    solid:       the source solid (positions, triangles and corner attributes)
+    """
+
+    manifold: manifold3d.Manifold
+    original_id: int
+    solid: Solid
+
+    @classmethod
+    def build(cls, solid: Solid) -> _SolidManifold:
+        original_id = manifold3d.Manifold.reserve_ids(1)
+        mesh = manifold3d.Mesh64(
+            np.array(solid.positions, dtype=np.float64), solid.triangles.astype(np.uint64),
+            run_index=np.array([0, solid.triangles.size], dtype=np.uint64),
+            run_original_id=np.array([original_id], dtype=np.uint32),
+            face_id=np.arange(len(solid.triangles), dtype=np.uint64))
+        manifold = manifold3d.Manifold(mesh)
+        if manifold.status() != manifold3d.Error.NoError:
+            raise ValueError(f"the solid is not a closed manifold: {manifold.status()}")
+        return cls(manifold, original_id, solid)
+
+
+@dataclass(frozen=True)
+class _Soup:
+    """A manifold3d output as arrays.
+
+    positions: (v, 3) float64
+    triangles: (t, 3) int64 into positions
+    exterior:  (t,) bool, True for triangles from the solid
+    face_id:    (t,) int64 manifold3d face ID: the source triangle (exterior) or cell triangle (interior)
+    ridge_side: (t,) int64 2 * ridge + side of the cell triangle an interior triangle lies on; -1 on exterior ones
+    """
+
+    positions: np.ndarray
+    triangles: np.ndarray
+    exterior: np.ndarray
+    face_id: np.ndarray
+    ridge_side: np.ndarray
+
+    @classmethod
+    def read(cls, manifold: manifold3d.Manifold, solid: _SolidManifold, cells: _Cells) -> _Soup:
+        mesh = manifold.to_mesh64()
+        run_length = np.diff(np.asarray(mesh.run_index, dtype=np.int64)) // 3
+        exterior = np.repeat(np.asarray(mesh.run_original_id) == solid.original_id, run_length)
+        face_id = np.asarray(mesh.face_id, dtype=np.int64)
+        ridge_side = np.where(exterior, -1, cells.ridge_side[np.where(exterior, 0, face_id)])
+        return cls(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts, dtype=np.int64), exterior,
+                   face_id, ridge_side)
+
+    def corners(self) -> np.ndarray:
+        """(t, 3, 3) corner positions."""
+        return self.positions[self.triangles]
+
+
+def _islands(soup: _Soup) -> tuple[np.ndarray, int]:
+    """(t,) connected-component label of each triangle, numbered in order of first triangle, and their count."""
+    edges = np.concatenate([soup.triangles[:, [0, 1]], soup.triangles[:, [1, 2]]])
+    n = len(soup.positions)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, vertex_label = connected_components(graph, directed=False)
+    _, first, label = np.unique(vertex_label[soup.triangles[:, 0]], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[label.ravel()], len(first)
+
+
+def _island_cells(soup: _Soup, labels: np.ndarray, count: int, cells: _Cells, cell_ids: np.ndarray) -> np.ndarray:
+    """(count,) cell of each island of one batch: from its cut triangles, or the nearest site when it has none."""
+    cut = ~soup.exterior
+    owner = cells.ridge_sites[soup.ridge_side[cut] // 2, soup.ridge_side[cut] % 2]
+    low = np.full(count, np.iinfo(np.int64).max)
+    high = np.full(count, -1)
+    np.minimum.at(low, labels[cut], owner)
+    np.maximum.at(high, labels[cut], owner)
+    has_cut = high >= 0
+    if (low[has_cut] != high[has_cut]).any():
+        raise RuntimeError("an island of one batch touches two cells; the cell colouring is wrong")
+    island_cell = high
+    if not has_cut.all():
+        first_triangle = np.unique(labels, return_index=True)[1][~has_cut]
+        points = soup.positions[soup.triangles[first_triangle, 0]]
+        island_cell[~has_cut] = cell_ids[cKDTree(cells.sites[cell_ids]).query(points)[1]]
+    return island_cell
+
+
+@dataclass(frozen=True)
+class _CutFaces:
+    """Interior triangles of pieces: piece (t,), triangle (t,) index in the piece, ridge_side (t,) 2 * ridge + side,
+    area (t,), corners (t, 3, 3)."""
+
+    piece: np.ndarray
+    triangle: np.ndarray
+    ridge_side: np.ndarray
+    area: np.ndarray
+    corners: np.ndarray
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[_CutFaces], offsets: Sequence[int]) -> _CutFaces:
+        """All parts in one, piece indices of part k shifted by offsets[k]."""
+        if not parts:
+            return cls(np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0),
+                       np.empty((0, 3, 3)))
+        return cls(np.concatenate([p.piece + o for p, o in zip(parts, offsets)]),
+                   *(np.concatenate([getattr(p, name) for p in parts])
+                     for name in ("triangle", "ridge_side", "area", "corners")))
+
+
+def _pieces_from_soup(soup: _Soup, labels: np.ndarray, island_cell: np.ndarray, cells: _Cells,
+                      solid: _SolidManifold) -> tuple[list[Piece], _CutFaces]:
+    """Cut a boolean output into one Piece per island, in label order, and list the interior triangles."""
+    count = len(island_cell)
+    corners = soup.corners()
+    interior = ~soup.exterior
+    uvs, normals = _corner_attributes(soup, corners, cells, solid)
+    volume, centroid = _volumes(corners, labels, count, origin=soup.positions.mean(axis=0))
+
+    # Group vertices and triangles by island with stable sorts; `local` is each vertex's index within its island.
+    vertex_label = np.full(len(soup.positions), count)  # `count` marks unused vertices, which sort last
+    vertex_label[soup.triangles] = labels[:, None]
+    vertex_order = np.argsort(vertex_label, kind="stable")
+    vertex_start = np.concatenate([[0], np.cumsum(np.bincount(vertex_label, minlength=count + 1))])
+    local = np.empty(len(soup.positions), dtype=np.int64)
+    local[vertex_order] = np.arange(len(vertex_order)) - vertex_start[vertex_label[vertex_order]]
+    triangle_order = np.argsort(labels, kind="stable")
+    triangle_start = np.concatenate([[0], np.cumsum(np.bincount(labels, minlength=count))])
+    triangle_local = np.empty(len(labels), dtype=np.int64)
+    triangle_local[triangle_order] = np.arange(len(labels)) - triangle_start[labels[triangle_order]]
+
+    pieces = []
+    for k in range(count):
+        tri = triangle_order[triangle_start[k]:triangle_start[k + 1]]
+        pieces.append(Piece(
+            positions=soup.positions[vertex_order[vertex_start[k]:vertex_start[k + 1]]],
+            triangles=local[soup.triangles[tri]],
+            interior=interior[tri],
+            corner_uvs=None if uvs is None else uvs[tri],
+            corner_normals=None if normals is None else normals[tri],
+            cell=int(island_cell[k]), volume=float(volume[k]), centroid=centroid[k]))
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    cuts = _CutFaces(labels[interior], triangle_local[interior], soup.ridge_side[interior], area[interior],
+                     corners[interior])
+    return pieces, cuts
+
+
+def _corner_attributes(soup: _Soup, corners: np.ndarray, cells: _Cells,
+                       solid: _SolidManifold) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(t, 3, 2) UVs and (t, 3, 3) normals per corner, None where the solid has none.
+
+    Exterior corners interpolate the source triangle's attributes; interior corners get the bisector plane's normal,
+    oriented like the triangle, and their planar projection on it scaled by the solid's size.
+    """
+    source = solid.solid
+    outside, inside = soup.exterior, ~soup.exterior
+    weights = _barycentric(corners[outside], source.positions[source.triangles[soup.face_id[outside]]])
+    ridge = soup.ridge_side[inside] // 2
+    uvs = normals = None
+    if source.corner_uvs is not None:
+        uvs = np.empty((len(corners), 3, 2))
+        uvs[outside] = weights @ source.corner_uvs[soup.face_id[outside]]
+        uvs[inside] = np.einsum("tcj,tkj->tck", corners[inside], cells.ridge_tangents[ridge]) / source.size
+    if source.corner_normals is not None:
+        normals = np.empty((len(corners), 3, 3))
+        normals[outside] = weights @ source.corner_normals[soup.face_id[outside]]
+        length = np.linalg.norm(normals[outside], axis=2, keepdims=True)
+        normals[outside] /= np.where(length > 0, length, 1.0)
+        plane = cells.ridge_normal[ridge]
+        c = corners[inside]
+        facing = np.einsum("ij,ij->i", np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), plane)
+        normals[inside] = np.where(facing < 0, -1.0, 1.0)[:, None, None] * plane[:, None, :]
+    return uvs, normals
+
+
+def _barycentric(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(t, 3, 3) barycentric weights of points (t, 3, 3) (three per triangle) in triangles (t, 3, 3), in the plane."""
+    a = triangles[:, None, 0]
+    v0, v1 = (triangles[:, 1] - triangles[:, 0])[:, None], (triangles[:, 2] - triangles[:, 0])[:, None]
+    v2 = points - a
+    d00, d01, d11 = (np.sum(x * y, axis=-1) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
+    d20, d21 = np.sum(v2 * v0, axis=-1), np.sum(v2 * v1, axis=-1)
+    denominator = d00 * d11 - d01 * d01
+    safe = np.where(denominator > 0, denominator, 1.0)
+    v = np.where(denominator > 0, (d11 * d20 - d01 * d21) / safe, 1 / 3)  # degenerate source: the mean
+    w = np.where(denominator > 0, (d00 * d21 - d01 * d20) / safe, 1 / 3)
+    return np.stack([1 - v - w, v, w], axis=-1)
+
+
+def _volumes(corners: np.ndarray, labels: np.ndarray, count: int, origin: np.ndarray):
+    """(count,) volume and (count, 3) center of mass of each closed island, by signed tetrahedra from `origin`."""
+    a, b, c = (corners[:, k] - origin for k in range(3))
+    tetra = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    volume = np.bincount(labels, tetra, minlength=count)
+    moment = np.stack([np.bincount(labels, tetra * (a + b + c)[:, k] / 4.0, minlength=count) for k in range(3)], 1)
+    return volume, moment / volume[:, None] + origin
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Contacts
+
+
+def _partners(cuts: _CutFaces, cells: _Cells) -> np.ndarray:
+    """(t,) int64 the piece across each cut triangle, -1 where the other side of its ridge holds none.
+
+    The other side's only piece; where it holds several islands, the one whose triangle (most nearly) contains the
+    cut triangle's centroid in the ridge plane.
+    """
+    ridge, side = cuts.ridge_side // 2, cuts.ridge_side % 2
+    keys = np.unique(np.stack([ridge, side, cuts.piece], axis=1), axis=0)
+    pieces_on = np.zeros((len(cells.ridge_sites), 2), dtype=np.int64)
+    np.add.at(pieces_on, (keys[:, 0], keys[:, 1]), 1)
+    lone = np.full((len(cells.ridge_sites), 2), -1)
+    lone[keys[:, 0], keys[:, 1]] = keys[:, 2]
+    across = pieces_on[ridge, 1 - side]
+    partner = np.where(across == 1, lone[ridge, 1 - side], -1)
+    for r, s in np.unique(np.stack([ridge, side], axis=1)[across > 1], axis=0):
+        mine, theirs = (ridge == r) & (side == s), (ridge == r) & (side == 1 - s)
+        flat_mine, flat_theirs = (np.einsum("tcj,kj->tck", cuts.corners[m], cells.ridge_tangents[r])
+                                  for m in (mine, theirs))
+        host = np.argmax(_min_barycentric(flat_mine.mean(axis=1), flat_theirs), axis=1)
+        partner[mine] = cuts.piece[theirs][host]
+    return partner
+
+
+def _contacts(cuts: _CutFaces, partner: np.ndarray, cells: _Cells, size: float) -> Contacts:
+    """The contact graph: cut areas summed per pair of partners (each shared face is counted from both sides)."""
+    valid = partner >= 0
+    if not valid.any():
+        return Contacts(np.empty((0, 2), np.int64), np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
+    piece, other, area = cuts.piece[valid], partner[valid], cuts.area[valid]
+    ridge, side = cuts.ridge_side[valid] // 2, cuts.ridge_side[valid] % 2
+    pairs, group = np.unique(np.sort(np.stack([piece, other], axis=1), axis=1), axis=0, return_inverse=True)
+    group = group.ravel()
+    total = np.bincount(group, area, minlength=len(pairs))
+    moment = cuts.corners[valid].mean(axis=1) * area[:, None]
+    centroid = np.stack([np.bincount(group, moment[:, k], minlength=len(pairs)) for k in range(3)], axis=1)
+    centroid /= np.maximum(total, np.finfo(float).tiny)[:, None]
+    # A ridge normal points from side 0 to side 1; a pair's normal points from its lower to its higher piece.
+    flip = (piece < other) != (side == 0)
+    normal = np.where(flip[:, None], -1.0, 1.0) * cells.ridge_normal[ridge]
+    normal = normal[np.unique(group, return_index=True)[1]]
+    real = total / 2 > _CONTACT_AREA_TOLERANCE * size ** 2
+    return Contacts(pairs[real], total[real] / 2, centroid[real], normal[real])
+
+
+def _per_piece(pieces: Sequence[Piece], cuts: _CutFaces, partner: np.ndarray) -> list[np.ndarray]:
+    """Per piece, (t,) int64 the partner of each triangle, -1 for exterior ones."""
+    start = np.concatenate([[0], np.cumsum([len(p.triangles) for p in pieces])])
+    flat = np.full(start[-1], -1, dtype=np.int64)
+    flat[start[cuts.piece] + cuts.triangle] = partner
+    return np.split(flat, start[1:-1])
+
+
+def _min_barycentric(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(m, k) smallest barycentric coordinate of 2D points (m, 2) in triangles (k, 3, 2); >= 0 means inside."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    v0, v1 = b - a, c - a
+    d = points[:, None, :] - a[None]
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    det = np.where(det == 0, np.finfo(float).tiny, det)
+    u = (d[..., 0] * v1[:, 1] - d[..., 1] * v1[:, 0]) / det
+    v = (v0[:, 0] * d[..., 1] - v0[:, 1] * d[..., 0]) / det
+    return np.minimum(np.minimum(u, v), 1 - u - v)
+
+
+def _check_connected(indices: np.ndarray, pairs: np.ndarray) -> None:
+    """ValueError unless the pieces are connected through the contact graph."""
+    inside = np.isin(pairs, indices).all(axis=1)
+    position = np.searchsorted(indices, pairs[inside])
+    graph = coo_matrix((np.ones(len(position)), (position[:, 0], position[:, 1])), shape=(len(indices),) * 2)
+    count, _ = connected_components(graph, directed=False)
+    if count > 1:
+        raise ValueError(f"pieces {indices.tolist()[:8]} form {count} unconnected parts; merge each part separately")
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Merging
+
+
+def _merge(pieces: Sequence[Piece], partners: Sequence[np.ndarray], indices: np.ndarray) -> Piece:
+    """One piece from `pieces` (those at `indices`): the cut faces between them are dropped and, per pair of pieces,
+    the vertices of their dropped faces are welded: the two sides agree bit for bit (to rounding for degenerate
+    sites such as grids). RuntimeError if they do not, which near-degenerate sites (a grid jittered by far less than
+    the weld tolerance) can cause."""
+    start = np.concatenate([[0], np.cumsum([len(p.positions) for p in pieces])])
+    positions = np.vstack([p.positions for p in pieces])
+    triangles = np.vstack([p.triangles + s for p, s in zip(pieces, start)])
+    piece = np.repeat(indices, [len(p.triangles) for p in pieces])
+    partner = np.concatenate(partners)
+    shared = np.isin(partner, indices)
+    vertex = _weld(positions, triangles[shared], np.sort(np.stack([piece[shared], partner[shared]], axis=1), axis=1))
+
+    kept = ~shared
+    used, welded = np.unique(vertex[triangles[kept]], return_inverse=True)
+    positions = positions[used]
+    triangles = welded.reshape(-1, 3)
+    manifold = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(positions), triangles.astype(np.uint64)))
+    if manifold.status() != manifold3d.Error.NoError:
+        raise RuntimeError(f"the shared faces of pieces {indices.tolist()[:8]} do not match ({manifold.status()}); "
+                           "near-degenerate sites cause this: use random sites or jitter them by more than "
+                           f"{_WELD_TOLERANCE:g} of their extent")
+    attributes = {name: None if getattr(pieces[0], name) is None
+                  else np.concatenate([getattr(p, name) for p in pieces])[kept]
+                  for name in ("corner_uvs", "corner_normals")}
+    volume, centroid = _volumes(positions[triangles], np.zeros(len(triangles), dtype=np.int64), 1,
+                                origin=positions.mean(axis=0))
+    return Piece(positions=positions, triangles=triangles, interior=np.concatenate([p.interior for p in pieces])[kept],
+                 cell=-1, volume=float(volume[0]), centroid=centroid[0], **attributes)
+
+
+def _weld(positions: np.ndarray, triangles: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    """(v,) the vertex each vertex becomes when the corners of the dropped `triangles` (k, 3), each between the
+    pieces `pair` (k, 2), are welded to the corners of the same pair of pieces within a tolerance.
+
+    Welding per pair keeps apart pieces that merely touch at an edge or vertex. Welds chain across pairs, so the
+    vertices on an edge shared by three pieces become one.
+    """
+    corner = triangles.ravel()
+    _, pair_rank = np.unique(np.repeat(pair, 3, axis=0), axis=0, return_inverse=True)
+    span = np.ptp(positions, axis=0).max()
+    # Each pair's corners are shifted far apart along a fourth axis, so one neighbour search welds within pairs only.
+    points = np.column_stack([positions[corner], 4 * span * pair_rank.ravel()])
+    close = cKDTree(points).query_pairs(_WELD_TOLERANCE * span, output_type="ndarray")
+    links = corner[close]
+    graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(len(positions),) * 2)
+    _, vertex = connected_components(graph, directed=False)
+    # Name each welded vertex by its first member, so positions come from the pieces unchanged.
+    return np.unique(vertex, return_index=True)[1][vertex]

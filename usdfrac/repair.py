@@ -1,0 +1,561 @@
+"""Repair: an almost-solid triangle surface -> a closed, consistently wound, outward one, with a record.
+
+Real assets are rarely clean solids: split vertices a hair apart, duplicated faces, a few flipped
+faces, small holes (scans), or several overlapping closed shells (kit-bashed props). Each step
+below fixes one of these when that is safe and says what it did (a `Repair`, reported per prim as
+a warning); a problem beyond safe repair raises PrimError with the numbers and a hint.
+
+    weld boundary vertices closer than `near_weld` x size      welded-vertices
+    drop duplicate faces, cancel opposite pairs (internal)     dropped-duplicate-faces, dropped-internal-faces
+    refuse edges shared by 3+ faces                            non-manifold-edge (error)
+    make the winding consistent per shell (fewest flips)       reoriented-faces / non-orientable (error)
+    fill holes: any hole up to `max_hole`, a flat one up to     closed-holes / open-boundary (error)
+      `max_flat_hole` (x size), by a 2D triangulation of the
+      boundary loop projected on its best-fit plane
+    drop closed shells that enclose nothing                    dropped-flat-shells
+    turn inside-out top-level shells outward                   flipped-shells
+    union overlapping or nested shells (manifold3d)            unioned-shells
+
+Sizes are relative to the object: `size` is its bounding-box diagonal. Corner attributes (UVs,
+normals) follow the faces; filled faces take the UVs of the boundary corners and the flat normal
+of the fill; faces out of a union are interpolated from the face they came from.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import manifold3d
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.spatial import cKDTree
+
+from .report import PrimError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RepairLimits:
+    """How far repair may go; lengths are fractions of the object's bounding-box diagonal."""
+
+    near_weld: float = 1e-4  # boundary vertices closer than this are the same vertex
+    max_hole: float = 0.1  # any hole whose outline spans up to this is filled
+    max_flat_hole: float = 0.5  # a flat hole (e.g. the rim of a pot) is filled up to this
+    flatness: float = 0.1  # "flat": out of its best-fit plane by at most this times its span
+
+
+@dataclass(frozen=True)
+class Repair:
+    """One kind of repair done on a prim: a stable code, how many, and a sentence with the numbers."""
+
+    code: str
+    count: int
+    message: str
+
+
+@dataclass(frozen=True)
+class Surface:
+    """A triangle surface on its way to a solid.
+
+    positions: (v, 3) float64
+    triangles: (t, 3) int64 into positions
+    owner:     (t,) int64 index of the source mesh each face came from (for messages)
+    uvs:       (t, 3, 2) float64 per face corner, or None
+    normals:   (t, 3, 3) float64 per face corner, or None
+    """
+
+    positions: np.ndarray
+    triangles: np.ndarray
+    owner: np.ndarray
+    uvs: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+    def take(self, faces: np.ndarray) -> Surface:
+        """The faces selected by a bool mask or an index array, in that order."""
+        return replace(self, triangles=self.triangles[faces], owner=self.owner[faces],
+                       uvs=None if self.uvs is None else self.uvs[faces],
+                       normals=None if self.normals is None else self.normals[faces])
+
+    def flip(self, faces: np.ndarray) -> Surface:
+        """Reverse the winding of the faces in the bool mask (corners follow)."""
+        order = np.where(faces[:, None], [2, 1, 0], [0, 1, 2])
+        rows = np.arange(len(faces))[:, None]
+        return replace(self, triangles=self.triangles[rows, order],
+                       uvs=None if self.uvs is None else self.uvs[rows, order],
+                       normals=None if self.normals is None else self.normals[rows, order])
+
+    def extend(self, triangles: np.ndarray, owner: np.ndarray, uvs: np.ndarray | None,
+               normals: np.ndarray | None) -> Surface:
+        def join(mine, theirs):
+            return None if mine is None else np.concatenate([mine, theirs])
+
+        return replace(self, triangles=np.concatenate([self.triangles, triangles]),
+                       owner=np.concatenate([self.owner, owner]), uvs=join(self.uvs, uvs),
+                       normals=join(self.normals, normals))
+
+
+@dataclass(frozen=True)
+class EdgeCensus:
+    """Every undirected edge of a surface and how its faces use it.
+
+    keys:    (e, 2) int64 sorted vertex pairs
+    inverse: (3t,) int64 edge of each directed face edge (face f's edges are rows 3f, 3f+1, 3f+2)
+    uses:    (e,) int64 faces using each edge
+    forward: (e,) int64 of those, how many traverse it from keys[:, 0] to keys[:, 1]
+    """
+
+    keys: np.ndarray
+    inverse: np.ndarray
+    uses: np.ndarray
+    forward: np.ndarray
+
+
+def edge_census(triangles: np.ndarray) -> EdgeCensus:
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    keys, inverse, uses = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    forward = np.bincount(inverse, weights=directed[:, 0] < directed[:, 1], minlength=len(keys)).astype(np.int64)
+    return EdgeCensus(keys.reshape(-1, 2), inverse, uses, forward)
+
+
+def drop_collapsed(surface: Surface) -> tuple[Surface, int]:
+    """Drop faces that use a vertex twice (collapsed by welding)."""
+    t = surface.triangles
+    keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])
+    return surface.take(keep), int((~keep).sum())
+
+
+def weld_boundary(surface: Surface, tolerance: float) -> tuple[Surface, int]:
+    """Merge open-boundary vertices closer than `tolerance` (cracks between split vertices).
+
+    Returns the surface (positions unchanged; faces re-indexed, collapsed ones dropped) and the
+    number of vertices merged away."""
+    census = edge_census(surface.triangles)
+    boundary = np.unique(census.keys[census.uses == 1])
+    if len(boundary) < 2:
+        return surface, 0
+    pairs = cKDTree(surface.positions[boundary]).query_pairs(tolerance, output_type="ndarray")
+    if len(pairs) == 0:
+        return surface, 0
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(boundary),) * 2)
+    count, label = connected_components(graph, directed=False)
+    first = np.full(count, len(boundary))
+    np.minimum.at(first, label, np.arange(len(boundary)))
+    remap = np.arange(len(surface.positions))
+    remap[boundary] = boundary[first[label]]
+    welded = replace(surface, triangles=remap[surface.triangles])
+    welded, _ = drop_collapsed(welded)
+    return welded, len(boundary) - count
+
+
+def drop_duplicate_faces(surface: Surface) -> tuple[Surface, int, int]:
+    """Faces on the same three vertices: repeats with the same winding are dropped; pairs with
+    opposite winding are internal walls (two shells glued face to face) and both go.
+
+    Returns (surface, repeats dropped, opposite pairs cancelled)."""
+    t = surface.triangles
+    if len(t) == 0:
+        return surface, 0, 0
+    _, group = np.unique(np.sort(t, axis=1), axis=0, return_inverse=True)
+    group = group.ravel()
+    # The rotation that starts at the smallest index tells the two windings apart.
+    start = np.argmin(t, axis=1)
+    rotated = t[np.arange(len(t))[:, None], (start[:, None] + np.arange(3)) % 3]
+    positive = rotated[:, 1] < rotated[:, 2]
+    order = np.lexsort((np.arange(len(t)), positive, group))
+    keep = np.zeros(len(t), dtype=bool)
+    groups = group[order]
+    bounds = np.flatnonzero(np.diff(np.concatenate([[-1], groups, [groups.max() + 1]])))
+    repeats = cancelled = 0
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        faces = order[lo:hi]
+        if len(faces) == 1:
+            keep[faces[0]] = True
+            continue
+        ups, downs = faces[positive[faces]], faces[~positive[faces]]
+        pairs = min(len(ups), len(downs))
+        cancelled += pairs
+        rest = ups if len(ups) > len(downs) else downs
+        if len(rest) > pairs:
+            keep[rest[0]] = True
+            repeats += len(rest) - pairs - 1
+    return surface.take(keep), repeats, cancelled
+
+
+def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, int, int]:
+    """Flip faces so that every manifold edge is traversed once each way, with the fewest flips per
+    shell. Returns (surface, faces flipped, edges that no orientation satisfies (non-orientable))."""
+    t = len(surface.triangles)
+    twice = np.flatnonzero(census.uses == 2)
+    rows = np.argsort(census.inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    first, second = rows[starts[twice]], rows[starts[twice] + 1]
+    f, g = first // 3, second // 3
+    directed = surface.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    same = (directed[first] == directed[second]).all(axis=1)  # same direction: one of the two must flip
+    graph = coo_matrix((same.astype(np.int8) + 1, (f, g)), shape=(t, t)).tocsr()
+    graph = (graph + graph.T).tocsr()
+    count, label = connected_components(graph, directed=False)
+    flip = np.zeros(t, dtype=bool)
+    seen = np.zeros(t, dtype=bool)
+    for face in np.unique(label, return_index=True)[1]:
+        order, predecessor = breadth_first_order(graph, face, directed=False, return_predecessors=True)
+        seen[order] = True
+        relation = np.asarray(graph[predecessor[order[1:]], order[1:]]).ravel() == 2
+        for node, parent, differ in zip(order[1:], predecessor[order[1:]], relation):
+            flip[node] = flip[parent] ^ differ
+    # Fewest flips: keep the winding most of a shell's faces were authored with.
+    flipped_share = np.bincount(label, weights=flip, minlength=count) / np.bincount(label, minlength=count)
+    flip ^= flipped_share[label] > 0.5
+    conflicts = int(((flip[f] ^ flip[g]) != same).sum())
+    return surface.flip(flip), int(flip.sum()), conflicts
+
+
+def boundary_loops(triangles: np.ndarray, census: EdgeCensus) -> list[np.ndarray]:
+    """Closed loops of open-boundary edges, each an (n,) vertex sequence in the direction the faces
+    traverse them (a fill must traverse them the other way)."""
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges = directed[census.uses[census.inverse] == 1]
+    if len(edges) == 0:
+        return []
+    order = np.lexsort((edges[:, 1], edges[:, 0]))
+    edges = edges[order]
+    starts = {}
+    for k, a in enumerate(edges[:, 0].tolist()):
+        starts.setdefault(a, []).append(k)
+    used = np.zeros(len(edges), dtype=bool)
+    loops = []
+    for k in range(len(edges)):
+        if used[k]:
+            continue
+        loop, e = [], k
+        while not used[e]:
+            used[e] = True
+            loop.append(int(edges[e, 0]))
+            nxt = [j for j in starts.get(int(edges[e, 1]), ()) if not used[j]]
+            if not nxt:
+                break
+            e = nxt[0]
+        loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+@dataclass(frozen=True)
+class Hole:
+    loop: np.ndarray  # (n,) vertices in boundary direction
+    span: float  # bounding-box diagonal of the outline / object size
+    out_of_plane: float  # largest distance from its best-fit plane / its own span
+    normal: np.ndarray  # (3,) best-fit plane normal (unit)
+
+
+def measure_hole(positions: np.ndarray, loop: np.ndarray, size: float) -> Hole:
+    points = positions[loop]
+    extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    centred = points - points.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    normal = axes[-1]
+    flat = float(np.abs(centred @ normal).max() / extent) if extent > 0 else 0.0
+    return Hole(loop, extent / size, flat, normal)
+
+
+def triangulate_hole(positions: np.ndarray, hole: Hole) -> np.ndarray | None:
+    """(n - 2, 3) triangles closing the hole, traversing its edges opposite to the boundary, or None
+    when its outline seen on its best-fit plane folds over itself (no safe flat fill)."""
+    loop = hole.loop[::-1]  # the fill's winding
+    if len(loop) == 3:
+        return loop[None, :].copy()
+    points = positions[loop]
+    centred = points - points.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    planar = centred @ axes[:2].T
+    x, y = planar[:, 0], planar[:, 1]
+    if (x * np.roll(y, -1) - np.roll(x, -1) * y).sum() < 0:  # make the fill counter-clockwise in 2D
+        planar[:, 1] = -planar[:, 1]
+    try:
+        triangles = np.asarray(manifold3d.triangulate([np.ascontiguousarray(planar)]), dtype=np.int64)
+    except Exception:  # manifold3d refuses outlines it cannot make sense of
+        return None
+    if len(triangles) != len(loop) - 2 or len(np.unique(triangles)) != len(loop):
+        return None
+    a, b, c = (planar[triangles[:, k]] for k in range(3))
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    total = abs((x * np.roll(y, -1) - np.roll(x, -1) * y).sum())
+    if (area < -1e-9 * total).any() or abs(area.sum() - total) > 1e-6 * total:
+        return None  # overlapping fill: the outline is not simple on this plane
+    return loop[triangles]
+
+
+def _first_corner(surface: Surface, vertices: np.ndarray) -> np.ndarray:
+    """(n,) flat corner index (3 * face + k) of one face corner at each vertex."""
+    flat = surface.triangles.ravel()
+    where = np.full(len(surface.positions), -1)
+    where[flat[::-1]] = np.arange(len(flat))[::-1]
+    return where[vertices]
+
+
+def fill_holes(surface: Surface, loops: list[np.ndarray], *, size: float,
+               limits: RepairLimits) -> tuple[Surface, list[Hole], list[tuple[Hole, str]]]:
+    """Close the holes that are safe to close. Returns (surface, closed holes, refused holes with why)."""
+    closed, refused, faces, normals = [], [], [], []
+    for loop in loops:
+        hole = measure_hole(surface.positions, loop, size)
+        flat = hole.out_of_plane <= limits.flatness
+        if hole.span > limits.max_flat_hole or (hole.span > limits.max_hole and not flat):
+            refused.append((hole, "too large"))
+            continue
+        fill = triangulate_hole(surface.positions, hole)
+        if fill is None:
+            refused.append((hole, "folded"))
+            continue
+        closed.append(hole)
+        faces.append(fill)
+        a, b, c = (surface.positions[fill[:, k]] for k in range(3))
+        normal = np.cross(b - a, c - a).sum(axis=0)
+        normals.append(np.broadcast_to(normal / (np.linalg.norm(normal) or 1.0), (len(fill), 3, 3)))
+    if not faces:
+        return surface, closed, refused
+    fill = np.concatenate(faces)
+    corner = _first_corner(surface, fill.ravel())
+    owner = surface.owner[corner[::3] // 3]
+    uvs = None if surface.uvs is None else surface.uvs.reshape(-1, 2)[corner].reshape(-1, 3, 2)
+    normal = None if surface.normals is None else np.concatenate(normals)
+    return surface.extend(fill, owner, uvs, normal), closed, refused
+
+
+def shell_labels(triangles: np.ndarray, census: EdgeCensus) -> tuple[int, np.ndarray]:
+    """(count, (t,) label): faces connected through shared edges form one shell."""
+    t = len(triangles)
+    rows = np.argsort(census.inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    shared = np.flatnonzero(census.uses >= 2)
+    f, g = rows[starts[shared]] // 3, rows[starts[shared] + 1] // 3
+    graph = coo_matrix((np.ones(len(f)), (f, g)), shape=(t, t))
+    return connected_components(graph, directed=False)
+
+
+def signed_volumes(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, count: int) -> np.ndarray:
+    a, b, c = (positions[triangles[:, k]] - positions.mean(axis=0) for k in range(3))
+    return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=count)
+
+
+def winding_numbers(points: np.ndarray, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(p,) generalized winding numbers of a triangle surface at points (Jacobson et al. 2013):
+    1 inside a closed outward shell, 0 outside, 2 inside two overlapping ones."""
+    a, b, c = (positions[triangles[:, k]] for k in range(3))
+    total = np.zeros(len(points))
+    chunk = max(1, 2_000_000 // max(len(points), 1))  # (points x chunk) temporaries, ~100 MB at most
+    for start in range(0, len(a), chunk):
+        pa, pb, pc = (v[None, start:start + chunk] - points[:, None] for v in (a, b, c))
+        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (pa, pb, pc))
+        numerator = np.einsum("ijk,ijk->ij", pa, np.cross(pb, pc))
+        denominator = (la * lb * lc + np.einsum("ijk,ijk->ij", pa, pb) * lc
+                       + np.einsum("ijk,ijk->ij", pb, pc) * la + np.einsum("ijk,ijk->ij", pc, pa) * lb)
+        total += 2 * np.arctan2(numerator, denominator).sum(axis=1)
+    return total / (4 * np.pi)
+
+
+def probes_inside(positions: np.ndarray, triangles: np.ndarray, count: int, depth: float) -> np.ndarray:
+    """Points `depth` below the centres of `count` faces (largest first, then spread): just inside
+    the surface when it is outward."""
+    a, b, c = (positions[triangles[:, k]] for k in range(3))
+    cross = np.cross(b - a, c - a)
+    area2 = np.linalg.norm(cross, axis=1)
+    picks = np.argsort(-area2, kind="stable")[: max(1, count // 2)]
+    picks = np.unique(np.concatenate([picks, np.linspace(0, len(area2) - 1, max(1, count // 2)).astype(np.int64)]))
+    picks = picks[area2[picks] > 0]
+    centre = (a[picks] + b[picks] + c[picks]) / 3
+    return centre - depth * cross[picks] / area2[picks, None]
+
+
+@dataclass(frozen=True)
+class ShellPlan:
+    """What to do with each closed shell: keep, flip outward, drop (flat), and whether to union."""
+
+    flip: np.ndarray  # (s,) bool
+    drop: np.ndarray  # (s,) bool
+    cavity: np.ndarray  # (s,) bool: wholly inside another shell and authored inward
+    union: bool
+    overlapping: int  # shells that overlap or sit inside another without being a cavity
+
+
+def plan_shells(surface: Surface, label: np.ndarray, count: int, *, size: float) -> ShellPlan:
+    volume = signed_volumes(surface.positions, surface.triangles, label, count)
+    flat = np.abs(volume) <= 1e-9 * size ** 3
+    drop = flat if not flat.all() else np.zeros(count, dtype=bool)
+    no = np.zeros(count, dtype=bool)
+    if count - drop.sum() <= 1:
+        return ShellPlan(volume < 0, drop, no, False, 0)
+    keep = ~drop[label]
+    outward = surface.take(keep).flip((volume < 0)[label[keep]])
+    kept_label = label[keep]
+    per_shell = max(2, min(8, 512 // count))
+    probes, owner = [], []
+    for s in np.flatnonzero(~drop):
+        faces = outward.triangles[kept_label == s]
+        points = probes_inside(outward.positions, faces, per_shell, 1e-5 * size)
+        probes.append(points)
+        owner.append(np.full(len(points), s))
+    probes, owner = np.concatenate(probes), np.concatenate(owner)
+    # Inside its own outward shell a probe has winding 1; anything above that comes from the others.
+    others = winding_numbers(probes, outward.positions, outward.triangles) - 1
+    inside = np.bincount(owner, weights=others > 0.5, minlength=count)
+    probed = np.bincount(owner, minlength=count)
+    share = np.divide(inside, probed, out=np.zeros(count), where=probed > 0)
+    contained = share > 0.999
+    cavity = contained & (volume < 0) & ~drop
+    flip = (volume < 0) & ~cavity & ~drop
+    overlapping = int(((share > 0) & ~cavity & ~drop).sum())
+    return ShellPlan(flip, drop, cavity, overlapping > 0, overlapping)
+
+
+def union_shells(surface: Surface, label: np.ndarray, cavity: np.ndarray) -> Surface | None:
+    """One closed surface: the union of the outward shells minus the cavities, by manifold3d.
+    Returns None when a shell is not a valid manifold on its own."""
+    solids, holes = [], []
+    for s in np.unique(label):
+        faces = np.flatnonzero(label == s)
+        used, local = np.unique(surface.triangles[faces], return_inverse=True)
+        triangles = local.reshape(-1, 3)
+        if cavity[s]:
+            triangles = triangles[:, ::-1]
+        mesh = manifold3d.Mesh64(np.ascontiguousarray(surface.positions[used]),
+                                 np.ascontiguousarray(triangles, dtype=np.uint64), face_id=faces.astype(np.uint64))
+        manifold = manifold3d.Manifold(mesh)
+        if manifold.status() != manifold3d.Error.NoError:
+            return None
+        (holes if cavity[s] else solids).append(manifold)
+    result = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)
+    if holes:
+        result = result - manifold3d.Manifold.batch_boolean(holes, manifold3d.OpType.Add)
+    out = result.to_mesh64()
+    positions = np.asarray(out.vert_properties, dtype=np.float64)[:, :3].copy()
+    triangles = np.asarray(out.tri_verts, dtype=np.int64).reshape(-1, 3)
+    source = np.asarray(out.face_id, dtype=np.int64)
+    # Weights come from positions on the source face as authored, so reversed cavities need nothing.
+    uvs = _interpolate(surface, surface.uvs, source, positions[triangles])
+    normals = _interpolate(surface, surface.normals, source, positions[triangles])
+    if normals is not None:
+        length = np.linalg.norm(normals, axis=2, keepdims=True)
+        normals = np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+    return Surface(positions, triangles, surface.owner[source], uvs, normals)
+
+
+def _interpolate(surface: Surface, values: np.ndarray | None, source: np.ndarray,
+                 corners: np.ndarray) -> np.ndarray | None:
+    """Corner values at `corners` (t, 3, 3) by barycentric interpolation on their source faces."""
+    if values is None:
+        return None
+    a, b, c = (surface.positions[surface.triangles[source, k]] for k in range(3))
+    e1, e2 = b - a, c - a
+    d = corners - a[:, None]
+    g11, g12, g22 = (np.einsum("ij,ij->i", u, v) for u, v in ((e1, e1), (e1, e2), (e2, e2)))
+    det = g11 * g22 - g12 ** 2
+    det = np.where(np.abs(det) > 0, det, 1.0)
+    r1, r2 = np.einsum("ikj,ij->ik", d, e1), np.einsum("ikj,ij->ik", d, e2)
+    v = (g22[:, None] * r1 - g12[:, None] * r2) / det[:, None]
+    w = (g11[:, None] * r2 - g12[:, None] * r1) / det[:, None]
+    weights = np.stack([1 - v - w, v, w], axis=2)  # (t, 3 corners, 3 source corners)
+    return np.einsum("ikj,ijw->ikw", weights, values[source])
+
+
+def _near(point: np.ndarray) -> str:
+    return f"({point[0]:.4g}, {point[1]:.4g}, {point[2]:.4g})"
+
+
+def _culprits(surface: Surface, faces: np.ndarray, mesh_paths) -> str:
+    return ", ".join(sorted({mesh_paths[i] for i in np.unique(surface.owner[faces])}))
+
+
+def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
+                   limits: RepairLimits = RepairLimits()) -> tuple[Surface, list[Repair]]:
+    """Make a welded surface (no collapsed faces) closed, consistently wound, outward and free of
+    overlapping shells, or raise PrimError saying why that is not safe. Returns the repaired
+    surface and what was done, in order."""
+    repairs = []
+    names = ", ".join(mesh_paths)
+    tolerance = limits.near_weld * size
+    surface, merged = weld_boundary(surface, tolerance)
+    if merged:
+        repairs.append(Repair("welded-vertices", merged, f"welded {merged} open-boundary vertices that were within "
+                              f"{tolerance:.3g} ({limits.near_weld:g} of the object's size) of another"))
+    surface, repeats, cancelled = drop_duplicate_faces(surface)
+    if repeats:
+        repairs.append(Repair("dropped-duplicate-faces", repeats, f"dropped {repeats} repeated faces"))
+    if cancelled:
+        repairs.append(Repair("dropped-internal-faces", 2 * cancelled, f"dropped {cancelled} pairs of back-to-back "
+                              "faces (internal walls between shells)"))
+    if len(surface.triangles) == 0:
+        raise PrimError("empty-mesh", prim, f"nothing of {names} is left after dropping degenerate faces")
+    census = edge_census(surface.triangles)
+    crowded = np.flatnonzero(census.uses > 2)
+    if len(crowded):
+        faces = np.flatnonzero(np.isin(census.inverse, crowded)) // 3
+        raise PrimError("non-manifold-edge", prim, f"{len(crowded)} non-manifold edges (shared by more than two "
+                        f"faces) in {_culprits(surface, faces, mesh_paths)} (first near "
+                        f"{_near(surface.positions[census.keys[crowded[0]]].mean(axis=0))}); not repaired "
+                        "automatically: separate the touching shells or remove internal faces in the DCC")
+    surface, flipped, conflicts = orient_consistently(surface, census)
+    if conflicts:
+        raise PrimError("non-orientable", prim, f"{names} cannot be wound consistently ({conflicts} edges "
+                        "conflict whatever faces are flipped): a one-sided surface has no inside; rebuild it "
+                        "as a closed solid in the DCC")
+    if flipped:
+        repairs.append(Repair("reoriented-faces", flipped, f"flipped {flipped} of {len(surface.triangles)} faces "
+                              "so that neighbouring faces agree on the winding"))
+    census = edge_census(surface.triangles)
+    loops = boundary_loops(surface.triangles, census)
+    if loops:
+        surface, closed, refused = fill_holes(surface, loops, size=size, limits=limits)
+        if refused:
+            raise PrimError("open-boundary", prim, _refusal(surface, loops, refused, mesh_paths, limits))
+        largest = max(closed, key=lambda hole: hole.span)
+        at = surface.positions[largest.loop].mean(axis=0)
+        repairs.append(Repair("closed-holes", len(closed), f"closed {len(closed)} holes "
+                              f"({sum(len(h.loop) for h in closed)} boundary edges, "
+                              f"{sum(len(h.loop) - 2 for h in closed)} new faces); the largest spanned "
+                              f"{largest.span:.1%} of the object's size, {largest.out_of_plane:.1%} out of plane, "
+                              f"near {_near(at)}"))
+        census = edge_census(surface.triangles)
+        if (census.uses != 2).any() or (census.forward != 1).any():
+            raise PrimError("open-boundary", prim, f"closing the holes of {names} did not give a closed surface "
+                            "(a hole's outline touches itself); close them in the DCC")
+    count, label = shell_labels(surface.triangles, census)
+    plan = plan_shells(surface, label, count, size=size)
+    if plan.drop.any():
+        repairs.append(Repair("dropped-flat-shells", int(plan.drop.sum()), f"dropped {int(plan.drop.sum())} closed "
+                              "shells that enclose no volume (double-sided sheets)"))
+        keep = ~plan.drop[label]
+        surface, label = surface.take(keep), label[keep]
+    if plan.flip.any():
+        surface = surface.flip(plan.flip[label])
+        n = int(plan.flip.sum())
+        repairs.append(Repair("flipped-shells", n, f"turned {n} inside-out shell{'s' if n > 1 else ''} outward "
+                              "(its faces pointed inward)"))
+    if plan.union:
+        shells = len(np.unique(label))
+        united = union_shells(surface, label, plan.cavity)
+        if united is None:
+            raise PrimError("not-manifold", prim, f"{names}: overlapping shells could not be united, one of them "
+                            "is not a valid manifold on its own; union the shells in the DCC")
+        surface = united
+        repairs.append(Repair("unioned-shells", shells, f"united {shells} shells ({plan.overlapping} overlapping "
+                              "or nested in another) into one solid with manifold3d"))
+    return surface, repairs
+
+
+def _refusal(surface: Surface, loops, refused, mesh_paths, limits: RepairLimits) -> str:
+    edges = sum(len(loop) for loop in loops)
+    worst = max(refused, key=lambda item: item[0].span)[0]
+    faces = np.flatnonzero(np.isin(surface.triangles, np.concatenate([h.loop for h, _ in refused])).any(axis=1))
+    folded = sum(why == "folded" for _, why in refused)
+    detail = (f"the largest spans {worst.span:.0%} of the object's size and is {worst.out_of_plane:.0%} out of "
+              f"plane (holes up to {limits.max_hole:.0%} are closed, flat ones, within {limits.flatness:.0%} of a "
+              f"plane, up to {limits.max_flat_hole:.0%})")
+    if folded:
+        detail += f"; {folded} fold over themselves seen from their best-fit plane"
+    return (f"{edges} open boundary edges ({len(loops)} holes) in {_culprits(surface, faces, mesh_paths)}; "
+            f"{len(refused)} of the holes are beyond safe repair: {detail}; first near "
+            f"{_near(surface.positions[worst.loop].mean(axis=0))}. Close them in the DCC, or give meshes that "
+            "are not part of the solid (decals, cards) purpose guide so they are not fractured")
