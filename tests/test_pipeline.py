@@ -181,7 +181,7 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
     fancy, utah = reports["Fancy"], reports["Utah"]
     assert fancy.exit_code == EXIT_OK and fancy.prims[0].status == "done", fancy.to_json()
     # The lid overlaps the body; the textures are missing from the asset.
-    assert {i.code for i in fancy.all_issues} <= {"subdivision-cage", "unioned-shells", "missing-texture"}
+    assert {i.code for i in fancy.all_issues} <= {"subdivision-refined", "unioned-shells", "missing-texture"}
     assert utah.exit_code == EXIT_PRIM_FAILED
     (error,) = [i for i in utah.all_issues if i.severity == "error"]
     assert error.prim == "/Teapot" and error.code == "open-boundary"

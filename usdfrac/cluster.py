@@ -92,34 +92,31 @@ def _kmeans_plus_plus(points, weights, k, rng):
 
 
 def _enforce_connectivity(labels, volumes, contacts: Contacts) -> np.ndarray:
-    """Reassign every component but the largest (by volume) of each group to the adjacent group it
-    shares most contact area with; isolated components stay (they are split afterwards)."""
+    """Move every component but the largest (by volume) of each group to the adjacent group it
+    shares most contact area with; isolated components stay (they are split afterwards).
+    Each move joins the component to a touching one, so the component count drops every round."""
     labels = labels.copy()
-    pairs, area = contacts.pairs, contacts.area
-    for _ in range(len(labels)):
+    pairs, area = contacts.pairs.reshape(-1, 2), contacts.area
+    while True:
         component = split_disconnected(labels, contacts)
-        component_volume = np.bincount(component, weights=volumes)
-        group_of = np.zeros(component.max() + 1, dtype=np.int64)
+        volume = np.bincount(component, weights=volumes)
+        group_of = np.zeros(len(volume), dtype=np.int64)
         group_of[component] = labels
-        best = np.full(labels.max() + 1, -1)
-        for c in np.argsort(-component_volume, kind="stable"):  # largest component of each group first
-            if best[group_of[c]] < 0:
-                best[group_of[c]] = c
-        strays = [c for c in range(len(group_of)) if best[group_of[c]] != c]
-        changed = False
-        for c in strays:
-            members = component == c
-            touching = members[pairs[:, 0]] ^ members[pairs[:, 1]]
-            if not touching.any():
+        largest = {}
+        for c in np.argsort(-volume, kind="stable"):
+            largest.setdefault(group_of[c], c)
+        for c in np.argsort(volume, kind="stable"):  # smallest strays first
+            if largest[group_of[c]] == c:
                 continue
-            other = np.where(members[pairs[touching, 0]], pairs[touching, 1], pairs[touching, 0])
-            shared = np.bincount(labels[other], weights=area[touching], minlength=labels.max() + 1)
-            labels[members] = int(np.argmax(shared))
-            changed = True
-            break  # recompute components after each move: moves can merge components
-        if not changed:
-            break
-    return labels
+            members = component == c
+            touching = members[pairs[:, 0]] != members[pairs[:, 1]]
+            if touching.any():
+                other = np.where(members[pairs[touching, 0]], pairs[touching, 1], pairs[touching, 0])
+                shared = np.bincount(labels[other], weights=area[touching])
+                labels[members] = int(np.argmax(shared))
+                break
+        else:
+            return labels
 
 
 def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int = 1) -> np.ndarray:

@@ -246,7 +246,8 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     timings = result.timings
     try:
         started = clock.perf_counter()
-        solid, repairs = extract(prim.meshes, prim=prim.path, repair=params.repair == "repair")
+        solid, repairs = extract(prim.meshes, prim=prim.path, repair=params.repair == "repair",
+                                 subdivision=params.subdivision)
         result.issues += [Issue(WARNING, r.code, prim.path, r.message) for r in repairs]
         timings["extract"] = clock.perf_counter() - started
         checksum = model_checksum(params.clustering)
