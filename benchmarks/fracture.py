@@ -7,8 +7,9 @@ On manifold3d spheres of about 20k and 200k triangles (with UVs and normals) and
     batched    its booleans alone: the solid intersected with each colour's compound of cells
     per-cell   the textbook loop: the solid intersected with each cell, on the same cells
 
-Times are medians of --repeats runs (the per-cell loop runs once where it takes long). The table ends with the
-speed-ups per-cell / fracture and per-cell / batched. Other work on the machine slows all columns alike.
+Times are medians of --repeats runs (the per-cell loop runs once where it takes long), wall-clock seconds with the
+process's CPU seconds in brackets: manifold3d runs on all cores, and on a shared machine CPU time is the steadier
+measure of work. The speed-ups per-cell / fracture and per-cell / batched are of wall-clock times.
 
     python benchmarks/fracture.py [--quick] [--repeats 3]
 """
@@ -61,21 +62,23 @@ def measure(method: str, segments: int, count: int, repeats: int) -> dict:
         cells = F._voronoi_cells(sites, lo - margin, hi + margin, F._VERTEX_MERGE_TOLERANCE * solid.size)
         target = F._SolidManifold.build(solid).manifold
         if method == "batched":
-            cutters = [F._cells_manifold(cells, np.flatnonzero(cells.colour == c)) for c in range(cells.colour.max() + 1)]
+            colours = range(cells.colour.max() + 1)
+            cutters = [F._cells_manifold(cells, np.flatnonzero(cells.colour == c)) for c in colours]
         else:
             cutters = [F._cells_manifold(cells, [c]) for c in range(count)]
         info["cutters"] = len(cutters)
 
         def run():
             info["output_triangles"] = sum((target ^ cutter).num_tri() for cutter in cutters)  # num_tri evaluates
-    seconds = []
+    seconds, cpu = [], []
     for _ in range(repeats):
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         run()
         seconds.append(time.perf_counter() - started)
+        cpu.append(time.process_time() - started_cpu)
         if method == "per-cell" and seconds[-1] > SLOW_BASELINE_S:
             break
-    info["seconds"] = float(np.median(seconds))
+    info["seconds"], info["cpu_seconds"] = float(np.median(seconds)), float(np.median(cpu))
     info["peak_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return info
 
@@ -101,18 +104,20 @@ def main() -> None:
     sites = SITES[:2] if args.quick else SITES
     repeats = 1 if args.quick else args.repeats
     print(f"cores: {os.cpu_count()}, load average: {os.getloadavg()[0]:.1f}, repeats: {repeats}")
-    header = ("triangles", "sites", "pieces", "colours", "fracture s", "batched s", "per-cell s",
+    header = ("triangles", "sites", "pieces", "colours", "fracture s (cpu)", "batched s (cpu)", "per-cell s (cpu)",
               "x vs fracture", "x vs batched", "RSS fracture", "RSS batched", "RSS per-cell")
     print(" | ".join(header))
-    for name, segments in spheres.items():
+    for segments in spheres.values():
         for count in sites:
             r = {m: in_subprocess(m, segments, count, repeats) for m in METHODS}
             baseline = r["per-cell"]["seconds"]
             row = (f"{r['fracture']['triangles']:,}", str(count), str(r["fracture"]["pieces"]),
-                   str(r["batched"]["cutters"]), *(f"{r[m]['seconds']:.3f}" for m in METHODS),
+                   str(r["batched"]["cutters"]),
+                   *(f"{r[m]['seconds']:.2f} ({r[m]['cpu_seconds']:.2f})" for m in METHODS),
                    f"{baseline / r['fracture']['seconds']:.1f}", f"{baseline / r['batched']['seconds']:.1f}",
                    *(f"{r[m]['peak_mib']:.0f} MiB" for m in METHODS))
             print(" | ".join(row), flush=True)
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

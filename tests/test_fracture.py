@@ -166,6 +166,18 @@ def test_grid_sites_touching_at_edges_and_vertices_stay_apart():
     assert face_areas(merged, interior=True) == pytest.approx(5.0, rel=1e-12)
 
 
+def test_merge_welds_shared_faces_of_a_degenerate_lattice():
+    # A 4 x 4 x 4 lattice: cells meet eight at a vertex, where the two sides of a cut can differ by rounding.
+    cube = solid_of(Manifold.cube((1.0, 1.0, 1.0)))
+    axis = np.linspace(0.125, 0.875, 4)
+    result = fracture(cube, np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3))
+    half = [i for i, p in enumerate(result.pieces) if p.centroid[0] < 0.5]
+    merged = result.merge(half)
+    assert_valid_merge(merged, [result.pieces[i] for i in half])
+    assert merged.volume == pytest.approx(0.5, rel=1e-12)
+    assert face_areas(merged, interior=True) == pytest.approx(1.0, rel=1e-12)
+
+
 def test_one_site_keeps_disjoint_components_as_separate_pieces():
     two_boxes = solid_of(box([0, 0, 0], [1, 1, 1]) + box([2, 0, 0], [3, 1, 1]))
     result = fracture(two_boxes, np.array([[0.5, 0.5, 0.5]]))
@@ -215,9 +227,10 @@ def test_sample_sites_are_inside_spread_and_deterministic(sphere):
     assert (np.linalg.norm(sites, axis=1) < 1.0).all()
     np.testing.assert_array_equal(sites, sample_sites(sphere, 300, seed=5))
     assert not np.array_equal(sites, sample_sites(sphere, 300, seed=6))
-    spacing = (sphere.volume / 300) ** (1 / 3)
-    gaps = np.linalg.norm(sites[:, None] - sites[None], axis=2) + np.eye(300) * 10
-    assert gaps.min() >= 0.1 * spacing
+    # Near-duplicates are dropped: no two sites closer than min_spacing times the mean spacing.
+    spread = sample_sites(sphere, 300, seed=5, min_spacing=0.5)
+    gaps = np.linalg.norm(spread[:, None] - spread[None], axis=2) + np.eye(300) * 10
+    assert gaps.min() >= 0.5 * (sphere.volume / 300) ** (1 / 3)
     # Uniform in volume: about 1/8 of the sites lie within half the radius.
     assert 0.06 < (np.linalg.norm(sites, axis=1) < 0.5).mean() < 0.2
 

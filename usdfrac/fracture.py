@@ -2,21 +2,21 @@
 
 Public API::
 
-    sites = sample_sites(solid, 256, seed=0)         # (c, 3) sites inside the solid
-    result = fracture(solid, sites)                  # Fracture(sites, pieces, contacts)
-    fragment = result.merge([0, 3, 4])               # one closed Piece for a group of pieces
-    piece_to_manifold(fragment).status()             # manifold3d view of a piece, for checks
+    sites = sample_sites(solid, 256, seed=0)     # (c, 3) sites inside the solid
+    result = fracture(solid, sites)              # Fracture(sites, pieces, contacts)
+    fragment = result.merge([0, 3, 4])           # the paper's post-processing: one closed Piece for a group
+    piece_to_manifold(fragment).status()         # manifold3d view of a piece, for checks
 
 How it works (all in double precision):
 
 1. Cells. scipy's Voronoi of the sites plus their mirror images over the faces of the padded bounding box gives one
-   bounded convex cell per site (only sites whose cells reach a face need mirroring over it). Every ridge (the face two cells share) is fan-triangulated once and used, with
-   opposite orientations, by both of its cells, so neighbouring cells share exact vertices and triangles. Every cell
+   bounded convex cell per site (only sites whose cells reach a face need mirroring over it). Every ridge (the face
+   two cells share) is fan-triangulated once and used, with opposite orientations, by both of its cells. Every cell
    triangle carries its own manifold3d face ID; face IDs survive booleans, so each cut triangle of an output names
    the cell triangle it lies on, hence its cell and its ridge (bisector plane).
 2. Batches. A manifold3d boolean costs about the size of the whole solid however small the cutter, so the cells are
    graph-coloured (two cells of a colour share no Voronoi vertex, hence no face, edge or vertex) and the solid is
-   intersected once per colour with the compound of that colour's cells.
+   intersected once per colour with the compound of that colour's cells: about 8 booleans for 1,024 sites.
 3. Pieces. Each connected component (island) of a batch's output is one piece, so a cell cut into several islands
    gives several pieces. Its cell is read from the face IDs of its cut triangles (for an island without any, from the
    nearest site). Triangles that come from the solid are exterior. Attributes stay out of manifold3d (no vertex
@@ -27,14 +27,17 @@ How it works (all in double precision):
    that side holds several islands of its cell, the one whose triangle covers the cut triangle's centroid. Contacts
    sum the cut areas per pair of partners.
 
-Merging (``Fracture.merge``): neighbouring cells share their ridge triangles bit for bit, and each cell triangle has
-its own face ID so manifold3d never re-triangulates it; the cut faces on the two sides of a ridge then come out of
-their two batches with bit-identical vertices. A group's pieces are merged by dropping the cut faces between pieces
-of the group and welding the vertices of each dropped pair of faces by exact position; manifold3d checks the result.
-(A boolean union of the cells does not do: it left some coincident triangle pairs as internal sheets.)
+Merging (``Fracture.merge``): the pieces are glued, not recomputed. Since both cells of a ridge share its triangles
+bit for bit and manifold3d never re-triangulates them (each has its own face ID), the cut faces on the two sides of a
+ridge come out of their two batches with the same vertices, bit for bit for random sites and to rounding for
+degenerate ones such as grids. A group's pieces are merged by dropping the cut faces between them and welding, pair
+of pieces by pair, the vertices of the dropped faces; manifold3d then checks the result. (A boolean union of the
+group's cells, intersected with the solid, is no alternative: manifold3d left some coincident triangle pairs of the
+union as internal sheets.)
 """
 from __future__ import annotations
 
+import heapq
 import logging
 from dataclasses import dataclass, field, replace
 from typing import Sequence
@@ -58,6 +61,8 @@ _SITE_DUPLICATE_TOLERANCE = 1e-9
 _CONTACT_AREA_TOLERANCE = 1e-12
 # Vertices of two pieces' shared faces closer than this (times the group's extent) are one vertex when merging.
 _WELD_TOLERANCE = 1e-9
+# Islands of less volume than this (times the solid's size cubed) are numerical debris, not pieces.
+_MIN_VOLUME = 1e-12
 _MAX_SAMPLING_ROUNDS = 64
 
 
@@ -244,8 +249,9 @@ def fracture(solid: Solid, sites: np.ndarray, *, padding: float = 0.05) -> Fract
     log.debug("fractured %d triangles with %d sites in %d batches into %d pieces",
               len(solid.triangles), len(sites), cells.colour.max() + 1, len(parts))
 
-    order = np.lexsort(np.array([[p.centroid[2], p.centroid[1], p.centroid[0], p.cell] for p in parts]).T
-                       ) if parts else np.empty(0, dtype=np.int64)
+    # Deterministic order, whatever the batches: by cell, then by centroid among the islands of a cell.
+    keys = np.array([[p.centroid[2], p.centroid[1], p.centroid[0], p.cell] for p in parts]).reshape(-1, 4)
+    order = np.lexsort(keys.T)
     rank = np.empty(len(parts), dtype=np.int64)
     rank[order] = np.arange(len(parts))
     pieces = [parts[i] for i in order]
@@ -427,18 +433,33 @@ def _touching(owner: np.ndarray, triangles: np.ndarray, cell_count: int, vertex_
 
 
 def _colour(touching) -> np.ndarray:
-    """(c,) int64 greedy graph colouring, most-connected cells first (DSATUR buys little on Voronoi graphs)."""
-    colour = np.full(touching.shape[0], -1, dtype=np.int64)
-    for cell in np.argsort(-np.diff(touching.indptr), kind="stable"):
-        used = colour[touching.indices[touching.indptr[cell]:touching.indptr[cell + 1]]]
-        taken = np.zeros(len(used) + 1, dtype=bool)
-        taken[used[(used >= 0) & (used < len(taken))]] = True
-        colour[cell] = np.argmin(taken)
-    return colour
+    """(c,) int64 DSATUR graph colouring: next the cell whose neighbours already use the most colours (then the most
+    connected, then the lowest index), with the smallest colour they leave free. Fewer colours, fewer booleans:
+    about 8 for 1,024 random sites, where largest-first greedy needs 10."""
+    indptr, indices = touching.indptr.tolist(), touching.indices.tolist()  # plain lists: this loop is scalar work
+    degree = [indptr[k + 1] - indptr[k] for k in range(len(indptr) - 1)]
+    colour = [-1] * len(degree)
+    seen: list[set[int]] = [set() for _ in degree]  # colours among each cell's neighbours
+    heap = [(0, -d, cell) for cell, d in enumerate(degree)]
+    heapq.heapify(heap)
+    while heap:
+        _, _, cell = heapq.heappop(heap)
+        if colour[cell] >= 0:
+            continue  # a stale entry: the cell was pushed again with a higher saturation
+        free = 0
+        while free in seen[cell]:
+            free += 1
+        colour[cell] = free
+        for other in indices[indptr[cell]:indptr[cell + 1]]:
+            if colour[other] < 0 and free not in seen[other]:
+                seen[other].add(free)
+                heapq.heappush(heap, (-len(seen[other]), -degree[other], other))
+    return np.array(colour, dtype=np.int64)
 
 
 def _cells_manifold(cells: _Cells, cell_ids: Sequence[int]) -> manifold3d.Manifold:
-    """One manifold holding the given cells (disjoint, or touching only if merged by a later boolean)."""
+    """One manifold holding the given cells, which must not touch; each triangle's face ID is its index in
+    cells.triangles."""
     mask = np.isin(cells.owner, cell_ids)
     used, triangles = np.unique(cells.triangles[mask], return_inverse=True)
     mesh = manifold3d.Mesh64(np.ascontiguousarray(cells.vertices[used]),
@@ -456,19 +477,30 @@ def _cells_manifold(cells: _Cells, cell_ids: Sequence[int]) -> manifold3d.Manifo
 
 @dataclass(frozen=True)
 class _SolidManifold:
-    """The solid as a manifold3d Manifold, plus what is needed to carry its attributes through booleans.
+    """The solid as a manifold3d Manifold, plus what carries its attributes through booleans.
 
     Attributes stay out of manifold3d: every solid triangle has its own index as face ID, which booleans keep, so an
-    exterior output triangle names its source triangle and its corners' UVs and normals are interpolated from it.
+    exterior output triangle names its source triangle, and its corners' attributes are interpolated linearly on it:
+    attribute(p) = base + ((p - corner) @ inverse.T) @ slope, with per source triangle (t, ...):
 
     manifold:    the solid, face ID = triangle index
     original_id: manifold3d run ID of the solid's triangles: output triangles with it are exterior
-    solid:       the source solid (positions, triangles and corner attributes)
+    corner:      (t, 3) first corner
+    inverse:     (t, 2, 3) pseudo-inverse of the edge matrix [b - a, c - a]: barycentric (v, w) of p - corner
+    base:        (t, k) the attributes (u, v if has_uvs, then nx, ny, nz if has_normals) at the first corner
+    slope:       (t, 2, k) their change along the two edges
+    size:        the solid's bounding-box diagonal (the scale of generated UVs)
     """
 
     manifold: manifold3d.Manifold
     original_id: int
-    solid: Solid
+    corner: np.ndarray
+    inverse: np.ndarray
+    base: np.ndarray
+    slope: np.ndarray
+    has_uvs: bool
+    has_normals: bool
+    size: float
 
     @classmethod
     def build(cls, solid: Solid) -> _SolidManifold:
@@ -481,16 +513,36 @@ class _SolidManifold:
         manifold = manifold3d.Manifold(mesh)
         if manifold.status() != manifold3d.Error.NoError:
             raise ValueError(f"the solid is not a closed manifold: {manifold.status()}")
-        return cls(manifold, original_id, solid)
+        corners = solid.positions[solid.triangles]
+        edges = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=2)  # (t, 3, 2)
+        attributes = np.concatenate([a for a in (solid.corner_uvs, solid.corner_normals) if a is not None]
+                                    + [np.empty((len(corners), 3, 0))], axis=2)
+        return cls(manifold, original_id, corners[:, 0], _pseudo_inverse(edges), attributes[:, 0],
+                   attributes[:, 1:] - attributes[:, :1], solid.corner_uvs is not None,
+                   solid.corner_normals is not None, solid.size)
+
+    def interpolate(self, source: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(t, 3, k) attributes at points (t, 3, 3) on the source triangles (t,)."""
+        weights = (points - self.corner[source][:, None]) @ self.inverse[source].transpose(0, 2, 1)  # (t, 3, 2)
+        return self.base[source][:, None] + weights @ self.slope[source]
+
+
+def _pseudo_inverse(edges: np.ndarray) -> np.ndarray:
+    """(t, 2, 3) pseudo-inverses (E^T E)^-1 E^T of (t, 3, 2) edge matrices; zero for degenerate triangles."""
+    gram = edges.transpose(0, 2, 1) @ edges  # (t, 2, 2)
+    det = gram[:, 0, 0] * gram[:, 1, 1] - gram[:, 0, 1] * gram[:, 1, 0]
+    adjugate = np.stack([np.stack([gram[:, 1, 1], -gram[:, 0, 1]], 1), np.stack([-gram[:, 1, 0], gram[:, 0, 0]], 1)], 1)
+    scale = np.divide(1.0, det, out=np.zeros_like(det), where=det > 0)
+    return scale[:, None, None] * adjugate @ edges.transpose(0, 2, 1)
 
 
 @dataclass(frozen=True)
 class _Soup:
     """A manifold3d output as arrays.
 
-    positions: (v, 3) float64
-    triangles: (t, 3) int64 into positions
-    exterior:  (t,) bool, True for triangles from the solid
+    positions:  (v, 3) float64
+    triangles:  (t, 3) int64 into positions
+    exterior:   (t,) bool, True for triangles from the solid
     face_id:    (t,) int64 manifold3d face ID: the source triangle (exterior) or cell triangle (interior)
     ridge_side: (t,) int64 2 * ridge + side of the cell triangle an interior triangle lies on; -1 on exterior ones
     """
@@ -571,12 +623,19 @@ class _CutFaces:
 
 def _pieces_from_soup(soup: _Soup, labels: np.ndarray, island_cell: np.ndarray, cells: _Cells,
                       solid: _SolidManifold) -> tuple[list[Piece], _CutFaces]:
-    """Cut a boolean output into one Piece per island, in label order, and list the interior triangles."""
+    """Cut a boolean output into one Piece per island, in label order, and list the interior triangles.
+
+    Islands without volume are dropped: where a bisector plane coincides with a flat face of the solid, manifold3d
+    can return flat double-sided sheets there.
+    """
     count = len(island_cell)
     corners = soup.corners()
     interior = ~soup.exterior
     uvs, normals = _corner_attributes(soup, corners, cells, solid)
-    volume, centroid = _volumes(corners, labels, count, origin=soup.positions.mean(axis=0))
+    volume, centroid = _volumes(corners, labels, count)
+    solid_islands = volume > _MIN_VOLUME * solid.size ** 3
+    if not solid_islands.all():
+        log.debug("dropped %d flat islands", (~solid_islands).sum())
 
     # Group vertices and triangles by island with stable sorts; `local` is each vertex's index within its island.
     vertex_label = np.full(len(soup.positions), count)  # `count` marks unused vertices, which sort last
@@ -591,7 +650,7 @@ def _pieces_from_soup(soup: _Soup, labels: np.ndarray, island_cell: np.ndarray, 
     triangle_local[triangle_order] = np.arange(len(labels)) - triangle_start[labels[triangle_order]]
 
     pieces = []
-    for k in range(count):
+    for k in np.flatnonzero(solid_islands):
         tri = triangle_order[triangle_start[k]:triangle_start[k + 1]]
         pieces.append(Piece(
             positions=soup.positions[vertex_order[vertex_start[k]:vertex_start[k + 1]]],
@@ -601,8 +660,9 @@ def _pieces_from_soup(soup: _Soup, labels: np.ndarray, island_cell: np.ndarray, 
             corner_normals=None if normals is None else normals[tri],
             cell=int(island_cell[k]), volume=float(volume[k]), centroid=centroid[k]))
     area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    cuts = _CutFaces(labels[interior], triangle_local[interior], soup.ridge_side[interior], area[interior],
-                     corners[interior])
+    cut = interior & solid_islands[labels]
+    piece = np.cumsum(solid_islands) - 1
+    cuts = _CutFaces(piece[labels[cut]], triangle_local[cut], soup.ridge_side[cut], area[cut], corners[cut])
     return pieces, cuts
 
 
@@ -613,20 +673,19 @@ def _corner_attributes(soup: _Soup, corners: np.ndarray, cells: _Cells,
     Exterior corners interpolate the source triangle's attributes; interior corners get the bisector plane's normal,
     oriented like the triangle, and their planar projection on it scaled by the solid's size.
     """
-    source = solid.solid
     outside, inside = soup.exterior, ~soup.exterior
-    weights = _barycentric(corners[outside], source.positions[source.triangles[soup.face_id[outside]]])
+    carried = solid.interpolate(soup.face_id[outside], corners[outside])
     ridge = soup.ridge_side[inside] // 2
     uvs = normals = None
-    if source.corner_uvs is not None:
+    if solid.has_uvs:
         uvs = np.empty((len(corners), 3, 2))
-        uvs[outside] = weights @ source.corner_uvs[soup.face_id[outside]]
-        uvs[inside] = np.einsum("tcj,tkj->tck", corners[inside], cells.ridge_tangents[ridge]) / source.size
-    if source.corner_normals is not None:
+        uvs[outside] = carried[..., :2]
+        uvs[inside] = np.einsum("tcj,tkj->tck", corners[inside], cells.ridge_tangents[ridge]) / solid.size
+    if solid.has_normals:
         normals = np.empty((len(corners), 3, 3))
-        normals[outside] = weights @ source.corner_normals[soup.face_id[outside]]
-        length = np.linalg.norm(normals[outside], axis=2, keepdims=True)
-        normals[outside] /= np.where(length > 0, length, 1.0)
+        carried = carried[..., -3:]
+        length = np.linalg.norm(carried, axis=2, keepdims=True)
+        normals[outside] = carried / np.where(length > 0, length, 1.0)
         plane = cells.ridge_normal[ridge]
         c = corners[inside]
         facing = np.einsum("ij,ij->i", np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), plane)
@@ -634,27 +693,18 @@ def _corner_attributes(soup: _Soup, corners: np.ndarray, cells: _Cells,
     return uvs, normals
 
 
-def _barycentric(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(t, 3, 3) barycentric weights of points (t, 3, 3) (three per triangle) in triangles (t, 3, 3), in the plane."""
-    a = triangles[:, None, 0]
-    v0, v1 = (triangles[:, 1] - triangles[:, 0])[:, None], (triangles[:, 2] - triangles[:, 0])[:, None]
-    v2 = points - a
-    d00, d01, d11 = (np.sum(x * y, axis=-1) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
-    d20, d21 = np.sum(v2 * v0, axis=-1), np.sum(v2 * v1, axis=-1)
-    denominator = d00 * d11 - d01 * d01
-    safe = np.where(denominator > 0, denominator, 1.0)
-    v = np.where(denominator > 0, (d11 * d20 - d01 * d21) / safe, 1 / 3)  # degenerate source: the mean
-    w = np.where(denominator > 0, (d00 * d21 - d01 * d20) / safe, 1 / 3)
-    return np.stack([1 - v - w, v, w], axis=-1)
-
-
-def _volumes(corners: np.ndarray, labels: np.ndarray, count: int, origin: np.ndarray):
-    """(count,) volume and (count, 3) center of mass of each closed island, by signed tetrahedra from `origin`."""
-    a, b, c = (corners[:, k] - origin for k in range(3))
+def _volumes(corners: np.ndarray, labels: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(count,) volume and (count, 3) center of mass of each closed island (triangle corners (t, 3, 3), labels (t,)
+    in 0..count-1), by signed tetrahedra from a corner of the island, which keeps rounding relative to its size.
+    The center of a flat island is its first corner."""
+    first = np.empty(count, dtype=np.int64)
+    first[labels[::-1]] = np.arange(len(labels))[::-1]
+    origin = corners[first, 0]
+    a, b, c = (corners[:, k] - origin[labels] for k in range(3))
     tetra = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
     volume = np.bincount(labels, tetra, minlength=count)
     moment = np.stack([np.bincount(labels, tetra * (a + b + c)[:, k] / 4.0, minlength=count) for k in range(3)], 1)
-    return volume, moment / volume[:, None] + origin
+    return volume, np.divide(moment, volume[:, None], out=np.zeros_like(moment), where=volume[:, None] != 0) + origin
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -668,19 +718,21 @@ def _partners(cuts: _CutFaces, cells: _Cells) -> np.ndarray:
     cut triangle's centroid in the ridge plane.
     """
     ridge, side = cuts.ridge_side // 2, cuts.ridge_side % 2
-    keys = np.unique(np.stack([ridge, side, cuts.piece], axis=1), axis=0)
+    count = cuts.piece.max() + 1 if len(cuts.piece) else 1
+    key = np.unique(cuts.ridge_side * count + cuts.piece)  # the distinct (ridge, side, piece)
+    key_ridge, key_side, key_piece = key // count // 2, key // count % 2, key % count
     pieces_on = np.zeros((len(cells.ridge_sites), 2), dtype=np.int64)
-    np.add.at(pieces_on, (keys[:, 0], keys[:, 1]), 1)
+    np.add.at(pieces_on, (key_ridge, key_side), 1)
     lone = np.full((len(cells.ridge_sites), 2), -1)
-    lone[keys[:, 0], keys[:, 1]] = keys[:, 2]
+    lone[key_ridge, key_side] = key_piece
     across = pieces_on[ridge, 1 - side]
     partner = np.where(across == 1, lone[ridge, 1 - side], -1)
-    for r, s in np.unique(np.stack([ridge, side], axis=1)[across > 1], axis=0):
+    for code in np.unique(cuts.ridge_side[across > 1]):
+        r, s = code // 2, code % 2
         mine, theirs = (ridge == r) & (side == s), (ridge == r) & (side == 1 - s)
         flat_mine, flat_theirs = (np.einsum("tcj,kj->tck", cuts.corners[m], cells.ridge_tangents[r])
                                   for m in (mine, theirs))
-        host = np.argmax(_min_barycentric(flat_mine.mean(axis=1), flat_theirs), axis=1)
-        partner[mine] = cuts.piece[theirs][host]
+        partner[mine] = cuts.piece[theirs][_covering(flat_mine.mean(axis=1), flat_theirs)]
     return partner
 
 
@@ -691,8 +743,9 @@ def _contacts(cuts: _CutFaces, partner: np.ndarray, cells: _Cells, size: float) 
         return Contacts(np.empty((0, 2), np.int64), np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
     piece, other, area = cuts.piece[valid], partner[valid], cuts.area[valid]
     ridge, side = cuts.ridge_side[valid] // 2, cuts.ridge_side[valid] % 2
-    pairs, group = np.unique(np.sort(np.stack([piece, other], axis=1), axis=1), axis=0, return_inverse=True)
-    group = group.ravel()
+    count = max(piece.max(), other.max()) + 1
+    key, group = np.unique(np.minimum(piece, other) * count + np.maximum(piece, other), return_inverse=True)
+    pairs = np.stack([key // count, key % count], axis=1)
     total = np.bincount(group, area, minlength=len(pairs))
     moment = cuts.corners[valid].mean(axis=1) * area[:, None]
     centroid = np.stack([np.bincount(group, moment[:, k], minlength=len(pairs)) for k in range(3)], axis=1)
@@ -713,16 +766,20 @@ def _per_piece(pieces: Sequence[Piece], cuts: _CutFaces, partner: np.ndarray) ->
     return np.split(flat, start[1:-1])
 
 
-def _min_barycentric(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(m, k) smallest barycentric coordinate of 2D points (m, 2) in triangles (k, 3, 2); >= 0 means inside."""
-    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    v0, v1 = b - a, c - a
-    d = points[:, None, :] - a[None]
+def _covering(points: np.ndarray, triangles: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
+    """(m,) index of the triangle (k, 3, 2) that contains each 2D point (m, 2), or comes nearest to containing it
+    (largest smallest barycentric coordinate); in chunks of about `chunk` point-triangle tests."""
+    a, v0, v1 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
     det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
     det = np.where(det == 0, np.finfo(float).tiny, det)
-    u = (d[..., 0] * v1[:, 1] - d[..., 1] * v1[:, 0]) / det
-    v = (v0[:, 0] * d[..., 1] - v0[:, 1] * d[..., 0]) / det
-    return np.minimum(np.minimum(u, v), 1 - u - v)
+    host = np.empty(len(points), dtype=np.int64)
+    step = max(1, chunk // len(triangles))
+    for start in range(0, len(points), step):
+        d = points[start:start + step, None, :] - a[None]
+        u = (d[..., 0] * v1[:, 1] - d[..., 1] * v1[:, 0]) / det
+        v = (v0[:, 0] * d[..., 1] - v0[:, 1] * d[..., 0]) / det
+        host[start:start + step] = np.argmax(np.minimum(np.minimum(u, v), 1 - u - v), axis=1)
+    return host
 
 
 def _check_connected(indices: np.ndarray, pairs: np.ndarray) -> None:
@@ -764,8 +821,7 @@ def _merge(pieces: Sequence[Piece], partners: Sequence[np.ndarray], indices: np.
     attributes = {name: None if getattr(pieces[0], name) is None
                   else np.concatenate([getattr(p, name) for p in pieces])[kept]
                   for name in ("corner_uvs", "corner_normals")}
-    volume, centroid = _volumes(positions[triangles], np.zeros(len(triangles), dtype=np.int64), 1,
-                                origin=positions.mean(axis=0))
+    volume, centroid = _volumes(positions[triangles], np.zeros(len(triangles), dtype=np.int64), 1)
     return Piece(positions=positions, triangles=triangles, interior=np.concatenate([p.interior for p in pieces])[kept],
                  cell=-1, volume=float(volume[0]), centroid=centroid[0], **attributes)
 
