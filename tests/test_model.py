@@ -87,6 +87,13 @@ def test_packed_batch_matches_clouds_one_by_one(net):
         start += len(xyz)
 
 
+def test_lower_temperature_sharpens_the_distribution(net):
+    xyz, feats = cloud(30)
+    warm, cold = (M.predict(net, xyz, feats, 4, temperature=t) for t in (1.0, 0.5))
+    assert (cold.max(1) >= warm.max(1) - 1e-9).all()
+    np.testing.assert_array_equal(cold.argmax(1), warm.argmax(1))
+
+
 def test_reference_config_has_the_papers_size():
     net = M.PointTransformerUNet(M.reference_config(4))
     assert 7.5e6 < sum(p.numel() for p in net.parameters()) < 8.1e6
@@ -96,11 +103,13 @@ def write_card(folder, sha, config):
     (folder / M.CARD_NAME).write_text(json.dumps({"sha256": sha, "config": config.to_dict()}))
 
 
-def test_save_load_round_trip(net, tmp_path):
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(1)
+    net = M.PointTransformerUNet(CONFIG, temperature=0.5).eval()
     path = tmp_path / M.WEIGHTS_NAME
     write_card(tmp_path, M.save_model(net, path), net.config)
     loaded = M.load_model(path)
-    assert loaded.config == net.config
+    assert loaded.config == net.config and loaded.temperature == 0.5
     xyz, feats = cloud(25)
     np.testing.assert_array_equal(M.predict(loaded, xyz, feats, 4), M.predict(net, xyz, feats, 4))
 

@@ -134,7 +134,8 @@ def test_open_mesh_among_good_ones(tmp_path, cube_arrays):
     report = usdfrac.process(tmp_path / "scene.usda")
     assert report.exit_code == EXIT_PRIM_FAILED
     status = {r.prim: r.status for r in report.prims}
-    assert status == {"/World/AlsoGood": "done", "/World/Good": "done", "/World/Open": "failed"}
+    # AlsoGood is the same asset as Good: it shares Good's payloads (fractured once).
+    assert status == {"/World/AlsoGood": "shared", "/World/Good": "done", "/World/Open": "failed"}
     (issue,) = report.all_issues
     assert (issue.code, issue.prim) == ("open-boundary", "/World/Open")
     assert "open boundary edges" in issue.message and "/World/Open/Geom" in issue.message

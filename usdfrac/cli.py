@@ -30,9 +30,15 @@ def _seed_list(ctx, param, value):
     return seeds
 
 
+class Interrupted(BaseException):
+    """SIGTERM or SIGINT: unwinds the run (so `finally` removes temporary files) past the
+    `except Exception` that keeps one prim's bug from stopping the others."""
+
+
 def _interrupt(number, frame):
-    """SIGTERM (a CI job cancelled, a kill) unwinds like Ctrl-C, so temporary files are removed."""
-    raise KeyboardInterrupt(number)
+    # Not KeyboardInterrupt: Python re-kills itself with SIGINT at exit when one passed through
+    # code run by exec (as pxr and torch imports do), which would hide the exit code.
+    raise Interrupted(number)
 
 
 def _fail(message: str, code: int = EXIT_INPUT_ERROR):
@@ -68,7 +74,8 @@ def main(verbose: int) -> None:
 def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
+                if signal.getsignal(number) in (signal.SIG_DFL, signal.default_int_handler)}
     try:
         report = pipeline.process(scene, output=output, seeds=seeds, dry_run=dry_run, jobs=jobs,
                              time=time_code, force=force, strict=strict,
@@ -76,14 +83,14 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
                              progress=progress)
     except InputError as error:
         _fail(str(error))
-    except KeyboardInterrupt as stop:
-        number = stop.args[0] if stop.args else signal.SIGINT
+    except Interrupted as stop:
         _fail("interrupted: the input is untouched and no file is half-written; run again to finish",
-              128 + number)
+              128 + stop.args[0])
     except Exception:  # a bug: say so with the traceback, and use the internal-error code
         _fail(f"internal error, please report it:\n{traceback.format_exc()}", EXIT_INTERNAL_ERROR)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
     if report_path == "-":
         click.echo(report.to_json(), nl=False)
     elif report_path:

@@ -94,7 +94,7 @@ def group_bonds(contacts: Contacts, labels: np.ndarray) -> Contacts:
         pairs=keys.reshape(-1, 2).astype(np.int64),
         area=total,
         centroid=weighted(centroid) / np.maximum(total, 1e-300)[:, None],
-        normal=np.divide(mean_normal, length, out=np.zeros_like(mean_normal), where=length > 0),
+        normal=np.divide(mean_normal, length, out=np.zeros(mean_normal.shape), where=length > 0),  # float when empty
     )
 
 

@@ -36,6 +36,7 @@ class FractureParams:
     collision_approximation: str
     interior_material: str | None  # prim path of the material bound to cut faces
     repair: str = "repair"  # "repair": fix what is safe and report it; "strict": any defect is an error
+    subdivision: str = "refined"  # catmullClark meshes: "refined" one level, or the "cage" as authored
 
     def as_dict(self) -> dict:
         return {
@@ -49,6 +50,7 @@ class FractureParams:
             "collisionApproximation": self.collision_approximation,
             "interiorMaterial": self.interior_material,
             "repair": self.repair,
+            "subdivision": self.subdivision,
         }
 
 
@@ -206,6 +208,7 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     site_distribution = token("usdfrac:siteDistribution")
     collision = token("usdfrac:collisionApproximation")
     repair = token("usdfrac:repair")
+    subdivision = token("usdfrac:subdivision")
     interior_material = None
     rel = prim.GetRelationship(INTERIOR_MATERIAL_REL)
     targets = rel.GetForwardedTargets() if rel else []
@@ -218,7 +221,7 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     if problems:
         raise PrimError("bad-parameter", path, "; ".join(problems))
     return FractureParams(cell_count, group_count, tuple(seeds), clustering, site_distribution,
-                          density, levels, collision, interior_material, repair)
+                          density, levels, collision, interior_material, repair, subdivision)
 
 
 def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
@@ -318,15 +321,10 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
             issues.append(Issue(ERROR, "no-meshes", path, "has no visible render or default purpose Mesh "
                                 "under it; tag the prim that holds the object's meshes"))
             continue
-        for mesh in meshes:
-            if mesh.subdivision_scheme not in ("none", ""):
-                issues.append(Issue(WARNING, "subdivision-cage", mesh.path,
-                                    f"subdivisionScheme = {mesh.subdivision_scheme}: the control cage is "
-                                    "fractured; fragments are polygonal (subdivisionScheme = none)"))
         material, material_issue = _exterior_material(stage, meshes, path)
         if material_issue:
             issues.append(material_issue)
-        issues += missing_textures(stage, prim, meshes)
+        issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
         tagged.append(TaggedPrim(path, params, tuple(meshes), material))
     return tagged, issues
 
@@ -358,6 +356,18 @@ def missing_textures(stage: Usd.Stage, prim: Usd.Prim, meshes: list[SourceMesh])
                     found[str(attribute.GetPath())] = value.path
     return [Issue(WARNING, "missing-texture", str(prim.GetPath()), f"{name} = @{asset}@ does not resolve; the "
                   "fragments keep the reference") for name, asset in sorted(found.items())]
+
+
+def _uncarried_uv_sets(stage: Usd.Stage, prim: str, meshes: list[SourceMesh]) -> list[Issue]:
+    """The fracture carries one UV set (primvars:st) onto the fragments: name the others."""
+    names = sorted(f"{mesh.path}.{primvar.GetName()}" for mesh in meshes
+                   for primvar in UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(mesh.path)).GetPrimvars()
+                   if primvar.GetTypeName().role == "TextureCoordinate" and primvar.GetPrimvarName() != "st")
+    if not names:
+        return []
+    listed = ", ".join(names)
+    more = f"1 more UV set ({listed}) is" if len(names) == 1 else f"{len(names)} more UV sets ({listed}) are"
+    return [Issue(WARNING, "uv-sets-dropped", prim, f"only primvars:st is carried onto the fragments; {more} not")]
 
 
 def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:

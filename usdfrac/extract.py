@@ -8,6 +8,7 @@ PrimError naming the mesh and the numbers, so an artist knows what to fix.
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from typing import Sequence
 
 import manifold3d
@@ -17,15 +18,14 @@ from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
-from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, probes_inside, repair_surface,
-                     winding_numbers)
+from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface, shell_labels,
+                     signed_volumes, unique_rows, unite)
 from .report import PrimError
 from .solid import Solid
 
 log = logging.getLogger(__name__)
 
 WELD_TOLERANCE = 1e-6  # relative to the bounding-box diagonal
-WINDING_SAMPLES = 64  # surface points probed for overlapping shells / self-intersection
 
 
 def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +44,7 @@ def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> tuple[np.n
     return face_indices[corners], corners
 
 
-def _mesh_triangles(mesh: SourceMesh, prim: str):
+def _validate(mesh: SourceMesh, prim: str) -> None:
     n = len(mesh.points)
     if not np.isfinite(mesh.points).all():
         raise PrimError("non-finite-points", prim, f"{mesh.path} has NaN or infinite points")
@@ -57,12 +57,103 @@ def _mesh_triangles(mesh: SourceMesh, prim: str):
     if (mesh.face_counts < 3).any():
         raise PrimError("bad-topology", prim, f"{mesh.path}: {(mesh.face_counts < 3).sum()} faces have fewer "
                         "than 3 vertices")
+
+
+def _mesh_triangles(mesh: SourceMesh):
     triangles, corners = triangulate(mesh.face_counts, mesh.face_indices)
     if mesh.left_handed:  # clockwise faces: reverse so every triangle is counter-clockwise
         triangles, corners = triangles[:, ::-1], corners[:, ::-1]
     uvs = None if mesh.uvs is None else mesh.uvs[corners]
     normals = None if mesh.normals is None else mesh.normals[corners]
     return triangles, uvs, normals
+
+
+def _subdivide(meshes: Sequence[SourceMesh], subdivision: str) -> tuple[list[SourceMesh], list[Repair]]:
+    """Refine catmullClark meshes (unless `subdivision` is "cage"); say per mesh what was fractured."""
+    done, notes = [], []
+    for mesh in meshes:
+        scheme = mesh.subdivision_scheme
+        if scheme in ("none", "", "bilinear"):  # bilinear: the limit surface is the cage's own faces
+            done.append(mesh)
+            continue
+        edges = np.sort(np.stack([mesh.face_indices, mesh.face_indices[_next_corner(mesh.face_counts)]], 1), 1)
+        manifold = len(edges) == 0 or unique_rows(edges)[2].max() <= 2
+        if subdivision == "refined" and scheme == "catmullClark" and manifold:
+            refined = catmull_clark(mesh)
+            done.append(refined)
+            notes.append(Repair("subdivision-refined", 1, f"{mesh.path}: subdivisionScheme = catmullClark: "
+                                f"fractured the surface refined by one Catmull-Clark level ({len(mesh.face_counts):,} "
+                                f"-> {len(refined.face_counts):,} faces; creases, corners and authored normals are not "
+                                "used); fragments are polygonal (subdivisionScheme = none)"))
+            continue
+        why = {"cage": "as usdfrac:subdivision = cage asks", "loop": "Loop refinement is not implemented"}.get(
+            subdivision if subdivision == "cage" else scheme, "its edges are not manifold, so it cannot be refined")
+        done.append(mesh)
+        notes.append(Repair("subdivision-cage", 1, f"{mesh.path}: subdivisionScheme = {scheme}: the control cage is "
+                            f"fractured ({why}); fragments are polygonal (subdivisionScheme = none)"))
+    return done, notes
+
+
+def _next_corner(face_counts: np.ndarray) -> np.ndarray:
+    """(c,) index of the next corner of the same face, for every face corner."""
+    starts = np.concatenate([[0], np.cumsum(face_counts)[:-1]])
+    following = np.arange(int(face_counts.sum())) + 1
+    following[starts + face_counts - 1] = starts
+    return following
+
+
+def catmull_clark(mesh: SourceMesh) -> SourceMesh:
+    """One level of Catmull-Clark subdivision (DeRose et al. rules; boundaries as USD's default
+    interpolateBoundary = edgeAndCorner: boundary edges are B-spline creases, corners stay).
+
+    Every n-gon becomes n quads (corner, edge point, face point, edge point), keeping its winding;
+    face-varying UVs are interpolated linearly; authored normals are dropped (they describe the cage)."""
+    points, counts, corners = mesh.points, mesh.face_counts, mesh.face_indices
+    n, f = len(points), len(counts)
+    face = np.repeat(np.arange(f), counts)
+    following = _next_corner(counts)
+    previous = np.empty_like(following)
+    previous[following] = np.arange(len(following))
+    face_point = np.zeros((f, 3))
+    np.add.at(face_point, face, points[corners])
+    face_point /= counts[:, None]
+    keys, edge, uses = unique_rows(np.sort(np.stack([corners, corners[following]], 1), 1))
+    boundary = uses == 1
+    e = len(keys)
+    ends = points[keys]  # (e, 2, 3)
+    around = np.zeros((e, 3))
+    np.add.at(around, edge, face_point[face])
+    edge_point = np.where(boundary[:, None], ends.mean(axis=1), (ends.sum(axis=1) + around) / (2 + uses[:, None]))
+    # Interior vertex: (Q + 2R + (k - 3) S) / k, with Q the mean face point, R the mean edge midpoint.
+    faces_at = np.bincount(corners, minlength=n).astype(np.float64)
+    q = np.zeros((n, 3))
+    np.add.at(q, corners, face_point[face])
+    ends_flat = keys.T.ravel()
+    k = np.bincount(ends_flat, minlength=n).astype(np.float64)
+    r = np.zeros((n, 3))
+    np.add.at(r, ends_flat, np.tile(ends.mean(axis=1), (2, 1)))
+    on_boundary = np.bincount(keys[boundary].ravel(), minlength=n)
+    vertex_point = points.copy()
+    inner = (on_boundary == 0) & (k >= 3)
+    vertex_point[inner] = ((q[inner] / faces_at[inner, None] + 2 * r[inner] / k[inner, None]
+                            + (k[inner, None] - 3) * points[inner]) / k[inner, None])
+    # Boundary vertex on a smooth boundary: 3/4 S + 1/8 of its two boundary neighbours.
+    neighbours = np.zeros((n, 3))
+    np.add.at(neighbours, keys[boundary, 0], points[keys[boundary, 1]])
+    np.add.at(neighbours, keys[boundary, 1], points[keys[boundary, 0]])
+    crease = (on_boundary == 2) & (faces_at > 1)
+    vertex_point[crease] = 0.75 * points[crease] + neighbours[crease] / 8
+    quads = np.stack([corners, n + edge, n + e + face, n + edge[previous]], axis=1)
+    uvs = None
+    if mesh.uvs is not None:
+        face_uv = np.zeros((f, 2))
+        np.add.at(face_uv, face, mesh.uvs)
+        face_uv /= counts[:, None]
+        uvs = np.stack([mesh.uvs, (mesh.uvs + mesh.uvs[following]) / 2, face_uv[face],
+                        (mesh.uvs + mesh.uvs[previous]) / 2], axis=1).reshape(-1, 2)
+    return replace(mesh, points=np.concatenate([vertex_point, edge_point, face_point]),
+                   face_counts=np.full(len(corners), 4, dtype=np.int64), face_indices=quads.ravel(),
+                   uvs=uvs, normals=None)
 
 
 def weld(positions: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -83,18 +174,25 @@ def weld(positions: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarra
 def extract_solid(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = False) -> Solid:
     """Join the meshes of one tagged prim into one validated Solid, or raise PrimError.
 
-    Strict by default (as `usdfrac:repair = "strict"`); `extract` also says what was repaired."""
-    return extract(meshes, prim=prim, repair=repair)[0]
+    Strict and cage by default (no change to the authored faces); `extract` also says what it did."""
+    return extract(meshes, prim=prim, repair=repair, subdivision="cage")[0]
 
 
-def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True,
+def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True, subdivision: str = "refined",
             limits: RepairLimits = RepairLimits()) -> tuple[Solid, list[Repair]]:
-    """The meshes of one tagged prim as one closed, outward, manifold Solid, and the repairs made.
+    """The meshes of one tagged prim as one closed, outward, manifold Solid, and what was done to
+    them (repairs, subdivision) as Repair records.
+
+    `subdivision` ("refined" or "cage", as usdfrac:subdivision) says what a catmullClark mesh
+    becomes: its surface refined by one Catmull-Clark level, or its control cage as authored.
 
     With repair=False nothing is changed beyond welding coincident vertices (and dropping the faces
     that welding collapses): any other problem raises PrimError. With repair=True the problems that
     are safe to fix are fixed (see usdfrac.repair) and listed; the others raise PrimError."""
-    parts = [_mesh_triangles(mesh, prim) for mesh in meshes]
+    for mesh in meshes:
+        _validate(mesh, prim)
+    meshes, notes = _subdivide(meshes, subdivision)
+    parts = [_mesh_triangles(mesh) for mesh in meshes]
     offsets = np.cumsum([0] + [len(m.points) for m in meshes])
     positions = np.concatenate([m.points for m in meshes])
     triangles = np.concatenate([tris + offset for (tris, _, _), offset in zip(parts, offsets)])
@@ -112,7 +210,7 @@ def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True,
     positions, remap = weld(positions, WELD_TOLERANCE * extent)
     surface = Surface(positions, remap[triangles].astype(np.int64), owner.astype(np.int64), uvs, normals)
     surface, collapsed = drop_collapsed(surface)
-    repairs = []
+    repairs = notes
     if collapsed:
         log.debug("%s: welding collapsed %d triangles", prim, collapsed)
         if repair:
@@ -175,7 +273,10 @@ def _count_loops(edges: np.ndarray) -> int:
 
 
 def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
-    volume = solid.volume
+    # Volumes about the mean point: far from the origin the plain divergence sum loses digits.
+    count, label = shell_labels(solid.triangles, edge_census(solid.triangles))
+    shells = signed_volumes(solid.positions, solid.triangles, label, count)
+    volume = float(shells.sum())
     scale = solid.size ** 3
     if abs(volume) <= 1e-12 * scale:
         raise PrimError("zero-volume", prim, f"{names} enclose no volume (flat or degenerate surface)")
@@ -185,25 +286,16 @@ def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
     status = to_manifold(solid).status()
     if status != manifold3d.Error.NoError:
         raise PrimError("not-manifold", prim, f"manifold3d rejects {names}: {status.name}")
-    # Overlapping shells (kit-bashed props) are the common self-intersection; a single shell is
-    # not probed, because the probe costs (probes x triangles) and one shell rarely folds over.
-    if _shell_count(solid.triangles, len(solid.positions)) < 2:
+    # Overlapping shells (kit-bashed props) are the common self-intersection: their exact union
+    # (inward shells are hollows, subtracted) holds less than the sum of their volumes. A single
+    # shell folding over itself is not checked.
+    if count < 2:
         return
-    probes = probes_inside(solid.positions, solid.triangles, WINDING_SAMPLES, 1e-5 * solid.size)
-    winding = winding_numbers(probes, solid.positions, solid.triangles)
-    if (np.abs(winding - 1) > 0.5).any():
-        raise PrimError("self-intersection", prim, f"{names} intersect themselves or hold overlapping "
-                        f"shells (winding number {winding.max():.0f} found inside); union the shells "
-                        "in the DCC")
-
-
-def _shell_count(triangles: np.ndarray, vertex_count: int) -> int:
-    """Shells through shared vertices; vertices no face uses are not shells."""
-    rows = np.repeat(triangles[:, 0], 2)
-    cols = triangles[:, 1:].ravel()
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(vertex_count, vertex_count))
-    unused = vertex_count - len(np.unique(triangles))
-    return connected_components(graph, directed=False)[0] - unused
+    united = unite(solid.positions, solid.triangles, label, np.sign(shells).astype(np.int64), prim=prim).volume()
+    if abs(united - volume) > 1e-9 * max(volume, scale):
+        raise PrimError("self-intersection", prim, f"{names} hold {count} closed shells that overlap (or are "
+                        f"inside out): their union encloses {united:.4g}, their sum {volume:.4g}; union the "
+                        "shells in the DCC")
 
 
 def to_manifold(solid: Solid) -> manifold3d.Manifold:

@@ -17,7 +17,8 @@ Read top to bottom:
    LayerNorm everywhere a BatchNorm sat in the reference: one small cloud per batch must work.
 4. Checkpoints: config + weights; `load_model` verifies the SHA-256 recorded in the model card (`model.json`) beside
    the weights and raises `ModelLoadError` on any mismatch, never falling back silently.
-5. `group_probabilities`: what `usdfrac.cluster` calls for `clustering = neural`.
+5. `group_probabilities`: what `usdfrac.cluster` calls for `clustering = neural`: per piece, the distribution to
+   sample its group from, softmax(logits / T) with the temperature T calibrated on validation shapes at export.
 """
 from __future__ import annotations
 
@@ -139,8 +140,8 @@ def neighbourhoods(xyz: np.ndarray, config: ModelConfig) -> list[dict[str, np.nd
 
     xyz: (n, 3) float, n >= 1. Returns one dict per level l with (indices local to the cloud):
       xyz (n_l, 3) float32; knn (n_l, k_l) int64 and knn_valid (n_l, k_l) bool: neighbours within the level, self first;
-      for l >= 1: parent (n_l,) index of each point in level l-1; group (n_l, k_l): its neighbours in level l-1
-      (padded by repetition, harmless for a max-pool); interp (n_{l-1}, 3) and interp_weight (n_{l-1}, 3): the 3
+      for l >= 1 (whose points are an FPS subset of level l-1's): group (n_l, k_l): each point's neighbours in level
+      l-1 (padded by repetition, harmless for a max-pool); interp (n_{l-1}, 3) and interp_weight (n_{l-1}, 3): the 3
       nearest level-l points of every level-(l-1) point with inverse-distance weights (0 for padding), summing to 1.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -153,10 +154,8 @@ def neighbourhoods(xyz: np.ndarray, config: ModelConfig) -> list[dict[str, np.nd
         level = {}
         if l > 0:
             parent_points, parent_tree = points, tree
-            parent = farthest_point_sampling(parent_points, size)
-            points = parent_points[parent]
+            points = parent_points[farthest_point_sampling(parent_points, size)]
             tree = cKDTree(points)
-            level["parent"] = parent
             level["group"], _, _ = _knn(parent_tree, len(parent_points), points, k)
             interp, dist, valid = _knn(tree, size, parent_points, 3)
             weight = np.where(valid, 1.0 / (dist + 1e-8), 0.0)
@@ -176,7 +175,6 @@ class Level:
     batch: torch.Tensor  # (n,) int64: which cloud each point belongs to
     knn: torch.Tensor  # (n, k) int64
     knn_valid: torch.Tensor  # (n, k) bool
-    parent: torch.Tensor | None = None  # (n,) int64 into the finer level
     group: torch.Tensor | None = None  # (n, k) int64 into the finer level
     interp: torch.Tensor | None = None  # (n_finer, 3) int64 into this level
     interp_weight: torch.Tensor | None = None  # (n_finer, 3) float32
@@ -195,7 +193,6 @@ def pack(clouds: list[list[dict[str, np.ndarray]]]) -> list[Level]:
                   "knn_valid": np.concatenate([c[l]["knn_valid"] for c in clouds])}
         if l > 0:
             finer = np.concatenate([[0], np.cumsum([len(c[l - 1]["xyz"]) for c in clouds])[:-1]])
-            fields["parent"] = np.concatenate([c[l]["parent"] + o for c, o in zip(clouds, finer)])
             fields["group"] = np.concatenate([c[l]["group"] + o for c, o in zip(clouds, finer)])
             fields["interp"] = np.concatenate([c[l]["interp"] + o for c, o in zip(clouds, offsets)])
             fields["interp_weight"] = np.concatenate([c[l]["interp_weight"] for c in clouds])
@@ -300,9 +297,10 @@ class TransitionUp(nn.Module):
 class PointTransformerUNet(nn.Module):
     """Per-point group logits from piece centroids, features and the requested group count."""
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, *, temperature: float = 1.0):
         super().__init__()
         self.config = config
+        self.temperature = temperature  # of the sampling distribution softmax(logits / T), chosen on validation shapes
         widths, s = config.widths, config.share_planes
         c_in = 3 + config.in_features + 1  # xyz, features, K / k_max
         self.encoder = nn.ModuleList()
@@ -343,15 +341,18 @@ class PointTransformerUNet(nn.Module):
         return logits.masked_fill(slots[None, :] >= k_of_point[:, None], float("-inf"))  # (n, k_max)
 
 
-def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int) -> np.ndarray:
-    """(n, group_count) float64 probabilities for one cloud: xyz (n, 3) unit-cube frame, features (n, F)."""
+def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int, *,
+            temperature: float | None = None) -> np.ndarray:
+    """(n, group_count) float64 probabilities softmax(logits / T) for one cloud: xyz (n, 3) unit-cube frame,
+    features (n, F); T defaults to the model's calibrated sampling temperature."""
+    temperature = model.temperature if temperature is None else temperature
     if not 1 <= group_count <= model.config.k_max:
         raise ValueError(f"the model handles 1 to {model.config.k_max} groups, {group_count} were requested")
     levels = pack([neighbourhoods(xyz, model.config)])
     with torch.no_grad():
         logits = model(torch.from_numpy(np.asarray(features, dtype=np.float32)),
                        torch.tensor([group_count]), levels)  # (n, k_max)
-        probs = logits[:, :group_count].softmax(dim=1)  # (n, K)
+        probs = (logits[:, :group_count] / temperature).softmax(dim=1)  # (n, K)
     return probs.double().numpy()
 
 
@@ -372,10 +373,11 @@ def sha256_file(path: Path) -> str:
 
 
 def save_model(model: PointTransformerUNet, path: Path) -> str:
-    """Write config + weights to path; returns the file's SHA-256 (for the model card)."""
+    """Write config, sampling temperature and weights to path; returns the file's SHA-256 (for the model card)."""
     path = Path(path)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    torch.save({"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "state_dict": state}, path)
+    torch.save({"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "temperature": model.temperature,
+                "state_dict": state}, path)
     return sha256_file(path)
 
 
@@ -403,7 +405,7 @@ def load_model(path: Path | str, *, card: Path | str | None = None) -> PointTran
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"unknown checkpoint format {ckpt.get('format')!r}")
         config = ModelConfig.from_dict(ckpt["config"])
-        model = PointTransformerUNet(config)
+        model = PointTransformerUNet(config, temperature=float(ckpt["temperature"]))
         model.load_state_dict(ckpt["state_dict"])
     except Exception as exc:  # torch raises many unrelated types on a bad file; all mean "unusable weights"
         raise ModelLoadError(f"cannot load the model weights {path}: {exc}") from exc
@@ -429,8 +431,9 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
                         threads: int = 1) -> np.ndarray:
     """(n, group_count) float64: per piece of `fracture` (usdfrac.fracture.Fracture), the probability of each group.
 
-    Rows sum to 1. Deterministic (no sampling here; the caller samples per seed). Uses `threads` torch threads and
-    restores the previous setting.
+    Rows sum to 1: the distribution to sample each piece's group from, softmax(logits / T) with the model's
+    calibrated temperature T (see the model card). Deterministic (the caller samples per seed). Uses `threads` torch
+    threads and restores the previous setting.
     """
     from usdfrac.features import features_from_fracture
 

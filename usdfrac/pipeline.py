@@ -75,20 +75,29 @@ def content_hash(solid, params, seed: int, model_checksum: str) -> str:
     return digest.hexdigest()
 
 
-# Peak memory per triangle of a prim's job: about 350 bytes per output triangle were measured at
-# the fracture stage (manifold3d 3.5.5, 5k-45k triangles, 64-512 cells); three times that is kept
-# as the margin for extraction, merging and authoring.
+# Peak memory of a prim's job per output triangle (input plus cut faces): 375-430 bytes measured end
+# to end (usdfrac.process, spheres of 45k-180k triangles, 256-512 cells, 2 seeds; manifold3d 3.5.5);
+# 1 KiB keeps a 2.5x margin.
 BYTES_PER_TRIANGLE = 1024
 
 
 def estimate_memory(prim) -> int:
     """Estimated peak bytes of fracturing one tagged prim, from its triangle count and parameters."""
     params = prim.params
-    triangles = sum(int(np.maximum(mesh.face_counts - 2, 0).sum()) for mesh in prim.meshes)
+    triangles = _triangle_count(prim)
     # Cut faces grow with the number of cells and with the mesh's resolution across each cut.
     output = triangles + params.cell_count * (60 + 1.5 * triangles ** 0.5)
-    authored = output * len(params.seeds) if params.levels == 2 else output
-    return int(BYTES_PER_TRIANGLE * (triangles + 2 * output + authored))
+    return int(BYTES_PER_TRIANGLE * output * params.levels)  # levels = 2 also authors every fine piece
+
+
+def _triangle_count(prim) -> int:
+    """Triangles extraction will make: refining a catmullClark mesh turns each face corner into a quad."""
+    def count(mesh) -> int:
+        if mesh.subdivision_scheme == "catmullClark" and prim.params.subdivision == "refined":
+            return 2 * len(mesh.face_indices)
+        return int(np.maximum(mesh.face_counts - 2, 0).sum())
+
+    return sum(count(mesh) for mesh in prim.meshes)
 
 
 def default_memory_limit() -> int | None:
@@ -100,7 +109,7 @@ def default_memory_limit() -> int | None:
 
 
 def _too_large(prim, limit: int, default: bool) -> str:
-    triangles = sum(int(np.maximum(mesh.face_counts - 2, 0).sum()) for mesh in prim.meshes)
+    triangles = _triangle_count(prim)
     where = "3/4 of this machine's memory" if default else "the memory limit"
     return (f"needs an estimated {estimate_memory(prim) / 2**30:.1f} GiB ({triangles:,} triangles, "
             f"usdfrac:cellCount = {prim.params.cell_count}), more than {where} ({limit / 2**30:.1f} GiB); "
@@ -193,6 +202,9 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     if not dry_run:
         for stale in (folder, output_path.parent):
             sweep_temporaries(stale)
+    # One asset referenced many times is fractured once: the others share its payloads.
+    same = _same_assets(tagged)
+    tagged = [prim for prim in tagged if prim.path in same]
     tasks = [(prim, info, folder, dry_run, force) for prim in tagged]
     if jobs > 1 and len(tasks) > 1:
         # spawn, not fork: forking a process whose TBB and USD threads are running can deadlock.
@@ -206,15 +218,62 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
             outcomes.append(_process_prim(*task))
     prim_outputs = []
     for prim, (result, prim_output) in zip(tagged, outcomes):
-        result.issues = owned.get(prim.path, []) + result.issues
-        report.prims.append(result)
-        if prim_output is not None:
-            prim_outputs.append(prim_output)
+        for member in same[prim.path]:
+            member_result, member_output = _share(result, prim_output, prim, member)
+            member_result.issues = owned.get(member.path, []) + member_result.issues
+            report.prims.append(member_result)
+            if member_output is not None:
+                prim_outputs.append(member_output)
     report.prims.sort(key=lambda r: r.prim)
     if not dry_run and prim_outputs:
-        author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
-        say(f"wrote {output_path}")
+        try:
+            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
+            say(f"wrote {output_path}")
+        except OSError as error:  # the previous output layer, if any, is still whole
+            report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {output_path}: {error}"))
     return report
+
+
+def source_hash(prim) -> str:
+    """Hash of what a tagged prim's payloads are made from, independent of where it sits: its
+    meshes in its own frame and its parameters (the interior material is bound outside them)."""
+    digest = hashlib.sha256()
+    params = {**prim.params.as_dict(), "interiorMaterial": None}
+    digest.update(json.dumps(params, sort_keys=True).encode())
+    for mesh in prim.meshes:
+        digest.update(json.dumps([mesh.left_handed, mesh.subdivision_scheme, len(mesh.points),
+                                  len(mesh.face_counts)]).encode())
+        for array in (mesh.points, mesh.face_counts, mesh.face_indices, mesh.uvs, mesh.normals):
+            digest.update(b"-" if array is None else np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def _same_assets(tagged) -> dict[str, list]:
+    """Tagged prims grouped by source_hash, under the first of each group (the one fractured)."""
+    groups: dict[str, list] = {}
+    for prim in tagged:
+        groups.setdefault(source_hash(prim), []).append(prim)
+    return {members[0].path: members for members in groups.values()}
+
+
+def _share(result: PrimResult, output, first, member):
+    """`member`'s result and output layer entry when it is the same asset as `first`: the same
+    payload files, its own meshes hidden and its own materials bound; status "shared"."""
+    if member is first:
+        return result, output
+
+    def rebase(text: str) -> str:
+        return text.replace(first.path + "/", member.path + "/")
+
+    issues = [replace(issue, prim=member.path if issue.prim == first.path else rebase(issue.prim),
+                      message=rebase(issue.message)) for issue in result.issues]
+    status = "shared" if result.status in ("done", "cached") else result.status
+    shared = replace(result, prim=member.path, status=status, issues=issues, timings={})
+    if output is None:
+        return shared, None
+    return shared, replace(output, prim=member.path, hidden=[mesh.path for mesh in member.meshes],
+                           exterior_material=member.exterior_material,
+                           interior_material=member.params.interior_material)
 
 
 def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list[Issue]], dict[str, list[Issue]]]:
@@ -290,6 +349,9 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     except PrimError as error:
         result.status = "failed"
         result.issues.append(error.issue)
+    except OSError as error:  # a full disk, a read-only folder: what was written before stays whole
+        result.status = "failed"
+        result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
     except Exception as error:  # a bug: keep going with the other prims, report it as internal
         log.debug("internal error on %s", prim.path, exc_info=True)
         result.status = "failed"

@@ -13,8 +13,9 @@ a warning); a problem beyond safe repair raises PrimError with the numbers and a
       `max_flat_hole` (x size), by a 2D triangulation of the
       boundary loop projected on its best-fit plane
     drop closed shells that enclose nothing                    dropped-flat-shells
-    turn inside-out top-level shells outward                   flipped-shells
-    union overlapping or nested shells (manifold3d)            unioned-shells
+    union shells that overlap or nest (found by comparing      unioned-shells
+      their exact manifold3d union with the sum of volumes)
+    otherwise turn inside-out top-level shells outward         flipped-shells
 
 Sizes are relative to the object: `size` is its bounding-box diagonal. Corner attributes (UVs,
 normals) follow the faces; filled faces take the UVs of the boundary corners and the flat normal
@@ -112,10 +113,29 @@ class EdgeCensus:
     forward: np.ndarray
 
 
+def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """np.unique(rows, axis=0, return_inverse=True, return_counts=True) for (n, k) int rows, by a
+    lexsort: several times faster than numpy's row unique on large meshes."""
+    if len(rows) == 0:
+        return rows.copy(), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    base = int(rows.max()) + 1
+    if base ** rows.shape[1] < 2 ** 63:  # one int64 key per row sorts fastest
+        key = np.zeros(len(rows), dtype=np.int64)
+        for column in rows.T:
+            key = key * base + column
+        order = np.argsort(key, kind="stable")
+    else:
+        order = np.lexsort(rows.T[::-1])
+    ordered = rows[order]
+    starts = np.concatenate([[True], (np.diff(ordered, axis=0) != 0).any(axis=1)])
+    inverse = np.empty(len(rows), dtype=np.int64)
+    inverse[order] = np.cumsum(starts) - 1
+    return ordered[starts], inverse, np.bincount(inverse)
+
+
 def edge_census(triangles: np.ndarray) -> EdgeCensus:
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    keys, inverse, uses = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    keys, inverse, uses = unique_rows(np.sort(directed, axis=1))
     forward = np.bincount(inverse, weights=directed[:, 0] < directed[:, 1], minlength=len(keys)).astype(np.int64)
     return EdgeCensus(keys.reshape(-1, 2), inverse, uses, forward)
 
@@ -158,8 +178,7 @@ def drop_duplicate_faces(surface: Surface) -> tuple[Surface, int, int]:
     t = surface.triangles
     if len(t) == 0:
         return surface, 0, 0
-    _, group = np.unique(np.sort(t, axis=1), axis=0, return_inverse=True)
-    group = group.ravel()
+    _, group, _ = unique_rows(np.sort(t, axis=1))
     # The rotation that starts at the smallest index tells the two windings apart.
     start = np.argmin(t, axis=1)
     rotated = t[np.arange(len(t))[:, None], (start[:, None] + np.arange(3)) % 3]
@@ -199,10 +218,10 @@ def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, 
     graph = (graph + graph.T).tocsr()
     count, label = connected_components(graph, directed=False)
     flip = np.zeros(t, dtype=bool)
-    seen = np.zeros(t, dtype=bool)
     for face in np.unique(label, return_index=True)[1]:
         order, predecessor = breadth_first_order(graph, face, directed=False, return_predecessors=True)
-        seen[order] = True
+        if len(order) == 1:
+            continue
         relation = np.asarray(graph[predecessor[order[1:]], order[1:]]).ravel() == 2
         for node, parent, differ in zip(order[1:], predecessor[order[1:]], relation):
             flip[node] = flip[parent] ^ differ
@@ -247,7 +266,6 @@ class Hole:
     loop: np.ndarray  # (n,) vertices in boundary direction
     span: float  # bounding-box diagonal of the outline / object size
     out_of_plane: float  # largest distance from its best-fit plane / its own span
-    normal: np.ndarray  # (3,) best-fit plane normal (unit)
 
 
 def measure_hole(positions: np.ndarray, loop: np.ndarray, size: float) -> Hole:
@@ -257,7 +275,7 @@ def measure_hole(positions: np.ndarray, loop: np.ndarray, size: float) -> Hole:
     _, _, axes = np.linalg.svd(centred, full_matrices=False)
     normal = axes[-1]
     flat = float(np.abs(centred @ normal).max() / extent) if extent > 0 else 0.0
-    return Hole(loop, extent / size, flat, normal)
+    return Hole(loop, extent / size, flat)
 
 
 def triangulate_hole(positions: np.ndarray, hole: Hole) -> np.ndarray | None:
@@ -371,30 +389,36 @@ def probes_inside(positions: np.ndarray, triangles: np.ndarray, count: int, dept
 
 @dataclass(frozen=True)
 class ShellPlan:
-    """What to do with each closed shell: keep, flip outward, drop (flat), and whether to union."""
+    """What to do with each closed shell, and the united solid when shells overlap.
 
-    flip: np.ndarray  # (s,) bool
-    drop: np.ndarray  # (s,) bool
-    cavity: np.ndarray  # (s,) bool: wholly inside another shell and authored inward
-    union: bool
-    overlapping: int  # shells that overlap or sit inside another without being a cavity
+    flip:   (s,) bool, inside-out shells to turn outward
+    drop:   (s,) bool, shells that enclose nothing
+    cavity: (s,) bool, shells wholly inside another and authored inward: hollows, kept
+    united: the union of the outward shells minus the cavities when that differs from the shells
+            as they are (they overlap or nest), else None
+    """
+
+    flip: np.ndarray
+    drop: np.ndarray
+    cavity: np.ndarray
+    united: manifold3d.Manifold | None
 
 
-def plan_shells(surface: Surface, label: np.ndarray, count: int, *, size: float) -> ShellPlan:
+def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, size: float) -> ShellPlan:
+    """Decide per shell. Containment comes from winding numbers at probes just inside each shell;
+    overlap from the exact union (manifold3d), which probes alone can miss."""
     volume = signed_volumes(surface.positions, surface.triangles, label, count)
     flat = np.abs(volume) <= 1e-9 * size ** 3
     drop = flat if not flat.all() else np.zeros(count, dtype=bool)
-    no = np.zeros(count, dtype=bool)
     if count - drop.sum() <= 1:
-        return ShellPlan(volume < 0, drop, no, False, 0)
+        return ShellPlan(volume < 0, drop, np.zeros(count, dtype=bool), None)
     keep = ~drop[label]
-    outward = surface.take(keep).flip((volume < 0)[label[keep]])
     kept_label = label[keep]
+    outward = surface.take(keep).flip((volume < 0)[kept_label])
     per_shell = max(2, min(8, 512 // count))
     probes, owner = [], []
     for s in np.flatnonzero(~drop):
-        faces = outward.triangles[kept_label == s]
-        points = probes_inside(outward.positions, faces, per_shell, 1e-5 * size)
+        points = probes_inside(outward.positions, outward.triangles[kept_label == s], per_shell, 1e-5 * size)
         probes.append(points)
         owner.append(np.full(len(points), s))
     probes, owner = np.concatenate(probes), np.concatenate(owner)
@@ -402,38 +426,49 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, size: float)
     others = winding_numbers(probes, outward.positions, outward.triangles) - 1
     inside = np.bincount(owner, weights=others > 0.5, minlength=count)
     probed = np.bincount(owner, minlength=count)
-    share = np.divide(inside, probed, out=np.zeros(count), where=probed > 0)
-    contained = share > 0.999
+    contained = inside >= np.maximum(probed, 1)
     cavity = contained & (volume < 0) & ~drop
     flip = (volume < 0) & ~cavity & ~drop
-    overlapping = int(((share > 0) & ~cavity & ~drop).sum())
-    return ShellPlan(flip, drop, cavity, overlapping > 0, overlapping)
+    united = unite(surface.positions, surface.triangles, label, np.where(cavity, -1, 1) * ~drop, prim=prim)
+    expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
+    if abs(united.volume() - expected) <= 1e-9 * max(abs(expected), size ** 3):
+        united = None
+    return ShellPlan(flip, drop, cavity, united)
 
 
-def union_shells(surface: Surface, label: np.ndarray, cavity: np.ndarray) -> Surface | None:
-    """One closed surface: the union of the outward shells minus the cavities, by manifold3d.
-    Returns None when a shell is not a valid manifold on its own."""
-    solids, holes = [], []
-    for s in np.unique(label):
+def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign: np.ndarray, *,
+          prim: str) -> manifold3d.Manifold:
+    """The union of the shells with sign +1 minus the union of those with sign -1 (0: left out), each
+    taken outward whatever its winding; every face keeps its index as manifold3d face ID."""
+    solids, hollows = [], []
+    for s in np.flatnonzero(sign):
         faces = np.flatnonzero(label == s)
-        used, local = np.unique(surface.triangles[faces], return_inverse=True)
-        triangles = local.reshape(-1, 3)
-        if cavity[s]:
-            triangles = triangles[:, ::-1]
-        mesh = manifold3d.Mesh64(np.ascontiguousarray(surface.positions[used]),
-                                 np.ascontiguousarray(triangles, dtype=np.uint64), face_id=faces.astype(np.uint64))
-        manifold = manifold3d.Manifold(mesh)
+        used, local = np.unique(triangles[faces], return_inverse=True)
+        local = local.reshape(-1, 3)
+        a, b, c = (positions[used][local[:, k]] for k in range(3))
+        if np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0:
+            local = local[:, ::-1]
+        manifold = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(positions[used]),
+                                                         np.ascontiguousarray(local, dtype=np.uint64),
+                                                         face_id=faces.astype(np.uint64)))
         if manifold.status() != manifold3d.Error.NoError:
-            return None
-        (holes if cavity[s] else solids).append(manifold)
+            raise PrimError("not-manifold", prim, f"a closed shell of {len(faces)} faces is not a valid manifold "
+                            f"for manifold3d ({manifold.status().name}), so overlapping shells cannot be checked or "
+                            "united; union the shells in the DCC")
+        (solids if sign[s] > 0 else hollows).append(manifold)
     result = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)
-    if holes:
-        result = result - manifold3d.Manifold.batch_boolean(holes, manifold3d.OpType.Add)
-    out = result.to_mesh64()
+    if hollows:
+        result = result - manifold3d.Manifold.batch_boolean(hollows, manifold3d.OpType.Add)
+    return result
+
+
+def united_surface(surface: Surface, united: manifold3d.Manifold) -> Surface:
+    """The manifold3d union as a Surface; UVs and normals interpolated on the faces they came from."""
+    out = united.to_mesh64()
     positions = np.asarray(out.vert_properties, dtype=np.float64)[:, :3].copy()
     triangles = np.asarray(out.tri_verts, dtype=np.int64).reshape(-1, 3)
     source = np.asarray(out.face_id, dtype=np.int64)
-    # Weights come from positions on the source face as authored, so reversed cavities need nothing.
+    # Weights come from positions on the source face as authored, so reversed shells need nothing.
     uvs = _interpolate(surface, surface.uvs, source, positions[triangles])
     normals = _interpolate(surface, surface.normals, source, positions[triangles])
     if normals is not None:
@@ -460,6 +495,10 @@ def _interpolate(surface: Surface, values: np.ndarray | None, source: np.ndarray
     return np.einsum("ikj,ijw->ikw", weights, values[source])
 
 
+def _n(count: int, singular: str, plural: str | None = None) -> str:
+    return f"{count} {singular if count == 1 else plural or singular + 's'}"
+
+
 def _near(point: np.ndarray) -> str:
     return f"({point[0]:.4g}, {point[1]:.4g}, {point[2]:.4g})"
 
@@ -478,14 +517,15 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
     tolerance = limits.near_weld * size
     surface, merged = weld_boundary(surface, tolerance)
     if merged:
-        repairs.append(Repair("welded-vertices", merged, f"welded {merged} open-boundary vertices that were within "
-                              f"{tolerance:.3g} ({limits.near_weld:g} of the object's size) of another"))
+        welded = _n(merged, "open-boundary vertex", "open-boundary vertices")
+        repairs.append(Repair("welded-vertices", merged, f"welded {welded} lying within {tolerance:.3g} "
+                              f"({limits.near_weld:g} of the object's size) of another"))
     surface, repeats, cancelled = drop_duplicate_faces(surface)
     if repeats:
-        repairs.append(Repair("dropped-duplicate-faces", repeats, f"dropped {repeats} repeated faces"))
+        repairs.append(Repair("dropped-duplicate-faces", repeats, f"dropped {_n(repeats, 'repeated face')}"))
     if cancelled:
-        repairs.append(Repair("dropped-internal-faces", 2 * cancelled, f"dropped {cancelled} pairs of back-to-back "
-                              "faces (internal walls between shells)"))
+        repairs.append(Repair("dropped-internal-faces", 2 * cancelled, f"dropped {_n(cancelled, 'pair')} of "
+                              "back-to-back faces (internal walls between shells)"))
     if len(surface.triangles) == 0:
         raise PrimError("empty-mesh", prim, f"nothing of {names} is left after dropping degenerate faces")
     census = edge_census(surface.triangles)
@@ -512,7 +552,7 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             raise PrimError("open-boundary", prim, _refusal(surface, loops, refused, mesh_paths, limits))
         largest = max(closed, key=lambda hole: hole.span)
         at = surface.positions[largest.loop].mean(axis=0)
-        repairs.append(Repair("closed-holes", len(closed), f"closed {len(closed)} holes "
+        repairs.append(Repair("closed-holes", len(closed), f"closed {_n(len(closed), 'hole')} "
                               f"({sum(len(h.loop) for h in closed)} boundary edges, "
                               f"{sum(len(h.loop) - 2 for h in closed)} new faces); the largest spanned "
                               f"{largest.span:.1%} of the object's size, {largest.out_of_plane:.1%} out of plane, "
@@ -522,26 +562,26 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             raise PrimError("open-boundary", prim, f"closing the holes of {names} did not give a closed surface "
                             "(a hole's outline touches itself); close them in the DCC")
     count, label = shell_labels(surface.triangles, census)
-    plan = plan_shells(surface, label, count, size=size)
+    plan = plan_shells(surface, label, count, prim=prim, size=size)
     if plan.drop.any():
-        repairs.append(Repair("dropped-flat-shells", int(plan.drop.sum()), f"dropped {int(plan.drop.sum())} closed "
-                              "shells that enclose no volume (double-sided sheets)"))
+        flat = _n(int(plan.drop.sum()), "closed shell")
+        repairs.append(Repair("dropped-flat-shells", int(plan.drop.sum()), f"dropped {flat} enclosing no volume "
+                              "(double-sided sheets)"))
+    if plan.united is not None:  # overlapping or nested shells: the union settles winding and cavities too
+        n = int((~plan.drop).sum())
+        repairs.append(Repair("unioned-shells", n, f"united {n} closed shells that overlap or nest into one "
+                              "solid with manifold3d"))
+        surface = united_surface(surface, plan.united)
+    else:
         keep = ~plan.drop[label]
         surface, label = surface.take(keep), label[keep]
-    if plan.flip.any():
-        surface = surface.flip(plan.flip[label])
-        n = int(plan.flip.sum())
-        repairs.append(Repair("flipped-shells", n, f"turned {n} inside-out shell{'s' if n > 1 else ''} outward "
-                              "(its faces pointed inward)"))
-    if plan.union:
-        shells = len(np.unique(label))
-        united = union_shells(surface, label, plan.cavity)
-        if united is None:
-            raise PrimError("not-manifold", prim, f"{names}: overlapping shells could not be united, one of them "
-                            "is not a valid manifold on its own; union the shells in the DCC")
-        surface = united
-        repairs.append(Repair("unioned-shells", shells, f"united {shells} shells ({plan.overlapping} overlapping "
-                              "or nested in another) into one solid with manifold3d"))
+        if plan.flip.any():
+            surface = surface.flip(plan.flip[label])
+            n = int(plan.flip.sum())
+            repairs.append(Repair("flipped-shells", n, f"turned {n} inside-out shell{'s' if n > 1 else ''} "
+                                  "outward (its faces pointed inward)"))
+    for repair in repairs:
+        log.info("%s: %s", prim, repair.message)
     return surface, repairs
 
 
@@ -556,6 +596,7 @@ def _refusal(surface: Surface, loops, refused, mesh_paths, limits: RepairLimits)
     if folded:
         detail += f"; {folded} fold over themselves seen from their best-fit plane"
     return (f"{edges} open boundary edges ({len(loops)} holes) in {_culprits(surface, faces, mesh_paths)}; "
-            f"{len(refused)} of the holes are beyond safe repair: {detail}; first near "
+            f"{len(refused)} of the holes {'is' if len(refused) == 1 else 'are'} beyond safe repair: {detail}; "
+            "first near "
             f"{_near(surface.positions[worst.loop].mean(axis=0))}. Close them in the DCC, or give meshes that "
             "are not part of the solid (decals, cards) purpose guide so they are not fractured")

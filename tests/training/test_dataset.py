@@ -13,7 +13,7 @@ def _tree(folder):
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_examples_hold_the_documented_arrays(tiny_dataset):
+def test_examples_hold_the_documented_arrays(tiny_dataset, tiny_config):
     examples = list(D.iter_dataset(tiny_dataset, min_labellings=0))
     assert len(examples) == 4
     ex = examples[0]
@@ -27,10 +27,7 @@ def test_examples_hold_the_documented_arrays(tiny_dataset):
     physics = D.load_physics(tiny_dataset / "shapes" / f"{ex.shape_id}.npz")
     assert physics.fractures.labels.shape[1] == len(physics.mesh.tets)
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
-    assert D.GeneratorConfig.from_json(manifest["config"]) == D.GeneratorConfig(**manifest["config"] | {
-        "impacts": D.ImpactConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                     for k, v in manifest["config"]["impacts"].items()}),
-        "families": tuple(manifest["config"]["families"]), "cells": tuple(manifest["config"]["cells"])})
+    assert D.GeneratorConfig.from_json(manifest["config"]) == tiny_config
 
 
 def test_resumed_generation_equals_an_uninterrupted_one(tmp_path, tiny_config, tiny_dataset, monkeypatch):
@@ -70,3 +67,9 @@ def test_splits_are_by_shape():
     plans = [D.plan(i, config) for i in range(40)]
     assert len({p.shape_id for p in plans}) == 40
     assert {p.family for p in plans if p.split == "test"} == set(config.families)
+
+
+@pytest.mark.slow
+def test_two_jobs_give_the_same_files_as_one(tmp_path, tiny_config, tiny_dataset):
+    D.generate(tmp_path / "two", 2, config=tiny_config, jobs=2)
+    assert _tree(tmp_path / "two") == _tree(tiny_dataset)

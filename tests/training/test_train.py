@@ -13,8 +13,8 @@ def toy_clouds():
         n = int(rng.integers(12, 30))
         x = rng.random((n, 3)) * [3, 1, 1]
         pairs = np.array([[i, j] for i in range(n) for j in range(i + 1, n) if np.linalg.norm(x[i] - x[j]) < 0.8])
-        labellings = np.stack([(x[:, 0] > 1.5).astype(int), np.digitize(x[:, 0], [1, 2])])
-        clouds.append(T.Cloud(f"shape{s}", "bar" if s % 2 else "rod", "val" if s == 5 else "train", x / 3,
+        labellings = np.stack([(x[:, 0] > c).astype(int) for c in (1.0, 1.5, 2.0)] + [np.digitize(x[:, 0], [1, 2])])
+        clouds.append(T.Cloud(f"shape{s}", "bar" if s % 2 else "rod", {4: "test", 5: "val"}.get(s, "train"), x / 3,
                               rng.standard_normal((n, 4)).astype(np.float32), pairs, labellings))
     return clouds
 
@@ -42,6 +42,15 @@ def test_a_killed_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
     assert straight["history"][-1]["coverage"] == resumed["history"][-1]["coverage"]
 
 
-def test_adjusted_rand_index_known_values():
-    assert T.adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([5, 5, 2, 2])) == 1.0
-    assert abs(T.adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])) + 0.5) < 1e-12
+def test_export_writes_weights_that_load_with_their_card(tmp_path, monkeypatch):
+    from usdfrac import model as M
+    from usdfrac_training import export
+
+    clouds = toy_clouds()
+    last = T.train(clouds, tmp_path / "run", ARGS)
+    monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
+    card = export.export_run(last, out_dir=tmp_path / "model", data_dir=tmp_path)
+    loaded = M.load_model(tmp_path / "model" / M.WEIGHTS_NAME)
+    assert loaded.temperature == card["sampling_temperature"] in export.TEMPERATURES
+    assert card["sha256"] == M.sha256_file(tmp_path / "model" / M.WEIGHTS_NAME)
+    assert card["held_out_metrics"]["split"] == "test" and (tmp_path / "model" / "MODEL_CARD.md").exists()

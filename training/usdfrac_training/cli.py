@@ -6,6 +6,7 @@ Each command parses its options, makes one library call, and turns library error
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 
@@ -14,7 +15,24 @@ import click
 from .dataset import DatasetError, GeneratorConfig, generate
 
 
-@click.group()
+class _Commands(click.Group):
+    """The command group; `train` and `export` (train.py, which imports torch) are loaded only when used, so the
+    data commands start without importing torch."""
+
+    lazy = {"train": "train_command", "export": "export_command"}
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*super().list_commands(ctx), *self.lazy})
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name in self.lazy and name not in self.commands:
+            from . import train
+
+            return getattr(train, self.lazy[name])
+        return super().get_command(ctx, name)
+
+
+@click.group(cls=_Commands)
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 def main(verbose: int) -> None:
     """Physics-based training data and evaluation for usdfrac's clustering."""
@@ -32,13 +50,16 @@ def main(verbose: int) -> None:
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed of the whole dataset.")
 @click.option("--families", default=",".join(GeneratorConfig.families), show_default=True,
               help="Comma-separated shape families.")
-def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str) -> None:
+@click.option("--mesh", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=False),
+              help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all 'test').")
+def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str,
+             meshes: tuple[str, ...]) -> None:
     """Generate (or resume) a dataset: shapes -> fracture modes -> impacts -> labelled Voronoi pieces.
 
     A killed run continues where it stopped when started again with the same options.
     """
     config = GeneratorConfig(seed=seed, families=tuple(f.strip() for f in families.split(",") if f.strip()),
-                             tessellations=tessellations)
+                             tessellations=tessellations, meshes=tuple(os.path.abspath(m) for m in meshes))
     start = time.perf_counter()
 
     def progress(done: int, total: int, summary: dict) -> None:
@@ -49,7 +70,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
 
     try:
         made = generate(out, shapes, config=config, jobs=jobs, progress=progress)
-    except (DatasetError, KeyError) as error:
+    except (DatasetError, KeyError, ValueError) as error:
         click.echo(f"error: {error}", err=True)
         sys.exit(1)
     click.echo(f"made {made} shapes in {(time.perf_counter() - start) / 60:.1f} min into {out}", err=True)
@@ -78,7 +99,7 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
     from pathlib import Path
 
     from .dataset import iter_dataset
-    from .evaluate import ORACLE, evaluate, markdown_table, methods, summarise
+    from .evaluate import ORACLE, evaluate, markdown_table, methods, summarise, summarise_weak_spots
 
     wanted = [n.strip() for n in names.split(",") if n.strip()]
     table = methods(neural="neural" in wanted)
@@ -91,10 +112,11 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
         examples = itertools.islice(examples, limit)
     start = time.perf_counter()
     try:
-        cells = evaluate(examples, table, samples=samples, ks_per_example=ks_per_example, oracle=ORACLE in wanted)
+        result = evaluate(examples, table, samples=samples, ks_per_example=ks_per_example, oracle=ORACLE in wanted)
     except (DatasetError, RuntimeError) as error:
         click.echo(f"error: {error}", err=True)
         sys.exit(1)
+    cells = result.cells
     if not cells:
         click.echo(f"error: no scorable examples in {data_dir} (split {split})", err=True)
         sys.exit(1)
@@ -103,6 +125,9 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
             f"(example x K), {samples} samples each, split '{split}', in {time.perf_counter() - start:.0f} s.", ""]
     for group in summary:
         text += [f"### {group}", "", markdown_table(summary, group), ""]
+    if result.weak_spots:
+        text += ["### weak spots: share of K = 2 samples whose cut lies at the neck (within 0.1)", "",
+                 summarise_weak_spots(result.weak_spots), ""]
     click.echo("\n".join(text))
     if report:
         Path(report).write_text("\n".join(text))
@@ -123,3 +148,36 @@ from .train import export_command, train_command  # noqa: E402  (issue 4: the ne
 
 main.add_command(train_command)
 main.add_command(export_command)
+
+
+@main.command("import-bb")
+@click.option("--root", required=True, type=click.Path(exists=True, file_okay=False),
+              help="Breaking Bad folder: <subset>/<Category>/<object_id>/{fractured_k,mode_k}/piece_i.obj")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Dataset folder to write.")
+@click.option("--tessellations", default=GeneratorConfig.tessellations, show_default=True,
+              type=click.IntRange(min=1), help="Voronoi tessellations (examples) per object.")
+@click.option("--seed", default=0, show_default=True, type=int)
+def import_bb(root: str, out: str, tessellations: int, seed: int) -> None:
+    """Turn real Breaking Bad fractures into examples of the same format as gen-data (resumable)."""
+    from .breakingbad import import_dataset
+
+    try:
+        written = import_dataset(root, out, tessellations=tessellations, seed=seed)
+    except (DatasetError, ValueError) as error:
+        click.echo(f"error: {error}", err=True)
+        sys.exit(1)
+    click.echo(f"wrote {written} examples into {out}", err=True)
+
+
+@main.command("calibrate")
+@click.option("--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--shapes", default=10, show_default=True, type=click.IntRange(min=1),
+              help="Shapes to re-simulate (families in turn).")
+def calibrate_command(data_dir: str, shapes: int) -> None:
+    """Re-simulate stored shapes with variants of the impact thresholds and compare fragment counts."""
+    from .calibration import calibrate, markdown
+
+    rows = calibrate(data_dir, shapes=shapes)
+    click.echo(markdown(rows))
+    for r in rows:
+        click.echo(f"{r['variant']}: fragments 2..20 {r['histogram']}")

@@ -36,7 +36,7 @@ from . import GENERATOR_VERSION
 from .impacts import Fractures, ImpactConfig, simulate
 from .labelling import Labellings, PieceCloud, label_pieces, tessellate
 from .modes import fracture_modes, segment
-from .shapes import FAMILIES, Shape, make_shape
+from .shapes import FAMILIES, Shape, load_mesh, make_shape
 from .tetmesh import TetMesh, from_tets, tetrahedralise
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ class GeneratorConfig:
 
     seed: int = 0
     families: tuple[str, ...] = tuple(FAMILIES)
-    target_tets: int = 1500
+    target_tets: int = 1200
     mode_count: int = 20
     mode_iterations: int = 2
     mode_threshold: float = 0.1
@@ -61,6 +61,7 @@ class GeneratorConfig:
     cells: tuple[int, ...] = (64, 96, 128, 192, 256)
     min_groups: int = 2
     max_groups: int = 20
+    meshes: tuple[str, ...] = ()  # closed mesh files: when given, shape i is meshes[i] instead of a family member
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -75,7 +76,7 @@ class GeneratorConfig:
 
 @dataclass(frozen=True)
 class ShapePlan:
-    """Which shape index i is: id, family, member j of that family, seed and split."""
+    """Which shape index i is: id, family, member j of that family, seed, split and (for a mesh file) its path."""
 
     index: int
     shape_id: str
@@ -83,6 +84,7 @@ class ShapePlan:
     member: int
     seed: int
     split: str
+    source: str = ""
 
 
 FAMILIES_INDEX = {name: i for i, name in enumerate(FAMILIES)}  # seeds use this fixed order, not config.families
@@ -94,11 +96,25 @@ def split_of(member: int) -> str:
 
 
 def plan(index: int, config: GeneratorConfig) -> ShapePlan:
+    if config.meshes:  # real meshes are for evaluation: all "test"
+        seed = int(np.random.SeedSequence([config.seed, 1000, index]).generate_state(1)[0])
+        path = config.meshes[index]
+        return ShapePlan(index, f"mesh_{Path(path).stem}", "mesh", index, seed, "test", str(path))
     f = index % len(config.families)
     member = index // len(config.families)
     family = config.families[f]
     seed = int(np.random.SeedSequence([config.seed, FAMILIES_INDEX[family], member]).generate_state(1)[0])
     return ShapePlan(index, f"{family}_{member:03d}", family, member, seed, split_of(member))
+
+
+def build_shape(family: str, seed: int, source: str = "") -> Shape:
+    """The shape of a plan or of an example's meta (family, shape_seed, source: a mesh file or a Breaking Bad
+    object folder)."""
+    if source and Path(source).is_dir():
+        from .breakingbad import object_solid
+
+        return Shape(family, {}, object_solid(source)[0])
+    return load_mesh(source) if source else make_shape(family, seed)
 
 
 @dataclass(frozen=True)
@@ -242,10 +258,12 @@ def generate_shape(out: Path, index: int, config: GeneratorConfig) -> dict:
     """Make (or finish) shape `index` of the dataset in `out`; returns a summary for progress reports."""
     p = plan(index, config)
     start = time.perf_counter()
-    shape = make_shape(p.family, p.seed)
+    shape = build_shape(p.family, p.seed, p.source)
     base = dict(shape_id=p.shape_id, family=p.family, split=p.split, shape_index=index, shape_member=p.member,
                 shape_seed=p.seed, shape_params=shape.params,
                 landmarks={k: v.tolist() for k, v in shape.landmarks.items()}, generator_version=GENERATOR_VERSION)
+    if p.source:
+        base["source"] = p.source
     physics_path = out / "shapes" / f"{p.shape_id}.npz"
     if physics_path.exists():
         physics = load_physics(physics_path)
@@ -280,7 +298,8 @@ def _done(out: Path, index: int, config: GeneratorConfig) -> bool:
 
 def generate(out: str | Path, shapes: int, *, config: GeneratorConfig = GeneratorConfig(), jobs: int = 1,
              progress: Callable[[int, int, dict], None] | None = None) -> int:
-    """Generate (or resume) `shapes` shapes into `out`; returns how many shapes were made in this call.
+    """Generate (or resume) `shapes` shapes (every mesh of `config.meshes` when given) into `out`; returns how
+    many shapes were made in this call.
 
     progress(done, total, summary) is called after each shape.
     """
@@ -290,10 +309,14 @@ def generate(out: str | Path, shapes: int, *, config: GeneratorConfig = Generato
         for stale in (out / sub).glob(".*.tmp-*"):  # left by a killed run; nothing else writes here now
             stale.unlink()
     manifest = out / "manifest.json"
+    if config.meshes:
+        shapes = len(config.meshes)
     wanted = dict(generator_version=GENERATOR_VERSION, config=config.to_json())
     if manifest.exists():
         found = json.loads(manifest.read_text())
-        if found != wanted:
+        # Compared as configurations, so fields added later with defaults still resume older folders.
+        if found.get("generator_version") != GENERATOR_VERSION or \
+                GeneratorConfig.from_json(found["config"]) != config:
             raise DatasetError(f"{out} was generated with another configuration or generator version; "
                                f"use a new folder (found {found}, wanted {wanted})")
     else:

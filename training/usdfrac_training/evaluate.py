@@ -32,11 +32,10 @@ import numpy as np
 
 from usdfrac.fracture import Fracture, fracture, sample_sites
 
-from .dataset import Example
+from .dataset import Example, build_shape
 from .impacts import canonical
 from .labelling import split_disconnected
 from .modes import fracture_modes, segment
-from .shapes import make_shape
 
 log = logging.getLogger(__name__)
 
@@ -216,7 +215,7 @@ def methods(*, neural: bool = False) -> dict[str, Method]:
 def rebuild_fracture(example: Example) -> Fracture:
     """The usdfrac Fracture an example was made from (shape and sites are deterministic given its meta)."""
     meta = example.meta
-    solid = make_shape(meta["family"], meta["shape_seed"]).solid
+    solid = build_shape(meta["family"], meta["shape_seed"], meta.get("source", "")).solid
     fr = fracture(solid, sample_sites(solid, meta["cells"], seed=meta["site_seed"]))
     centroid = np.array([p.centroid for p in fr.pieces]).reshape(-1, 3)
     if centroid.shape != example.cloud.centroid.shape or not np.allclose(centroid, example.cloud.centroid):
@@ -269,15 +268,40 @@ def score_example(example: Example, fr: Fracture, table: dict[str, Method], *, s
     return out
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    """cells: every method's scores per (example, K); weak_spots: (family, {method: hit rate}) per example that
+    has a "neck" landmark."""
+
+    cells: list[CellScore]
+    weak_spots: list[tuple[str, dict[str, float]]]
+
+
 def evaluate(examples: Iterable[Example], table: dict[str, Method], *, samples: int = 10,
-             ks_per_example: int = 3, oracle: bool = True) -> list[CellScore]:
-    """Scores of every method on every cell of the examples (re-tessellating each example once)."""
-    out = []
+             ks_per_example: int = 3, oracle: bool = True) -> Evaluation:
+    """Scores of every method on every cell of the examples, and the weak-spot check (re-tessellating each
+    example once)."""
+    cells, weak = [], []
     for example in examples:
-        out += score_example(example, rebuild_fracture(example), table, samples=samples,
-                             ks_per_example=ks_per_example, oracle=oracle)
-        log.info("scored %s (%d cells so far)", example.path.name, len(out))
-    return out
+        fr = rebuild_fracture(example)
+        cells += score_example(example, fr, table, samples=samples, ks_per_example=ks_per_example, oracle=oracle)
+        if "neck" in example.meta.get("landmarks", {}):
+            weak.append((example.family, weak_spot_hits(example, fr, table, samples=samples)))
+        log.info("scored %s (%d cells so far)", example.path.name, len(cells))
+    return Evaluation(cells, weak)
+
+
+def summarise_weak_spots(weak: Sequence[tuple[str, dict[str, float]]]) -> str:
+    """Markdown table: per family with a neck, the share of K = 2 samples cut at the neck, per method."""
+    families = sorted({f for f, _ in weak})
+    names = list(dict.fromkeys(name for _, hits in weak for name in hits))
+    lines = ["| family | examples | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+    for family in families + ["overall"]:
+        rows = [hits for f, hits in weak if family in (f, "overall")]
+        values = " | ".join(f"{np.mean([h[n] for h in rows if n in h]):.2f}" if any(n in h for h in rows) else ""
+                            for n in names)
+        lines.append(f"| {family} | {len(rows)} | {values} |")
+    return "\n".join(lines)
 
 
 COLUMNS = ("ari_plausibility", "ari_coverage", "ari_diversity", "ari_pair", "f1_plausibility", "f1_coverage",

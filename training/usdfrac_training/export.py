@@ -25,13 +25,33 @@ log = logging.getLogger(__name__)
 
 def held_out_metrics(model: M.PointTransformerUNet, clouds, *, split: str = "test") -> dict:
     """Set scores on the clouds of one held-out split's shapes, overall and per family."""
-    from usdfrac_training.train import evaluate
+    from usdfrac_training.train import mean_scores, score_cells
 
     held = [c for c in clouds if c.split == split]
-    per_family = {f: evaluate(model, [c for c in held if c.family == f]) for f in sorted({c.family for c in held})}
-    return {"overall": evaluate(model, held), "per_family": per_family, "clouds": len(held),
-            "shapes": len({c.shape_id for c in held}), "split": split,
-            "shape_ids": sorted({c.shape_id for c in held})}
+    cells = score_cells(model, held)
+    per_family = {f: mean_scores([cell for cell in cells if cell[0].family == f])
+                  for f in sorted({c.family for c in held})}
+    return {"overall": mean_scores(cells), "per_family": per_family, "clouds": len(held), "cells": len(cells),
+            "shapes": len({c.shape_id for c in held}), "split": split, "shape_ids": sorted({c.shape_id for c in held})}
+
+
+TEMPERATURES = (1.0, 0.7, 0.5, 0.35, 0.25)
+
+
+def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int = 40) -> dict[float, dict]:
+    """Set scores on (at most `limit`) validation clouds for each sampling temperature T of softmax(logits / T).
+
+    Independent per-piece draws from an uncalibrated P scatter into many small groups (measured: 5x the requested
+    K after the split at T = 1 early in training); a lower T trades diversity for coherent groups."""
+    from usdfrac_training.train import evaluate
+
+    picked = [clouds[i] for i in np.random.default_rng(0).permutation(len(clouds))[:limit]]
+    scores = {}
+    for t in TEMPERATURES:
+        model.temperature = t
+        scores[t] = evaluate(model, picked)
+        log.info("temperature %.2f: %s", t, scores[t])
+    return scores
 
 
 def render_card(card: dict) -> str:
@@ -55,6 +75,8 @@ which refuses the weights unless their SHA-256 matches `model.json`.
   {cfg['strides']}, neighbours {cfg['neighbours']}, share_planes {cfg['share_planes']}, decoder blocks
   {cfg['decoder_blocks']} per stage, LayerNorm, {card['parameters']:,} parameters, up to {cfg['k_max']} groups
 - inputs per piece: centroid in the unit-cube frame of the centroids, {', '.join(card['features'])}; K / k_max
+- sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); chosen on
+  the validation shapes by plausibility + coverage, see model.json)
 - loss: Σ_ij −A log S − (1−A) log(1−S) + 0.1 S with S = P Pᵀ (divided by n²)
 
 ## Training data
@@ -95,26 +117,36 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
     model = M.PointTransformerUNet(config)
     model.load_state_dict(ckpt["model"])
     model.eval()
-    out_dir = Path(out_dir) if out_dir is not None else Path(usdfrac.__file__).parent / "model"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    weights = out_dir / M.WEIGHTS_NAME
-    sha = M.save_model(model, weights)
     if data_dir is not None:
         from usdfrac_training.train import load_clouds
 
         clouds, _ = load_clouds(Path(data_dir))
-        metrics = held_out_metrics(model, clouds, split="test")
+        leaked = sorted({c.shape_id for c in clouds if c.split != "train"} & set(ckpt["train_shapes"]))
+        if leaked:
+            raise ValueError(f"held-out shapes were trained on: {', '.join(leaked)}")
+        validation = [c for c in clouds if c.split == "val"]
+        if not validation:
+            raise ValueError(f"{data_dir} has no validation shapes to choose the sampling temperature on")
+        calibration = calibrate_temperature(model, validation)
+        model.temperature = max(calibration, key=lambda t: calibration[t]["plausibility"] + calibration[t]["coverage"])
+        metrics = dict(held_out_metrics(model, clouds, split="test"), temperature_calibration=calibration)
     else:
         last = ckpt["history"][-1] if ckpt["history"] else {}
         metrics = {"overall": {k: last[k] for k in ("plausibility", "coverage", "diversity") if k in last},
-                   "split": "val", "shape_ids": ckpt["val_shapes"], "shapes": len(ckpt["val_shapes"]),
+                   "split": ckpt["monitor_split"], "shape_ids": ckpt["monitor_shapes"],
+                   "shapes": len(ckpt["monitor_shapes"]),
                    "clouds": "(the run's last evaluation)"}
+    out_dir = Path(out_dir) if out_dir is not None else Path(usdfrac.__file__).parent / "model"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    weights = out_dir / M.WEIGHTS_NAME
+    sha = M.save_model(model, weights)
     card = {
         "format": M.CHECKPOINT_FORMAT, "weights": M.WEIGHTS_NAME, "sha256": sha, "size_bytes": weights.stat().st_size,
         "config": config.to_dict(), "parameters": int(sum(p.numel() for p in model.parameters())),
-        "features": list(FEATURE_NAMES), "date": datetime.date.today().isoformat(), "torch": torch.__version__,
+        "features": list(FEATURE_NAMES), "sampling_temperature": model.temperature, "date": datetime.date.today().isoformat(), "torch": torch.__version__,
         "training": {"args": ckpt["args"], "steps": ckpt["step"], "data": ckpt["data"],
-                     "val_shapes": ckpt["val_shapes"], "history": ckpt["history"]},
+                     "monitor_split": ckpt["monitor_split"], "history": ckpt["history"],
+                     "train_shapes": ckpt["train_shapes"]},
         "held_out_metrics": metrics,
     }
     (out_dir / M.CARD_NAME).write_text(json.dumps(card, indent=2, sort_keys=True, default=_plain) + "\n")

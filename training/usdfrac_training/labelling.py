@@ -105,16 +105,16 @@ def split_disconnected(labels: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     return canonical(connected_components(graph, directed=False)[1])
 
 
-def label_pieces(mesh: TetMesh, tet_labels: np.ndarray, cloud: PieceCloud, *, weights: np.ndarray | None = None,
-                 min_groups: int = 2, max_groups: int = 20) -> Labellings:
-    """Distinct labellings of the pieces of `cloud` by the (f, n_tets) simulated fractures `tet_labels` (with
-    (f,) int `weights`, default 1 each), kept when they carry `min_groups`..`max_groups` groups."""
-    tet = mesh.locate(cloud.centroid)
-    weights = np.ones(len(tet_labels), np.int64) if weights is None else np.asarray(weights)
+def distinct_labellings(rows: np.ndarray, pairs: np.ndarray, *, weights: np.ndarray | None = None,
+                        min_groups: int = 2, max_groups: int = 20) -> Labellings:
+    """Distinct connected labellings from (f, n) raw fragment labels of n pieces (one row per simulated
+    fracture, with (f,) int `weights`, default 1 each), kept when they carry `min_groups`..`max_groups` groups."""
+    rows = np.asarray(rows)
+    weights = np.ones(len(rows), np.int64) if weights is None else np.asarray(weights)
     found: dict[bytes, int] = {}
     labels, first, weight = [], [], []
-    for f, row in enumerate(np.asarray(tet_labels)):
-        lab = split_disconnected(row[tet].astype(np.int64), cloud.pairs)
+    for f, row in enumerate(rows):
+        lab = split_disconnected(row.astype(np.int64), pairs)
         if not min_groups <= lab.max() + 1 <= max_groups:
             continue
         key = lab.astype(np.int16).tobytes()
@@ -125,6 +125,13 @@ def label_pieces(mesh: TetMesh, tet_labels: np.ndarray, cloud: PieceCloud, *, we
         labels.append(lab.astype(np.int16))
         first.append(f)
         weight.append(int(weights[f]))
-    n = len(cloud.volume)
-    return Labellings(np.array(labels, np.int16).reshape(-1, n), np.array(first, np.int32),
+    return Labellings(np.array(labels, np.int16).reshape(-1, rows.shape[1]), np.array(first, np.int32),
                       np.array(weight, np.int32))
+
+
+def label_pieces(mesh: TetMesh, tet_labels: np.ndarray, cloud: PieceCloud, *, weights: np.ndarray | None = None,
+                 min_groups: int = 2, max_groups: int = 20) -> Labellings:
+    """Distinct labellings of the pieces of `cloud` by the (f, n_tets) simulated fractures `tet_labels`: each
+    piece takes the fragment of the tet containing its centroid."""
+    rows = np.asarray(tet_labels)[:, mesh.locate(cloud.centroid)]
+    return distinct_labellings(rows, cloud.pairs, weights=weights, min_groups=min_groups, max_groups=max_groups)

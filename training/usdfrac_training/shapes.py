@@ -301,19 +301,22 @@ def make_shape(family: str, seed: int) -> Shape:
     return Shape(family, params, solid, landmarks)
 
 
-def load_mesh(path: str | Path) -> Shape:
-    """A closed triangle mesh from a file trimesh can read (.obj, .stl, .ply, ...), in the unit-cube frame.
+def load_mesh(path: str | Path, *, normalised: bool = True) -> Shape:
+    """A closed triangle mesh from a file trimesh can read (.obj, .stl, .ply, ...), in the unit-cube frame
+    (or in its own frame with `normalised=False`).
 
     The mesh is passed through manifold3d, which rejects open or non-manifold input with a clear error.
     """
     import trimesh
 
-    mesh = trimesh.load(str(path), force="mesh", process=True)
+    mesh = trimesh.load(str(path), force="mesh", process=True, skip_materials=True)
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)  # texture seams would otherwise leave the mesh open
     manifold = m3d.Manifold(m3d.Mesh(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32)))
     if manifold.status() != m3d.Error.NoError or manifold.is_empty():
         raise ValueError(f"{path}: not a closed manifold mesh ({manifold.status()})")
     solid = solid_from_manifold(manifold)
     if solid.volume < 0:
         solid = Solid(solid.positions, solid.triangles[:, ::-1].copy())
-    solid, _, _ = normalise(solid)
+    if normalised:
+        solid, _, _ = normalise(solid)
     return Shape("mesh", {"path": Path(path).name}, solid)

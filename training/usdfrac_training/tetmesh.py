@@ -4,8 +4,8 @@ Licence choice: this is our own code (Apache-2.0 like the rest of the project) o
 and fTetWild's wrappers pull in large native builds; fracture modes only need a coarse (1-2k tet) volume mesh whose
 faces let the field jump, so a regular split is enough. Cubes alternate between the two mirror-image 5-tet splits
 by the parity of (i + j + k), which makes neighbouring cubes share their face diagonals: the mesh is conforming.
-A tet is kept when its centroid lies inside the solid (2D winding number on manifold3d slices), which resolves features down to
-about half a voxel; then only the largest face-connected component is kept.
+A tet is kept when its centroid lies inside the solid (2D winding number on manifold3d slices), which resolves
+features down to about half a voxel; then only the largest face-connected component is kept.
 """
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ class TetMesh:
         return near[np.arange(len(points)), best]
 
 
-def _inside(points: np.ndarray, solid: Solid) -> np.ndarray:
+def inside(points: np.ndarray, solid: Solid) -> np.ndarray:
     """(p,) bool: which (p, 3) points lie inside the closed `solid`.
 
     Points are grouped by height; each height's manifold3d cross-section is tested with the 2D winding number
@@ -138,12 +138,12 @@ def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3) ->
         dims = np.maximum(np.ceil((hi - lo) / h).astype(int) + 1, 1)
         origin = (lo + hi) / 2 - dims * h / 2
         vertices, tets = _grid_tets(origin, h, dims)
-        inside = _inside(vertices[tets].mean(1), solid)
-        count = int(inside.sum())
+        inside_mask = inside(vertices[tets].mean(1), solid)
+        count = int(inside_mask.sum())
         if abs(count - target_tets) <= 0.15 * target_tets or count == 0:
             break
         h *= (count / target_tets) ** (1 / 3)
-    tets = tets[inside]
+    tets = tets[inside_mask]
     if len(tets) == 0:
         raise ValueError("the solid is thinner than the voxel grid everywhere: no tet kept")
     used, tets = np.unique(tets, return_inverse=True)

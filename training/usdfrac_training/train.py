@@ -8,8 +8,9 @@ physics has no preferred direction) and an anisotropic stretch of the centroids,
 unit-cube frame, exactly as the runtime does (usdfrac.features).
 
 Held-out split by *shape*, the dataset's own (usdfrac_training.dataset.split_of): training uses the "train" shapes
-only, progress is scored on "val" shapes, the model card on "test" shapes; no tessellation of a held-out shape is
-ever seen. Step s draws its batch from `default_rng([seed, s])`: a run is deterministic given its seed and a
+only; progress is scored on "val" shapes (on "test" shapes when a partial dataset has none yet; no checkpoint is
+selected by it); export picks the sampling temperature on "val" and scores the model card on "test". No
+tessellation of a held-out shape is ever seen. Step s draws its batch from `default_rng([seed, s])`: a run is deterministic given its seed and a
 resumed run continues exactly where the killed one stopped (checkpoint = model, optimiser, step, history).
 """
 from __future__ import annotations
@@ -39,9 +40,7 @@ CONFIGS = {"small": M.small_config, "reference": M.reference_config}
 class Cloud:
     """One tessellation of one shape with its ground-truth labellings (deduplicated up to relabelling).
 
-    split is the dataset's split of the shape: "train", "val" (monitored while training) or "test" (the model card).
-
-    centroids (n, 3) unit-cube frame; features (n, F) from usdfrac.features.piece_features; pairs (e, 2) contact
+    split: the dataset's split of the shape, "train", "val" or "test"; centroids (n, 3) unit-cube frame; features (n, F) from usdfrac.features.piece_features; pairs (e, 2) contact
     graph; labellings (m, n) int, each row one physics fracture as carried by the pieces (its K = distinct labels).
     """
 
@@ -56,6 +55,8 @@ class Cloud:
 
 @dataclass(frozen=True)
 class TrainArgs:
+    """Everything that determines a run (stored in its checkpoint; a resume must match)."""
+
     config: str = "small"
     steps: int = 6000
     batch: int = 8  # clouds per step
@@ -109,52 +110,40 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
 # held-out metrics (the set-level scores of the physics-data issue)
 
 
-def adjusted_rand_index(a: np.ndarray, b: np.ndarray) -> float:
-    """ARI of two labellings (n,) (Hubert & Arabie); 1.0 when both put everything in one group."""
-    _, a = np.unique(a, return_inverse=True)
-    _, b = np.unique(b, return_inverse=True)
-    n = len(a)
-    table = np.zeros((a.max() + 1, b.max() + 1))
-    np.add.at(table, (a, b), 1)
-    pairs = lambda x: (x * (x - 1) / 2).sum()  # noqa: E731
-    index, rows, cols, total = pairs(table), pairs(table.sum(1)), pairs(table.sum(0)), n * (n - 1) / 2
-    expected = rows * cols / total if total else 0.0
-    maximum = (rows + cols) / 2
-    return 1.0 if maximum == expected else float((index - expected) / (maximum - expected))
-
-
-def set_scores(samples: list[np.ndarray], truths: list[np.ndarray]) -> dict[str, float]:
-    """plausibility (each sample's best ARI over the truths), coverage (each truth's best over the samples),
-    diversity (1 − mean pairwise ARI among samples)."""
-    ari = np.array([[adjusted_rand_index(s, t) for t in truths] for s in samples])  # (S, T)
-    pair = [adjusted_rand_index(samples[i], samples[j]) for i in range(len(samples))
-            for j in range(i + 1, len(samples))]
-    return {"plausibility": float(ari.max(1).mean()), "coverage": float(ari.max(0).mean()),
-            "diversity": float(1.0 - np.mean(pair)) if pair else 0.0}
-
-
-def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: int = 10,
-             feature_set: str = "all") -> dict[str, float]:
-    """Mean set scores over (held-out cloud, K) cells: P once, `samples` seeded draws, split by contact graph."""
+def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: int = 10, ks_per_cloud: int = 3,
+                feature_set: str = "all") -> list[tuple[Cloud, int, dict]]:
+    """(cloud, K, set scores) per cell (ARI; usdfrac_training.evaluate.set_scores), cells chosen like the harness
+    does (K with at least two ground-truth labellings, at most `ks_per_cloud` per cloud): P once per cell,
+    `samples` draws with seeds 0.. through usdfrac.cluster's sampler and split, exactly as the runtime does."""
     from types import SimpleNamespace
 
     from usdfrac.cluster import sample_labels, split_disconnected
+    from usdfrac_training.evaluate import set_scores
 
     model.eval()
-    scores = []
-    for cloud in clouds:
+    cells = []
+    for index, cloud in enumerate(clouds):
         feats = cloud.features if feature_set == "all" else np.zeros_like(cloud.features)
-        by_k: dict[int, list[np.ndarray]] = {}
-        for labelling in cloud.labellings:
-            by_k.setdefault(len(np.unique(labelling)), []).append(labelling)
-        for k, truths in sorted(by_k.items()):
-            if k > model.config.k_max:
-                continue
+        counts = cloud.labellings.max(axis=1) + 1
+        ks, n = np.unique(counts, return_counts=True)
+        ks = ks[(n >= 2) & (ks <= model.config.k_max)]
+        chosen = np.random.default_rng(index).choice(ks, size=min(ks_per_cloud, len(ks)), replace=False)
+        for k in sorted(chosen.tolist()):
             probs = M.predict(model, cloud.centroids, feats, k)
             contacts = SimpleNamespace(pairs=cloud.pairs)
-            drawn = [split_disconnected(sample_labels(probs, seed=s), contacts) for s in range(samples)]
-            scores.append(set_scores(drawn, truths))
-    return {key: float(np.mean([s[key] for s in scores])) for key in scores[0]} if scores else {}
+            drawn = np.array([split_disconnected(sample_labels(probs, seed=s), contacts) for s in range(samples)])
+            cells.append((cloud, k, set_scores(drawn, cloud.labellings[counts == k])))
+    return cells
+
+
+def mean_scores(cells: list[tuple[Cloud, int, dict]]) -> dict[str, float]:
+    keys = ("plausibility", "coverage", "diversity")
+    return {key: float(np.mean([s[key] for _, _, s in cells])) for key in keys} if cells else {}
+
+
+def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], **kwargs) -> dict[str, float]:
+    """Mean set scores over the cells of `clouds` (see score_cells)."""
+    return mean_scores(score_cells(model, clouds, **kwargs))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -180,10 +169,11 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     torch.set_num_threads(args.threads)
     run_dir.mkdir(parents=True, exist_ok=True)
     train_set = [c for c in clouds if c.split == "train"]
-    held_out = [c for c in clouds if c.split == "val"]
+    monitor = "val" if any(c.split == "val" for c in clouds) else "test"  # a partial dataset may lack "val" shapes
+    held_out = [c for c in clouds if c.split == monitor]
     eval_set = [held_out[i] for i in np.random.default_rng(args.seed).permutation(len(held_out))[:args.eval_clouds]]
-    log.info("%d training clouds (%d shapes), %d validation clouds (%d shapes)", len(train_set),
-             len({c.shape_id for c in train_set}), len(held_out), len({c.shape_id for c in held_out}))
+    log.info("%d training clouds (%d shapes), %d %s clouds (%d shapes) to monitor", len(train_set),
+             len({c.shape_id for c in train_set}), len(held_out), monitor, len({c.shape_id for c in held_out}))
     config = CONFIGS[args.config](len(FEATURE_NAMES))
     torch.manual_seed(args.seed)
     model = M.PointTransformerUNet(config)
@@ -198,6 +188,9 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         optimiser.load_state_dict(ckpt["optimiser"])
         step, history = ckpt["step"], ckpt["history"]
         log.info("resumed at step %d", step)
+    provenance = {"args": dataclasses.asdict(args), "config": config.to_dict(), "data": data_info or {},
+                  "monitor_split": monitor, "train_shapes": sorted({c.shape_id for c in train_set}),
+                  "monitor_shapes": sorted({c.shape_id for c in held_out})}
     running, started, first_step = [], time.perf_counter(), step
     while step < args.steps:
         model.train()
@@ -225,10 +218,8 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
             log.info("step %d  loss %.4f  (%.2f s/step)", step, np.mean(running[-50:]),
                      (time.perf_counter() - started) / (step - first_step))
         if step % args.checkpoint_every == 0 or step == args.steps:
-            _atomic_save({"args": dataclasses.asdict(args), "config": config.to_dict(), "step": step,
-                          "model": model.state_dict(), "optimiser": optimiser.state_dict(), "history": history,
-                          "data": data_info or {}, "val_shapes": sorted({c.shape_id for c in held_out})},
-                         last)
+            _atomic_save(dict(provenance, step=step, model=model.state_dict(), optimiser=optimiser.state_dict(),
+                              history=history), last)
     return last
 
 
@@ -270,8 +261,7 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
 @click.option("--features", "feature_set", type=click.Choice(["all", "xyz"]), default="all", show_default=True,
               help="'xyz' zeroes the per-piece features (ablation).")
 def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set):
-    """Train the neural clustering model (resumable, deterministic given --seed)."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dir)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set)
@@ -290,6 +280,5 @@ def export_command(run_dir, data_dir, out_dir):
     """Write the run's weights with a model card (checksum, metrics) where usdfrac loads them."""
     from usdfrac_training.export import export_run
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     card = export_run(run_dir / "last.pt", out_dir=out_dir, data_dir=data_dir)
     click.echo(f"wrote {card['weights']} ({card['size_bytes']} bytes, sha256 {card['sha256']})")

@@ -29,6 +29,7 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:levels": 1,
     "usdfrac:collisionApproximation": "convexHull",
     "usdfrac:repair": "repair",
+    "usdfrac:subdivision": "refined",
 }
 ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
     "usdfrac:clustering": ("neural", "kmeans", "voronoi"),
@@ -42,6 +43,7 @@ ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
         "none",
     ),
     "usdfrac:repair": ("repair", "strict"),
+    "usdfrac:subdivision": ("refined", "cage"),
 }
 INTERIOR_MATERIAL_REL = "usdfrac:interiorMaterial"
 

@@ -1,0 +1,90 @@
+"""The evaluation harness: similarities, set-level scores, the baselines and the command line."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from click.testing import CliRunner
+
+from usdfrac_training import evaluate as E
+from usdfrac_training.cli import main
+from usdfrac_training.dataset import iter_dataset
+
+
+def test_ari_and_f1_known_values_and_permutation_invariance():
+    a, b = np.array([0, 0, 1, 1]), np.array([0, 0, 1, 2])
+    np.testing.assert_allclose(E.ari(a, b), 4 / 7)  # sklearn's adjusted_rand_score gives 0.5714...
+    np.testing.assert_allclose(E.pair_f1(b, a), 2 * 1 / (1 + 2))
+    assert E.ari(a, 1 - a) == 1.0 and E.pair_f1(a, 1 - a) == 1.0
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(5, size=500), rng.integers(5, size=500)
+    assert abs(E.ari(x, y)) < 0.02
+
+
+def test_dedup_is_up_to_relabelling():
+    sets = E.dedup([np.array([0, 0, 1]), np.array([1, 1, 0]), np.array([0, 1, 1])])
+    assert len(sets) == 2
+
+
+def test_set_scores_and_the_oracle_never_matches_itself():
+    truths = np.array([[0, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1], [0, 1, 1, 1, 1, 1]])
+    perfect = E.set_scores(truths, truths)
+    assert perfect["plausibility"] == 1.0 and perfect["coverage"] == 1.0
+    oracle = E.set_scores(truths, truths, exclude=np.eye(3, dtype=bool))
+    assert oracle["plausibility"] < 1.0 and oracle["coverage"] < 1.0
+    same = E.set_scores(np.repeat(truths[:1], 4, axis=0), truths)
+    assert same["diversity"] == 0.0 and same["plausibility"] == 1.0 and same["coverage"] < 1.0
+
+
+def test_merge_atoms_reaches_k_connected_groups():
+    # A chain of 6 pieces: merging keeps groups contiguous.
+    pairs = np.array([[i, i + 1] for i in range(5)])
+    area, volume = np.ones(5), np.ones(6)
+    for rng in (None, np.random.default_rng(0)):
+        labels = E.merge_atoms(np.arange(6), pairs, area, volume, 3, rng=rng)
+        assert labels.max() + 1 == 3
+        assert (np.diff(labels) >= 0).all()
+
+
+def test_every_method_scores_the_tiny_dataset(tiny_dataset):
+    examples = list(iter_dataset(tiny_dataset))[:1]
+    result = E.evaluate(examples, E.methods(), samples=3, ks_per_example=1)
+    cells = result.cells
+    assert result.weak_spots and "modes-graph" in result.weak_spots[0][1]  # dumbbells have a neck
+    assert "| dumbbell |" in E.summarise_weak_spots(result.weak_spots)
+    names = {c.method for c in cells}
+    assert {"voronoi", "kmeans", "modes-graph", "modes-graph-random", "random", "oracle", "ground truth"} <= names
+    summary = E.summarise(cells)
+    assert summary["overall"]["modes-graph"]["ari_diversity"] == 0.0  # deterministic
+    for name in names - {"ground truth"}:
+        row = summary["overall"][name]
+        assert -1.0 <= row["ari_plausibility"] <= 1.0 and 0.0 <= row["f1_coverage"] <= 1.0
+
+
+def test_every_command_has_help():
+    runner = CliRunner()
+    names = main.list_commands(None)
+    assert {"gen-data", "eval", "stats", "calibrate", "import-bb", "train", "export"} <= set(names)
+    for name in names:
+        result = runner.invoke(main, [name, "--help"])
+        assert result.exit_code == 0 and main.get_command(None, name).help and len(result.output) > 50, name
+
+
+def test_eval_and_stats_commands(tiny_dataset, tmp_path):
+    runner = CliRunner()
+    report, scores = tmp_path / "EVAL.md", tmp_path / "cells.json"
+    result = runner.invoke(main, ["eval", "--data", str(tiny_dataset), "--split", "all", "--limit", "1",
+                                  "--samples", "2", "--ks-per-example", "1", "--methods", "voronoi,oracle",
+                                  "--report", str(report), "--json", str(scores)])
+    assert result.exit_code == 0, result.output
+    assert "| voronoi |" in report.read_text() and json.loads(scores.read_text())
+    bad = runner.invoke(main, ["eval", "--data", str(tiny_dataset), "--methods", "nope"])
+    assert bad.exit_code == 2 and "unknown method" in bad.output
+    stats = runner.invoke(main, ["stats", "--data", str(tiny_dataset)])
+    assert stats.exit_code == 0 and "4 examples" in stats.output
+
+
+def test_calibrate_command_compares_variants(tiny_dataset):
+    result = CliRunner().invoke(main, ["calibrate", "--data", str(tiny_dataset), "--shapes", "2"])
+    assert result.exit_code == 0, result.output
+    assert "| default |" in result.output and "plain field" in result.output
