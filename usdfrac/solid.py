@@ -38,6 +38,10 @@ class Solid:
 
     @property
     def volume(self) -> float:
-        """Signed volume by the divergence theorem (positive for outward orientation)."""
-        a, b, c = (self.positions[self.triangles[:, k]] for k in range(3))
+        """Signed volume by the divergence theorem (positive for outward orientation).
+
+        Tetrahedra are taken from the mean point, not the origin: far from the origin the plain
+        sum cancels large terms and loses digits."""
+        reference = self.positions.mean(axis=0)
+        a, b, c = (self.positions[self.triangles[:, k]] - reference for k in range(3))
         return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
