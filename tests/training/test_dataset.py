@@ -69,7 +69,6 @@ def test_splits_are_by_shape():
     assert {p.family for p in plans if p.split == "test"} == set(config.families)
 
 
-@pytest.mark.slow
 def test_two_jobs_give_the_same_files_as_one(tmp_path, tiny_config, tiny_dataset):
     D.generate(tmp_path / "two", 2, config=tiny_config, jobs=2)
     assert _tree(tmp_path / "two") == _tree(tiny_dataset)

@@ -87,11 +87,13 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
 @click.option("--ks-per-example", default=3, show_default=True, type=click.IntRange(min=1),
               help="Group counts K scored per example.")
 @click.option("--limit", default=0, type=click.IntRange(min=0), help="Score at most this many examples (0: all).")
+@click.option("--tessellations", default=0, type=click.IntRange(min=0),
+              help="Score only the first N tessellations of each shape (0: all).")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the tables as markdown here.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Write the per-cell scores as JSON here.")
 def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_example: int, limit: int,
-                 report: str | None, json_path: str | None) -> None:
+                 tessellations: int, report: str | None, json_path: str | None) -> None:
     """Score clustering methods against the physics labels: set-level plausibility, coverage, diversity."""
     import dataclasses
     import itertools
@@ -108,6 +110,8 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
         raise click.UsageError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(table)}, {ORACLE}")
     table = {n: table[n] for n in wanted if n != ORACLE}
     examples = iter_dataset(data_dir, split=None if split == "all" else split)
+    if tessellations:
+        examples = (e for e in examples if e.meta["tessellation"] < tessellations)
     if limit:
         examples = itertools.islice(examples, limit)
     start = time.perf_counter()

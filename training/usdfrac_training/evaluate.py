@@ -35,7 +35,7 @@ from usdfrac.fracture import Fracture, fracture, sample_sites
 from .dataset import Example, build_shape
 from .impacts import canonical
 from .labelling import split_disconnected
-from .modes import fracture_modes, segment
+from .modes import iter_modes, segment
 
 log = logging.getLogger(__name__)
 
@@ -132,38 +132,43 @@ def random_labels(fr: Fracture, k: int, seed: int) -> np.ndarray:
 
 @dataclass
 class PieceGraphModes:
-    """Fracture modes on the piece contact graph, computed once per Fracture (methods see many K and seeds)."""
+    """Fracture modes on the piece contact graph of one Fracture at a time, computed lazily: methods see many K
+    and seeds, and a prefix of a few modes usually gives enough atoms (each LP costs ~0.1-0.3 s at 256 pieces)."""
 
     count: int = 20
     iterations: int = 2
-    _cache: dict = field(default_factory=dict, repr=False)
+    _state: tuple | None = field(default=None, repr=False)
 
-    def modes(self, fr: Fracture) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(values (k, n), pairs (e, 2), contact area (e,), volume (n,)) of `fr`, cached by identity."""
-        key = id(fr)
-        if key not in self._cache or self._cache[key][0] is not fr:
+    def _graph(self, fr: Fracture):
+        if self._state is None or self._state[0] is not fr:
             volume = np.array([p.volume for p in fr.pieces])
             centroid = np.array([p.centroid for p in fr.pieces])
             pairs, area = np.asarray(fr.contacts.pairs), np.asarray(fr.contacts.area)
-            values = fracture_modes(volume, pairs, area, centroid, count=self.count,
-                                    iterations=self.iterations).values
-            self._cache = {key: (fr, (values, pairs, area, volume))}  # one Fracture at a time: bounded memory
-        return self._cache[key][1]
+            modes = iter_modes(volume, pairs, area, centroid, count=self.count, iterations=self.iterations)
+            self._state = (fr, pairs, area, volume, modes, [])
+        return self._state[1:]
 
     def prefix_atoms(self, fr: Fracture, k: int) -> np.ndarray:
-        values, pairs, _, _ = self.modes(fr)
-        for j in range(1, len(values) + 1):
-            atoms = segment(values[:j], pairs)
+        """Atoms of the shortest prefix of modes giving at least `k` of them (all modes when none does)."""
+        pairs, _, _, modes, values = self._graph(fr)
+        j = 1
+        while True:
+            while len(values) < j:
+                mode = next(modes, None)
+                if mode is None:
+                    return segment(np.array(values), pairs)
+                values.append(mode[0])
+            atoms = segment(np.array(values[:j]), pairs)
             if atoms.max() + 1 >= k:
-                break
-        return atoms
+                return atoms
+            j += 1
 
     def deterministic(self, fr: Fracture, k: int, seed: int) -> np.ndarray:
-        _, pairs, area, volume = self.modes(fr)
+        pairs, area, volume, _, _ = self._graph(fr)
         return merge_atoms(self.prefix_atoms(fr, k), pairs, area, volume, k)
 
     def randomised(self, fr: Fracture, k: int, seed: int) -> np.ndarray:
-        _, pairs, area, volume = self.modes(fr)
+        pairs, area, volume, _, _ = self._graph(fr)
         return merge_atoms(self.prefix_atoms(fr, 2 * k), pairs, area, volume, k, rng=np.random.default_rng(seed))
 
 

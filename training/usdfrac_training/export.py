@@ -54,6 +54,12 @@ def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int =
     return scores
 
 
+def _data_summary(data: dict) -> str:
+    counts = ", ".join(f"{k} {data[k]}" for k in ("clouds", "shapes", "labellings") if k in data)
+    return (f"- folder `{data.get('folder')}`, generator version {data.get('generator_version')}: {counts}; shapes per "
+            f"split {data.get('splits')}\n- generator configuration: `{json.dumps(data.get('config'), sort_keys=True)}`")
+
+
 def render_card(card: dict) -> str:
     cfg, metrics = card["config"], card["held_out_metrics"]
     rows = [("overall", metrics.get("overall", {}))] + sorted(metrics.get("per_family", {}).items())
@@ -76,12 +82,12 @@ which refuses the weights unless their SHA-256 matches `model.json`.
   {cfg['decoder_blocks']} per stage, LayerNorm, {card['parameters']:,} parameters, up to {cfg['k_max']} groups
 - inputs per piece: centroid in the unit-cube frame of the centroids, {', '.join(card['features'])}; K / k_max
 - sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); chosen on
-  the validation shapes by plausibility + coverage, see model.json)
+  the validation shapes as the one with the best coverage, see model.json)
 - loss: Σ_ij −A log S − (1−A) log(1−S) + 0.1 S with S = P Pᵀ (divided by n²)
 
 ## Training data
 
-{json.dumps(card['training']['data'], indent=2, sort_keys=True)}
+{_data_summary(card['training']['data'])}
 
 Scored on the "{metrics.get('split')}" split of the dataset ({metrics.get('shapes')} shapes, {metrics.get('clouds')}
 clouds, never trained on): {', '.join(metrics.get('shape_ids', []))}
@@ -128,7 +134,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
         if not validation:
             raise ValueError(f"{data_dir} has no validation shapes to choose the sampling temperature on")
         calibration = calibrate_temperature(model, validation)
-        model.temperature = max(calibration, key=lambda t: calibration[t]["plausibility"] + calibration[t]["coverage"])
+        model.temperature = max(calibration, key=lambda t: (calibration[t]["coverage"], t))
         metrics = dict(held_out_metrics(model, clouds, split="test"), temperature_calibration=calibration)
     else:
         last = ckpt["history"][-1] if ckpt["history"] else {}

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 import scipy.sparse as sp
@@ -79,15 +80,10 @@ def _solve(objective, a_eq, b_eq, n) -> np.ndarray | None:
     return None
 
 
-def fracture_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray, *,
-                   count: int = 20, iterations: int = 3, tolerance: float = 1e-6) -> Modes:
-    """The first `count` scalar fracture modes of a cell graph.
-
-    volume:   (n,) cell volumes (the diagonal of M)
-    pairs:    (m, 2) int, cells sharing a face
-    weight:   (m,) shared face areas
-    centroid: (n, 3) cell centroids (only for the Laplacian of the starting guesses)
-    """
+def iter_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray, *,
+               count: int = 20, iterations: int = 3, tolerance: float = 1e-6) -> Iterator[tuple[np.ndarray, int]]:
+    """The scalar fracture modes of a cell graph one at a time, as (mode (n,), LP failures while computing it),
+    the constant first; at most `count` (fewer when starting guesses run out). Arguments as `fracture_modes`."""
     n, m = len(volume), len(pairs)
     diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
                                                            np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
@@ -95,6 +91,7 @@ def fracture_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, ce
     objective = np.r_[np.zeros(n), weight, weight]
     guesses = starting_guesses(volume, pairs, weight, centroid, min(n - 1, count + 6))
     modes = [np.ones(n)]
+    yield modes[0], 0
     failures = 0
     for guess in guesses[1:]:
         if len(modes) == count:
@@ -119,9 +116,24 @@ def fracture_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, ce
             log.warning("dropping a starting guess whose first LP failed")
             continue
         modes.append(u)
-    values = np.array(modes)
+        yield u, failures
+        failures = 0
+
+
+def fracture_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray, *,
+                   count: int = 20, iterations: int = 3, tolerance: float = 1e-6) -> Modes:
+    """The first `count` scalar fracture modes of a cell graph.
+
+    volume:   (n,) cell volumes (the diagonal of M)
+    pairs:    (m, 2) int, cells sharing a face
+    weight:   (m,) shared face areas
+    centroid: (n, 3) cell centroids (only for the Laplacian of the starting guesses)
+    """
+    found = list(iter_modes(volume, pairs, weight, centroid, count=count, iterations=iterations,
+                            tolerance=tolerance))
+    values = np.array([u for u, _ in found])
     energy = np.abs(values[:, pairs[:, 0]] - values[:, pairs[:, 1]]) @ weight
-    return Modes(values, energy, failures)
+    return Modes(values, energy, sum(f for _, f in found))
 
 
 def segment(values: np.ndarray, pairs: np.ndarray, *, threshold: float = 0.1) -> np.ndarray:
