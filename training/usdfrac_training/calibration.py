@@ -9,11 +9,12 @@ fragment counts spread over 2-20, and how often an impact breaks the shape acros
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 
-from .dataset import load_physics
+from .dataset import GeneratorConfig, load_physics
 from .impacts import ImpactConfig, simulate
 from .modes import segment
 
@@ -30,9 +31,13 @@ def _majority(labels: np.ndarray, region: np.ndarray, volume: np.ndarray) -> int
     return int(np.argmax(np.bincount(labels[region], volume[region])))
 
 
-def calibrate(folder: str | Path, *, shapes: int = 10, base: ImpactConfig = ImpactConfig()) -> list[dict]:
-    """One row per variant: fractures per shape, fragment-count histogram (2..20), and the share of impacts
-    (weighted by multiplicity) that break across the cheapest cut."""
+def calibrate(folder: str | Path, *, shapes: int = 10, base: ImpactConfig | None = None) -> list[dict]:
+    """One row per variant of `base` (default: the dataset's own impact configuration): fractures per shape,
+    fragment-count histogram (2..20), and the share of impacts (weighted by multiplicity) that break across the
+    cheapest cut."""
+    if base is None:
+        manifest = json.loads((Path(folder) / "manifest.json").read_text())
+        base = GeneratorConfig.from_json(manifest["config"]).impacts
     paths = sorted((Path(folder) / "shapes").glob("*.npz"))
     by_family: dict[str, list[Path]] = {}
     for p in paths:

@@ -276,9 +276,14 @@ def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every,
               help="Dataset to score the held-out shapes on for the model card (default: the run's last eval).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Default: the usdfrac package's model/ folder.")
-def export_command(run_dir, data_dir, out_dir):
+@click.option("--comparison", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Markdown report of `usdfrac-train eval` (neural beside the baselines) to quote in the card.")
+def export_command(run_dir, data_dir, out_dir, comparison):
     """Write the run's weights with a model card (checksum, metrics) where usdfrac loads them."""
     from usdfrac_training.export import export_run
 
-    card = export_run(run_dir / "last.pt", out_dir=out_dir, data_dir=data_dir)
+    try:
+        card = export_run(run_dir / "last.pt", out_dir=out_dir, data_dir=data_dir, comparison=comparison)
+    except (OSError, ValueError) as error:
+        raise click.ClickException(str(error)) from error
     click.echo(f"wrote {card['weights']} ({card['size_bytes']} bytes, sha256 {card['sha256']})")
