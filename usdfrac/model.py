@@ -37,6 +37,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
+from .report import InputError
+
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "usdfrac-model/1"
@@ -360,8 +362,8 @@ def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, 
 # 4. checkpoints
 
 
-class ModelLoadError(RuntimeError):
-    """The model weights are missing, corrupt, or do not match their model card."""
+class ModelLoadError(InputError):
+    """The model weights are missing, corrupt, or do not match their model card (exit code 2)."""
 
 
 def sha256_file(path: Path) -> str:
@@ -421,6 +423,13 @@ def shipped_model() -> PointTransformerUNet:
     folder = resources.files("usdfrac") / "model"
     with resources.as_file(folder / WEIGHTS_NAME) as weights, resources.as_file(folder / CARD_NAME) as card:
         return load_model(weights, card=card)
+
+
+def shipped_checksum() -> str:
+    """SHA-256 of the shipped weights, verified against the model card (part of usdfrac's cache key)."""
+    shipped_model()  # verifies the file against the card, or raises ModelLoadError
+    card = resources.files("usdfrac") / "model" / CARD_NAME
+    return json.loads(card.read_text())["sha256"]
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -349,6 +349,8 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     except PrimError as error:
         result.status = "failed"
         result.issues.append(error.issue)
+    except InputError:  # unusable model weights: the whole run stops with exit code 2
+        raise
     except OSError as error:  # a full disk, a read-only folder: what was written before stays whole
         result.status = "failed"
         result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
