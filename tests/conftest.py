@@ -1,61 +1,7 @@
-"""Shared helpers: small real USD scenes built on the fly with manifold3d solids."""
-from __future__ import annotations
-
-import sys
-from pathlib import Path
-
-import numpy as np
+"""Fixtures shared by the tests; the helper functions live in usd_helpers.py."""
 import pytest
 
-import usdfrac  # noqa: F401  (registers the schema before any stage is opened)
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
-
-ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).resolve().parent / "data"
-sys.path.insert(0, str(ROOT / "samples"))
-
-
-def manifold_arrays(manifold):
-    mesh = manifold.to_mesh64()
-    return np.asarray(mesh.vert_properties)[:, :3].copy(), np.asarray(mesh.tri_verts, dtype=np.int64).copy()
-
-
-def add_mesh(stage, path, points, triangles, *, left_handed=False, translate=None, uvs=True):
-    """Define a triangle Mesh prim; leftHanded meshes get their winding reversed so the solid is the same."""
-    mesh = UsdGeom.Mesh.Define(stage, path)
-    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-    faces = triangles[:, ::-1] if left_handed else triangles
-    if left_handed:
-        mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
-    if translate is not None:
-        mesh.AddTranslateOp().Set(Gf.Vec3d(*translate))
-    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(points, dtype=np.float32)))
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(faces)))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(faces, dtype=np.int32).ravel()))
-    if uvs:
-        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                     UsdGeom.Tokens.faceVarying)
-        corner = np.asarray(points)[faces][:, :, :2]
-        st.Set(Vt.Vec2fArray.FromNumpy(corner.reshape(-1, 2).astype(np.float32)))
-    return mesh
-
-
-def tag_prim(prim, **values):
-    prim.ApplyAPI("UsdFracFractureAPI")
-    types = {"cellCount": Sdf.ValueTypeNames.Int, "groupCount": Sdf.ValueTypeNames.Int,
-             "seeds": Sdf.ValueTypeNames.IntArray, "clustering": Sdf.ValueTypeNames.Token,
-             "density": Sdf.ValueTypeNames.Float, "levels": Sdf.ValueTypeNames.Int}
-    for name, value in values.items():
-        prim.CreateAttribute(f"usdfrac:{name}", types[name]).Set(value)
-
-
-def new_stage(path: Path | None = None):
-    stage = Usd.Stage.CreateNew(str(path)) if path else Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    world = UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(world.GetPrim())
-    return stage
+from usd_helpers import manifold_arrays
 
 
 @pytest.fixture

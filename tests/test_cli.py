@@ -7,7 +7,7 @@ from pxr import Usd, UsdGeom
 
 from usdfrac.cli import main
 
-from conftest import add_mesh, new_stage
+from usd_helpers import add_mesh, new_stage
 
 
 def run(*args):

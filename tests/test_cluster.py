@@ -9,7 +9,7 @@ from usdfrac.cluster import cluster_seeds, renumber, sample_labels, split_discon
 from usdfrac.fracture import fracture, sample_sites
 from usdfrac.solid import Solid
 
-from conftest import manifold_arrays
+from usd_helpers import manifold_arrays
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ from usdfrac.discover import SourceMesh, discover, find_tagged_prims
 from usdfrac.extract import extract_solid, triangulate
 from usdfrac.report import PrimError
 
-from conftest import add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import add_mesh, manifold_arrays, new_stage, tag_prim
 
 
 def asset_file(tmp_path, name="asset.usda"):

@@ -23,7 +23,7 @@ from usdfrac.extract import extract
 from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
 from usdfrac.report import PrimError
 
-from conftest import add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import add_mesh, manifold_arrays, new_stage, tag_prim
 
 EXAMPLES = int(os.environ.get("USDFRAC_FUZZ_EXAMPLES", "600"))
 FUZZ = settings(max_examples=EXAMPLES, derandomize=not os.environ.get("USDFRAC_FUZZ_RANDOM"), database=None,

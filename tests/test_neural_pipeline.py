@@ -14,7 +14,7 @@ from usdfrac.cli import main
 from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK
 
 from build_samples import hourglass
-from conftest import add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import add_mesh, manifold_arrays, new_stage, tag_prim
 
 
 def neural_scene(tmp_path):

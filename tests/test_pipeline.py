@@ -11,7 +11,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation
 import usdfrac
 from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED
 
-from conftest import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
 
 
 def build_props(tmp_path, *, cells=16, groups=3, seeds=(0, 1)):

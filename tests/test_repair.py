@@ -17,7 +17,7 @@ from usdfrac.extract import extract
 from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
 from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED, PrimError
 
-from conftest import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
 from objfile import mesh_file, read_obj
 
 

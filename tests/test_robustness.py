@@ -20,7 +20,7 @@ from usdfrac.discover import SourceMesh
 from usdfrac.extract import extract
 from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED
 
-from conftest import ROOT, add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import ROOT, add_mesh, manifold_arrays, new_stage, tag_prim
 
 
 def folder_bytes(folder):

@@ -8,7 +8,7 @@ import usdfrac
 from usdfrac import schema
 from usdfrac.discover import read_params
 
-from conftest import ROOT
+from usd_helpers import ROOT
 
 
 def test_generated_files_are_current():

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import logging
 from dataclasses import dataclass
@@ -37,7 +36,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from .report import InputError
+from .report import InputError, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -364,14 +363,6 @@ def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, 
 
 class ModelLoadError(InputError):
     """The model weights are missing, corrupt, or do not match their model card (exit code 2)."""
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def save_model(model: PointTransformerUNet, path: Path) -> str:

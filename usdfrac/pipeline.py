@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import __version__
-from .report import ERROR, WARNING, Issue, InputError, PrimError, PrimResult, Report
+from .report import ERROR, WARNING, Issue, InputError, PrimError, PrimResult, Report, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -53,14 +53,6 @@ def tool_versions() -> dict:
         except PackageNotFoundError:
             versions[package] = None
     return versions
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def content_hash(solid, params, seed: int, model_checksum: str) -> str:
@@ -181,7 +173,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     report = Report(tool=tool_versions(), output=str(output_path))
     for layer in sorted(stage.GetUsedLayers(), key=lambda l: l.identifier):
         if layer.realPath and Path(layer.realPath).is_file():
-            report.inputs.append({"path": layer.realPath, "sha256": file_sha256(Path(layer.realPath))})
+            report.inputs.append({"path": layer.realPath, "sha256": sha256_file(layer.realPath)})
     info = discover.stage_info(stage)
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
     tagged, issues = discover.discover(stage, time=time_code, seeds=tuple(seeds) if seeds else None)

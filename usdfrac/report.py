@@ -5,6 +5,7 @@ and goes on with the other prims. Exit codes are stable (documented in the READM
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -17,6 +18,15 @@ EXIT_INTERNAL_ERROR = 3  # a bug: please report it with the JSON report
 
 ERROR = "error"
 WARNING = "warning"
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes (inputs in the report, model weights against their card)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
