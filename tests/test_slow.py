@@ -1,0 +1,59 @@
+"""Slow checks, run in CI by `make test-slow`: a large fracture's invariants, the benchmarks' smoke runs,
+and every closed real mesh of the shared asset collection through `usdfrac process`."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from manifold3d import Error, Manifold
+
+from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
+from usdfrac.solid import Solid
+
+from usd_helpers import ROOT, manifold_arrays
+
+pytestmark = pytest.mark.slow
+SHARED_MESHES = ROOT.parent / "shared" / "assets" / "meshes"
+
+
+def test_large_fracture_keeps_its_invariants():
+    """1,024 cells of a 200k-triangle sphere, as in the benchmark."""
+    points, triangles = manifold_arrays(Manifold.sphere(1.0, 632))
+    assert len(triangles) > 190_000
+    solid = Solid(points, triangles)
+    result = fracture(solid, sample_sites(solid, 1024, seed=0))
+    assert len(result.pieces) >= 1024
+    assert all(piece_to_manifold(p).status() == Error.NoError for p in result.pieces)
+    assert sum(p.volume for p in result.pieces) == pytest.approx(solid.volume, rel=1e-9)
+    assert (result.contacts.area > 0).all() and (result.contacts.pairs[:, 0] < result.contacts.pairs[:, 1]).all()
+
+
+@pytest.mark.parametrize("script", ["fracture.py --quick", "cluster.py --repeats 1"])
+def test_benchmarks_run_and_print_ratios(script):
+    name, *args = script.split()
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / name), *args], capture_output=True, text=True,
+                         timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "MiB" in run.stdout  # peak memory is reported next to the times
+
+
+@pytest.mark.skipif(not SHARED_MESHES.is_dir(), reason="../shared/assets is not beside this clone")
+@pytest.mark.parametrize("name", ["cheburashka", "cow", "fandisk", "homer", "rocker-arm", "spot"])
+def test_closed_real_meshes_process(tmp_path, name):
+    from click.testing import CliRunner
+
+    from usdfrac.cli import main
+
+    trimesh = pytest.importorskip("trimesh")
+    mesh = trimesh.load(SHARED_MESHES / f"{name}.obj", force="mesh", process=False)
+    from usd_helpers import add_mesh, new_stage, tag_prim
+    from pxr import UsdGeom
+
+    stage = new_stage(tmp_path / "scene.usda")
+    prop = UsdGeom.Xform.Define(stage, f"/World/Prop").GetPrim()
+    tag_prim(prop, cellCount=128, groupCount=6, seeds=[0, 1])
+    add_mesh(stage, "/World/Prop/Geom", np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64), uvs=False)
+    stage.Save()
+    result = CliRunner().invoke(main, ["process", str(tmp_path / "scene.usda"), "--report", str(tmp_path / "r.json")])
+    assert result.exit_code == 0, result.output
