@@ -53,10 +53,10 @@ def time_config(config: M.ModelConfig, n: int, repeats: int) -> dict[str, float]
     return {"neighbourhoods": prep, "forward": forward, "total": prep + forward}
 
 
-def peak_memory_mib(name: str) -> float:
-    """Max RSS of a fresh process that runs the config at the largest N."""
+def peak_memory_mib(name: str) -> dict[str, float]:
+    """Max RSS of a fresh process that runs the config at the largest N, and its growth over the imports alone."""
     out = subprocess.run([sys.executable, __file__, "--peak", name], capture_output=True, text=True, check=True)
-    return json.loads(out.stdout)["peak_mib"]
+    return json.loads(out.stdout)
 
 
 def main() -> None:
@@ -66,8 +66,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.peak:
-        time_config(configs()[args.peak], max(SIZES), 1)
-        print(json.dumps({"peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+        config = configs()[args.peak]
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # python + torch + usdfrac imported
+        time_config(config, max(SIZES), 1)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(json.dumps({"peak_mib": peak, "above_imports_mib": peak - before}))
         return
     cfgs = configs()
     params = {k: sum(p.numel() for p in M.PointTransformerUNet(c).parameters()) for k, c in cfgs.items()}
@@ -79,8 +82,9 @@ def main() -> None:
         cell = lambda t: f"{t['total'] * 1e3:7.1f} ({t['neighbourhoods'] * 1e3:5.1f} + {t['forward'] * 1e3:6.1f})"  # noqa: E731
         print(f"{n:>5} | {cell(s):>24} | {cell(r):>26} | {r['total'] / s['total']:6.2f}x")
     mem = {k: peak_memory_mib(k) for k in cfgs}
-    print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']:.0f} MiB, reference {mem['reference']:.0f} MiB "
-          f"({mem['reference'] / mem['shipped']:.2f}x)")
+    print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']['peak_mib']:.0f} MiB "
+          f"(+{mem['shipped']['above_imports_mib']:.0f} over the imports), reference {mem['reference']['peak_mib']:.0f} "
+          f"MiB (+{mem['reference']['above_imports_mib']:.0f})")
 
 
 if __name__ == "__main__":

@@ -428,11 +428,12 @@ def shipped_checksum() -> str:
 
 
 def group_probabilities(fracture, group_count: int, *, model: PointTransformerUNet | None = None,
-                        threads: int = 1) -> np.ndarray:
+                        threads: int = 1, temperature: float | None = None) -> np.ndarray:
     """(n, group_count) float64: per piece of `fracture` (usdfrac.fracture.Fracture), the probability of each group.
 
     Rows sum to 1: the distribution to sample each piece's group from, softmax(logits / T) with the model's
-    calibrated temperature T (see the model card). Deterministic (the caller samples per seed). Uses `threads` torch
+    calibrated temperature T (see the model card) unless `temperature` is given (a sampler that smooths its draws
+    wants a warmer T than independent draws do). Deterministic (the caller samples per seed). Uses `threads` torch
     threads and restores the previous setting.
     """
     from usdfrac.features import features_from_fracture
@@ -443,6 +444,6 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
     torch.set_num_threads(threads)
     try:
         model.eval()
-        return predict(model, xyz, features, group_count)
+        return predict(model, xyz, features, group_count, temperature=temperature)
     finally:
         torch.set_num_threads(previous)
