@@ -5,7 +5,7 @@ from manifold3d import Manifold
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from usdfrac.cluster import cluster_seeds, renumber, sample_labels, split_disconnected
+from usdfrac.cluster import cluster_seeds, renumber, sample_labels, smooth_labels, split_disconnected
 from usdfrac.fracture import fracture, sample_sites
 from usdfrac.solid import Solid
 
@@ -83,3 +83,20 @@ def test_renumber_and_sampling():
 def test_unknown_method_is_named(bar):
     with pytest.raises(ValueError, match="unknown clustering method 'magic'"):
         cluster_seeds(bar, 2, method="magic", seeds=[0])
+
+
+def test_smoothing_removes_a_lone_piece_and_keeps_large_groups(bar):
+    x = np.array([p.centroid[0] for p in bar.pieces])
+    labels = (x > 2).astype(int)
+    lone = int(np.argmin(np.abs(x - 1.0)))  # a piece deep inside group 0
+    noisy = labels.copy()
+    noisy[lone] = 1
+    smoothed = smooth_labels(noisy, bar.contacts, passes=1)
+    assert smoothed[lone] == 0
+    assert np.array_equal(smooth_labels(labels, bar.contacts, passes=2), labels)  # a clean split stays
+
+
+def test_neural_sampling_keeps_the_requested_count_near_k(bar):
+    labels = cluster_seeds(bar, 3, method="neural", seeds=range(5))
+    counts = [l.max() + 1 for l in labels.values()]
+    assert max(counts) <= 2 * 3, counts  # independent draws without smoothing scatter to 3x K
