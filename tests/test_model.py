@@ -7,13 +7,7 @@ import torch
 
 from usdfrac import model as M
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small tensors: one thread is faster and does not fight colleagues' jobs for the cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 CONFIG = M.small_config(4, k_max=8, widths=(16, 32, 32, 64), blocks=(1, 1, 1, 1))

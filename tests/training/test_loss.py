@@ -7,13 +7,7 @@ import torch
 from usdfrac_training.loss import ALPHA, pairwise_loss
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small tensors: one thread is faster and does not fight colleagues' jobs for the cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def random_probs(n, k, seed=0):
