@@ -18,6 +18,7 @@ from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
+from .fracture import piece_to_manifold
 from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface, shell_labels,
                      signed_volumes, unique_rows, unite)
 from .report import PrimError
@@ -283,7 +284,7 @@ def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
     if volume < 0:
         raise PrimError("inside-out", prim, f"{names} face inward (volume {volume:.4g}): check the "
                         "orientation attribute (rightHanded/leftHanded) or reverse the normals")
-    status = to_manifold(solid).status()
+    status = piece_to_manifold(solid).status()
     if status != manifold3d.Error.NoError:
         raise PrimError("not-manifold", prim, f"manifold3d rejects {names}: {status.name}")
     # Overlapping shells (kit-bashed props) are the common self-intersection: their exact union
@@ -296,9 +297,3 @@ def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
         raise PrimError("self-intersection", prim, f"{names} hold {count} closed shells that overlap (or are "
                         f"inside out): their union encloses {united:.4g}, their sum {volume:.4g}; union the "
                         "shells in the DCC")
-
-
-def to_manifold(solid: Solid) -> manifold3d.Manifold:
-    mesh = manifold3d.Mesh64(np.ascontiguousarray(solid.positions, dtype=np.float64),
-                             np.ascontiguousarray(solid.triangles, dtype=np.uint64))
-    return manifold3d.Manifold(mesh)
