@@ -45,15 +45,20 @@ def test_closed_real_meshes_process(tmp_path, name):
 
     from usdfrac.cli import main
 
-    trimesh = pytest.importorskip("trimesh")
-    mesh = trimesh.load(SHARED_MESHES / f"{name}.obj", force="mesh", process=False)
-    from usd_helpers import add_mesh, new_stage, tag_prim
-    from pxr import UsdGeom
+    from pxr import UsdGeom, Vt
+    from objfile import read_obj
+    from usd_helpers import new_stage, tag_prim
 
+    # Our own OBJ reader: trimesh would load spot's texture and need Pillow, which usdfrac does not depend on.
+    source = read_obj(SHARED_MESHES / f"{name}.obj")
     stage = new_stage(tmp_path / "scene.usda")
-    prop = UsdGeom.Xform.Define(stage, f"/World/Prop").GetPrim()
+    prop = UsdGeom.Xform.Define(stage, "/World/Prop").GetPrim()
     tag_prim(prop, cellCount=128, groupCount=6, seeds=[0, 1])
-    add_mesh(stage, "/World/Prop/Geom", np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64), uvs=False)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Prop/Geom")
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(source.points.astype(np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(source.face_counts.astype(np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(source.face_indices.astype(np.int32)))
     stage.Save()
     result = CliRunner().invoke(main, ["process", str(tmp_path / "scene.usda"), "--report", str(tmp_path / "r.json")])
     assert result.exit_code == 0, result.output
