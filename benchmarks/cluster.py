@@ -29,8 +29,8 @@ def configs() -> dict[str, M.ModelConfig]:
     try:
         shipped = M.shipped_model().config
     except M.ModelLoadError:
-        shipped = M.small_config(len(FEATURE_NAMES))
-    return {"shipped": shipped, "reference": M.reference_config(len(FEATURE_NAMES), k_max=shipped.k_max)}
+        shipped = M.small_config(FEATURE_NAMES)
+    return {"shipped": shipped, "reference": M.reference_config(shipped.features, k_max=shipped.k_max)}
 
 
 def time_config(config: M.ModelConfig, n: int, repeats: int) -> dict[str, float]:

@@ -6,11 +6,12 @@ import pytest
 import torch
 
 from usdfrac import model as M
+from usdfrac.features import BASE_FEATURES
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-CONFIG = M.small_config(4, k_max=8, widths=(16, 32, 32, 64), blocks=(1, 1, 1, 1))
+CONFIG = M.small_config(BASE_FEATURES, k_max=8, widths=(16, 32, 32, 64), blocks=(1, 1, 1, 1))
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +90,7 @@ def test_lower_temperature_sharpens_the_distribution(net):
 
 
 def test_reference_config_has_the_papers_size():
-    net = M.PointTransformerUNet(M.reference_config(4))
+    net = M.PointTransformerUNet(M.reference_config(BASE_FEATURES))
     assert 7.5e6 < sum(p.numel() for p in net.parameters()) < 8.1e6
 
 
@@ -123,7 +124,7 @@ def test_missing_card_or_wrong_architecture_raise_model_load_error(net, tmp_path
     sha = M.save_model(net, path)
     with pytest.raises(M.ModelLoadError, match="model card"):
         M.load_model(path)
-    write_card(tmp_path, sha, M.small_config(4))
+    write_card(tmp_path, sha, M.small_config(BASE_FEATURES))
     with pytest.raises(M.ModelLoadError, match="different architecture"):
         M.load_model(path)
 

@@ -168,6 +168,11 @@ def sample_labels(probabilities: np.ndarray, *, seed: int) -> np.ndarray:
     return np.minimum((cumulative < draws).sum(axis=1), probabilities.shape[1] - 1)
 
 
+def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int) -> np.ndarray:
+    """One seed's labels (n,) from the model's probabilities: independent draws, then the smoothing passes."""
+    return smooth_labels(sample_labels(probabilities, seed=seed), contacts)
+
+
 METHODS: dict[str, Callable[..., np.ndarray]] = {
     "voronoi": voronoi_labels,
     "kmeans": kmeans_labels,
@@ -179,7 +184,7 @@ def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: S
     """Post-processed labels for every seed; the neural model runs once for all seeds."""
     if method == "neural":
         probabilities = neural_probabilities(fracture, group_count, threads=threads)
-        raw = {seed: smooth_labels(sample_labels(probabilities, seed=seed), fracture.contacts) for seed in seeds}
+        raw = {seed: draw_neural_labels(probabilities, fracture.contacts, seed=seed) for seed in seeds}
     elif method in METHODS:
         raw = {seed: METHODS[method](fracture, group_count, seed=seed) for seed in seeds}
     else:

@@ -2,21 +2,39 @@
 
 A cloud is the pieces' centroids in the *unit-cube frame* (centred on the bounding box of the centroids, longest side
 1, the way Breaking Bad normalises its objects; using the centroids' box rather than the mesh's keeps the frame
-computable after the rotations of training augmentation) plus FEATURE_NAMES, all invariant to the object's scale:
+computable after the rotations of training augmentation) plus named features, all invariant to the object's scale,
+position and orientation:
 
 - log_volume:        log(volume / mean piece volume)
 - exterior_fraction: share of the piece's surface that is original (not cut) surface; 0 for a piece deep inside
 - log_degree:        log(1 + number of contacts) - 2 (a Voronoi cell has about 6-15 neighbours)
 - log_contact_area:  log(sum of contact areas / volume^(2/3)): how much material the piece is glued to, per size
+- spectral_1..8:     the smallest non-constant generalised eigenvectors of the contact graph's finite-volume
+                     Laplacian (weights contact area / centroid distance) against the piece volumes. A centroid's
+                     neighbourhood cannot tell a thin neck from a thick waist; these vectors can: they are the
+                     smooth relaxations of the fracture modes (the modes' own starting guesses, Sellán et al. 2023)
+                     and change fastest across small cross-sections. Each is scaled to unit volume-weighted RMS and
+                     its sign fixed by a positive volume-weighted third moment, so the values do not depend on the
+                     eigensolver's arbitrary sign.
 
+A model's card lists the features it was trained with; the runtime computes exactly those (`features_from_fracture`).
 The requested group count is not a feature here: the model concatenates K / k_max itself (usdfrac.model).
 """
 from __future__ import annotations
 
-import numpy as np
+from typing import Sequence
 
-FEATURE_NAMES = ("log_volume", "exterior_fraction", "log_degree", "log_contact_area")
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from scipy.sparse.linalg import eigsh
+
+BASE_FEATURES = ("log_volume", "exterior_fraction", "log_degree", "log_contact_area")
+SPECTRAL_COUNT = 8
+SPECTRAL_FEATURES = tuple(f"spectral_{i + 1}" for i in range(SPECTRAL_COUNT))
+FEATURE_NAMES = BASE_FEATURES + SPECTRAL_FEATURES  # what a model trained today takes
 _TINY = 1e-12
+_DENSE_UP_TO = 800  # pieces; dense eigh below (exact, fast), shift-invert Lanczos above
 
 
 def unit_cube_frame(centroids: np.ndarray) -> np.ndarray:
@@ -27,10 +45,54 @@ def unit_cube_frame(centroids: np.ndarray) -> np.ndarray:
     return (centroids - (lo + hi) / 2) / (side if side > _TINY else 1.0)
 
 
+def contact_laplacian(volumes: np.ndarray, centroids: np.ndarray, pairs: np.ndarray,
+                      areas: np.ndarray) -> sp.csr_matrix:
+    """(n, n) finite-volume Laplacian of the contact graph, edge weights area / |c_p - c_q| (scale-free: the
+    areas are divided by the squared mean piece size first)."""
+    n = len(volumes)
+    size = max(float(np.mean(volumes)), _TINY) ** (1.0 / 3.0)
+    length = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1) / size
+    w = (areas / size ** 2) / np.maximum(length, 1e-6)
+    i, j = pairs[:, 0], pairs[:, 1]
+    off = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n))
+    return (off + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))).tocsr()
+
+
+def spectral_features(volumes: np.ndarray, centroids: np.ndarray, pairs: np.ndarray, areas: np.ndarray, *,
+                      count: int = SPECTRAL_COUNT) -> np.ndarray:
+    """(n, count) float64: eigenvectors 1..count of L u = lambda M u (M = volumes / their mean), unit M-RMS, sign
+    fixed by the third moment, clipped to +-4; columns beyond n - 1 are zero. A graph in several components gets
+    their indicator vectors first (eigenvalue 0), which is what they are: separate pieces of material."""
+    volumes = np.asarray(volumes, dtype=np.float64)
+    n = len(volumes)
+    out = np.zeros((n, count))
+    m = min(count, n - 1)
+    if m <= 0:
+        return out
+    mass = np.maximum(volumes / max(volumes.mean(), _TINY), 1e-9)
+    lap = contact_laplacian(volumes, np.asarray(centroids, dtype=np.float64), pairs, np.asarray(areas, float))
+    if n <= _DENSE_UP_TO:
+        _, vecs = scipy.linalg.eigh(lap.toarray(), np.diag(mass), subset_by_index=[0, m])
+    else:
+        v0 = np.random.default_rng(0).standard_normal(n)  # ARPACK is otherwise seeded randomly
+        shift = -1e-6 * lap.diagonal().mean()
+        vals, vecs = eigsh(lap, k=m + 1, M=sp.diags(mass), sigma=shift, which="LM", v0=v0)
+        vecs = vecs[:, np.argsort(vals)]
+    vecs = vecs[:, 1:m + 1]  # drop the constant
+    vecs = vecs - (mass @ vecs) / mass.sum()  # exactly M-orthogonal to the constant (components, round-off)
+    rms = np.sqrt((mass @ vecs ** 2) / mass.sum())
+    vecs = vecs / np.maximum(rms, _TINY)
+    sign = np.where(mass @ vecs ** 3 < 0, -1.0, 1.0)
+    out[:, :m] = np.clip(vecs * sign, -4.0, 4.0)
+    return out
+
+
 def piece_features(volumes: np.ndarray, surface_areas: np.ndarray, cut_areas: np.ndarray,
-                   contact_pairs: np.ndarray, contact_areas: np.ndarray) -> np.ndarray:
-    """(n, len(FEATURE_NAMES)) float32 from per-piece volumes (n,), surface areas (n,) (all faces), cut areas (n,)
-    (the interior faces) and the contact graph: pairs (e, 2) int of piece indices with their areas (e,)."""
+                   contact_pairs: np.ndarray, contact_areas: np.ndarray, centroids: np.ndarray, *,
+                   names: Sequence[str] = FEATURE_NAMES) -> np.ndarray:
+    """(n, len(names)) float32 from per-piece volumes (n,), surface areas (n,) (all faces), cut areas (n,) (the
+    interior faces), the contact graph (pairs (e, 2) int of piece indices with their areas (e,)) and the piece
+    centroids (n, 3) in any frame. `names` picks and orders the columns (a model card's list)."""
     volumes = np.asarray(volumes, dtype=np.float64)
     n = len(volumes)
     pairs = np.asarray(contact_pairs, dtype=np.int64).reshape(-1, 2)
@@ -39,13 +101,19 @@ def piece_features(volumes: np.ndarray, surface_areas: np.ndarray, cut_areas: np
     glued = np.bincount(pairs.ravel(), weights=np.repeat(areas, 2), minlength=n)  # (n,) contact area per piece
     surface = np.maximum(np.asarray(surface_areas, dtype=np.float64), _TINY)
     size = np.maximum(volumes, _TINY) ** (2.0 / 3.0)  # an area scale per piece
-    features = np.stack([
-        np.log(np.maximum(volumes, _TINY) / max(volumes.mean(), _TINY)),
-        np.clip(1.0 - np.asarray(cut_areas, dtype=np.float64) / surface, 0.0, 1.0),
-        np.log1p(degree) - 2.0,
-        np.log((glued + _TINY * size) / size),
-    ], axis=1)
-    return features.astype(np.float32)
+    columns = {
+        "log_volume": np.log(np.maximum(volumes, _TINY) / max(volumes.mean(), _TINY)),
+        "exterior_fraction": np.clip(1.0 - np.asarray(cut_areas, dtype=np.float64) / surface, 0.0, 1.0),
+        "log_degree": np.log1p(degree) - 2.0,
+        "log_contact_area": np.log((glued + _TINY * size) / size),
+    }
+    unknown = [name for name in names if name not in columns and name not in SPECTRAL_FEATURES]
+    if unknown:
+        raise ValueError(f"unknown piece features {unknown}; known: {', '.join(FEATURE_NAMES)}")
+    if any(name in SPECTRAL_FEATURES for name in names):
+        spectral = spectral_features(volumes, centroids, pairs, areas)
+        columns.update(zip(SPECTRAL_FEATURES, spectral.T))
+    return np.ascontiguousarray(np.array([columns[name] for name in names], dtype=np.float32).reshape(len(names), n).T)
 
 
 def triangle_areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -54,8 +122,8 @@ def triangle_areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
-def features_from_fracture(fracture) -> tuple[np.ndarray, np.ndarray]:
-    """(xyz (n, 3) float64 in the unit-cube frame, features (n, F) float32) for a usdfrac.fracture.Fracture."""
+def features_from_fracture(fracture, names: Sequence[str] = FEATURE_NAMES) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz (n, 3) float64 in the unit-cube frame, features (n, len(names)) float32) for a usdfrac.fracture.Fracture."""
     pieces = fracture.pieces
     areas = [triangle_areas(p.positions, p.triangles) for p in pieces]
     surface = np.array([a.sum() for a in areas])
@@ -63,5 +131,5 @@ def features_from_fracture(fracture) -> tuple[np.ndarray, np.ndarray]:
     centroids = np.array([p.centroid for p in pieces], dtype=np.float64).reshape(-1, 3)
     volumes = np.array([p.volume for p in pieces], dtype=np.float64)
     contacts = fracture.contacts
-    features = piece_features(volumes, surface, cut, contacts.pairs, contacts.area)
+    features = piece_features(volumes, surface, cut, contacts.pairs, contacts.area, centroids, names=names)
     return unit_cube_frame(centroids), features

@@ -29,6 +29,7 @@ import logging
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -36,6 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
+from .features import FEATURE_NAMES
 from .report import InputError, sha256_file
 
 log = logging.getLogger(__name__)
@@ -53,7 +55,7 @@ CARD_NAME = "model.json"
 class ModelConfig:
     """Architecture of the U-Net. Level 0 holds every point; level l keeps about 1/strides[l] of level l-1."""
 
-    in_features: int  # per-point features besides the xyz and the group count (see usdfrac.features)
+    features: tuple[str, ...]  # per-point input features besides the xyz and the group count (usdfrac.features)
     k_max: int = 32  # group slots of the head; a request for K uses the first K
     widths: tuple[int, ...] = (32, 64, 128, 256)  # channels per level
     blocks: tuple[int, ...] = (1, 2, 2, 2)  # PointTransformerBlocks per encoder level (after its TransitionDown)
@@ -72,6 +74,10 @@ class ModelConfig:
         if any(w % self.share_planes for w in self.widths):
             raise ValueError("every width must be a multiple of share_planes")
 
+    @property
+    def in_features(self) -> int:
+        return len(self.features)
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
@@ -80,16 +86,16 @@ class ModelConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-def small_config(in_features: int, **overrides) -> ModelConfig:
+def small_config(features: Sequence[str], **overrides) -> ModelConfig:
     """The configuration sized for our clouds (about 30-2,000 pieces): 4 levels, widths 32-256."""
-    return ModelConfig(in_features=in_features, **overrides)
+    return ModelConfig(features=tuple(features), **overrides)
 
 
-def reference_config(in_features: int, **overrides) -> ModelConfig:
+def reference_config(features: Sequence[str], **overrides) -> ModelConfig:
     """The paper's default segmentation net (Pointcept's PointTransformerSeg50): 5 levels, widths 32-512."""
     base = dict(widths=(32, 64, 128, 256, 512), blocks=(1, 2, 3, 5, 2), strides=(1, 4, 4, 4, 4),
                 neighbours=(8, 16, 16, 16, 16))
-    return ModelConfig(in_features=in_features, **{**base, **overrides})
+    return ModelConfig(features=tuple(features), **{**base, **overrides})
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -398,6 +404,9 @@ def load_model(path: Path | str, *, card: Path | str | None = None) -> PointTran
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"unknown checkpoint format {ckpt.get('format')!r}")
         config = ModelConfig.from_dict(ckpt["config"])
+        unknown = sorted(set(config.features) - set(FEATURE_NAMES))
+        if unknown:
+            raise ValueError(f"the weights take input features this usdfrac cannot compute: {unknown}")
         model = PointTransformerUNet(config, temperature=float(ckpt["temperature"]))
         model.load_state_dict(ckpt["state_dict"])
     except Exception as exc:  # torch raises many unrelated types on a bad file; all mean "unusable weights"
@@ -439,7 +448,7 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
     from usdfrac.features import features_from_fracture
 
     model = model if model is not None else shipped_model()
-    xyz, features = features_from_fracture(fracture)
+    xyz, features = features_from_fracture(fracture, model.config.features)
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import torch
 
+from usdfrac.features import piece_features
 from usdfrac_training import train as T
 
 
@@ -14,8 +15,10 @@ def toy_clouds():
         x = rng.random((n, 3)) * [3, 1, 1]
         pairs = np.array([[i, j] for i in range(n) for j in range(i + 1, n) if np.linalg.norm(x[i] - x[j]) < 0.8])
         labellings = np.stack([(x[:, 0] > c).astype(int) for c in (1.0, 1.5, 2.0)] + [np.digitize(x[:, 0], [1, 2])])
+        volume, area = rng.uniform(0.5, 1.5, n), rng.uniform(0.1, 1.0, len(pairs))
+        features = piece_features(volume, 6 * volume, 3 * volume, pairs, area, x)
         clouds.append(T.Cloud(f"shape{s}", "bar" if s % 2 else "rod", {4: "test", 5: "val"}.get(s, "train"), x / 3,
-                              rng.standard_normal((n, 4)).astype(np.float32), pairs, labellings))
+                              features, pairs, area, labellings))
     return clouds
 
 

@@ -18,7 +18,6 @@ import torch
 
 import usdfrac
 from usdfrac import model as M
-from usdfrac.features import FEATURE_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -121,9 +120,6 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
 
     comparison: a markdown report of the evaluation harness (`usdfrac-train eval --report`), quoted in the card."""
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    if ckpt["args"].get("feature_set", "all") != "all":
-        raise ValueError(f"{checkpoint} is an ablation run (features {ckpt['args']['feature_set']!r}); "
-                         "the runtime feeds every feature, export a run trained with --features all")
     config = M.ModelConfig.from_dict(ckpt["config"])
     model = M.PointTransformerUNet(config)
     model.load_state_dict(ckpt["model"])
@@ -154,7 +150,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
     card = {
         "format": M.CHECKPOINT_FORMAT, "weights": M.WEIGHTS_NAME, "sha256": sha, "size_bytes": weights.stat().st_size,
         "config": config.to_dict(), "parameters": int(sum(p.numel() for p in model.parameters())),
-        "features": list(FEATURE_NAMES), "sampling_temperature": model.temperature, "date": datetime.date.today().isoformat(), "torch": torch.__version__,
+        "features": list(config.features), "sampling_temperature": model.temperature, "date": datetime.date.today().isoformat(), "torch": torch.__version__,
         "training": {"args": ckpt["args"], "steps": ckpt["step"], "data": ckpt["data"],
                      "monitor_split": ckpt["monitor_split"], "history": ckpt["history"],
                      "train_shapes": ckpt["train_shapes"]},

@@ -28,20 +28,23 @@ import numpy as np
 import torch
 
 from usdfrac import model as M
-from usdfrac.features import FEATURE_NAMES, piece_features, unit_cube_frame
+from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, piece_features, unit_cube_frame
 from usdfrac_training.loss import batch_loss
 
 log = logging.getLogger(__name__)
 
 CONFIGS = {"small": M.small_config, "reference": M.reference_config}
+# The inputs a run trains with (the ablation compares them); the model's config records the names it takes.
+FEATURE_SETS = {"all": FEATURE_NAMES, "base": BASE_FEATURES, "xyz": ()}
 
 
 @dataclass(frozen=True)
 class Cloud:
     """One tessellation of one shape with its ground-truth labellings (deduplicated up to relabelling).
 
-    split: the dataset's split of the shape, "train", "val" or "test"; centroids (n, 3) unit-cube frame; features (n, F) from usdfrac.features.piece_features; pairs (e, 2) contact
-    graph; labellings (m, n) int, each row one physics fracture as carried by the pieces (its K = distinct labels).
+    split: the dataset's split of the shape, "train", "val" or "test"; centroids (n, 3) unit-cube frame; features
+    (n, len(FEATURE_NAMES)) from usdfrac.features.piece_features; pairs (e, 2) contact graph with its areas (e,);
+    labellings (m, n) int, each row one physics fracture as carried by the pieces (its K = distinct labels).
     """
 
     shape_id: str
@@ -50,7 +53,12 @@ class Cloud:
     centroids: np.ndarray
     features: np.ndarray
     pairs: np.ndarray
+    contact_area: np.ndarray
     labellings: np.ndarray
+
+    def inputs(self, names: tuple[str, ...]) -> np.ndarray:
+        """(n, len(names)) the feature columns a model with these input names takes."""
+        return self.features[:, [FEATURE_NAMES.index(name) for name in names]]
 
 
 @dataclass(frozen=True)
@@ -68,7 +76,7 @@ class TrainArgs:
     eval_clouds: int = 48
     checkpoint_every: int = 100
     threads: int = 1
-    feature_set: str = "all"  # "all" or "xyz" (the ablation: features zeroed)
+    feature_set: str = "all"  # a key of FEATURE_SETS (the ablation)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -88,8 +96,7 @@ def augment(centroids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return unit_cube_frame(stretched)
 
 
-def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int,
-               feature_set: str):
+def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int):
     """Pack `batch` random (cloud, labelling) samples: (features (n, F), K (B,), levels, labels (n,))."""
     xyz_features, ks, labels, levels = [], [], [], []
     for _ in range(batch):
@@ -99,7 +106,7 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
         k = min(int(dense.max()) + 1, config.k_max)
         xyz = augment(cloud.centroids, rng)
         levels.append(M.neighbourhoods(xyz, config))
-        xyz_features.append(cloud.features if feature_set == "all" else np.zeros_like(cloud.features))
+        xyz_features.append(cloud.inputs(config.features))
         ks.append(k)
         labels.append(dense)
     return (torch.from_numpy(np.concatenate(xyz_features)), torch.tensor(ks), M.pack(levels),
@@ -110,28 +117,29 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
 # held-out metrics (the set-level scores of the physics-data issue)
 
 
-def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: int = 10, ks_per_cloud: int = 3,
-                feature_set: str = "all") -> list[tuple[Cloud, int, dict]]:
+def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: int = 10,
+                ks_per_cloud: int = 3) -> list[tuple[Cloud, int, dict]]:
     """(cloud, K, set scores) per cell (ARI; usdfrac_training.evaluate.set_scores), cells chosen like the harness
     does (K with at least two ground-truth labellings, at most `ks_per_cloud` per cloud): P once per cell,
     `samples` draws with seeds 0.. through usdfrac.cluster's sampler and split, exactly as the runtime does."""
     from types import SimpleNamespace
 
-    from usdfrac.cluster import sample_labels, split_disconnected
+    from usdfrac.cluster import draw_neural_labels, split_disconnected
     from usdfrac_training.evaluate import set_scores
 
     model.eval()
     cells = []
     for index, cloud in enumerate(clouds):
-        feats = cloud.features if feature_set == "all" else np.zeros_like(cloud.features)
+        feats = cloud.inputs(model.config.features)
         counts = cloud.labellings.max(axis=1) + 1
         ks, n = np.unique(counts, return_counts=True)
         ks = ks[(n >= 2) & (ks <= model.config.k_max)]
         chosen = np.random.default_rng(index).choice(ks, size=min(ks_per_cloud, len(ks)), replace=False)
         for k in sorted(chosen.tolist()):
             probs = M.predict(model, cloud.centroids, feats, k)
-            contacts = SimpleNamespace(pairs=cloud.pairs)
-            drawn = np.array([split_disconnected(sample_labels(probs, seed=s), contacts) for s in range(samples)])
+            contacts = SimpleNamespace(pairs=cloud.pairs, area=cloud.contact_area)
+            drawn = np.array([split_disconnected(draw_neural_labels(probs, contacts, seed=s), contacts)
+                              for s in range(samples)])
             cells.append((cloud, k, set_scores(drawn, cloud.labellings[counts == k])))
     return cells
 
@@ -174,7 +182,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     eval_set = [held_out[i] for i in np.random.default_rng(args.seed).permutation(len(held_out))[:args.eval_clouds]]
     log.info("%d training clouds (%d shapes), %d %s clouds (%d shapes) to monitor", len(train_set),
              len({c.shape_id for c in train_set}), len(held_out), monitor, len({c.shape_id for c in held_out}))
-    config = CONFIGS[args.config](len(FEATURE_NAMES))
+    config = CONFIGS[args.config](FEATURE_SETS[args.feature_set])
     torch.manual_seed(args.seed)
     model = M.PointTransformerUNet(config)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -195,8 +203,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     while step < args.steps:
         model.train()
         rng = np.random.default_rng([args.seed, step])
-        features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch,
-                                                  feature_set=args.feature_set)
+        features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
         loss = batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
@@ -207,7 +214,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         running.append(loss.item())
         step += 1
         if step % args.eval_every == 0 or step == args.steps:
-            scores = evaluate(model, eval_set, feature_set=args.feature_set)
+            scores = evaluate(model, eval_set)
             history.append({"step": step, "loss": float(np.mean(running)), **scores,
                             "seconds": time.perf_counter() - started})
             log.info("step %d  loss %.4f  held-out plausibility %.3f coverage %.3f diversity %.3f", step,
@@ -232,8 +239,8 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
     for example in iter_dataset(data_dir, min_labellings=1):
         c = example.cloud
         clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
-                            piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area),
-                            c.pairs, example.labels.labels.astype(np.int64)))
+                            piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area, c.centroid),
+                            c.pairs, c.contact_area, example.labels.labels.astype(np.int64)))
     if not clouds:
         raise click.UsageError(f"{data_dir} holds no examples with labellings")
     info = json.loads((Path(data_dir) / "manifest.json").read_text())
@@ -258,8 +265,8 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
 @click.option("--seed", type=int, default=TrainArgs.seed, show_default=True)
 @click.option("--eval-every", type=int, default=TrainArgs.eval_every, show_default=True)
 @click.option("--threads", type=int, default=TrainArgs.threads, show_default=True)
-@click.option("--features", "feature_set", type=click.Choice(["all", "xyz"]), default="all", show_default=True,
-              help="'xyz' zeroes the per-piece features (ablation).")
+@click.option("--features", "feature_set", type=click.Choice(sorted(FEATURE_SETS)), default="all", show_default=True,
+              help="Input features (ablation): 'base' drops the spectral ones, 'xyz' every feature.")
 def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dir)
