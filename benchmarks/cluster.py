@@ -1,8 +1,9 @@
 """Neural clustering inference per prim: the shipped configuration beside the paper's reference default.
 
-For N = 100, 500, 1,000, 2,000 points (a random cloud with random features: time does not depend on the weights),
-one thread, median of several runs: the neighbourhoods (FPS + k-d tree, numpy/scipy), the network forward, and the
-total; then the ratio reference / shipped. Peak memory (max RSS) is measured in a fresh subprocess per
+For N = 100, 500, 1,000, 2,000 pieces (random centroids with their Delaunay graph as the contact graph; the time
+does not depend on the weights), one thread, median of several runs: the per-piece features (usdfrac.features, the
+spectral ones included; the same for both configurations), the neighbourhoods (FPS + k-d tree, numpy/scipy), the
+network forward, and the total; then the ratio reference / shipped. Peak memory (max RSS) is measured in a fresh subprocess per
 configuration, so one configuration's peak does not hide the other's.
 
     python benchmarks/cluster.py [--repeats 7]
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 from usdfrac import model as M
-from usdfrac.features import FEATURE_NAMES
+from usdfrac.features import FEATURE_NAMES, piece_features
 
 SIZES = (100, 500, 1000, 2000)
 
@@ -33,12 +34,36 @@ def configs() -> dict[str, M.ModelConfig]:
     return {"shipped": shipped, "reference": M.reference_config(shipped.features, k_max=shipped.k_max)}
 
 
+def random_pieces(n: int) -> tuple:
+    """Arguments of usdfrac.features.piece_features for n pieces: Delaunay neighbours stand in for contacts."""
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(n)
+    centroids = rng.random((n, 3))
+    tets = Delaunay(centroids).simplices
+    pairs = np.unique(np.sort(tets[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2), axis=1), axis=0)
+    volume = rng.uniform(0.5, 1.5, n) / n
+    return volume, 6 * volume ** (2 / 3), 3 * volume ** (2 / 3), pairs, rng.uniform(0.2, 1.0, len(pairs)) / n ** (2 / 3), \
+        centroids
+
+
+def time_features(n: int, repeats: int, names) -> float:
+    """Median seconds of usdfrac.features.piece_features on n pieces."""
+    inputs = random_pieces(n)
+    times = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        piece_features(*inputs, names=names)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:]))
+
+
 def time_config(config: M.ModelConfig, n: int, repeats: int) -> dict[str, float]:
     """Median seconds for the neighbourhoods, the forward pass and both, on one random cloud of n points."""
     torch.manual_seed(0)
     net = M.PointTransformerUNet(config).eval()
-    rng = np.random.default_rng(n)
-    xyz, feats = rng.random((n, 3)), torch.from_numpy(rng.standard_normal((n, config.in_features)).astype("f4"))
+    inputs = random_pieces(n)
+    xyz, feats = inputs[-1], torch.from_numpy(piece_features(*inputs, names=config.features))
     prep, forward = [], []
     for _ in range(repeats + 1):  # the first run warms up allocators and is dropped
         t0 = time.perf_counter()
@@ -76,11 +101,14 @@ def main() -> None:
     params = {k: sum(p.numel() for p in M.PointTransformerUNet(c).parameters()) for k, c in cfgs.items()}
     print(f"torch {torch.__version__}, 1 thread; shipped {cfgs['shipped'].widths} {params['shipped'] / 1e6:.2f}M "
           f"params, reference {cfgs['reference'].widths} {params['reference'] / 1e6:.2f}M params")
-    print(f"{'N':>5} | {'shipped ms (nbhd + fwd)':>24} | {'reference ms (nbhd + fwd)':>26} | ref/shipped")
+    print(f"{'N':>5} | {'features ms':>11} | {'shipped ms (nbhd + fwd)':>24} | {'reference ms (nbhd + fwd)':>26} | "
+          "ref/shipped (total, features included)")
     for n in SIZES:
+        features = time_features(n, args.repeats, cfgs["shipped"].features)
         s, r = (time_config(cfgs[k], n, args.repeats) for k in ("shipped", "reference"))
         cell = lambda t: f"{t['total'] * 1e3:7.1f} ({t['neighbourhoods'] * 1e3:5.1f} + {t['forward'] * 1e3:6.1f})"  # noqa: E731
-        print(f"{n:>5} | {cell(s):>24} | {cell(r):>26} | {r['total'] / s['total']:6.2f}x")
+        ratio = (r["total"] + features) / (s["total"] + features)
+        print(f"{n:>5} | {features * 1e3:11.1f} | {cell(s):>24} | {cell(r):>26} | {ratio:6.2f}x")
     mem = {k: peak_memory_mib(k) for k in cfgs}
     print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']['peak_mib']:.0f} MiB "
           f"(+{mem['shipped']['above_imports_mib']:.0f} over the imports), reference {mem['reference']['peak_mib']:.0f} "

@@ -62,3 +62,12 @@ def test_closed_real_meshes_process(tmp_path, name):
     stage.Save()
     result = CliRunner().invoke(main, ["process", str(tmp_path / "scene.usda"), "--report", str(tmp_path / "r.json")])
     assert result.exit_code == 0, result.output
+
+
+def test_the_shipped_model_breaks_the_samples_where_they_are_weak():
+    """The issue's weak-spot check with the shipped weights (samples/weak_spots.py defines the checks)."""
+    sys.path.insert(0, str(ROOT / "samples"))
+    import weak_spots
+
+    assert weak_spots.pass_rate("hourglass", "neural") >= 0.9  # the boundary at the neck for >= 9 of 10 seeds
+    assert weak_spots.pass_rate("table", "neural") >= 0.9  # the legs off the top

@@ -120,9 +120,8 @@ def _enforce_connectivity(labels, volumes, contacts: Contacts) -> np.ndarray:
 
 
 # Independent draws k ~ P[i] scatter labels (3.3-3.6x the requested K survived the split in the
-# held-out measurement); drawing at T = 1 and then smoothing over the contact graph keeps groups
-# whole (1.2x K) and raised coverage from 0.37 to 0.42 ARI on the validation shapes.
-NEURAL_TEMPERATURE = 1.0
+# held-out measurement); smoothing the draws over the contact graph keeps groups whole (1.2x K).
+# The sampling temperature is the model's own, chosen at export with this sampler (usdfrac-train export).
 SMOOTHING_PASSES = 2
 
 
@@ -132,7 +131,7 @@ def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int =
         from .model import group_probabilities
     except ImportError as error:
         raise RuntimeError(f"clustering = neural needs PyTorch: pip install 'torch==2.13.0' ({error})") from error
-    return group_probabilities(fracture, group_count, threads=threads, temperature=NEURAL_TEMPERATURE)
+    return group_probabilities(fracture, group_count, threads=threads)
 
 
 def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOTHING_PASSES) -> np.ndarray:

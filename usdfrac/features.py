@@ -113,7 +113,8 @@ def piece_features(volumes: np.ndarray, surface_areas: np.ndarray, cut_areas: np
     if any(name in SPECTRAL_FEATURES for name in names):
         spectral = spectral_features(volumes, centroids, pairs, areas)
         columns.update(zip(SPECTRAL_FEATURES, spectral.T))
-    return np.ascontiguousarray(np.array([columns[name] for name in names], dtype=np.float32).reshape(len(names), n).T)
+    table = np.array([columns[name] for name in names], dtype=np.float32).reshape(len(names), n)
+    return np.ascontiguousarray(table.T)
 
 
 def triangle_areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:

@@ -88,3 +88,29 @@ def test_calibrate_command_compares_variants(tiny_dataset):
     result = CliRunner().invoke(main, ["calibrate", "--data", str(tiny_dataset), "--shapes", "2"])
     assert result.exit_code == 0, result.output
     assert "| default |" in result.output and "plain field" in result.output
+
+
+def test_eval_scores_a_candidate_model_running_it_once_per_cell(tiny_dataset, tmp_path, monkeypatch):
+    import torch
+
+    from usdfrac import model as M
+    from usdfrac.features import FEATURE_NAMES
+
+    torch.manual_seed(0)
+    net = M.PointTransformerUNet(M.small_config(FEATURE_NAMES, k_max=8, widths=(16, 16, 32, 32)))
+    weights = tmp_path / M.WEIGHTS_NAME
+    sha = M.save_model(net, weights)
+    (tmp_path / M.CARD_NAME).write_text(json.dumps({"sha256": sha, "config": net.config.to_dict()}))
+    runner = CliRunner()
+    result = runner.invoke(main, ["eval", "--data", str(tiny_dataset), "--split", "all", "--limit", "1",
+                                  "--samples", "3", "--ks-per-example", "1", "--methods", "neural,voronoi",
+                                  "--model", str(weights)])
+    assert result.exit_code == 0, result.output
+    assert "| neural |" in result.output
+
+    calls = []
+    real = M.group_probabilities
+    monkeypatch.setattr(M, "group_probabilities", lambda *a, **k: calls.append(1) or real(*a, **k))
+    example = next(iter(iter_dataset(tiny_dataset)))
+    E.evaluate([example], {"neural": E.neural_method(M.load_model(weights))}, samples=4, ks_per_example=1)
+    assert len(calls) == 1 + 1  # the cell's K, then K = 2 for the weak-spot check (a dumbbell has a neck)

@@ -92,8 +92,11 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help="Write the tables as markdown here.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Write the per-cell scores as JSON here.")
+@click.option("--model", "model_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Weights for 'neural' (a model.pt with its model.json beside it, from `export --out`); "
+                   "default: the shipped ones.")
 def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_example: int, limit: int,
-                 tessellations: int, report: str | None, json_path: str | None) -> None:
+                 tessellations: int, report: str | None, json_path: str | None, model_path: str | None) -> None:
     """Score clustering methods against the physics labels: set-level plausibility, coverage, diversity."""
     import dataclasses
     import itertools
@@ -104,7 +107,12 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
     from .evaluate import ORACLE, evaluate, markdown_table, methods, summarise, summarise_weak_spots
 
     wanted = [n.strip() for n in names.split(",") if n.strip()]
-    table = methods(neural="neural" in wanted)
+    model = None
+    if model_path:
+        from usdfrac.model import load_model
+
+        model = load_model(model_path)
+    table = methods(neural="neural" in wanted, model=model)
     unknown = [n for n in wanted if n not in table and n != ORACLE]
     if unknown:
         raise click.UsageError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(table)}, {ORACLE}")

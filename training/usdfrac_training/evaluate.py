@@ -199,8 +199,25 @@ def merge_atoms(atoms: np.ndarray, pairs: np.ndarray, area: np.ndarray, volume: 
     return labels
 
 
-def methods(*, neural: bool = False) -> dict[str, Method]:
-    """The clustering methods the harness knows, by name (the oracle is handled by `evaluate`)."""
+def neural_method(model=None) -> Method:
+    """usdfrac's `neural` clustering with `model` (default: the shipped one), exactly the runtime's sampler and
+    post-processing; the model runs once per (fracture, K), not once per seed, as in usdfrac.cluster.cluster_seeds."""
+    from usdfrac.cluster import draw_neural_labels, split_disconnected as split
+    from usdfrac.model import group_probabilities
+
+    last: dict = {}
+
+    def run(fr: Fracture, k: int, seed: int) -> np.ndarray:
+        if last.get("fracture") is not fr or last.get("k") != k:
+            last.update(fracture=fr, k=k, probabilities=group_probabilities(fr, k, model=model))
+        return split(draw_neural_labels(last["probabilities"], fr.contacts, seed=seed), fr.contacts)
+
+    return run
+
+
+def methods(*, neural: bool = False, model=None) -> dict[str, Method]:
+    """The clustering methods the harness knows, by name (the oracle is handled by `evaluate`); `neural` scores
+    `model` (a usdfrac.model.PointTransformerUNet) or, by default, the shipped weights."""
     graph = PieceGraphModes()
     table: dict[str, Method] = {
         "random": random_labels,
@@ -210,7 +227,7 @@ def methods(*, neural: bool = False) -> dict[str, Method]:
         "modes-graph-random": graph.randomised,
     }
     if neural:
-        table["neural"] = _usdfrac_method("neural")
+        table["neural"] = neural_method(model)
     return table
 
 

@@ -34,7 +34,7 @@ def held_out_metrics(model: M.PointTransformerUNet, clouds, *, split: str = "tes
             "shapes": len({c.shape_id for c in held}), "split": split, "shape_ids": sorted({c.shape_id for c in held})}
 
 
-TEMPERATURES = (1.0, 0.7, 0.5, 0.35, 0.25)
+TEMPERATURES = (1.5, 1.0, 0.7, 0.5, 0.35, 0.25)
 
 
 def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int = 40) -> dict[float, dict]:

@@ -1,0 +1,81 @@
+"""The weak-spot check on the sample props: does a clustering break them where they are weak?
+
+- Hourglass, K = 2: a seed passes when at least 80 % of the contact area between the two groups lies within 10 %
+  of the height of the neck (y = 16 of 0..32).
+- Table, K = 5 (a top and four legs): a seed passes when no group holds both a piece of the top (centroid above the
+  underside, y > 40) and a piece of a leg (centroid below y = 34; the pieces that straddle the joint are ignored).
+
+Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
+result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
+
+    python samples/weak_spots.py [--methods neural,kmeans,voronoi] [--site-seeds 5]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from build_samples import hourglass, table  # noqa: E402
+
+from usdfrac.cluster import cluster_seeds  # noqa: E402
+from usdfrac.fracture import Fracture, fracture, sample_sites  # noqa: E402
+from usdfrac.pipeline import SITE_SEED  # noqa: E402
+from usdfrac.solid import Solid  # noqa: E402
+
+CELLS = 64  # build_samples.build_scene's default cellCount
+NECK_Y, HEIGHT = 16.0, 32.0
+TABLE_TOP_Y, TABLE_LEG_Y = 40.0, 34.0
+
+
+def cut_fracture(build, site_seed: int, cells: int = CELLS) -> Fracture:
+    mesh = build().to_mesh64()
+    solid = Solid(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts, dtype=np.int64))
+    return fracture(solid, sample_sites(solid, cells, seed=site_seed))
+
+
+def cut_at_neck(fr: Fracture, labels: np.ndarray) -> bool:
+    pairs, area, centroid = fr.contacts.pairs, fr.contacts.area, fr.contacts.centroid
+    cut = labels[pairs[:, 0]] != labels[pairs[:, 1]]
+    if not cut.any():
+        return False
+    near = np.abs(centroid[cut, 1] - NECK_Y) < 0.1 * HEIGHT
+    return float(area[cut][near].sum()) >= 0.8 * float(area[cut].sum())
+
+
+def legs_off_the_top(fr: Fracture, labels: np.ndarray) -> bool:
+    y = np.array([p.centroid[1] for p in fr.pieces])
+    top, legs = set(labels[y > TABLE_TOP_Y].tolist()), set(labels[y < TABLE_LEG_Y].tolist())
+    return not (top & legs)
+
+
+CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off_the_top)}
+
+
+def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10)) -> float:
+    """Share of `seeds` whose grouping of the prop passes its check."""
+    build, k, check = CHECKS[prop]
+    fr = cut_fracture(build, site_seed)
+    labels = cluster_seeds(fr, k, method=method, seeds=list(seeds))
+    return float(np.mean([check(fr, labels[s]) for s in seeds]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--methods", default="neural,kmeans,voronoi")
+    parser.add_argument("--site-seeds", type=int, default=5, help="Tessellations per prop (the first is SITE_SEED).")
+    args = parser.parse_args()
+    site_seeds = [SITE_SEED] + [s for s in range(args.site_seeds + 1) if s != SITE_SEED][:args.site_seeds - 1]
+    print("| prop | K | method | pass rate, usdfrac's tessellation | mean over", len(site_seeds), "tessellations |")
+    print("|---|---:|---|---:|---:|")
+    for prop, (_, k, _) in CHECKS.items():
+        for method in args.methods.split(","):
+            rates = [pass_rate(prop, method, site_seed=s) for s in site_seeds]
+            print(f"| {prop} | {k} | {method} | {rates[0]:.1f} | {np.mean(rates):.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
