@@ -40,8 +40,8 @@ TEMPERATURES = (1.5, 1.0, 0.7, 0.5, 0.35, 0.25)
 def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int = 40) -> dict[float, dict]:
     """Set scores on (at most `limit`) validation clouds for each sampling temperature T of softmax(logits / T).
 
-    Independent per-piece draws from an uncalibrated P scatter into many small groups (measured: 5x the requested
-    K after the split at T = 1 early in training); a lower T trades diversity for coherent groups."""
+    Scored with the runtime's sampler (independent draws at T, two smoothing passes over the contact graph, the
+    split): a lower T trades diversity for coherent groups, a higher one the reverse."""
     from usdfrac_training.train import evaluate
 
     picked = [clouds[i] for i in np.random.default_rng(0).permutation(len(clouds))[:limit]]
@@ -80,6 +80,7 @@ which refuses the weights unless their SHA-256 matches `model.json`.
   {cfg['strides']}, neighbours {cfg['neighbours']}, share_planes {cfg['share_planes']}, decoder blocks
   {cfg['decoder_blocks']} per stage, LayerNorm, {card['parameters']:,} parameters, up to {cfg['k_max']} groups
 - inputs per piece: centroid in the unit-cube frame of the centroids, {', '.join(card['features'])}; K / k_max
+  (usdfrac/features.py defines them; the spectral ones are the contact graph's smallest Laplacian eigenvectors)
 - sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); chosen on
   the validation shapes as the one with the best coverage, see model.json)
 - loss: Σ_ij −A log S − (1−A) log(1−S) + 0.1 S with S = P Pᵀ (divided by n²)
@@ -93,7 +94,7 @@ clouds, never trained on): {', '.join(metrics.get('shape_ids', []))}
 
 Training arguments: {json.dumps(card['training']['args'], sort_keys=True)}
 
-## Held-out set scores (ARI; 10 seeded samples per cloud and K, split by the contact graph)
+## Held-out set scores (ARI; 10 seeded samples per cloud and K, drawn by usdfrac's sampler: draws at T, two smoothing passes over the contact graph, split into connected groups)
 
 | split | plausibility | coverage | diversity |
 |---|---|---|---|
