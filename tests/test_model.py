@@ -147,3 +147,21 @@ def test_group_probabilities_on_a_fracture_like_object(net):
     probs = M.group_probabilities(fracture, 2, model=net, threads=1)
     assert probs.shape == (6, 2) and torch.get_num_threads() == before
     np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-6)
+
+
+def test_group_count_encodings():
+    k = torch.tensor([1, 2, 3, 32])
+    fraction = M.group_count_inputs(k, M.small_config(BASE_FEATURES))
+    scales = M.group_count_inputs(k, M.small_config(BASE_FEATURES, group_count_encoding="scales"))
+    assert fraction.shape == (4, 1) and scales.shape == (4, 3)
+    torch.testing.assert_close(scales[:, 0], fraction[:, 0])
+    torch.testing.assert_close(scales[:, 1], torch.tensor([0.0, 0.2, np.log(3) / np.log(32), 1.0], dtype=torch.float32))
+    # K = 2 and K = 3 differ by 1/32 in the fraction but by 1/6 in 1 / K
+    assert float(scales[1, 2] - scales[2, 2]) == pytest.approx(1 / 6)
+    torch.manual_seed(0)
+    config = M.small_config(BASE_FEATURES, k_max=8, widths=(16, 32, 32, 64), blocks=(1, 1, 1, 1),
+                            group_count_encoding="scales")
+    probs = M.predict(M.PointTransformerUNet(config).eval(), *cloud(30), 3)
+    assert probs.shape == (30, 3) and np.allclose(probs.sum(1), 1.0)
+    with pytest.raises(ValueError, match="group_count_encoding"):
+        M.small_config(BASE_FEATURES, group_count_encoding="onehot")

@@ -64,6 +64,9 @@ class ModelConfig:
     share_planes: int = 8  # channels that share one attention weight (vector attention with channel sharing)
     decoder_blocks: int = 1  # PointTransformerBlocks per decoder stage (after its TransitionUp)
     min_points: int = 4  # a level keeps at least this many points (or all of its parent's, if fewer)
+    # How the requested K enters every point's input: "fraction" is K / k_max alone, as in the paper; "scales" adds
+    # log K / log k_max and 1 / K, which keep small K (2, 3: where the weak spots show) far apart.
+    group_count_encoding: str = "fraction"
 
     def __post_init__(self):
         n = len(self.widths)
@@ -73,6 +76,8 @@ class ModelConfig:
             raise ValueError("level 0 keeps every point: strides[0] must be 1")
         if any(w % self.share_planes for w in self.widths):
             raise ValueError("every width must be a multiple of share_planes")
+        if self.group_count_encoding not in GROUP_COUNT_CHANNELS:
+            raise ValueError(f"group_count_encoding must be one of {sorted(GROUP_COUNT_CHANNELS)}")
 
     @property
     def in_features(self) -> int:
@@ -84,6 +89,17 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+GROUP_COUNT_CHANNELS = {"fraction": 1, "scales": 3}
+
+
+def group_count_inputs(k: torch.Tensor, config: ModelConfig) -> torch.Tensor:
+    """(n, channels) float32 encoding of each point's requested group count k (n,) (see ModelConfig)."""
+    k = k.to(torch.float32)[:, None]
+    if config.group_count_encoding == "fraction":
+        return k / config.k_max
+    return torch.cat([k / config.k_max, torch.log(k) / np.log(config.k_max), 1.0 / k], dim=1)
 
 
 def small_config(features: Sequence[str], **overrides) -> ModelConfig:
@@ -309,7 +325,7 @@ class PointTransformerUNet(nn.Module):
         self.config = config
         self.temperature = temperature  # of the sampling distribution softmax(logits / T), chosen on validation shapes
         widths, s = config.widths, config.share_planes
-        c_in = 3 + config.in_features + 1  # xyz, features, K / k_max
+        c_in = 3 + config.in_features + GROUP_COUNT_CHANNELS[config.group_count_encoding]  # xyz, features, K
         self.encoder = nn.ModuleList()
         for l, (width, n_blocks) in enumerate(zip(widths, config.blocks)):
             down = TransitionDown(c_in if l == 0 else widths[l - 1], width, first=l == 0)
@@ -327,8 +343,7 @@ class PointTransformerUNet(nn.Module):
         Returns logits (n, k_max), -inf in the slots at or beyond each cloud's K."""
         n_clouds = len(group_count)
         k_of_point = group_count[levels[0].batch]  # (n,)
-        k_feature = (k_of_point.to(features.dtype) / self.config.k_max)[:, None]  # (n, 1)
-        x = torch.cat([levels[0].xyz, features, k_feature], dim=1)  # (n, 3 + F + 1)
+        x = torch.cat([levels[0].xyz, features, group_count_inputs(k_of_point, self.config)], dim=1)  # (n, c_in)
         skips = []
         for l, (down, *blocks) in enumerate(self.encoder):
             x = down(x, levels[l - 1] if l else None, levels[l])  # (n_l, c_l)

@@ -77,6 +77,8 @@ class TrainArgs:
     checkpoint_every: int = 100
     threads: int = 1
     feature_set: str = "all"  # a key of FEATURE_SETS (the ablation)
+    group_count_encoding: str = "fraction"  # usdfrac.model.ModelConfig.group_count_encoding
+    balance_k: bool = False  # draw K uniformly among a cloud's group counts, then a labelling with that K
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -96,12 +98,21 @@ def augment(centroids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return unit_cube_frame(stretched)
 
 
-def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int):
-    """Pack `batch` random (cloud, labelling) samples: (features (n, F), K (B,), levels, labels (n,))."""
+def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int,
+               balance_k: bool = False):
+    """Pack `batch` random (cloud, labelling) samples: (features (n, F), K (B,), levels, labels (n,)).
+
+    With `balance_k` a cloud's group counts are equally likely: most labellings have many fragments, so uniform
+    draws show the network K = 2 (a lone neck or handle) rarely."""
     xyz_features, ks, labels, levels = [], [], [], []
     for _ in range(batch):
         cloud = clouds[rng.integers(len(clouds))]
-        labelling = cloud.labellings[rng.integers(len(cloud.labellings))]
+        if balance_k:
+            counts = cloud.labellings.max(axis=1) + 1
+            k = rng.choice(np.unique(counts))
+            labelling = cloud.labellings[rng.choice(np.flatnonzero(counts == k))]
+        else:
+            labelling = cloud.labellings[rng.integers(len(cloud.labellings))]
         _, dense = np.unique(labelling, return_inverse=True)
         k = min(int(dense.max()) + 1, config.k_max)
         xyz = augment(cloud.centroids, rng)
@@ -182,7 +193,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     eval_set = [held_out[i] for i in np.random.default_rng(args.seed).permutation(len(held_out))[:args.eval_clouds]]
     log.info("%d training clouds (%d shapes), %d %s clouds (%d shapes) to monitor", len(train_set),
              len({c.shape_id for c in train_set}), len(held_out), monitor, len({c.shape_id for c in held_out}))
-    config = CONFIGS[args.config](FEATURE_SETS[args.feature_set])
+    config = CONFIGS[args.config](FEATURE_SETS[args.feature_set], group_count_encoding=args.group_count_encoding)
     torch.manual_seed(args.seed)
     model = M.PointTransformerUNet(config)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -203,7 +214,8 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     while step < args.steps:
         model.train()
         rng = np.random.default_rng([args.seed, step])
-        features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch)
+        features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch,
+                                                  balance_k=args.balance_k)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
         loss = batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
@@ -267,11 +279,17 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
 @click.option("--threads", type=int, default=TrainArgs.threads, show_default=True)
 @click.option("--features", "feature_set", type=click.Choice(sorted(FEATURE_SETS)), default="all", show_default=True,
               help="Input features (ablation): 'base' drops the spectral ones, 'xyz' every feature.")
-def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set):
+@click.option("--group-count-encoding", type=click.Choice(sorted(M.GROUP_COUNT_CHANNELS)),
+              default=TrainArgs.group_count_encoding, show_default=True, help="How K enters the input.")
+@click.option("--balance-k/--no-balance-k", default=TrainArgs.balance_k, show_default=True,
+              help="Draw each cloud's group counts equally often.")
+def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
+                  group_count_encoding, balance_k):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dir)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
-                     threads=threads, feature_set=feature_set)
+                     threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
+                     balance_k=balance_k)
     last = train(clouds, run_dir, args, data_info=info)
     history = torch.load(last, map_location="cpu", weights_only=False)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
