@@ -8,7 +8,7 @@
 Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
 result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
 
-    python samples/weak_spots.py [--methods neural,kmeans,voronoi] [--site-seeds 5]
+    python samples/weak_spots.py [--methods neural,kmeans,voronoi] [--site-seeds 5] [--model model.pt]
 """
 from __future__ import annotations
 
@@ -55,11 +55,20 @@ def legs_off_the_top(fr: Fracture, labels: np.ndarray) -> bool:
 CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off_the_top)}
 
 
-def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10)) -> float:
-    """Share of `seeds` whose grouping of the prop passes its check."""
+def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10), model=None) -> float:
+    """Share of `seeds` whose grouping of the prop passes its check; `model` replaces the shipped weights for
+    `neural` (same sampler and post-processing as usdfrac.cluster.cluster_seeds)."""
     build, k, check = CHECKS[prop]
     fr = cut_fracture(build, site_seed)
-    labels = cluster_seeds(fr, k, method=method, seeds=list(seeds))
+    if method == "neural" and model is not None:
+        from usdfrac.cluster import draw_neural_labels, split_disconnected
+        from usdfrac.model import group_probabilities
+
+        probabilities = group_probabilities(fr, k, model=model)
+        labels = {s: split_disconnected(draw_neural_labels(probabilities, fr.contacts, seed=s), fr.contacts)
+                  for s in seeds}
+    else:
+        labels = cluster_seeds(fr, k, method=method, seeds=list(seeds))
     return float(np.mean([check(fr, labels[s]) for s in seeds]))
 
 
@@ -67,13 +76,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", default="neural,kmeans,voronoi")
     parser.add_argument("--site-seeds", type=int, default=5, help="Tessellations per prop (the first is SITE_SEED).")
+    parser.add_argument("--model", type=Path, help="model.pt (with its model.json) to score instead of the shipped one")
     args = parser.parse_args()
+    model = None
+    if args.model:
+        from usdfrac.model import load_model
+
+        model = load_model(args.model)
     site_seeds = [SITE_SEED] + [s for s in range(args.site_seeds + 1) if s != SITE_SEED][:args.site_seeds - 1]
     print("| prop | K | method | pass rate, usdfrac's tessellation | mean over", len(site_seeds), "tessellations |")
     print("|---|---:|---|---:|---:|")
     for prop, (_, k, _) in CHECKS.items():
         for method in args.methods.split(","):
-            rates = [pass_rate(prop, method, site_seed=s) for s in site_seeds]
+            rates = [pass_rate(prop, method, site_seed=s, model=model) for s in site_seeds]
             print(f"| {prop} | {k} | {method} | {rates[0]:.1f} | {np.mean(rates):.2f} |", flush=True)
 
 

@@ -73,11 +73,11 @@ def test_split_disconnected_splits_only_disconnected_groups(bar):
 def test_renumber_and_sampling():
     assert renumber(np.array([5, 5, 2, 9, 2])).tolist() == [0, 0, 1, 2, 1]
     probabilities = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.5, 0.5, 0.0]] * 200)
-    draws = sample_labels(probabilities, seed=3)
-    assert (draws[0::3] == 0).all() and (draws[1::3] == 2).all()
-    assert 0.4 < (draws[2::3] == 0).mean() < 0.6
-    assert np.array_equal(draws, sample_labels(probabilities, seed=3))
-    assert not np.array_equal(draws, sample_labels(probabilities, seed=4))
+    draws = np.array([sample_labels(probabilities, seed=seed) for seed in range(400)])
+    assert (draws[:, 0::3] == 0).all() and (draws[:, 1::3] == 2).all()
+    assert 0.4 < (draws[:, 2::3] == 0).mean() < 0.6  # each piece's marginal is its row of P
+    assert (draws[:, 2::3] == draws[:, 2:3]).all()  # alike pieces draw alike: one uniform per seed
+    assert np.array_equal(draws[3], sample_labels(probabilities, seed=3))
 
 
 def test_unknown_method_is_named(bar):
