@@ -79,9 +79,9 @@ which refuses the weights unless their SHA-256 matches `model.json`.
 - architecture: {len(cfg['widths'])} levels, widths {cfg['widths']}, encoder blocks {cfg['blocks']}, strides
   {cfg['strides']}, neighbours {cfg['neighbours']}, share_planes {cfg['share_planes']}, decoder blocks
   {cfg['decoder_blocks']} per stage, LayerNorm, {card['parameters']:,} parameters, up to {cfg['k_max']} groups
-- inputs per piece: centroid in the unit-cube frame of the centroids, {', '.join(card['features'])}; the requested K
-  (encoding "{cfg.get('group_count_encoding', 'fraction')}", see usdfrac.model.ModelConfig)
-  (usdfrac/features.py defines them; the spectral ones are the contact graph's smallest Laplacian eigenvectors)
+- inputs per piece: centroid in the unit-cube frame of the centroids, {', '.join(card['features'])}
+  (usdfrac/features.py defines them; the spectral ones are the contact graph's smallest Laplacian eigenvectors);
+  the requested K (encoding "{cfg.get('group_count_encoding', 'fraction')}", see usdfrac.model.ModelConfig)
 - sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); chosen on
   the validation shapes as the one with the best coverage, see model.json)
 - loss: Σ_ij −A log S − (1−A) log(1−S) + 0.1 S with S = P Pᵀ (divided by n²)
