@@ -57,3 +57,17 @@ def test_export_writes_weights_that_load_with_their_card(tmp_path, monkeypatch):
     assert loaded.temperature == card["sampling_temperature"] in export.TEMPERATURES
     assert card["sha256"] == M.sha256_file(tmp_path / "model" / M.WEIGHTS_NAME)
     assert card["held_out_metrics"]["split"] == "test" and (tmp_path / "model" / "MODEL_CARD.md").exists()
+
+
+def test_balanced_draws_show_every_group_count_equally_often():
+    from usdfrac import model as M
+    from usdfrac.features import FEATURE_NAMES
+
+    cloud = toy_clouds()[0]  # labellings with K = 2, 2, 2 and 3
+    config = M.small_config(FEATURE_NAMES, k_max=8)
+    rng = np.random.default_rng(0)
+    plain = np.concatenate([T.draw_batch([cloud], config, rng, batch=50)[1].numpy() for _ in range(4)])
+    balanced = np.concatenate([T.draw_batch([cloud], config, rng, batch=50, balance_k=True)[1].numpy()
+                               for _ in range(4)])
+    assert 0.15 < (plain == 3).mean() < 0.35  # one labelling in four has K = 3
+    assert 0.4 < (balanced == 3).mean() < 0.6

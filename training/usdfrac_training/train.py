@@ -109,8 +109,8 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
         cloud = clouds[rng.integers(len(clouds))]
         if balance_k:
             counts = cloud.labellings.max(axis=1) + 1
-            k = rng.choice(np.unique(counts))
-            labelling = cloud.labellings[rng.choice(np.flatnonzero(counts == k))]
+            wanted = rng.choice(np.unique(counts))
+            labelling = cloud.labellings[rng.choice(np.flatnonzero(counts == wanted))]
         else:
             labelling = cloud.labellings[rng.integers(len(cloud.labellings))]
         _, dense = np.unique(labelling, return_inverse=True)
