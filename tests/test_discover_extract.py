@@ -203,3 +203,20 @@ def test_disjoint_shells_and_hollow_solids_are_accepted(cube_arrays):
     hollow = extract_solid([source(points, triangles, "/P/A"), source(cavity, triangles[:, ::-1], "/P/C")],
                            prim="/P")
     assert hollow.volume == pytest.approx(2.0 - 0.25)
+
+
+def test_more_groups_than_the_neural_model_handles_is_a_parameter_error(cube_arrays):
+    from usdfrac.discover import neural_group_limit
+
+    limit = neural_group_limit()
+    assert limit == 32  # the shipped card's k_max
+    stage = new_stage()
+    points, triangles = cube_arrays
+    for name, clustering in (("Neural", "neural"), ("Kmeans", "kmeans")):
+        prop = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
+        tag_prim(prop, cellCount=200, groupCount=limit + 1, clustering=clustering)
+        add_mesh(stage, f"/World/{name}/Geom", points, triangles)
+    tagged, issues = discover(stage)
+    assert [t.path for t in tagged] == ["/World/Kmeans"]  # only neural has a group limit
+    assert [i.code for i in issues] == ["bad-parameter"]
+    assert "/World/Neural.usdfrac:groupCount = 33 is above the 32 groups the neural model handles" in issues[0].message

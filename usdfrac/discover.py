@@ -7,9 +7,11 @@ guide/proxy purposes are skipped.
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass
+from importlib import resources
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade
@@ -166,6 +168,16 @@ def _value(prim: Usd.Prim, name: str):
     return FALLBACKS[name]
 
 
+def neural_group_limit() -> int | None:
+    """The most groups the shipped neural model handles (k_max in its card, read without importing torch);
+    None when the card is unreadable (loading the model then stops the run with exit code 2)."""
+    try:
+        card = json.loads((resources.files("usdfrac") / "model" / "model.json").read_text())
+        return int(card["config"]["k_max"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> FractureParams:
     """Resolve the tag's parameters (fallbacks applied); all problems reported in one PrimError."""
     path = str(prim.GetPath())
@@ -205,6 +217,10 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
         problems.append(f"{attr_path('usdfrac:density')} = {density} must be a positive number (kg/m^3)")
     levels = integer("usdfrac:levels", 1, 2)
     clustering = token("usdfrac:clustering")
+    limit = neural_group_limit() if clustering == "neural" else None
+    if limit is not None and group_count > limit:
+        problems.append(f"{attr_path('usdfrac:groupCount')} = {group_count} is above the {limit} groups the "
+                        "neural model handles; lower it or set usdfrac:clustering to kmeans or voronoi")
     site_distribution = token("usdfrac:siteDistribution")
     collision = token("usdfrac:collisionApproximation")
     repair = token("usdfrac:repair")
