@@ -9,7 +9,6 @@ Sizes are in centimetres (metersPerUnit = 0.01), Y up, like many game assets.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
 

@@ -3,7 +3,7 @@ precise errors for meshes that are not solids)."""
 import numpy as np
 import pytest
 from manifold3d import Manifold
-from pxr import Sdf, Usd, UsdGeom
+from pxr import UsdGeom
 
 from usdfrac.discover import SourceMesh, discover, find_tagged_prims
 from usdfrac.extract import extract_solid, triangulate

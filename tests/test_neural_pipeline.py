@@ -4,7 +4,6 @@ import json
 import shutil
 from importlib import resources
 
-import pytest
 from click.testing import CliRunner
 from pxr import Usd, UsdGeom
 

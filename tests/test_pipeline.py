@@ -1,17 +1,14 @@
 """End to end: usdfrac.process on real USD scenes, output layout, determinism, caching, bad input."""
 import json
-import os
 import shutil
 
-import numpy as np
 import pytest
-from manifold3d import Manifold
 from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation
 
 import usdfrac
 from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED
 
-from usd_helpers import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import DATA, add_mesh, new_stage, tag_prim
 
 
 def build_props(tmp_path, *, cells=16, groups=3, seeds=(0, 1)):

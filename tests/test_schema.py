@@ -2,11 +2,10 @@
 import subprocess
 import sys
 
-from pxr import Sdf, Usd
+from pxr import Usd
 
 import usdfrac
 from usdfrac import schema
-from usdfrac.discover import read_params
 
 from usd_helpers import ROOT
 

@@ -2,7 +2,6 @@
 and every closed real mesh of the shared asset collection through `usdfrac process`."""
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest

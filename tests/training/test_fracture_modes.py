@@ -5,7 +5,6 @@ import numpy as np
 
 from usdfrac_training.modes import segment
 from usdfrac_training.shapes import FAMILIES, make_shape
-from usdfrac_training.tetmesh import tetrahedralise
 
 
 def test_every_family_builds_a_closed_unit_cube_solid():
