@@ -57,18 +57,10 @@ CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off
 
 def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10), model=None) -> float:
     """Share of `seeds` whose grouping of the prop passes its check; `model` replaces the shipped weights for
-    `neural` (same sampler and post-processing as usdfrac.cluster.cluster_seeds)."""
+    `neural`."""
     build, k, check = CHECKS[prop]
     fr = cut_fracture(build, site_seed)
-    if method == "neural" and model is not None:
-        from usdfrac.cluster import draw_neural_labels, split_disconnected
-        from usdfrac.model import group_probabilities
-
-        probabilities = group_probabilities(fr, k, model=model)
-        labels = {s: split_disconnected(draw_neural_labels(probabilities, fr.contacts, seed=s), fr.contacts)
-                  for s in seeds}
-    else:
-        labels = cluster_seeds(fr, k, method=method, seeds=list(seeds))
+    labels = cluster_seeds(fr, k, method=method, seeds=list(seeds), model=model)
     return float(np.mean([check(fr, labels[s]) for s in seeds]))
 
 

@@ -126,13 +126,13 @@ def _enforce_connectivity(labels, volumes, contacts: Contacts) -> np.ndarray:
 SMOOTHING_PASSES = 2
 
 
-def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int = 1) -> np.ndarray:
-    """(n, K) group probabilities from the shipped model (imports torch only when used)."""
+def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int = 1, model=None) -> np.ndarray:
+    """(n, K) group probabilities from `model` (default: the shipped one; imports torch only when used)."""
     try:
         from .model import group_probabilities
     except ImportError as error:
         raise RuntimeError(f"clustering = neural needs PyTorch: pip install 'torch==2.13.0' ({error})") from error
-    return group_probabilities(fracture, group_count, threads=threads)
+    return group_probabilities(fracture, group_count, threads=threads, model=model)
 
 
 def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOTHING_PASSES) -> np.ndarray:
@@ -176,6 +176,12 @@ def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: i
     return smooth_labels(sample_labels(probabilities, seed=seed), contacts)
 
 
+def neural_seeds(probabilities: np.ndarray, contacts: Contacts, seeds: Sequence[int]) -> dict[int, np.ndarray]:
+    """Post-processed labels per seed from the model's probabilities: draws, smoothing, split."""
+    return {seed: split_disconnected(draw_neural_labels(probabilities, contacts, seed=seed), contacts)
+            for seed in seeds}
+
+
 METHODS: dict[str, Callable[..., np.ndarray]] = {
     "voronoi": voronoi_labels,
     "kmeans": kmeans_labels,
@@ -183,15 +189,15 @@ METHODS: dict[str, Callable[..., np.ndarray]] = {
 
 
 def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
-                  threads: int = 1) -> dict[int, np.ndarray]:
-    """Post-processed labels for every seed; the neural model runs once for all seeds."""
+                  threads: int = 1, model=None) -> dict[int, np.ndarray]:
+    """Post-processed labels for every seed; the neural model (`model`, default the shipped one) runs once for
+    all seeds."""
     if method == "neural":
-        probabilities = neural_probabilities(fracture, group_count, threads=threads)
-        raw = {seed: draw_neural_labels(probabilities, fracture.contacts, seed=seed) for seed in seeds}
-    elif method in METHODS:
-        raw = {seed: METHODS[method](fracture, group_count, seed=seed) for seed in seeds}
-    else:
+        probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
+        return neural_seeds(probabilities, fracture.contacts, seeds)
+    if method not in METHODS:
         raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
+    raw = {seed: METHODS[method](fracture, group_count, seed=seed) for seed in seeds}
     return {seed: split_disconnected(labels, fracture.contacts) for seed, labels in raw.items()}
 
 

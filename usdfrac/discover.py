@@ -7,6 +7,7 @@ guide/proxy purposes are skipped.
 """
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -168,6 +169,7 @@ def _value(prim: Usd.Prim, name: str):
     return FALLBACKS[name]
 
 
+@functools.lru_cache(maxsize=1)  # read once per process, not once per tagged prim
 def neural_group_limit() -> int | None:
     """The most groups the shipped neural model handles (k_max in its card, read without importing torch);
     None when the card is unreadable (loading the model then stops the run with exit code 2)."""

@@ -37,7 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from .features import FEATURE_NAMES
+from .features import FEATURE_NAMES, features_from_fracture
 from .report import InputError, sha256_file
 
 log = logging.getLogger(__name__)
@@ -460,8 +460,6 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
     wants a warmer T than independent draws do). Deterministic (the caller samples per seed). Uses `threads` torch
     threads and restores the previous setting.
     """
-    from usdfrac.features import features_from_fracture
-
     model = model if model is not None else shipped_model()
     xyz, features = features_from_fracture(fracture, model.config.features)
     previous = torch.get_num_threads()

@@ -202,15 +202,14 @@ def merge_atoms(atoms: np.ndarray, pairs: np.ndarray, area: np.ndarray, volume: 
 def neural_method(model=None) -> Method:
     """usdfrac's `neural` clustering with `model` (default: the shipped one), exactly the runtime's sampler and
     post-processing; the model runs once per (fracture, K), not once per seed, as in usdfrac.cluster.cluster_seeds."""
-    from usdfrac.cluster import draw_neural_labels, split_disconnected as split
-    from usdfrac.model import group_probabilities
+    from usdfrac.cluster import neural_probabilities, neural_seeds
 
     last: dict = {}
 
     def run(fr: Fracture, k: int, seed: int) -> np.ndarray:
         if last.get("fracture") is not fr or last.get("k") != k:
-            last.update(fracture=fr, k=k, probabilities=group_probabilities(fr, k, model=model))
-        return split(draw_neural_labels(last["probabilities"], fr.contacts, seed=seed), fr.contacts)
+            last.update(fracture=fr, k=k, probabilities=neural_probabilities(fr, k, model=model))
+        return neural_seeds(last["probabilities"], fr.contacts, [seed])[seed]
 
     return run
 

@@ -135,7 +135,7 @@ def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: 
     `samples` draws with seeds 0.. through usdfrac.cluster's sampler and split, exactly as the runtime does."""
     from types import SimpleNamespace
 
-    from usdfrac.cluster import draw_neural_labels, split_disconnected
+    from usdfrac.cluster import neural_seeds
     from usdfrac_training.evaluate import set_scores
 
     model.eval()
@@ -149,8 +149,7 @@ def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: 
         for k in sorted(chosen.tolist()):
             probs = M.predict(model, cloud.centroids, feats, k)
             contacts = SimpleNamespace(pairs=cloud.pairs, area=cloud.contact_area)
-            drawn = np.array([split_disconnected(draw_neural_labels(probs, contacts, seed=s), contacts)
-                              for s in range(samples)])
+            drawn = np.array(list(neural_seeds(probs, contacts, range(samples)).values()))
             cells.append((cloud, k, set_scores(drawn, cloud.labellings[counts == k])))
     return cells
 
