@@ -18,7 +18,7 @@ def toy_clouds():
         volume, area = rng.uniform(0.5, 1.5, n), rng.uniform(0.1, 1.0, len(pairs))
         features = piece_features(volume, 6 * volume, 3 * volume, pairs, area, x)
         clouds.append(T.Cloud(f"shape{s}", "bar" if s % 2 else "rod", {4: "test", 5: "val"}.get(s, "train"), x / 3,
-                              features, pairs, area, labellings))
+                              features, pairs, area, labellings, np.array([1.0, 1.0, 6.0, 2.0])))
     return clouds
 
 
@@ -71,3 +71,34 @@ def test_balanced_draws_show_every_group_count_equally_often():
                                for _ in range(4)])
     assert 0.15 < (plain == 3).mean() < 0.35  # one labelling in four has K = 3
     assert 0.4 < (balanced == 3).mean() < 0.6
+
+
+def test_label_power_draws_labellings_as_often_as_the_impacts_give_them():
+    from usdfrac import model as M
+    from usdfrac.features import FEATURE_NAMES
+
+    cloud = toy_clouds()[0]  # weights 1, 1, 6, 2: the cut at x = 2 is three times likelier than K = 3
+    config = M.small_config(FEATURE_NAMES, k_max=8)
+    assert np.allclose(T.labelling_probabilities(cloud.weights, 1.0), [0.1, 0.1, 0.6, 0.2])
+    assert np.allclose(T.labelling_probabilities(cloud.weights, 0.0), 0.25)
+    rng = np.random.default_rng(0)
+    cut_at_two = (cloud.centroids[:, 0] * 3 > 2.0).astype(int)
+    drawn = [T.draw_batch([cloud], config, rng, batch=1, label_power=1.0)[3].numpy() for _ in range(300)]
+    share = np.mean([np.array_equal(d, cut_at_two) or np.array_equal(d, 1 - cut_at_two) for d in drawn])
+    assert 0.5 < share < 0.7
+    balanced = [T.draw_batch([cloud], config, rng, batch=1, balance_k=True, label_power=1.0)[1].item()
+                for _ in range(300)]
+    assert 0.4 < np.mean(np.array(balanced) == 3) < 0.6  # K stays balanced; the weights act within a K
+
+
+def test_fine_tuning_starts_from_the_given_weights(tmp_path):
+    clouds = toy_clouds()
+    first = T.train(clouds, tmp_path / "a", ARGS)
+    tuned = T.TrainArgs(**{**ARGS.__dict__, "init": str(first), "lr": 0.0, "warmup": 1})
+    after = torch.load(T.train(clouds, tmp_path / "b", tuned), weights_only=False)
+    before = torch.load(first, weights_only=False)
+    for key, value in before["model"].items():  # lr 0: the weights are the starting ones
+        assert torch.equal(value, after["model"][key]), key
+    other = T.TrainArgs(**{**tuned.__dict__, "config": "reference"})
+    with pytest.raises(Exception, match="another model configuration"):
+        T.train(clouds, tmp_path / "c", other)

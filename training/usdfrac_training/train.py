@@ -44,7 +44,8 @@ class Cloud:
 
     split: the dataset's split of the shape, "train", "val" or "test"; centroids (n, 3) unit-cube frame; features
     (n, len(FEATURE_NAMES)) from usdfrac.features.piece_features; pairs (e, 2) contact graph with its areas (e,);
-    labellings (m, n) int, each row one physics fracture as carried by the pieces (its K = distinct labels).
+    labellings (m, n) int, each row one physics fracture as carried by the pieces (its K = distinct labels);
+    weights (m,) how many simulated impacts (and modes) give each labelling (usdfrac_training.labelling.Labellings).
     """
 
     shape_id: str
@@ -55,6 +56,7 @@ class Cloud:
     pairs: np.ndarray
     contact_area: np.ndarray
     labellings: np.ndarray
+    weights: np.ndarray
 
     def inputs(self, names: tuple[str, ...]) -> np.ndarray:
         """(n, len(names)) the feature columns a model with these input names takes."""
@@ -79,6 +81,8 @@ class TrainArgs:
     feature_set: str = "all"  # a key of FEATURE_SETS (the ablation)
     group_count_encoding: str = "fraction"  # usdfrac.model.ModelConfig.group_count_encoding
     balance_k: bool = False  # draw K uniformly among a cloud's group counts, then a labelling with that K
+    label_power: float = 0.0  # draw a labelling with probability ~ weight ** label_power (0: distinct ones alike)
+    init: str = ""  # start from this checkpoint's weights (fine-tuning) instead of a random initialisation
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -98,21 +102,32 @@ def augment(centroids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return unit_cube_frame(stretched)
 
 
+def labelling_probabilities(weights: np.ndarray, power: float) -> np.ndarray:
+    """(m,) probabilities of drawing each labelling: weight ** power, normalised.
+
+    The weight counts the simulated impacts that give a labelling, so power 1 draws fractures as the physics does
+    (a neck that thousands of impacts cut outweighs a chip that one impact makes) and power 0 draws every distinct
+    labelling alike, which lets the many rare chips dominate."""
+    p = np.asarray(weights, np.float64) ** power
+    return p / p.sum()
+
+
 def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int,
-               balance_k: bool = False):
+               balance_k: bool = False, label_power: float = 0.0):
     """Pack `batch` random (cloud, labelling) samples: (features (n, F), K (B,), levels, labels (n,)).
 
     With `balance_k` a cloud's group counts are equally likely: most labellings have many fragments, so uniform
-    draws show the network K = 2 (a lone neck or handle) rarely."""
+    draws show the network K = 2 (a lone neck or handle) rarely. Within the candidates a labelling is drawn with
+    labelling_probabilities(weights, label_power)."""
     xyz_features, ks, labels, levels = [], [], [], []
     for _ in range(batch):
         cloud = clouds[rng.integers(len(clouds))]
+        candidates = np.arange(len(cloud.labellings))
         if balance_k:
             counts = cloud.labellings.max(axis=1) + 1
-            wanted = rng.choice(np.unique(counts))
-            labelling = cloud.labellings[rng.choice(np.flatnonzero(counts == wanted))]
-        else:
-            labelling = cloud.labellings[rng.integers(len(cloud.labellings))]
+            candidates = np.flatnonzero(counts == rng.choice(np.unique(counts)))
+        p = labelling_probabilities(cloud.weights[candidates], label_power)
+        labelling = cloud.labellings[candidates[rng.choice(len(candidates), p=p)]]
         _, dense = np.unique(labelling, return_inverse=True)
         k = min(int(dense.max()) + 1, config.k_max)
         xyz = augment(cloud.centroids, rng)
@@ -206,6 +221,12 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         optimiser.load_state_dict(ckpt["optimiser"])
         step, history = ckpt["step"], ckpt["history"]
         log.info("resumed at step %d", step)
+    elif args.init:
+        start = torch.load(args.init, map_location="cpu", weights_only=False)
+        if M.ModelConfig.from_dict(start["config"]) != config:
+            raise click.UsageError(f"{args.init} has another model configuration: {start['config']}")
+        model.load_state_dict(start["model"])
+        log.info("starting from the weights of %s (step %d)", args.init, start["step"])
     provenance = {"args": dataclasses.asdict(args), "config": config.to_dict(), "data": data_info or {},
                   "monitor_split": monitor, "train_shapes": sorted({c.shape_id for c in train_set}),
                   "monitor_shapes": sorted({c.shape_id for c in held_out})}
@@ -214,7 +235,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         model.train()
         rng = np.random.default_rng([args.seed, step])
         features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch,
-                                                  balance_k=args.balance_k)
+                                                  balance_k=args.balance_k, label_power=args.label_power)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
         loss = batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
@@ -251,7 +272,8 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
         c = example.cloud
         clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
                             piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area, c.centroid),
-                            c.pairs, c.contact_area, example.labels.labels.astype(np.int64)))
+                            c.pairs, c.contact_area, example.labels.labels.astype(np.int64),
+                            example.labels.weight.astype(np.float64)))
     if not clouds:
         raise click.UsageError(f"{data_dir} holds no examples with labellings")
     info = json.loads((Path(data_dir) / "manifest.json").read_text())
@@ -282,13 +304,18 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
               default=TrainArgs.group_count_encoding, show_default=True, help="How K enters the input.")
 @click.option("--balance-k/--no-balance-k", default=TrainArgs.balance_k, show_default=True,
               help="Draw each cloud's group counts equally often.")
+@click.option("--label-power", type=float, default=TrainArgs.label_power, show_default=True,
+              help="Draw labellings with probability ~ (impacts giving them) ** power: 1 as the physics does, "
+                   "0 every distinct labelling alike.")
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default="",
+              help="Start from this checkpoint's weights (fine-tuning; same model configuration).")
 def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
-                  group_count_encoding, balance_k):
+                  group_count_encoding, balance_k, label_power, init):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dir)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
-                     balance_k=balance_k)
+                     balance_k=balance_k, label_power=label_power, init=str(init))
     last = train(clouds, run_dir, args, data_info=info)
     history = torch.load(last, map_location="cpu", weights_only=False)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
