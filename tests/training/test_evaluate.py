@@ -36,6 +36,18 @@ def test_set_scores_and_the_oracle_never_matches_itself():
     assert same["diversity"] == 0.0 and same["plausibility"] == 1.0 and same["coverage"] < 1.0
 
 
+def test_weighted_coverage_counts_each_truth_as_often_as_the_impacts_give_it():
+    truths = np.array([[0, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1], [0, 1, 1, 1, 1, 1]])
+    only_first = np.repeat(truths[:1], 3, axis=0)
+    plain = E.set_scores(only_first, truths)
+    assert "weighted_coverage" not in plain
+    likely = E.set_scores(only_first, truths, weights=np.array([98, 1, 1]))["weighted_coverage"]
+    rare = E.set_scores(only_first, truths, weights=np.array([1, 98, 1]))["weighted_coverage"]
+    assert likely > plain["coverage"] > rare and likely > 0.98
+    even = E.set_scores(only_first, truths, weights=np.ones(3))["weighted_coverage"]
+    assert np.isclose(even, plain["coverage"])
+
+
 def test_merge_atoms_reaches_k_connected_groups():
     # A chain of 6 pieces: merging keeps groups contiguous.
     pairs = np.array([[i, i + 1] for i in range(5)])
@@ -56,6 +68,8 @@ def test_every_method_scores_the_tiny_dataset(tiny_dataset):
     assert {"voronoi", "kmeans", "modes-graph", "modes-graph-random", "random", "oracle", "ground truth"} <= names
     summary = E.summarise(cells)
     assert summary["overall"]["modes-graph"]["ari_diversity"] == 0.0  # deterministic
+    assert 0.0 <= summary["overall"]["ground truth"].get("ari_weighted_coverage", 0.0) <= 1.0
+    assert all("ground truth by impacts" in hits for _, hits in result.weak_spots)
     for name in names - {"ground truth"}:
         row = summary["overall"][name]
         assert -1.0 <= row["ari_plausibility"] <= 1.0 and 0.0 <= row["f1_coverage"] <= 1.0

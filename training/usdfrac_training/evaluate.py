@@ -88,19 +88,26 @@ def dedup(labellings: Iterable[np.ndarray]) -> np.ndarray:
 
 
 def set_scores(samples: np.ndarray, truths: np.ndarray, *, similarity: str = "ari",
-               exclude: np.ndarray | None = None) -> dict[str, float]:
+               exclude: np.ndarray | None = None, weights: np.ndarray | None = None) -> dict[str, float]:
     """Plausibility, coverage, diversity and mean pair score of (S, n) samples against (G, n) truths.
 
-    exclude: (S, G) bool, pairs never matched (the oracle's sample with the truth it was drawn from)."""
+    exclude: (S, G) bool, pairs never matched (the oracle's sample with the truth it was drawn from).
+    weights: (G,) how many impacts give each truth; adds `weighted_coverage`, the coverage of the truths as
+    likely as the physics makes them (plain coverage counts a one-impact chip as much as a thousand-impact neck)."""
     sim = SIMILARITIES[similarity]
     matrix = np.array([[sim(s, t) for t in truths] for s in samples])  # (S, G)
     masked = np.where(exclude, -np.inf, matrix) if exclude is not None else matrix
     best_sample, best_truth = masked.max(1), masked.max(0)
     s = len(samples)
     among = [sim(samples[i], samples[j]) for i in range(s) for j in range(i + 1, s)]
-    return dict(plausibility=_finite_mean(best_sample), coverage=_finite_mean(best_truth),
-                diversity=1.0 - float(np.mean(among)) if among else 0.0,
-                pair=float(matrix[np.isfinite(masked)].mean()))
+    out = dict(plausibility=_finite_mean(best_sample), coverage=_finite_mean(best_truth),
+               diversity=1.0 - float(np.mean(among)) if among else 0.0,
+               pair=float(matrix[np.isfinite(masked)].mean()))
+    if weights is not None:
+        seen = np.isfinite(best_truth)
+        w = np.asarray(weights, np.float64)[seen]
+        out["weighted_coverage"] = float(w @ best_truth[seen] / w.sum()) if w.sum() else float("nan")
+    return out
 
 
 def _finite_mean(x: np.ndarray) -> float:
@@ -272,6 +279,8 @@ def score_example(example: Example, fr: Fracture, table: dict[str, Method], *, s
     counts = example.labels.group_counts
     for k in _cell_ks(example, ks_per_example):
         truths = dedup(labels[counts == k])
+        weights = example.labels.weight[counts == k]
+        assert len(weights) == len(truths), "stored labellings are distinct"
         runs: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
         for name, method in table.items():
             runs[name] = (np.array([canonical(method(fr, k, seed)) for seed in range(samples)]), None)
@@ -281,7 +290,8 @@ def score_example(example: Example, fr: Fracture, table: dict[str, Method], *, s
         for name, (sampled, exclude) in runs.items():
             scores = {}
             for similarity in SIMILARITIES:
-                for measure, value in set_scores(sampled, truths, similarity=similarity, exclude=exclude).items():
+                for measure, value in set_scores(sampled, truths, similarity=similarity, exclude=exclude,
+                                                 weights=weights).items():
                     scores[f"{similarity}_{measure}"] = value
             out.append(CellScore(name, example.shape_id, example.family, int(k), len(truths), scores))
         truth_scores = {f"{s}_diversity": set_diversity(truths, similarity=s) for s in SIMILARITIES}
@@ -325,8 +335,8 @@ def summarise_weak_spots(weak: Sequence[tuple[str, dict[str, float]]]) -> str:
     return "\n".join(lines)
 
 
-COLUMNS = ("ari_plausibility", "ari_coverage", "ari_diversity", "ari_pair", "f1_plausibility", "f1_coverage",
-           "f1_diversity")
+COLUMNS = ("ari_plausibility", "ari_coverage", "ari_diversity", "ari_pair", "ari_weighted_coverage",
+           "f1_plausibility", "f1_coverage", "f1_diversity")
 
 
 def summarise(cells: Sequence[CellScore]) -> dict[str, dict[str, dict[str, float]]]:
@@ -358,7 +368,8 @@ def weak_spot_hits(example: Example, fr: Fracture, table: dict[str, Method], *, 
                    landmark: str = "neck", radius: float = 0.1) -> dict[str, float]:
     """Share of K = 2 samples whose boundary between groups lies at the shape's `landmark` (the area-weighted
     centroid of the contacts between different groups within `radius` of it), per method and for the
-    ground-truth labellings with two groups."""
+    ground-truth labellings with two groups: distinct ones alike ("ground truth") and each counted as often as
+    the impacts give it ("ground truth by impacts")."""
     point = np.asarray(example.meta["landmarks"][landmark])
     pairs, area = np.asarray(fr.contacts.pairs), np.asarray(fr.contacts.area)
     centre = np.asarray(fr.contacts.centroid)
@@ -371,7 +382,10 @@ def weak_spot_hits(example: Example, fr: Fracture, table: dict[str, Method], *, 
 
     out = {name: float(np.mean([hit(method(fr, 2, seed)) for seed in range(samples)]))
            for name, method in table.items()}
-    truths = example.labels.labels[example.labels.group_counts == 2]
-    if len(truths):
-        out["ground truth"] = float(np.mean([hit(t.astype(np.int64)) for t in truths]))
+    two = example.labels.group_counts == 2
+    if two.any():
+        hits = np.array([hit(t.astype(np.int64)) for t in example.labels.labels[two]])
+        out["ground truth"] = float(hits.mean())
+        weights = example.labels.weight[two].astype(np.float64)
+        out["ground truth by impacts"] = float(weights @ hits / weights.sum())
     return out

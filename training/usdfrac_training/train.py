@@ -307,7 +307,7 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
 @click.option("--label-power", type=float, default=TrainArgs.label_power, show_default=True,
               help="Draw labellings with probability ~ (impacts giving them) ** power: 1 as the physics does, "
                    "0 every distinct labelling alike.")
-@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default="",
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Start from this checkpoint's weights (fine-tuning; same model configuration).")
 def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
                   group_count_encoding, balance_k, label_power, init):
@@ -315,7 +315,7 @@ def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every,
     clouds, info = load_clouds(data_dir)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
-                     balance_k=balance_k, label_power=label_power, init=str(init))
+                     balance_k=balance_k, label_power=label_power, init=init or "")
     last = train(clouds, run_dir, args, data_info=info)
     history = torch.load(last, map_location="cpu", weights_only=False)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
