@@ -100,3 +100,19 @@ def test_neural_sampling_keeps_the_requested_count_near_k(bar):
     labels = cluster_seeds(bar, 3, method="neural", seeds=range(5))
     counts = [l.max() + 1 for l in labels.values()]
     assert max(counts) <= 2 * 3, counts  # independent draws without smoothing scatter to 3x K
+
+
+def test_a_seed_never_leaves_the_object_whole_when_the_network_hesitates(bar):
+    from usdfrac.cluster import neural_seeds
+
+    # Every piece leans to slot 0; the half with x > 2 only a little. A shared uniform u < 0.6 puts every piece
+    # in slot 0 (the object whole), so that draw is repeated from the seed's stream.
+    x = np.array([p.centroid[0] for p in bar.pieces])
+    p0 = np.where(x > 2, 0.6, 0.95)
+    probabilities = np.stack([p0, 1 - p0], axis=1)
+    labels = neural_seeds(probabilities, bar.contacts, range(30))
+    assert all(l.max() >= 1 for l in labels.values())
+    split = [l for l in labels.values() if np.array_equal(l, split_disconnected((x > 2).astype(int), bar.contacts))]
+    assert len(split) >= 20  # most seeds cut where the network puts the two halves apart
+    again = neural_seeds(probabilities, bar.contacts, [7, 3])
+    assert np.array_equal(again[7], labels[7]) and np.array_equal(again[3], labels[3])  # per seed, not per call

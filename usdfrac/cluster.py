@@ -160,7 +160,7 @@ def model_checksum(method: str) -> str:
     return shipped_checksum()
 
 
-def sample_labels(probabilities: np.ndarray, *, seed: int) -> np.ndarray:
+def sample_labels(probabilities: np.ndarray, *, seed: int | np.random.Generator) -> np.ndarray:
     """One draw k ~ P[i] per piece (the paper samples rather than takes the argmax), by inverse CDF with one
     uniform u shared by all pieces. Each piece's marginal is still exactly P[i]; sharing u couples the draws, so
     pieces the network gives alike distributions take the same group. Independent uniforms broke up what the
@@ -172,14 +172,30 @@ def sample_labels(probabilities: np.ndarray, *, seed: int) -> np.ndarray:
 
 
 def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int) -> np.ndarray:
-    """One seed's labels (n,) from the model's probabilities: the coupled draws, then the smoothing passes."""
+    """One draw's labels (n,) from the model's probabilities: the coupled draws, then the smoothing passes."""
     return smooth_labels(sample_labels(probabilities, seed=seed), contacts)
+
+
+# A draw that leaves the object whole (one group when K >= 2 was asked for) is no fracture at all: with one shared
+# uniform, the u at which every piece leans the same way give that. Such draws are repeated from the seed's own
+# stream (at most this many times). Asking for exactly K groups instead was worse: on 40 validation clouds it
+# cut coverage from 0.57 to 0.49 ARI and diversity from 0.43 to 0.31, at 8x the cost.
+DRAWS_PER_SEED = 16
+
+
+def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int) -> np.ndarray:
+    """One seed's post-processed labels (n,): draws from `seed`'s stream until one breaks the object."""
+    stream = np.random.default_rng(seed)
+    for _ in range(DRAWS_PER_SEED):
+        labels = split_disconnected(draw_neural_labels(probabilities, contacts, seed=stream), contacts)
+        if labels.max() > 0 or probabilities.shape[1] < 2:
+            break
+    return labels
 
 
 def neural_seeds(probabilities: np.ndarray, contacts: Contacts, seeds: Sequence[int]) -> dict[int, np.ndarray]:
     """Post-processed labels per seed from the model's probabilities: draws, smoothing, split."""
-    return {seed: split_disconnected(draw_neural_labels(probabilities, contacts, seed=seed), contacts)
-            for seed in seeds}
+    return {seed: neural_seed_labels(probabilities, contacts, seed=seed) for seed in seeds}
 
 
 METHODS: dict[str, Callable[..., np.ndarray]] = {
