@@ -102,3 +102,13 @@ def test_fine_tuning_starts_from_the_given_weights(tmp_path):
     other = T.TrainArgs(**{**tuned.__dict__, "config": "reference"})
     with pytest.raises(Exception, match="another model configuration"):
         T.train(clouds, tmp_path / "c", other)
+
+
+def test_the_temperature_is_the_best_coverage_among_plausible_ones():
+    from usdfrac_training.export import choose_temperature
+
+    scores = {1.5: dict(plausibility=0.55, coverage=0.58), 1.0: dict(plausibility=0.61, coverage=0.55),
+              0.7: dict(plausibility=0.64, coverage=0.53)}
+    assert choose_temperature(scores) == 1.0  # the hottest covers most but is not plausible enough
+    below = {t: dict(s, plausibility=s["plausibility"] - 0.1) for t, s in scores.items()}
+    assert choose_temperature(below) == 0.7  # none reaches the floor: the most plausible

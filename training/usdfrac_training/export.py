@@ -35,6 +35,18 @@ def held_out_metrics(model: M.PointTransformerUNet, clouds, *, split: str = "tes
 
 
 TEMPERATURES = (1.5, 1.0, 0.7, 0.5, 0.35, 0.25)
+# Samples must first look like physics (plausibility), then cover as much of it as they can: the temperature is
+# the one with the best coverage among those whose samples reach this plausibility (ARI) on the validation shapes,
+# or the most plausible one when none does. Coverage alone picks the hottest T, whose samples are least plausible.
+PLAUSIBILITY_FLOOR = 0.6
+
+
+def choose_temperature(calibration: dict[float, dict]) -> float:
+    """The sampling temperature from calibrate_temperature's scores (see PLAUSIBILITY_FLOOR)."""
+    plausible = [t for t, s in calibration.items() if s["plausibility"] >= PLAUSIBILITY_FLOOR]
+    if not plausible:
+        return max(calibration, key=lambda t: (calibration[t]["plausibility"], t))
+    return max(plausible, key=lambda t: (calibration[t]["coverage"], t))
 
 
 def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int = 40) -> dict[float, dict]:
@@ -83,7 +95,8 @@ which refuses the weights unless their SHA-256 matches `model.json`.
   (usdfrac/features.py defines them; the spectral ones are the contact graph's smallest Laplacian eigenvectors);
   the requested K (encoding "{cfg.get('group_count_encoding', 'fraction')}", see usdfrac.model.ModelConfig)
 - sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); chosen on
-  the validation shapes as the one with the best coverage, see model.json)
+  the validation shapes as the one with the best coverage among those with plausibility >= {PLAUSIBILITY_FLOOR},
+  see model.json)
 - loss: Σ_ij −A log S − (1−A) log(1−S) + 0.1 S with S = P Pᵀ (divided by n²)
 
 ## Training data
@@ -137,7 +150,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
         if not validation:
             raise ValueError(f"{data_dir} has no validation shapes to choose the sampling temperature on")
         calibration = calibrate_temperature(model, validation)
-        model.temperature = max(calibration, key=lambda t: (calibration[t]["coverage"], t))
+        model.temperature = choose_temperature(calibration)
         metrics = dict(held_out_metrics(model, clouds, split="test"), temperature_calibration=calibration)
     else:
         last = ckpt["history"][-1] if ckpt["history"] else {}
