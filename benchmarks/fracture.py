@@ -16,6 +16,7 @@ measure of work. The speed-ups per-cell / fracture and per-cell / batched are of
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -55,7 +56,8 @@ def measure(method: str, segments: int, count: int, repeats: int) -> dict:
     info: dict = {"triangles": len(solid.triangles)}
     if method == "fracture":
         def run():
-            info["pieces"] = len(F.fracture(solid, sites).pieces)
+            fresh = dataclasses.replace(solid)  # a Solid builds its manifold once: time that build too
+            info["pieces"] = len(F.fracture(fresh, sites).pieces)
     else:
         lo, hi = solid.bounds
         margin = 0.05 * solid.size

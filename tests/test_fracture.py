@@ -221,6 +221,20 @@ def test_same_sites_give_byte_identical_pieces(sphere):
         assert getattr(first.contacts, name).tobytes() == getattr(second.contacts, name).tobytes()
 
 
+def test_a_solid_builds_its_manifold_once_and_pickles_without_it(sphere):
+    import pickle
+
+    solid = Solid(sphere.positions, sphere.triangles, sphere.corner_uvs, sphere.corner_normals)
+    sites = sample_sites(solid, 12, seed=3)
+    built = solid.manifold
+    fracture(solid, sites)
+    assert solid.manifold is built  # sampling and fracture shared one build
+    copy = pickle.loads(pickle.dumps(solid))  # a worker process gets the arrays and builds its own
+    assert "manifold" not in copy.__dict__ and copy.manifold is not built
+    assert copy.manifold.volume() == pytest.approx(built.volume())
+    assert [p.volume for p in fracture(copy, sites).pieces] == [p.volume for p in fracture(solid, sites).pieces]
+
+
 def test_sample_sites_are_inside_spread_and_deterministic(sphere):
     sites = sample_sites(sphere, 300, seed=5)
     assert sites.shape == (300, 3) and sites.dtype == np.float64

@@ -18,7 +18,6 @@ from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
-from .fracture import piece_to_manifold
 from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface, shell_labels,
                      signed_volumes, unique_rows, unite)
 from .report import PrimError
@@ -284,7 +283,7 @@ def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
     if volume < 0:
         raise PrimError("inside-out", prim, f"{names} face inward (volume {volume:.4g}): check the "
                         "orientation attribute (rightHanded/leftHanded) or reverse the normals")
-    status = piece_to_manifold(solid).status()
+    status = solid.manifold.status()
     if status != manifold3d.Error.NoError:
         raise PrimError("not-manifold", prim, f"manifold3d rejects {names}: {status.name}")
     # Overlapping shells (kit-bashed props) are the common self-intersection: their exact union

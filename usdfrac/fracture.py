@@ -166,7 +166,7 @@ def sample_sites(solid: Solid, count: int, *, seed: int, min_spacing: float = 0.
         raise ValueError(f"count must be at least 1, got {count}")
     rng = np.random.default_rng(seed)
     lo, hi = solid.bounds
-    manifold = piece_to_manifold(solid)
+    manifold = solid.manifold
     min_distance = min_spacing * (abs(solid.volume) / count) ** (1.0 / 3.0)
     sites = np.empty((0, 3))
     batch = 2 * count + 16
@@ -504,13 +504,7 @@ class _SolidManifold:
 
     @classmethod
     def build(cls, solid: Solid) -> _SolidManifold:
-        original_id = manifold3d.Manifold.reserve_ids(1)
-        mesh = manifold3d.Mesh64(
-            np.array(solid.positions, dtype=np.float64), solid.triangles.astype(np.uint64),
-            run_index=np.array([0, solid.triangles.size], dtype=np.uint64),
-            run_original_id=np.array([original_id], dtype=np.uint32),
-            face_id=np.arange(len(solid.triangles), dtype=np.uint64))
-        manifold = manifold3d.Manifold(mesh)
+        manifold, original_id = solid.manifold, solid.manifold_id
         if manifold.status() != manifold3d.Error.NoError:
             raise ValueError(f"the solid is not a closed manifold: {manifold.status()}")
         corners = solid.positions[solid.triangles]

@@ -6,7 +6,9 @@ and neither should import the other's stage to get at a data type.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
+import manifold3d
 import numpy as np
 
 
@@ -24,6 +26,30 @@ class Solid:
     triangles: np.ndarray
     corner_uvs: np.ndarray | None = None
     corner_normals: np.ndarray | None = None
+
+    @cached_property
+    def manifold(self) -> manifold3d.Manifold:
+        """The solid as a manifold3d Manifold, built on first use and then shared: extract's validity check
+        (`.status()`), the site sampling's ray casts and fracture's booleans each built their own, which on a
+        200k-triangle solid cost about as much as the booleans. Face ID = triangle index; one run whose original ID
+        is `manifold_id`, so booleans can tell the solid's triangles from the cutters'."""
+        return manifold3d.Manifold(manifold3d.Mesh64(
+            np.array(self.positions, dtype=np.float64), self.triangles.astype(np.uint64),
+            run_index=np.array([0, self.triangles.size], dtype=np.uint64),
+            run_original_id=np.array([self.manifold_id], dtype=np.uint32),
+            face_id=np.arange(len(self.triangles), dtype=np.uint64)))
+
+    @cached_property
+    def manifold_id(self) -> int:
+        """manifold3d's original ID of `manifold`'s triangles (reserved once per solid)."""
+        return int(manifold3d.Manifold.reserve_ids(1))
+
+    def __getstate__(self) -> dict:
+        # The manifold stays in its process (manifold3d objects do not pickle); a copy builds its own.
+        return {k: v for k, v in self.__dict__.items() if k not in ("manifold", "manifold_id")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
 
     @property
     def bounds(self) -> np.ndarray:
