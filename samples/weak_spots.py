@@ -2,8 +2,11 @@
 
 - Hourglass, K = 2: a seed passes when at least 80 % of the contact area between the two groups lies within 10 %
   of the height of the neck (y = 16 of 0..32).
-- Table, K = 5 (a top and four legs): a seed passes when no group holds both a piece of the top (centroid above the
-  underside, y > 40) and a piece of a leg (centroid below y = 34; the pieces that straddle the joint are ignored).
+- Table, K = 5 (a top and four legs): a seed passes when no group holds both a piece of the top (wholly above the
+  top's underside, y = 40) and a piece of a leg (wholly below it). A piece that straddles the joint (a Voronoi cell
+  holding the head of a leg and a corner of the top) can go either way: the break then runs through the leg just
+  below it or through the top just above it. Classifying pieces by centroid instead (top above y = 40, legs below
+  y = 34) counted such a cell (y 24-44, centroid 33) as leg and failed every seed that kept it with the top.
 
 Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
 result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
@@ -28,7 +31,7 @@ from usdfrac.solid import Solid  # noqa: E402
 
 CELLS = 64  # build_samples.build_scene's default cellCount
 NECK_Y, HEIGHT = 16.0, 32.0
-TABLE_TOP_Y, TABLE_LEG_Y = 40.0, 34.0
+TABLE_UNDERSIDE_Y = 40.0
 
 
 def cut_fracture(build, site_seed: int, cells: int = CELLS) -> Fracture:
@@ -47,8 +50,11 @@ def cut_at_neck(fr: Fracture, labels: np.ndarray) -> bool:
 
 
 def legs_off_the_top(fr: Fracture, labels: np.ndarray) -> bool:
-    y = np.array([p.centroid[1] for p in fr.pieces])
-    top, legs = set(labels[y > TABLE_TOP_Y].tolist()), set(labels[y < TABLE_LEG_Y].tolist())
+    low = np.array([p.positions[:, 1].min() for p in fr.pieces])
+    high = np.array([p.positions[:, 1].max() for p in fr.pieces])
+    tolerance = 1e-6 * TABLE_UNDERSIDE_Y
+    top = set(labels[low >= TABLE_UNDERSIDE_Y - tolerance].tolist())
+    legs = set(labels[high <= TABLE_UNDERSIDE_Y + tolerance].tolist())
     return not (top & legs)
 
 

@@ -77,7 +77,10 @@ def test_the_weak_spot_checks_tell_a_cut_at_the_weak_spot_from_one_elsewhere():
 
     table = W.cut_fracture(W.table, 0)
     centroid = np.array([p.centroid for p in table.pieces])
+    top_of_piece = np.array([p.positions[:, 1].max() for p in table.pieces])
     legs = 1 + (centroid[:, 0] > 0) + 2 * (centroid[:, 2] > 0)
-    apart = np.where(centroid[:, 1] > 38, 0, legs)
+    apart = np.where(top_of_piece > W.TABLE_UNDERSIDE_Y + 1e-3, 0, legs)  # straddling cells stay with the top
     assert W.legs_off_the_top(table, apart)
-    assert not W.legs_off_the_top(table, np.where(centroid[:, 1] > 38, legs, legs))  # each leg glued to a corner
+    assert not W.legs_off_the_top(table, legs)  # each leg glued to a corner of the top
+    one_leg_on = np.where((legs == 1) & (centroid[:, 1] < 20), 0, apart)  # a leg's foot in the top's group
+    assert not W.legs_off_the_top(table, one_leg_on)
