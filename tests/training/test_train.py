@@ -112,3 +112,20 @@ def test_the_temperature_is_the_best_coverage_among_plausible_ones():
     assert choose_temperature(scores) == 1.0  # the hottest covers most but is not plausible enough
     below = {t: dict(s, plausibility=s["plausibility"] - 0.1) for t, s in scores.items()}
     assert choose_temperature(below) == 0.7  # none reaches the floor: the most plausible
+
+
+def test_export_traces_a_fine_tuned_run_back_and_checks_every_run_for_leaks(tmp_path, monkeypatch):
+    from usdfrac_training import export
+
+    clouds = toy_clouds()
+    first = T.train(clouds, tmp_path / "a", ARGS)
+    tuned = T.train(clouds, tmp_path / "b", T.TrainArgs(**{**ARGS.__dict__, "init": str(first)}))
+    monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
+    card = export.export_run(tuned, out_dir=tmp_path / "model", data_dir=tmp_path)
+    assert [run["args"]["init"] for run in card["training"]["lineage"]] == ["", str(first)]
+    assert "2. 4 steps" in (tmp_path / "model" / "MODEL_CARD.md").read_text()
+    leaky = torch.load(first, weights_only=False)
+    leaky["train_shapes"] = leaky["train_shapes"] + ["shape4"]  # a test shape, trained on by the first run
+    torch.save(leaky, first)
+    with pytest.raises(ValueError, match="held-out shapes were trained on: shape4"):
+        export.export_run(tuned, out_dir=tmp_path / "model2", data_dir=tmp_path)

@@ -106,7 +106,9 @@ which refuses the weights unless their SHA-256 matches `model.json`.
 Scored on the "{metrics.get('split')}" split of the dataset ({metrics.get('shapes')} shapes, {metrics.get('clouds')}
 clouds, never trained on): {', '.join(metrics.get('shape_ids', []))}
 
-Training arguments: {json.dumps(card['training']['args'], sort_keys=True)}
+Training runs, first to last (a run started with `--init` continues the one before it):
+
+{_lineage_lines(card['training']['lineage'])}
 
 ## Held-out set scores (ARI; 10 seeded samples per cloud and K, drawn by usdfrac's sampler: draws at T, two smoothing passes over the contact graph, split into connected groups)
 
@@ -129,6 +131,27 @@ Bad; 1 to {cfg['k_max']} groups accepted, group counts outside the training data
 """
 
 
+def lineage(ckpt: dict) -> list[dict]:
+    """The runs a checkpoint was trained through, first to last: each one's arguments, steps, data and training
+    shapes (a run started with --init continues the checkpoint it names, which must still be there)."""
+    runs = [ckpt]
+    while runs[0]["args"].get("init"):
+        start = Path(runs[0]["args"]["init"])
+        try:
+            runs.insert(0, torch.load(start, map_location="cpu", weights_only=False))
+        except OSError as error:
+            raise ValueError(f"cannot trace the training back through {start}: {error}") from error
+    return [{"args": r["args"], "steps": r["step"], "train_shapes": r["train_shapes"],
+             "data": {k: r["data"].get(k) for k in ("folder", "generator_version", "clouds", "shapes", "labellings")}}
+            for r in runs]
+
+
+def _lineage_lines(runs: list[dict]) -> str:
+    return "\n".join(f"{i + 1}. {r['steps']} steps on {r['data'].get('shapes')} shapes ({len(r['train_shapes'])} for "
+                     f"training, {r['data'].get('clouds')} clouds): `{json.dumps(r['args'], sort_keys=True)}`"
+                     for i, r in enumerate(runs))
+
+
 def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path | None = None,
                comparison: Path | None = None) -> dict:
     """Write model.pt, model.json and MODEL_CARD.md for the run's checkpoint; returns the card.
@@ -139,11 +162,13 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
     model = M.PointTransformerUNet(config)
     model.load_state_dict(ckpt["model"])
     model.eval()
+    runs = lineage(ckpt)
     if data_dir is not None:
         from usdfrac_training.train import load_clouds
 
         clouds, _ = load_clouds(Path(data_dir))
-        leaked = sorted({c.shape_id for c in clouds if c.split != "train"} & set(ckpt["train_shapes"]))
+        trained_on = {shape for run in runs for shape in run["train_shapes"]}
+        leaked = sorted({c.shape_id for c in clouds if c.split != "train"} & trained_on)
         if leaked:
             raise ValueError(f"held-out shapes were trained on: {', '.join(leaked)}")
         validation = [c for c in clouds if c.split == "val"]
@@ -168,7 +193,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
         "features": list(config.features), "sampling_temperature": model.temperature, "date": datetime.date.today().isoformat(), "torch": torch.__version__,
         "training": {"args": ckpt["args"], "steps": ckpt["step"], "data": ckpt["data"],
                      "monitor_split": ckpt["monitor_split"], "history": ckpt["history"],
-                     "train_shapes": ckpt["train_shapes"]},
+                     "train_shapes": ckpt["train_shapes"], "lineage": runs},
         "held_out_metrics": metrics,
         "comparison": Path(comparison).read_text() if comparison is not None else None,
     }
