@@ -23,7 +23,7 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:cellCount": 64,
     "usdfrac:groupCount": 8,
     "usdfrac:seeds": [0],
-    "usdfrac:clustering": "kmeans",
+    "usdfrac:clustering": "neural",
     "usdfrac:siteDistribution": "uniform",
     "usdfrac:density": 1000.0,
     "usdfrac:levels": 1,
