@@ -52,8 +52,7 @@ def choose_temperature(calibration: dict[float, dict]) -> float:
 def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int = 40) -> dict[float, dict]:
     """Set scores on (at most `limit`) validation clouds for each sampling temperature T of softmax(logits / T).
 
-    Scored with the runtime's sampler (independent draws at T, two smoothing passes over the contact graph, the
-    split): a lower T trades diversity for coherent groups, a higher one the reverse."""
+    Scored with the runtime's sampler (usdfrac.cluster.neural_seeds at T): a lower T trades diversity for coherent groups, a higher one the reverse."""
     from usdfrac_training.train import evaluate
 
     picked = [clouds[i] for i in np.random.default_rng(0).permutation(len(clouds))[:limit]]
@@ -110,7 +109,7 @@ Training runs, first to last (a run started with `--init` continues the one befo
 
 {_lineage_lines(card['training']['lineage'])}
 
-## Held-out set scores (ARI; 10 seeded samples per cloud and K, drawn by usdfrac's sampler: draws at T, two smoothing passes over the contact graph, split into connected groups)
+## Held-out set scores (ARI; 10 seeded samples per cloud and K, drawn by usdfrac's sampler: coupled draws at T, two smoothing passes over the contact graph, split into connected groups, drawn again when that leaves one group)
 
 | split | plausibility | coverage | diversity |
 |---|---|---|---|
