@@ -1,7 +1,8 @@
 """Train the Point Transformer on the physics dataset; `usdfrac-train train` and `usdfrac-train export`.
 
-One training sample is (a Voronoi tessellation of a shape, one of its deduplicated ground-truth labellings): the
-network sees the pieces and the labelling's group count K and must reproduce the labelling's same-group matrix.
+One training sample is (a Voronoi tessellation of a shape, one of its deduplicated ground-truth labellings, drawn
+by `--label-power` as often as the simulated impacts give it): the network sees the pieces and the labelling's
+group count K and must reproduce the labelling's same-group matrix.
 Tessellations of the same fracture with different cell counts and seeds are separate clouds in the dataset, so
 "several tessellations per fracture" comes from the data; on top, every step draws a random rotation (SO(3): the
 physics has no preferred direction) and an anisotropic stretch of the centroids, then re-normalises into the
