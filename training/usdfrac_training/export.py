@@ -52,7 +52,8 @@ def choose_temperature(calibration: dict[float, dict]) -> float:
 def calibrate_temperature(model: M.PointTransformerUNet, clouds, *, limit: int = 40) -> dict[float, dict]:
     """Set scores on (at most `limit`) validation clouds for each sampling temperature T of softmax(logits / T).
 
-    Scored with the runtime's sampler (usdfrac.cluster.neural_seeds at T): a lower T trades diversity for coherent groups, a higher one the reverse."""
+    Scored with the runtime's sampler (usdfrac.cluster.neural_seeds at T): a lower T trades diversity for coherent
+    groups, a higher one the reverse."""
     from usdfrac_training.train import evaluate
 
     picked = [clouds[i] for i in np.random.default_rng(0).permutation(len(clouds))[:limit]]
