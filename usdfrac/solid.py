@@ -48,9 +48,6 @@ class Solid:
         # The manifold stays in its process (manifold3d objects do not pickle); a copy builds its own.
         return {k: v for k, v in self.__dict__.items() if k not in ("manifold", "manifold_id")}
 
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-
     @property
     def bounds(self) -> np.ndarray:
         """(2, 3) float64: min and max corner of the axis-aligned bounding box."""
