@@ -40,6 +40,8 @@ class FractureParams:
     interior_material: str | None  # prim path of the material bound to cut faces
     repair: str = "repair"  # "repair": fix what is safe and report it; "strict": any defect is an error
     subdivision: str = "refined"  # catmullClark meshes: "refined" one level, or the "cage" as authored
+    strength: float = 1.0e6  # Pa: a bond breaks under strength x contact area
+    min_fragment_size: float = 0.005  # fraction of the object's volume below which a group is merged
 
     def as_dict(self) -> dict:
         return {
@@ -54,6 +56,8 @@ class FractureParams:
             "interiorMaterial": self.interior_material,
             "repair": self.repair,
             "subdivision": self.subdivision,
+            "strength": self.strength,
+            "minFragmentSize": self.min_fragment_size,
         }
 
 
@@ -217,6 +221,13 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     density = float(_value(prim, "usdfrac:density"))
     if not (math.isfinite(density) and density > 0):
         problems.append(f"{attr_path('usdfrac:density')} = {density} must be a positive number (kg/m^3)")
+    strength = float(_value(prim, "usdfrac:strength"))
+    if not (math.isfinite(strength) and strength > 0):
+        problems.append(f"{attr_path('usdfrac:strength')} = {strength} must be a positive number (Pa)")
+    min_fragment_size = float(_value(prim, "usdfrac:minFragmentSize"))
+    if not (math.isfinite(min_fragment_size) and 0 <= min_fragment_size < 1):
+        problems.append(f"{attr_path('usdfrac:minFragmentSize')} = {min_fragment_size} must be a fraction "
+                        "of the object's volume in 0..1")
     levels = integer("usdfrac:levels", 1, 2)
     clustering = token("usdfrac:clustering")
     limit = neural_group_limit() if clustering == "neural" else None
@@ -239,7 +250,8 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     if problems:
         raise PrimError("bad-parameter", path, "; ".join(problems))
     return FractureParams(cell_count, group_count, tuple(seeds), clustering, site_distribution,
-                          density, levels, collision, interior_material, repair, subdivision)
+                          density, levels, collision, interior_material, repair, subdivision,
+                          strength, min_fragment_size)
 
 
 def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:

@@ -59,6 +59,9 @@ class PrimResult:
     groups: dict[str, int] = field(default_factory=dict)  # variant name -> group count
     timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     outputs: list[str] = field(default_factory=list)
+    # variant name -> {"mergedGroups": groups under usdfrac:minFragmentSize merged into a neighbour,
+    #                  "droppedBonds": bonds under the area floor not authored as joints}
+    dust: dict[str, dict[str, int]] = field(default_factory=dict)
     issues: list[Issue] = field(default_factory=list)
 
 

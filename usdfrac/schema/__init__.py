@@ -26,13 +26,15 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:clustering": "neural",
     "usdfrac:siteDistribution": "uniform",
     "usdfrac:density": 1000.0,
+    "usdfrac:strength": 1.0e6,
+    "usdfrac:minFragmentSize": 0.005,
     "usdfrac:levels": 1,
     "usdfrac:collisionApproximation": "convexHull",
     "usdfrac:repair": "repair",
     "usdfrac:subdivision": "refined",
 }
 ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
-    "usdfrac:clustering": ("neural", "kmeans", "voronoi"),
+    "usdfrac:clustering": ("neural", "modes", "kmeans", "voronoi"),
     "usdfrac:siteDistribution": ("uniform",),
     "usdfrac:collisionApproximation": (
         "convexHull",
