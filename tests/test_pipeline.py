@@ -53,8 +53,11 @@ def test_samples_process_and_output_layout(processed):
     assert variant_set.GetVariantSelection() == "intact"
     geom = UsdGeom.Imageable(stage.GetPrimAtPath("/World/Hourglass/Geom"))
     assert geom.ComputeVisibility() == UsdGeom.Tokens.inherited
-    assert not stage.GetPrimAtPath("/World/Hourglass/Fracture")
+    # intact: the prop itself is the rigid body; usdfrac adds only its colliders (under Fracture/Collision)
+    assert prim.HasAPI(UsdPhysics.RigidBodyAPI) and prim.HasAPI(UsdPhysics.MassAPI)
+    assert [c.GetName() for c in stage.GetPrimAtPath("/World/Hourglass/Fracture").GetChildren()] == ["Collision"]
     variant_set.SetVariantSelection("seed_0")
+    assert not prim.HasAPI(UsdPhysics.RigidBodyAPI)  # the Group bodies are the bodies now
     assert geom.ComputeVisibility() == UsdGeom.Tokens.invisible
     root = stage.GetPrimAtPath("/World/Hourglass/Fracture")
     assert root.GetAttribute("usdfrac:level").Get() == 0 and root.GetAttribute("usdfrac:seed").Get() == 0
@@ -63,8 +66,13 @@ def test_samples_process_and_output_layout(processed):
     for group in groups:
         assert group.HasAPI(UsdPhysics.RigidBodyAPI) and group.HasAPI(UsdPhysics.MassAPI)
         fragment = group.GetChild("Fragment")
-        assert fragment.HasAPI(UsdPhysics.CollisionAPI) and fragment.HasAPI(UsdPhysics.MeshCollisionAPI)
-        assert UsdPhysics.MeshCollisionAPI(fragment).GetApproximationAttr().Get() == "convexHull"
+        assert not fragment.HasAPI(UsdPhysics.CollisionAPI)  # the hulls under Collision are the collider
+        hulls = group.GetChild("Collision").GetChildren()
+        assert len(hulls) >= len(group.GetAttribute("usdfrac:pieces").Get())
+        for hull in hulls:
+            assert hull.HasAPI(UsdPhysics.CollisionAPI) and hull.HasAPI(UsdPhysics.MeshCollisionAPI)
+            assert UsdPhysics.MeshCollisionAPI(hull).GetApproximationAttr().Get() == "convexHull"
+            assert UsdGeom.Imageable(hull).GetPurposeAttr().Get() == UsdGeom.Tokens.guide
         subset = UsdGeom.Subset(fragment.GetChild("interior"))
         assert subset.GetFamilyNameAttr().Get() == "materialBind" and len(subset.GetIndicesAttr().Get()) > 0
         assert UsdGeom.PrimvarsAPI(fragment).GetPrimvar("st").GetInterpolation() == "faceVarying"
@@ -79,8 +87,12 @@ def test_output_is_validator_clean(processed):
     for name in ("Hourglass", "Table", "Mug", "Creature"):
         stage.GetPrimAtPath(f"/World/{name}").GetVariantSets().SetSelection("fracture", "seed_1")
     assert validation_messages(stage) - before == set()
-    payload = next((folder / "props.fractured_payloads").iterdir())
-    assert validation_messages(Usd.Stage.Open(str(payload))) == set()
+    for name in ("Hourglass", "Table", "Mug", "Creature"):
+        stage.GetPrimAtPath(f"/World/{name}").GetVariantSets().SetSelection("fracture", "intact")
+    assert validation_messages(stage) - before == set()
+    for kind in ("seed_0", "intact"):
+        payload = next((folder / "props.fractured_payloads").glob(f"*.{kind}.usdc"))
+        assert validation_messages(Usd.Stage.Open(str(payload))) == set()
 
 
 def test_masses_follow_density_and_units(processed):

@@ -272,7 +272,7 @@ def test_one_asset_referenced_many_times_is_fractured_once(tmp_path, cube_arrays
                       "/World/Pawn_2": "shared"}
     outputs = {r.prim: r.outputs for r in report.prims}
     assert outputs["/World/Pawn_1"] == outputs["/World/Pawn_0"] != outputs["/World/Crate"]
-    assert len(list((tmp_path / "board.fractured_payloads").iterdir())) == 4  # 2 assets x 2 seeds
+    assert len(list((tmp_path / "board.fractured_payloads").iterdir())) == 6  # 2 assets x (2 seeds + intact)
     out = Usd.Stage.Open(str(tmp_path / "board.fractured.usda"))
     for i in range(3):
         prim = out.GetPrimAtPath(f"/World/Pawn_{i}")

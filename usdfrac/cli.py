@@ -71,7 +71,9 @@ def main(verbose: int) -> None:
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
 @click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
               help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
-def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
+@click.option("--physics-scene", is_flag=True, help="Add /PhysicsScene with Earth gravity in stage units to the "
+              "output (for previews and tests; a level normally brings its own).")
+def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory, physics_scene):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
     previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
@@ -80,7 +82,7 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
         report = pipeline.process(scene, output=output, seeds=seeds, dry_run=dry_run, jobs=jobs,
                              time=time_code, force=force, strict=strict,
                              memory_limit=None if max_memory is None else int(max_memory * 2**30),
-                             progress=progress)
+                             physics_scene=physics_scene, progress=progress)
     except InputError as error:
         _fail(str(error))
     except Interrupted as stop:

@@ -1,17 +1,33 @@
-"""Collection: pieces + group labels -> an engine-neutral geometry collection.
+"""Collection: pieces + group labels -> an engine-neutral, simulation-ready geometry collection.
 
 Level 0 is the object, level 1 one fragment per group (its pieces merged into one closed mesh),
 level 2 optionally the fine pieces. Mass properties come from the closed meshes (divergence
 theorem) with density converted by the stage's metersPerUnit and kilogramsPerUnit; bonds are the
 contact graph summed between groups.
+
+Physics on top of that:
+- Colliders: one convex hull per fine piece (`piece_colliders`). A piece is its Voronoi cell (convex)
+  intersected with the solid, so its hull stays inside its cell and cannot reach into another cell's
+  pieces; a piece far from convex (cut from a concave or hollow surface) is split by planes until each
+  part's hull is within `max_excess` of the part's volume, so the hulls follow the real shape.
+- Joints: every group bond of at least `bond_area_floor` becomes a breakable joint whose limits come
+  from the material strength (`break_limits`); smaller bonds are dust and are dropped (counted).
+- No dust fragments: a group under the minimum fragment size is merged into the neighbour it shares
+  the most contact area with (`merge_small_groups`), before anything is built.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import manifold3d
 import numpy as np
 
-from .fracture import Contacts, Fracture, Piece
+from .fracture import Contacts, Fracture, Piece, piece_to_manifold
+
+# A group bond smaller than this times the object's volume^(2/3) (its size squared) is dust, not a
+# bond: 1e-4 is a 1 % x 1 % patch of a cube's face. Such slivers come from cells that graze each other
+# at an edge or a corner; authored as joints they would hold nothing and break at once.
+BOND_AREA_FLOOR = 1e-4
 
 
 @dataclass(frozen=True)
@@ -23,10 +39,30 @@ class MassProperties:
 
 
 @dataclass(frozen=True)
+class Hull:
+    """A convex collider: a closed convex triangle mesh covering (part of) one fine piece."""
+
+    piece: int  # the fine piece it covers
+    positions: np.ndarray  # (v, 3) float64, in the solid's frame
+    triangles: np.ndarray  # (t, 3) int64, counter-clockwise seen from outside
+    volume: float
+
+
+@dataclass(frozen=True)
 class Group:
     pieces: np.ndarray  # (m,) int piece indices, ascending
     mesh: Piece | None  # the pieces merged into one closed mesh (the paper's output); None at levels = 2
     mass: MassProperties
+    colliders: list[Hull]  # the hulls of its pieces, in piece order
+
+
+@dataclass(frozen=True)
+class Joints:
+    """The group bonds authored as breakable fixed joints (those of at least the area floor)."""
+
+    bonds: Contacts  # pairs (a < b), area, centroid, normal: a subset of the group bonds' rows
+    break_force: np.ndarray  # (e,) in the stage's force unit
+    break_torque: np.ndarray  # (e,) in the stage's torque unit
 
 
 @dataclass(frozen=True)
@@ -36,6 +72,17 @@ class GeometryCollection:
     group_bonds: Contacts  # contact between groups: summed area, area-weighted centroid and normal
     piece_group: np.ndarray  # (n,) group index of every piece
     levels: int
+    joints: Joints
+    merged_groups: int = 0  # groups under the minimum fragment size merged here into a neighbour
+    dropped_bonds: int = 0  # group bonds under the area floor, not authored as joints
+
+
+@dataclass(frozen=True)
+class IntactBody:
+    """The unbroken object as one rigid body: the whole solid's mass and every piece's hulls."""
+
+    mass: MassProperties
+    colliders: list[Hull]
 
 
 def mass_properties(positions: np.ndarray, triangles: np.ndarray, *, density: float) -> MassProperties:
@@ -99,9 +146,17 @@ def group_bonds(contacts: Contacts, labels: np.ndarray) -> Contacts:
 
 
 def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, density: float,
-                     meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0,
-                     levels: int = 1) -> GeometryCollection:
-    """`density` in kg/m^3; masses come out in the stage's units (mass / kilogramsPerUnit)."""
+                     meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0, levels: int = 1,
+                     strength: float = 1.0e6, min_fragment_size: float = 0.0,
+                     colliders: list[list[Hull]] | None = None) -> GeometryCollection:
+    """`density` in kg/m^3 and `strength` in Pa; masses and break limits come out in the stage's units.
+
+    `colliders`: per piece, its hulls from `piece_colliders` (computed here when not given; pass them
+    to share them between seeds). Groups under `min_fragment_size` (a fraction of the object's volume)
+    are merged into a neighbour first.
+    """
+    colliders = piece_colliders(fracture) if colliders is None else colliders
+    labels, merged = merge_small_groups(fracture, labels, min_fragment_size)
     stage_density = density * meters_per_unit ** 3 / kilograms_per_unit
     groups = []
     for g in range(labels.max() + 1):
@@ -111,9 +166,133 @@ def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, densi
             positions, triangles = mesh.positions, mesh.triangles
         else:  # the pieces are authored themselves; their closed meshes together give the mass
             mesh = None
-            pieces = [fracture.pieces[i] for i in members]
-            offsets = np.cumsum([0] + [len(p.positions) for p in pieces])
-            positions = np.concatenate([p.positions for p in pieces])
-            triangles = np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)])
-        groups.append(Group(members, mesh, mass_properties(positions, triangles, density=stage_density)))
-    return GeometryCollection(seed, groups, group_bonds(fracture.contacts, labels), labels, levels)
+            positions, triangles = _concatenate([fracture.pieces[i] for i in members])
+        groups.append(Group(members, mesh, mass_properties(positions, triangles, density=stage_density),
+                            [hull for i in members for hull in colliders[i]]))
+    bonds = group_bonds(fracture.contacts, labels)
+    kept = bonds.area >= bond_area_floor(fracture)
+    joint_bonds = Contacts(bonds.pairs[kept], bonds.area[kept], bonds.centroid[kept], bonds.normal[kept])
+    force, torque = break_limits(joint_bonds.area, strength=strength, meters_per_unit=meters_per_unit,
+                                 kilograms_per_unit=kilograms_per_unit)
+    return GeometryCollection(seed, groups, bonds, labels, levels, Joints(joint_bonds, force, torque),
+                              merged_groups=merged, dropped_bonds=int((~kept).sum()))
+
+
+def intact_body(fracture: Fracture, colliders: list[list[Hull]], *, density: float,
+                meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0) -> IntactBody:
+    """The whole object as one body: the mass of all pieces together (the solid) and all their hulls."""
+    positions, triangles = _concatenate(fracture.pieces)
+    stage_density = density * meters_per_unit ** 3 / kilograms_per_unit
+    return IntactBody(mass_properties(positions, triangles, density=stage_density),
+                      [hull for hulls in colliders for hull in hulls])
+
+
+def _concatenate(pieces) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and triangles of several closed pieces as one (closed, possibly disconnected) mesh."""
+    offsets = np.cumsum([0] + [len(p.positions) for p in pieces])
+    return (np.concatenate([p.positions for p in pieces]),
+            np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)]))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Bonds as joints
+
+
+def object_volume(fracture: Fracture) -> float:
+    return float(sum(piece.volume for piece in fracture.pieces))
+
+
+def bond_area_floor(fracture: Fracture) -> float:
+    """The smallest group bond authored as a joint, in the solid's units squared."""
+    return BOND_AREA_FLOOR * object_volume(fracture) ** (2 / 3)
+
+
+def break_limits(area: np.ndarray, *, strength: float, meters_per_unit: float = 1.0,
+                 kilograms_per_unit: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Break force and torque of bonds of `area` (stage units squared) for a material of `strength` (Pa).
+
+    force  = strength x area: the bond fails when the mean stress over its face reaches the strength.
+    torque = strength x area x sqrt(area / pi) / 4: the bending moment at which a circular section of
+             the same area reaches the strength at its rim (sigma x pi r^3 / 4 with r = sqrt(area / pi)).
+    In stage units a force unit is kilogramsPerUnit kg x metersPerUnit m / s^2 and a torque unit
+    kilogramsPerUnit kg x metersPerUnit^2 m^2 / s^2, so force = strength x area x metersPerUnit /
+    kilogramsPerUnit (area in stage units squared) and torque = force x lever (lever in stage units).
+    """
+    area = np.asarray(area, dtype=np.float64)
+    force = strength * area * meters_per_unit / kilograms_per_unit
+    return force, force * np.sqrt(area / np.pi) / 4
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# No dust
+
+
+def merge_small_groups(fracture: Fracture, labels: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int]:
+    """Merge every group under `min_fraction` of the object's volume into the neighbour it shares the
+    most contact area with, smallest first, until none is left (a group without neighbours stays).
+    Returns the labels, renumbered by lowest piece, and how many groups were merged."""
+    from .cluster import renumber
+
+    volumes = np.array([piece.volume for piece in fracture.pieces])
+    labels = np.asarray(labels, dtype=np.int64)
+    pairs, area = fracture.contacts.pairs.reshape(-1, 2), fracture.contacts.area
+    limit = min_fraction * volumes.sum()
+    merged = 0
+    while True:
+        group_volume = np.bincount(labels, weights=volumes)
+        for g in np.argsort(group_volume, kind="stable"):
+            if group_volume[g] >= limit:
+                return renumber(labels), merged
+            members = labels == g
+            touching = members[pairs[:, 0]] != members[pairs[:, 1]]
+            if touching.any():
+                other = np.where(members[pairs[touching, 0]], pairs[touching, 1], pairs[touching, 0])
+                shared = np.bincount(labels[other], weights=area[touching])
+                labels = np.where(members, int(np.argmax(shared)), labels)
+                labels = renumber(labels)
+                merged += 1
+                break
+        else:
+            return renumber(labels), merged
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Colliders
+
+
+def piece_colliders(fracture: Fracture, *, max_excess: float = 0.1, max_depth: int = 4) -> list[list[Hull]]:
+    """Per fine piece, the convex hulls that cover it.
+
+    A piece whose hull exceeds its volume by more than `max_excess` (a share of its volume) is split in
+    two by a plane, and each part is treated the same way, up to `max_depth` splits deep (at most
+    2^max_depth hulls per piece). Of the planes through the middle of the part, normal to each of its
+    principal axes, the one whose parts' hulls are smallest is taken: on a curved wall that cuts across
+    the curve, which shortens the chord the hull spans.
+    """
+    return [[Hull(index, *_mesh_arrays(hull), hull.volume())
+             for hull in _convex_parts(piece_to_manifold(piece), max_excess, max_depth)]
+            for index, piece in enumerate(fracture.pieces)]
+
+
+def _convex_parts(part: manifold3d.Manifold, max_excess: float, depth: int) -> list[manifold3d.Manifold]:
+    hull, volume = part.hull(), part.volume()
+    if depth == 0 or hull.volume() <= (1 + max_excess) * volume:
+        return [hull]
+    positions = _mesh_arrays(part)[0]
+    axes = np.linalg.svd(positions - positions.mean(axis=0), full_matrices=False)[2]
+    best, best_volume = None, np.inf
+    for axis in axes:
+        along = positions @ axis
+        halves = part.split_by_plane(axis.tolist(), float(along.min() + along.max()) / 2)
+        parts = [p for half in halves for p in half.decompose() if p.volume() > 1e-9 * volume]
+        hull_volume = sum(p.hull().volume() for p in parts)
+        if len(parts) > 1 and hull_volume < best_volume:
+            best, best_volume = parts, hull_volume
+    if best is None:
+        return [hull]
+    return [h for p in best for h in _convex_parts(p, max_excess, depth - 1)]
+
+
+def _mesh_arrays(manifold: manifold3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
+    mesh = manifold.to_mesh64()
+    return np.asarray(mesh.vert_properties)[:, :3].astype(np.float64), np.asarray(mesh.tri_verts, dtype=np.int64)

@@ -137,13 +137,14 @@ def _alive(pid: int) -> bool:
 
 def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | None = None,
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
-            strict: bool = False, memory_limit: int | None = None,
+            strict: bool = False, memory_limit: int | None = None, physics_scene: bool = False,
             progress: Callable[[str], None] | None = None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
 
     `strict` turns mesh repair off for every prim (as usdfrac:repair = "strict" does for one).
     A prim whose estimated peak memory exceeds `memory_limit` bytes (default: 3/4 of this
-    machine's memory) is refused before any work starts.
+    machine's memory) is refused before any work starts. `physics_scene` adds /PhysicsScene (Earth
+    gravity in stage units) to the output layer, for previews and tests.
 
     Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
     InputError when the scene cannot be opened or the options are unusable.
@@ -219,7 +220,8 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     report.prims.sort(key=lambda r: r.prim)
     if not dry_run and prim_outputs:
         try:
-            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
+            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info,
+                                      physics_scene=physics_scene)
             say(f"wrote {output_path}")
         except OSError as error:  # the previous output layer, if any, is still whole
             report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {output_path}: {error}"))
@@ -288,7 +290,7 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
     from . import author
     from .cluster import cluster_seeds, model_checksum
-    from .collection import build_collection
+    from .collection import build_collection, intact_body, piece_colliders
     from .extract import extract
     from .fracture import fracture, sample_sites
 
@@ -305,15 +307,18 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
         hashes = {seed: content_hash(solid, params, seed, checksum) for seed in params.seeds}
         result.content_hash = content_hash(solid, replace(params, seeds=()), -1, checksum)
         files = {seed: folder / author.payload_file_name(prim.path, seed) for seed in params.seeds}
+        intact_file = folder / author.payload_file_name(prim.path, None)
         if dry_run:
             result.status = "planned"
-            result.outputs = [str(files[seed]) for seed in params.seeds]
+            result.outputs = [str(files[seed]) for seed in params.seeds] + [str(intact_file)]
             return result, None
         records = {seed: author.read_payload_record(files[seed]) for seed in params.seeds}
-        if not force and all(records[s].get("contentHash") == hashes[s] for s in params.seeds):
+        if (not force and all(records[s].get("contentHash") == hashes[s] for s in params.seeds)
+                and author.read_payload_record(intact_file).get("contentHash") == result.content_hash):
             result.status = "cached"
             groups = {seed: int(records[seed]["groups"]) for seed in params.seeds}
             result.pieces = int(records[params.seeds[0]]["pieces"])
+            result.dust = {author.variant_name(seed): records[seed].get("dust", {}) for seed in params.seeds}
         else:
             started = clock.perf_counter()
             pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
@@ -323,21 +328,30 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
             timings["cluster"] = clock.perf_counter() - started
             groups = {}
             started = clock.perf_counter()
+            colliders = piece_colliders(pieces)  # shared by every seed and the intact body
+            units = {"meters_per_unit": info.meters_per_unit, "kilograms_per_unit": info.kilograms_per_unit}
             for seed in params.seeds:
                 collection = build_collection(pieces, labels[seed], seed=seed, density=params.density,
-                                              meters_per_unit=info.meters_per_unit,
-                                              kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
+                                              levels=params.levels, strength=params.strength,
+                                              min_fragment_size=params.min_fragment_size, colliders=colliders,
+                                              **units)
+                dust = {"mergedGroups": collection.merged_groups, "droppedBonds": collection.dropped_bonds}
+                result.dust[author.variant_name(seed)] = dust
                 author.write_payload(collection, pieces, files[seed], params=params, info=info,
-                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
+                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum,
+                                                                dust))
                 groups[seed] = len(collection.groups)
+            author.write_intact_payload(intact_body(pieces, colliders, density=params.density, **units),
+                                        intact_file, params=params, info=info, content_hash=result.content_hash,
+                                        pieces=len(pieces.pieces))
             timings["author"] = clock.perf_counter() - started
             result.pieces = len(pieces.pieces)
             result.status = "done"
         result.groups = {author.variant_name(seed): count for seed, count in groups.items()}
-        result.outputs = [str(files[seed]) for seed in params.seeds]
+        result.outputs = [str(files[seed]) for seed in params.seeds] + [str(intact_file)]
         hidden = [mesh.path for mesh in prim.meshes]
         return result, author.PrimOutput(prim.path, [(s, files[s]) for s in params.seeds], hidden,
-                                         prim.exterior_material, params.interior_material)
+                                         prim.exterior_material, params.interior_material, intact_file)
     except PrimError as error:
         result.status = "failed"
         result.issues.append(error.issue)
