@@ -1,0 +1,274 @@
+"""Simulation-ready output: colliders that follow the shape and do not interpenetrate, breakable joints
+from the strength model, the intact variant as one rigid body, no dust, units and the physics scene."""
+import math
+
+import numpy as np
+import pytest
+from manifold3d import Manifold
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
+
+import usdfrac
+from usdfrac.collection import (BOND_AREA_FLOOR, break_limits, build_collection, merge_small_groups,
+                                piece_colliders)
+from usdfrac.discover import discover
+from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
+from usdfrac.report import EXIT_OK
+from usdfrac.solid import Solid
+
+from usd_helpers import add_mesh, manifold_arrays, new_stage, tag_prim
+
+PROPS = ("Hourglass", "Table", "Mug", "Creature")
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def props(tmp_path_factory):
+    """The four sample props (centimetres, Y up), three seeds, with a physics scene."""
+    from build_samples import build_scene
+
+    folder = tmp_path_factory.mktemp("physics")
+    scene = build_scene(folder / "props.usda", cell_count=24, group_count=4, seeds=SEEDS)
+    report = usdfrac.process(scene, physics_scene=True)
+    assert report.exit_code == EXIT_OK, report.to_json()
+    return folder / "props.fractured.usda", report
+
+
+def test_colliders_of_different_fragments_do_not_overlap(props):
+    """Summed hull-hull intersection volume between fragments under 0.5 % of the object, every prop and seed,
+    the hollow mug and the concave creature included; the hulls also follow the object closely."""
+    from physics_check import check_scene
+
+    output, _ = props
+    checks = check_scene(output)
+    assert sorted((c.prim, c.variant) for c in checks) == sorted(
+        (f"/World/{p}", f"seed_{s}") for p in PROPS for s in SEEDS)
+    for check in checks:
+        assert check.overlap < 0.005, check
+        assert check.hull_excess < 0.15, check  # a hull per fine piece, split where the piece is concave
+
+
+def test_overlap_measure_sees_one_hull_per_fragment_interpenetrate(props):
+    """The same measure on what was authored before (one convex hull per merged fragment) is far over the
+    limit on the mug, so the figure above is not zero by construction of the measure."""
+    from physics_check import closed_volume, mesh_arrays, overlap_volume, render_meshes
+
+    output, _ = props
+    stage = Usd.Stage.Open(str(output))
+    prim = stage.GetPrimAtPath("/World/Mug")
+    prim.GetVariantSets().SetSelection("fracture", "seed_0")
+    bodies = [c for c in prim.GetChild("Fracture").GetChildren() if c.HasAPI(UsdPhysics.RigidBodyAPI)]
+    meshes = [render_meshes(body)[0] for body in bodies]
+    volume = sum(closed_volume(*mesh_arrays(m)) for m in meshes)
+    whole_hulls = [[Manifold.hull_points(mesh_arrays(m)[0])] for m in meshes]
+    assert overlap_volume(whole_hulls) / volume > 0.05
+
+
+def test_hulls_cover_concave_pieces_and_stay_in_their_cell():
+    """A thick-walled tube cut into few cells: every piece's hulls cover it, each part's hull is within the
+    excess bound (or was split as deep as allowed), and hulls of pieces in different cells do not overlap."""
+    tube = Manifold.cylinder(4, 5, 5, 48) - Manifold.cylinder(4, 4, 4, 48).translate([0, 0, 0])
+    tube = tube - Manifold.cube([12, 12, 1], center=True)  # open at the bottom: a hollow, concave solid
+    points, triangles = manifold_arrays(tube)
+    result = fracture(Solid(points, triangles), sample_sites(Solid(points, triangles), 6, seed=1))
+    colliders = piece_colliders(result, max_excess=0.1, max_depth=4)
+    excess = 0.0
+    for piece, hulls in zip(result.pieces, colliders):
+        union = Manifold()
+        for hull in hulls:
+            union = union + Manifold.hull_points(hull.positions)
+        assert (piece_to_manifold(piece) - union).volume() < 1e-9 * piece.volume
+        excess += sum(h.volume for h in hulls) - piece.volume
+    single = sum(piece_to_manifold(p).hull().volume() - p.volume for p in result.pieces)
+    assert excess < 0.5 * single  # the split hulls fit the curved wall much better than one hull per piece
+    flat = [(p.cell, Manifold.hull_points(h.positions)) for p, hulls in zip(result.pieces, colliders) for h in hulls]
+    for i, (cell, a) in enumerate(flat):
+        for other_cell, b in flat[i + 1:]:
+            if other_cell != cell:
+                assert (a ^ b).volume() < 1e-9 * tube.volume()
+
+
+def test_fragment_layout_colliders_and_joints(props):
+    """Render meshes without collision API; guide hulls with it; one breakable fixed joint per bond above the
+    area floor, at the bond's centroid, with limits from usdfrac:strength in stage units."""
+    output, report = props
+    stage = Usd.Stage.Open(str(output))
+    dropped = 0
+    for name in PROPS:
+        prim = stage.GetPrimAtPath(f"/World/{name}")
+        for seed in SEEDS:
+            prim.GetVariantSets().SetSelection("fracture", f"seed_{seed}")
+            assert not prim.HasAPI(UsdPhysics.RigidBodyAPI)
+            root = prim.GetChild("Fracture")
+            groups = [c for c in root.GetChildren() if c.GetName().startswith("Group_")]
+            for group in groups:
+                assert group.HasAPI(UsdPhysics.RigidBodyAPI)
+                for descendant in Usd.PrimRange(group):
+                    collider = descendant.HasAPI(UsdPhysics.CollisionAPI)
+                    guide = UsdGeom.Imageable(descendant).GetPurposeAttr().Get() == UsdGeom.Tokens.guide
+                    assert collider == (descendant.GetParent().GetName() == "Collision") == (
+                        descendant.IsA(UsdGeom.Mesh) and guide)
+                pieces = set(group.GetAttribute("usdfrac:pieces").Get())
+                hulls = group.GetChild("Collision").GetChildren()
+                assert {h.GetAttribute("usdfrac:piece").Get() for h in hulls} == pieces
+            pairs = np.array(root.GetAttribute("usdfrac:bonds:pairs").Get()).reshape(-1, 2)
+            area = np.array(root.GetAttribute("usdfrac:bonds:area").Get())
+            centroid = np.array(root.GetAttribute("usdfrac:bonds:centroid").Get()).reshape(-1, 3)
+            volume = sum(UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in groups) * 1000  # 1000 kg/m^3, cm
+            floor = BOND_AREA_FLOOR * volume ** (2 / 3)
+            joints = root.GetChild("Bonds").GetChildren()
+            assert len(joints) == (area >= floor).sum()
+            dropped += int((area < floor).sum())
+            for joint_prim in joints:
+                joint = UsdPhysics.FixedJoint(joint_prim)
+                row = joint_prim.GetAttribute("usdfrac:bond").Get()
+                a, b = pairs[row]
+                assert a < b
+                assert joint.GetBody0Rel().GetTargets() == [groups[a].GetPath()]
+                assert joint.GetBody1Rel().GetTargets() == [groups[b].GetPath()]
+                assert np.allclose(joint.GetLocalPos0Attr().Get(), centroid[row], atol=1e-4)
+                assert joint.GetLocalPos1Attr().Get() == joint.GetLocalPos0Attr().Get()
+                assert joint.GetLocalRot0Attr().Get() == Gf.Quatf(1, 0, 0, 0) == joint.GetLocalRot1Attr().Get()
+                assert joint.GetExcludeFromArticulationAttr().Get() is True
+                # strength 1e6 Pa over area cm^2 = 1e-4 m^2 -> 100 N per cm^2; stage force unit kg cm / s^2
+                newtons = joint.GetBreakForceAttr().Get() * 1.0 * 0.01
+                assert newtons == pytest.approx(1e6 * area[row] * 1e-4, rel=1e-5)
+                lever_m = math.sqrt(area[row] * 1e-4 / math.pi) / 4
+                newton_metres = joint.GetBreakTorqueAttr().Get() * 1.0 * 0.01 ** 2
+                assert newton_metres == pytest.approx(newtons * lever_m, rel=1e-5)
+    assert dropped == sum(r.dust[v]["droppedBonds"] for r in report.prims for v in r.dust)
+
+
+def test_intact_variant_is_one_rigid_body_with_the_whole_mass(props):
+    """intact: the tagged prim is the rigid body, with the mass, centre of mass and inertia of the whole solid
+    (equal to the seed's fragments combined) and the same hulls; seed variants leave it a plain Xform."""
+    output, _ = props
+    stage = Usd.Stage.Open(str(output))
+    for name in PROPS:
+        prim = stage.GetPrimAtPath(f"/World/{name}")
+        prim.GetVariantSets().SetSelection("fracture", "seed_1")
+        groups = [c for c in prim.GetChild("Fracture").GetChildren() if c.HasAPI(UsdPhysics.MassAPI)]
+        masses = np.array([UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in groups])
+        centers = np.array([UsdPhysics.MassAPI(g).GetCenterOfMassAttr().Get() for g in groups])
+        inertia = sum(_inertia_tensor(UsdPhysics.MassAPI(g)) for g in groups)
+        center = (masses[:, None] * centers).sum(axis=0) / masses.sum()
+        inertia = inertia + sum(m * _parallel_axis(c - center) for m, c in zip(masses, centers))
+        hull_count = sum(len(g.GetChild("Collision").GetChildren()) for g in groups)
+
+        prim.GetVariantSets().SetSelection("fracture", "intact")
+        assert prim.HasAPI(UsdPhysics.RigidBodyAPI) and prim.HasAPI(UsdPhysics.MassAPI)
+        whole = UsdPhysics.MassAPI(prim)
+        assert whole.GetMassAttr().Get() == pytest.approx(masses.sum(), rel=1e-6)
+        assert np.allclose(whole.GetCenterOfMassAttr().Get(), center, atol=1e-4)
+        assert np.allclose(_inertia_tensor(whole), inertia, rtol=1e-4, atol=1e-6 * np.abs(inertia).max())
+        hulls = prim.GetPrimAtPath("Fracture/Collision").GetChildren()
+        assert len(hulls) == hull_count
+        assert all(h.HasAPI(UsdPhysics.CollisionAPI) for h in hulls)
+        # nothing else in the prop collides or is a body: one body, its compound collider
+        others = [p for p in Usd.PrimRange(prim) if p != prim and p.GetParent().GetName() != "Collision"]
+        assert not any(p.HasAPI(UsdPhysics.RigidBodyAPI) or p.HasAPI(UsdPhysics.CollisionAPI) for p in others)
+
+
+def _inertia_tensor(mass_api) -> np.ndarray:
+    q = mass_api.GetPrincipalAxesAttr().Get()
+    rotation = np.array(Gf.Matrix3d(Gf.Rotation(Gf.Quatd(q.GetReal(), Gf.Vec3d(q.GetImaginary()))))).T
+    return rotation @ np.diag(mass_api.GetDiagonalInertiaAttr().Get()) @ rotation.T
+
+
+def _parallel_axis(offset: np.ndarray) -> np.ndarray:
+    return np.dot(offset, offset) * np.eye(3) - np.outer(offset, offset)
+
+
+def test_units_and_physics_scene(props, tmp_path, cube_arrays):
+    output, _ = props
+    layer = Sdf.Layer.FindOrOpen(str(output))
+    assert layer.pseudoRoot.GetInfo("kilogramsPerUnit") == 1.0
+    stage = Usd.Stage.Open(str(output))
+    scene = UsdPhysics.Scene(stage.GetPrimAtPath("/PhysicsScene"))
+    assert scene.GetGravityMagnitudeAttr().Get() == pytest.approx(981)  # 9.81 m/s^2 in cm/s^2
+    assert scene.GetGravityDirectionAttr().Get() == Gf.Vec3f(0, -1, 0)
+
+    # A Z-up stage in metres and grams, without the option: no scene, units carried over.
+    stage = new_stage(tmp_path / "box.usda")
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdPhysics.SetStageKilogramsPerUnit(stage, 0.001)
+    prop = UsdGeom.Xform.Define(stage, "/World/Box").GetPrim()
+    tag_prim(prop, cellCount=6, groupCount=2, clustering="kmeans")
+    add_mesh(stage, "/World/Box/Geom", *cube_arrays)
+    stage.Save()
+    assert usdfrac.process(tmp_path / "box.usda").exit_code == EXIT_OK
+    out = Usd.Stage.Open(str(tmp_path / "box.fractured.usda"))
+    assert not out.GetPrimAtPath("/PhysicsScene")
+    assert UsdPhysics.GetStageKilogramsPerUnit(out) == 0.001
+    box = out.GetPrimAtPath("/World/Box")
+    # 2 x 1 x 1 m of 1000 kg/m^3 = 2000 kg = 2e6 g
+    assert UsdPhysics.MassAPI(box).GetMassAttr().Get() == pytest.approx(2e6, rel=1e-6)
+    del out, box  # or reopening would give the layer held in memory
+    assert usdfrac.process(tmp_path / "box.usda", physics_scene=True, force=True).exit_code == EXIT_OK
+    out = Usd.Stage.Open(str(tmp_path / "box.fractured.usda"))
+    scene = UsdPhysics.Scene(out.GetPrimAtPath("/PhysicsScene"))
+    assert scene.GetGravityDirectionAttr().Get() == Gf.Vec3f(0, 0, -1)
+    assert scene.GetGravityMagnitudeAttr().Get() == pytest.approx(9.81)
+
+
+def test_cli_physics_scene_flag(tmp_path, cube_arrays):
+    from click.testing import CliRunner
+
+    from usdfrac.cli import main
+
+    stage = new_stage(tmp_path / "box.usda")
+    prop = UsdGeom.Xform.Define(stage, "/World/Box").GetPrim()
+    tag_prim(prop, cellCount=4, groupCount=2, clustering="voronoi")
+    add_mesh(stage, "/World/Box/Geom", *cube_arrays)
+    stage.Save()
+    result = CliRunner().invoke(main, ["process", str(tmp_path / "box.usda"), "--physics-scene"])
+    assert result.exit_code == 0, result.output
+    out = Usd.Stage.Open(str(tmp_path / "box.fractured.usda"))
+    assert out.GetPrimAtPath("/PhysicsScene").IsA(UsdPhysics.Scene)
+
+
+@pytest.mark.parametrize("name, value", [("usdfrac:strength", -1.0), ("usdfrac:strength", math.nan),
+                                         ("usdfrac:strength", math.inf), ("usdfrac:strength", 0.0),
+                                         ("usdfrac:minFragmentSize", -0.01), ("usdfrac:minFragmentSize", math.nan),
+                                         ("usdfrac:minFragmentSize", math.inf), ("usdfrac:minFragmentSize", 1.0)])
+def test_bad_strength_or_minimum_size_is_a_parameter_error(cube_arrays, name, value):
+    stage = new_stage()
+    for prim_name in ("Bad", "Good"):
+        prop = UsdGeom.Xform.Define(stage, f"/World/{prim_name}").GetPrim()
+        tag_prim(prop, cellCount=4, groupCount=2)
+        add_mesh(stage, f"/World/{prim_name}/Geom", *cube_arrays)
+    type_name = Sdf.ValueTypeNames.Float if name == "usdfrac:strength" else Sdf.ValueTypeNames.Double
+    stage.GetPrimAtPath("/World/Bad").CreateAttribute(name, type_name).Set(value)
+    tagged, issues = discover(stage)
+    assert [p.path for p in tagged] == ["/World/Good"]
+    assert [(i.code, i.prim) for i in issues] == [("bad-parameter", "/World/Bad")]
+    assert f"/World/Bad.{name} = " in issues[0].message
+
+
+def test_strength_scales_break_limits_and_units():
+    area = np.array([1.0, 4.0])
+    force, torque = break_limits(area, strength=2e6, meters_per_unit=0.01, kilograms_per_unit=0.001)
+    # area cm^2 -> 1e-4 m^2; force 200 N per cm^2; stage force unit = 1 g cm / s^2 = 1e-5 N
+    assert force == pytest.approx(2e6 * area * 1e-4 / 1e-5)
+    assert torque == pytest.approx(force * np.sqrt(area / np.pi) / 4)
+
+
+def test_small_groups_merge_into_the_neighbour_sharing_most_area():
+    points, triangles = manifold_arrays(Manifold.cube([2, 2, 2]))
+    solid = Solid(points, triangles)
+    result = fracture(solid, sample_sites(solid, 12, seed=3))
+    volumes = np.array([p.volume for p in result.pieces])
+    smallest, second = np.argsort(volumes)[:2]
+    labels = np.arange(len(volumes))  # every piece a group of its own
+    fraction = (volumes[smallest] + volumes[second]) / 2 / volumes.sum()  # only the smallest is under it
+    merged, count = merge_small_groups(result, labels, fraction)
+    assert count == 1 and len(set(merged.tolist())) == len(volumes) - 1
+    pairs, area = result.contacts.pairs, result.contacts.area
+    touching = (pairs == smallest).any(axis=1)
+    neighbour = pairs[touching][np.argmax(area[touching])]
+    neighbour = neighbour[neighbour != smallest][0]
+    assert merged[smallest] == merged[neighbour]
+    same, none = merge_small_groups(result, labels, 0.0)
+    assert none == 0 and (same == labels).all()
+    collection = build_collection(result, labels, seed=0, density=1000, min_fragment_size=fraction)
+    assert collection.merged_groups == 1 and len(collection.groups) == len(volumes) - 1
+    assert sum(g.mass.mass for g in collection.groups) == pytest.approx(8000)
