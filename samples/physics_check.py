@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from manifold3d import Manifold, Mesh64
+from manifold3d import Manifold
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,7 @@ class VariantCheck:
     variant: str
     groups: int
     joints: int
+    hulls: int
     object_volume: float  # the fragments' render meshes together, stage units^3
     overlap: float  # summed hull intersections between different fragments / object volume
     hull_excess: float  # summed hull volume / object volume - 1
@@ -82,7 +83,7 @@ def overlap_volume(colliders: list[list[Manifold]]) -> float:
 
 
 def check_variant(stage, prim_path: str, variant: str) -> VariantCheck:
-    from pxr import Sdf, UsdPhysics
+    from pxr import UsdPhysics
 
     prim = stage.GetPrimAtPath(prim_path)
     prim.GetVariantSets().SetSelection("fracture", variant)
@@ -92,11 +93,11 @@ def check_variant(stage, prim_path: str, variant: str) -> VariantCheck:
     colliders = fragment_colliders(fracture)
     hull_volume = sum(h.volume() for hulls in colliders for h in hulls)
     joints = [p for p in fracture.GetChild("Bonds").GetChildren() if p.IsA(UsdPhysics.FixedJoint)]
-    payload = fracture.GetPrimStack()[-1].layer  # the payload layer holds the record
+    payload = fracture.GetPrimStack()[-1].layer  # the weakest opinion: the payload layer, which holds the record
     dust = dict(dict(payload.customLayerData or {}).get("usdfrac", {}).get("dust", {}))
-    assert isinstance(payload, Sdf.Layer)
-    return VariantCheck(prim_path, variant, len(bodies), len(joints), volume, overlap_volume(colliders) / volume,
-                        hull_volume / volume - 1, int(dust.get("mergedGroups", 0)), int(dust.get("droppedBonds", 0)))
+    return VariantCheck(prim_path, variant, len(bodies), len(joints), sum(len(h) for h in colliders), volume,
+                        overlap_volume(colliders) / volume, hull_volume / volume - 1,
+                        int(dust.get("mergedGroups", 0)), int(dust.get("droppedBonds", 0)))
 
 
 def check_scene(path: str | Path) -> list[VariantCheck]:
@@ -106,9 +107,9 @@ def check_scene(path: str | Path) -> list[VariantCheck]:
     stage = Usd.Stage.Open(str(path))
     checks = []
     for prim in stage.Traverse():
-        variant_set = prim.GetVariantSets().GetVariantSet("fracture")
         if not prim.GetVariantSets().HasVariantSet("fracture"):
             continue
+        variant_set = prim.GetVariantSets().GetVariantSet("fracture")
         for variant in variant_set.GetVariantNames():
             if variant.startswith("seed_"):
                 checks.append(check_variant(stage, str(prim.GetPath()), variant))
@@ -120,11 +121,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scene", type=Path, help="a usdfrac process output layer")
     args = parser.parse_args()
-    print("| prop | variant | fragments | joints | collider overlap | hull volume over the object | merged groups | "
+    print("| prop | variant | fragments | joints | hulls | collider overlap | hull volume over the object | merged groups | "
           "dropped bonds |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for c in check_scene(args.scene):
-        print(f"| {c.prim.rsplit('/', 1)[-1]} | {c.variant} | {c.groups} | {c.joints} | {100 * c.overlap:.2g} % | "
+        print(f"| {c.prim.rsplit('/', 1)[-1]} | {c.variant} | {c.groups} | {c.joints} | {c.hulls} | {100 * c.overlap:.2g} % | "
               f"+{100 * c.hull_excess:.1f} % | {c.merged_groups} | {c.dropped_bonds} |")
 
 

@@ -70,14 +70,16 @@ def test_hulls_cover_concave_pieces_and_stay_in_their_cell():
     tube = tube - Manifold.cube([12, 12, 1], center=True)  # open at the bottom: a hollow, concave solid
     points, triangles = manifold_arrays(tube)
     result = fracture(Solid(points, triangles), sample_sites(Solid(points, triangles), 6, seed=1))
-    colliders = piece_colliders(result, max_excess=0.1, max_depth=4)
+    colliders = piece_colliders(result, max_excess=0.1, max_depth=4, max_vertices=10**6)
+    limited = piece_colliders(result, max_excess=0.1, max_depth=4, max_vertices=24)
     excess = 0.0
-    for piece, hulls in zip(result.pieces, colliders):
-        union = Manifold()
-        for hull in hulls:
-            union = union + Manifold.hull_points(hull.positions)
-        assert (piece_to_manifold(piece) - union).volume() < 1e-9 * piece.volume
+    for piece, hulls, few in zip(result.pieces, colliders, limited):
+        assert (piece_to_manifold(piece) - _union(hulls)).volume() < 1e-9 * piece.volume
         excess += sum(h.volume for h in hulls) - piece.volume
+        # fewer vertices: each hull inside its full one, and the piece still almost covered
+        assert all(len(h.positions) <= 24 for h in few) and len(few) == len(hulls)
+        assert (_union(few) - _union(hulls)).volume() < 1e-9 * piece.volume
+        assert (piece_to_manifold(piece) - _union(few)).volume() < 0.02 * piece.volume
     single = sum(piece_to_manifold(p).hull().volume() - p.volume for p in result.pieces)
     assert excess < 0.5 * single  # the split hulls fit the curved wall much better than one hull per piece
     flat = [(p.cell, Manifold.hull_points(h.positions)) for p, hulls in zip(result.pieces, colliders) for h in hulls]
@@ -85,6 +87,13 @@ def test_hulls_cover_concave_pieces_and_stay_in_their_cell():
         for other_cell, b in flat[i + 1:]:
             if other_cell != cell:
                 assert (a ^ b).volume() < 1e-9 * tube.volume()
+
+
+def _union(hulls) -> Manifold:
+    union = Manifold()
+    for hull in hulls:
+        union = union + Manifold.hull_points(hull.positions)
+    return union
 
 
 def test_fragment_layout_colliders_and_joints(props):
@@ -110,6 +119,7 @@ def test_fragment_layout_colliders_and_joints(props):
                 pieces = set(group.GetAttribute("usdfrac:pieces").Get())
                 hulls = group.GetChild("Collision").GetChildren()
                 assert {h.GetAttribute("usdfrac:piece").Get() for h in hulls} == pieces
+                assert all(len(UsdGeom.Mesh(h).GetPointsAttr().Get()) <= 64 for h in hulls)  # PhysX's default
             pairs = np.array(root.GetAttribute("usdfrac:bonds:pairs").Get()).reshape(-1, 2)
             area = np.array(root.GetAttribute("usdfrac:bonds:area").Get())
             centroid = np.array(root.GetAttribute("usdfrac:bonds:centroid").Get()).reshape(-1, 3)
