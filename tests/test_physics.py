@@ -178,6 +178,44 @@ def test_intact_variant_is_one_rigid_body_with_the_whole_mass(props):
         assert not any(p.HasAPI(UsdPhysics.RigidBodyAPI) or p.HasAPI(UsdPhysics.CollisionAPI) for p in others)
 
 
+def test_usd_physics_parser_reads_bodies_colliders_and_loose_joints(props):
+    """USD's own UsdPhysics parser (what Newton's importer calls) sees, per seed, one body per group with its
+    hulls as convexHull mesh shapes, one fixed joint per authored bond between two of those bodies, and no
+    articulation; in intact, one body per prop owning all the hulls."""
+    output, report = props
+    stage = Usd.Stage.Open(str(output))
+    groups = {r.prim: r.groups for r in report.prims}
+    for variant in ("seed_2", "intact"):
+        for name in PROPS:
+            stage.GetPrimAtPath(f"/World/{name}").GetVariantSets().SetSelection("fracture", variant)
+        for name in PROPS:
+            prim = stage.GetPrimAtPath(f"/World/{name}")
+            parsed = {str(kind).rsplit(".", 1)[-1]: dict(zip(map(str, paths), descs))
+                      for kind, (paths, descs) in UsdPhysics.UsdPhysicsLoadStageFromPrimRange(
+                          stage, [prim.GetPath()]).items()}
+            assert "Articulation" not in parsed
+            bodies = set(parsed["RigidBody"])
+            hulls = [p for p in Usd.PrimRange(prim) if p.GetParent().GetName() == "Collision"]
+            assert {path: str(d.rigidBody) for path, d in parsed["MeshShape"].items()} == {
+                str(h.GetPath()): _body_of(h) for h in hulls}
+            assert all(d.approximation == "convexHull" for d in parsed["MeshShape"].values())
+            if variant == "intact":
+                assert bodies == {str(prim.GetPath())} and "FixedJoint" not in parsed
+                continue
+            assert len(bodies) == groups[str(prim.GetPath())][variant]
+            joints = parsed.get("FixedJoint", {})
+            assert len(joints) == len(prim.GetPrimAtPath("Fracture/Bonds").GetChildren())
+            for joint in joints.values():
+                assert {str(joint.body0), str(joint.body1)} <= bodies and joint.excludeFromArticulation
+                assert 0 < joint.breakForce < math.inf and 0 < joint.breakTorque < math.inf
+
+
+def _body_of(prim) -> str:
+    while not prim.HasAPI(UsdPhysics.RigidBodyAPI):
+        prim = prim.GetParent()
+    return str(prim.GetPath())
+
+
 def _inertia_tensor(mass_api) -> np.ndarray:
     q = mass_api.GetPrincipalAxesAttr().Get()
     rotation = np.array(Gf.Matrix3d(Gf.Rotation(Gf.Quatd(q.GetReal(), Gf.Vec3d(q.GetImaginary()))))).T
