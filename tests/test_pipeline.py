@@ -55,18 +55,16 @@ def test_samples_process_and_output_layout(processed):
     assert geom.ComputeVisibility() == UsdGeom.Tokens.inherited
     assert not stage.GetPrimAtPath("/World/Hourglass/Fracture")
     variant_set.SetVariantSelection("seed_0")
-    assert geom.ComputeVisibility() == UsdGeom.Tokens.invisible
+    assert not stage.GetPrimAtPath("/World/Hourglass/Geom").IsActive()  # not merely hidden: importers skip it
     root = stage.GetPrimAtPath("/World/Hourglass/Fracture")
     assert root.GetAttribute("usdfrac:level").Get() == 0 and root.GetAttribute("usdfrac:seed").Get() == 0
     groups = [c for c in root.GetChildren() if c.GetName().startswith("Group_")]
     assert len(groups) == report.prims[1].groups["seed_0"]
     for group in groups:
         assert group.HasAPI(UsdPhysics.RigidBodyAPI) and group.HasAPI(UsdPhysics.MassAPI)
-        fragment = group.GetChild("Fragment")
+        fragment = group.GetChild(f"Hourglass_{group.GetName()}")
         assert fragment.HasAPI(UsdPhysics.CollisionAPI) and fragment.HasAPI(UsdPhysics.MeshCollisionAPI)
         assert UsdPhysics.MeshCollisionAPI(fragment).GetApproximationAttr().Get() == "convexHull"
-        subset = UsdGeom.Subset(fragment.GetChild("interior"))
-        assert subset.GetFamilyNameAttr().Get() == "materialBind" and len(subset.GetIndicesAttr().Get()) > 0
         assert UsdGeom.PrimvarsAPI(fragment).GetPrimvar("st").GetInterpolation() == "faceVarying"
     pairs = root.GetAttribute("usdfrac:bonds:pairs").Get()
     assert len(pairs) >= len(groups) - 1  # a connected object: groups are bonded into one tree at least

@@ -277,8 +277,9 @@ def test_one_asset_referenced_many_times_is_fractured_once(tmp_path, cube_arrays
     for i in range(3):
         prim = out.GetPrimAtPath(f"/World/Pawn_{i}")
         prim.GetVariantSets().SetSelection("fracture", "seed_1")
-        assert UsdGeom.Imageable(out.GetPrimAtPath(f"/World/Pawn_{i}/Geom")).ComputeVisibility() == "invisible"
-        assert out.GetPrimAtPath(f"/World/Pawn_{i}/Fracture/Group_000/Fragment").IsA(UsdGeom.Mesh)
+        assert not out.GetPrimAtPath(f"/World/Pawn_{i}/Geom").IsActive()
+        # One payload for all three: the fragments carry the name of the prim that was fractured.
+        assert out.GetPrimAtPath(f"/World/Pawn_{i}/Fracture/Group_000/Pawn_0_Group_000").IsA(UsdGeom.Mesh)
     again = usdfrac.process(tmp_path / "board.usda")
     assert {r.prim: r.status for r in again.prims}["/World/Pawn_2"] == "shared"
     assert {r.prim: r.status for r in again.prims}["/World/Pawn_0"] == "cached"

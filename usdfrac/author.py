@@ -2,9 +2,10 @@
 
 Per tagged prim and seed, one binary payload layer holds the geometry collection; a new output
 layer sublayers the input and adds a `fracture` variant set on the tagged prim: `intact` (the
-source meshes as authored) and `seed_<n>` (a `Fracture` child with the payload, the source meshes
-hidden). Inputs are never modified; every file goes to a temporary name and is renamed into place.
-Authoring order is fixed, so the same collections give byte-identical files.
+source meshes as authored) and `seed_<n>` (a `Fracture` child with the payload, the source geometry
+deactivated, so importers without variant support do not show it). Inputs are never modified; every
+file goes to a temporary name and is renamed into place. Authoring order is fixed, so the same
+collections give byte-identical files.
 """
 from __future__ import annotations
 
@@ -26,10 +27,15 @@ if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
 VARIANT_SET = "fracture"
 INTACT = "intact"
 FRACTURE_PRIM = "Fracture"
-# Materials inside each payload that fragments bind to. They are empty there (a payload cannot
-# target prims outside itself); the output layer makes them reference the source's material and
-# usdfrac:interiorMaterial, which it can see through its sublayer.
+# Materials inside each payload that fragments bind to (a payload cannot target prims outside
+# itself). Each is a real UsdPreviewSurface, so fragments render in any DCC on their own; the output
+# layer, which sees the source scene through its sublayer, references the source's material and
+# usdfrac:interiorMaterial onto them (stronger opinions) and tints Interior from the exterior colour.
 LOOKS, EXTERIOR, INTERIOR = "Looks", "Exterior", "Interior"
+SURFACE = "DefaultSurface"  # the payload's shader in each material: a name source materials rarely use
+NEUTRAL_COLOR = (0.5, 0.5, 0.5)  # exterior diffuse colour when the source's cannot be read
+NEUTRAL_ROUGHNESS = 0.5
+CREASE_ANGLE = 45.0  # degrees: a source without normals is shaded smooth across flatter edges than this
 
 
 def variant_name(seed: int) -> str:
@@ -65,6 +71,7 @@ class PayloadInfo:
     seed: int
     clustering: str
     model_checksum: str  # "" unless clustering = neural
+    prop: str = "Prop"  # the tagged prim's name: fragment meshes are named after it (see fragment_name)
 
 
 def read_payload_record(path: Path) -> dict:
@@ -96,9 +103,7 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
     _set(root, "usdfrac:clustering", Sdf.ValueTypeNames.Token, payload.clustering)
     _set(root, "usdfrac:modelChecksum", Sdf.ValueTypeNames.String, payload.model_checksum)
     _set(root, "usdfrac:pieceGroup", Sdf.ValueTypeNames.IntArray, Vt.IntArray(collection.piece_group.tolist()))
-    looks = UsdGeom.Scope.Define(stage, root.GetPath().AppendChild(LOOKS)).GetPath()
-    exterior = UsdShade.Material.Define(stage, looks.AppendChild(EXTERIOR))
-    interior = UsdShade.Material.Define(stage, looks.AppendChild(INTERIOR))
+    materials = _define_materials(stage, root.GetPath().AppendChild(LOOKS))
     _write_bonds(root, "usdfrac:bonds", collection.group_bonds)
     _write_bonds(root, "usdfrac:pieceBonds", fracture.contacts)
     for g, group in enumerate(collection.groups):
@@ -112,19 +117,30 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
         mass.CreateDiagonalInertiaAttr(Gf.Vec3f(*group.mass.diagonal_inertia))
         mass.CreatePrincipalAxesAttr(Gf.Quatf(*group.mass.principal_axes))
         if group.mesh is not None:
-            _write_mesh(stage, group_prim.GetPath().AppendChild("Fragment"), group.mesh, params, level=1,
-                        materials=(exterior, interior))
+            _write_mesh(stage, group_prim.GetPath().AppendChild(fragment_name(payload.prop, g)), group.mesh,
+                        params, level=1, materials=materials)
         else:
             pieces_path = group_prim.GetPath().AppendChild("Pieces")
             UsdGeom.Scope.Define(stage, pieces_path)
             for i in group.pieces:
-                _write_mesh(stage, pieces_path.AppendChild(f"Piece_{i:04d}"), fracture.pieces[i], params, level=2,
-                            materials=(exterior, interior))
+                _write_mesh(stage, pieces_path.AppendChild(piece_name(payload.prop, i)), fracture.pieces[i], params,
+                            level=2, materials=materials)
     atomic_export(layer, path)
 
 
 def group_name(index: int) -> str:
     return f"Group_{index:03d}"
+
+
+def fragment_name(prop: str, group: int) -> str:
+    """The render mesh of a group, named so that it stays recognisable once a DCC flattens the
+    hierarchy into objects: `Vase_Group_003`."""
+    return f"{prop}_{group_name(group)}"
+
+
+def piece_name(prop: str, piece: int) -> str:
+    """A fine piece's mesh at usdfrac:levels = 2: `Vase_Piece_0012` (piece indices are per prim)."""
+    return f"{prop}_Piece_{piece:04d}"
 
 
 def _set(prim: Usd.Prim, name: str, type_name, value) -> None:
@@ -152,24 +168,120 @@ def _write_mesh(stage: Usd.Stage, path: Sdf.Path, piece: Piece, params: Fracture
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # fragments are polygonal
     if piece.corner_uvs is not None:
-        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                     UsdGeom.Tokens.faceVarying)
-        st.Set(Vt.Vec2fArray.FromNumpy(piece.corner_uvs.astype(np.float32).reshape(-1, 2)))
-    if piece.corner_normals is not None:
-        mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(piece.corner_normals.astype(np.float32).reshape(-1, 3)))
-        mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+        _indexed_primvar(mesh, "st", Sdf.ValueTypeNames.TexCoord2fArray, piece.corner_uvs.reshape(-1, 2))
+    _write_normals(mesh, piece)
     prim = mesh.GetPrim()
     _set(prim, "usdfrac:level", Sdf.ValueTypeNames.Int, level)
     UsdPhysics.CollisionAPI.Apply(prim)
     UsdPhysics.MeshCollisionAPI.Apply(prim).CreateApproximationAttr(params.collision_approximation)
-    interior = np.flatnonzero(piece.interior).astype(np.int32)
-    subset = UsdGeom.Subset.Define(stage, path.AppendChild("interior"))
-    subset.CreateElementTypeAttr(UsdGeom.Tokens.face)
-    subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(interior))
-    subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
-    UsdGeom.Subset.SetFamilyType(mesh, UsdShade.Tokens.materialBind, UsdGeom.Tokens.nonOverlapping)
-    UsdShade.MaterialBindingAPI.Apply(prim).Bind(materials[0])
-    UsdShade.MaterialBindingAPI.Apply(subset.GetPrim()).Bind(materials[1])
+    _bind_materials(mesh, piece.interior, materials)
+
+
+def _indexed_primvar(mesh: UsdGeom.Mesh, name: str, type_name, corner_values: np.ndarray) -> None:
+    """A faceVarying primvar from (corners, k) values, stored once each plus indices (validators
+    flag repeated values, and the seam corners of a fragment repeat most of them)."""
+    values, indices = np.unique(corner_values.astype(np.float32), axis=0, return_inverse=True)
+    primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(name, type_name, UsdGeom.Tokens.faceVarying)
+    array = Vt.Vec2fArray if values.shape[1] == 2 else Vt.Vec3fArray
+    primvar.Set(array.FromNumpy(np.ascontiguousarray(values)))
+    primvar.SetIndices(Vt.IntArray.FromNumpy(indices.astype(np.int32).ravel()))
+
+
+def _write_normals(mesh: UsdGeom.Mesh, piece: Piece) -> None:
+    """faceVarying primvars:normals (not the `normals` attribute: validators refuse both at once):
+    the source's on exterior faces and the flat cut-plane normal on cut faces, so the seam between
+    them is a hard edge. A source without normals gets smooth exterior normals (split at
+    CREASE_ANGLE), as a DCC would shade it."""
+    normals = piece.corner_normals if piece.corner_normals is not None else smooth_corner_normals(piece)
+    _indexed_primvar(mesh, UsdGeom.Tokens.normals, Sdf.ValueTypeNames.Normal3fArray, normals.reshape(-1, 3))
+
+
+def smooth_corner_normals(piece: Piece, *, crease_angle: float = CREASE_ANGLE) -> np.ndarray:
+    """(t, 3, 3) unit corner normals: on cut faces their flat normal; on exterior faces the
+    angle-weighted mean of the exterior faces around the corner's vertex whose normals lie within
+    `crease_angle` degrees of this face's, so sharp edges of the source stay sharp."""
+    corners = piece.positions[piece.triangles]  # (t, 3, 3)
+    face = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    face = _unit(face)
+    normals = np.repeat(face[:, None, :], 3, axis=1)
+    exterior = np.flatnonzero(~piece.interior)
+    if len(exterior) == 0:
+        return normals
+    # Corner angles: the weight that makes the mean independent of how the cut split the source triangles.
+    edges_out = _unit(np.roll(corners, -1, axis=1) - corners)
+    edges_in = _unit(np.roll(corners, 1, axis=1) - corners)
+    angle = np.arccos(np.clip(np.einsum("tki,tki->tk", edges_out, edges_in), -1.0, 1.0))
+    vertex = piece.triangles[exterior].ravel()  # (c,) exterior corners, face-major
+    corner_face = np.repeat(exterior, 3)
+    weight = angle[exterior].ravel()
+    # Every pair of exterior corners around the same vertex (sum of degree^2 pairs: small on a surface).
+    order = np.argsort(vertex, kind="stable")
+    starts = np.flatnonzero(np.r_[True, vertex[order][1:] != vertex[order][:-1]])
+    sizes = np.diff(np.r_[starts, len(order)])
+    size = np.repeat(sizes, sizes)  # per sorted corner: its vertex's corner count
+    first = np.repeat(starts, sizes)
+    mine = np.repeat(np.arange(len(order)), size)
+    partner = np.repeat(first, size) + (np.arange(len(mine)) - np.repeat(np.cumsum(size) - size, size))
+    a, b = order[mine], order[partner]
+    n_a, n_b = face[corner_face[a]], face[corner_face[b]]
+    keep = np.einsum("ij,ij->i", n_a, n_b) >= np.cos(np.radians(crease_angle))
+    smooth = np.zeros((len(vertex), 3))
+    np.add.at(smooth, a[keep], weight[b[keep], None] * n_b[keep])
+    smooth = _unit(smooth)
+    flat = np.linalg.norm(smooth, axis=1) == 0  # degenerate corners keep the face normal
+    smooth[flat] = face[corner_face[flat]]
+    normals[exterior] = smooth.reshape(-1, 3, 3)
+    return normals
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
+
+
+def _bind_materials(mesh: UsdGeom.Mesh, interior: np.ndarray,
+                    materials: tuple[UsdShade.Material, UsdShade.Material]) -> None:
+    """Exterior and interior faces as two GeomSubsets (materialBind, partition) each bound to its
+    material; never an empty subset: a mesh with faces of one kind binds that material on itself.
+    The mesh binds Exterior as well, for importers that ignore subsets (Blender uses a mesh's own
+    binding only where no subset binds one, so the two subsets decide every face there)."""
+    binding = UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim())
+    if interior.all() or not interior.any():
+        binding.Bind(materials[1] if interior.all() else materials[0])
+        return
+    binding.Bind(materials[0])
+    for name, faces, material in (("exterior", ~interior, materials[0]), ("interior", interior, materials[1])):
+        subset = UsdGeom.Subset.Define(mesh.GetPrim().GetStage(), mesh.GetPath().AppendChild(name))
+        subset.CreateElementTypeAttr(UsdGeom.Tokens.face)
+        subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(np.flatnonzero(faces).astype(np.int32)))
+        subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
+        UsdShade.MaterialBindingAPI.Apply(subset.GetPrim()).Bind(material)
+    UsdGeom.Subset.SetFamilyType(mesh, UsdShade.Tokens.materialBind, UsdGeom.Tokens.partition)
+
+
+def interior_look(color: Sequence[float], roughness: float) -> tuple[tuple[float, float, float], float]:
+    """The default cut-face look from an exterior one: half as bright, halfway to fully rough
+    (fresh fractures are duller than finished surfaces). From the neutral exterior: 0.25 grey, 0.75."""
+    return tuple(0.5 * float(c) for c in color), 1.0 - 0.5 * (1.0 - float(roughness))
+
+
+def _define_materials(stage: Usd.Stage, looks: Sdf.Path) -> tuple[UsdShade.Material, UsdShade.Material]:
+    """The payload's Exterior (neutral) and Interior (its darker, rougher tint) materials."""
+    UsdGeom.Scope.Define(stage, looks)
+    interior_color, interior_roughness = interior_look(NEUTRAL_COLOR, NEUTRAL_ROUGHNESS)
+    return (_preview_material(stage, looks.AppendChild(EXTERIOR), NEUTRAL_COLOR, NEUTRAL_ROUGHNESS),
+            _preview_material(stage, looks.AppendChild(INTERIOR), interior_color, interior_roughness))
+
+
+def _preview_material(stage: Usd.Stage, path: Sdf.Path, color, roughness: float) -> UsdShade.Material:
+    material = UsdShade.Material.Define(stage, path)
+    shader = UsdShade.Shader.Define(stage, path.AppendChild(SURFACE))
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*color))
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(roughness))
+    shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
+    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    return material
 
 
 @dataclass(frozen=True)
@@ -177,15 +289,18 @@ class PrimOutput:
     """What the output layer says about one tagged prim."""
 
     prim: str
-    payloads: Sequence[tuple[int, Path, int]]  # (seed, payload file, group count)
-    hidden: Sequence[str]  # source mesh paths hidden in the seed variants
+    payloads: Sequence[tuple[int, Path]]  # (seed, payload file)
+    hidden: Sequence[str]  # the fractured source meshes: deactivated in the seed variants
     exterior_material: str | None  # the material bound to the source meshes
     interior_material: str | None
 
 
 def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[PrimOutput], *,
-                       info: StageInfo) -> None:
-    """A layer that sublayers the input and adds the fracture variant set to each tagged prim."""
+                       info: StageInfo, stage: Usd.Stage) -> None:
+    """A layer that sublayers the input and adds the fracture variant set to each tagged prim.
+
+    `stage` is the composed input: it says what other geometry a seed variant deactivates and what
+    the source materials look like."""
     layer = Sdf.Layer.CreateAnonymous(output.name)
     layer.subLayerPaths.append(_relative(input_layer.realPath or input_layer.identifier, output.parent))
     if input_layer.defaultPrim:
@@ -198,23 +313,103 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
         spec.variantSetNameList.prependedItems.append(VARIANT_SET)
         spec.variantSelections[VARIANT_SET] = INTACT
         Sdf.CreatePrimInLayer(layer, prim_path.AppendVariantSelection(VARIANT_SET, INTACT))
+        source_geometry = geometry_to_deactivate(stage, item.prim, item.hidden)
         for seed, payload_path in item.payloads:
             variant = prim_path.AppendVariantSelection(VARIANT_SET, variant_name(seed))
             fracture_spec = Sdf.CreatePrimInLayer(layer, variant.AppendChild(FRACTURE_PRIM))
             fracture_spec.specifier = Sdf.SpecifierDef
             fracture_spec.typeName = "Xform"
             fracture_spec.payloadList.prependedItems.append(Sdf.Payload(_relative(str(payload_path), output.parent)))
-            for mesh_path in item.hidden:
-                relative = Sdf.Path(mesh_path).MakeRelativePath(prim_path)
-                over = Sdf.CreatePrimInLayer(layer, variant.AppendPath(relative))
-                visibility = Sdf.AttributeSpec(over, "visibility", Sdf.ValueTypeNames.Token)
-                visibility.default = UsdGeom.Tokens.invisible
-            looks = variant.AppendChild(FRACTURE_PRIM).AppendChild(LOOKS)
-            for name, material in ((EXTERIOR, item.exterior_material), (INTERIOR, item.interior_material)):
-                if material:
-                    look = Sdf.CreatePrimInLayer(layer, looks.AppendChild(name))
-                    look.referenceList.prependedItems.append(Sdf.Reference(primPath=material))
+            _deactivate(layer, variant, prim_path, source_geometry)
+            _material_opinions(layer, stage, variant.AppendChild(FRACTURE_PRIM).AppendChild(LOOKS), item)
     atomic_export(layer, output)
+
+
+def geometry_to_deactivate(stage: Usd.Stage, prim_path: str, fractured: Sequence[str]) -> list[str]:
+    """What a seed variant deactivates under the tagged prim: the fractured meshes and any other
+    geometry (proxy and guide meshes, an artist's collider, point instancers), outermost prims only.
+    Deactivated, not made invisible: importers that bring in hidden prims (Blender can) would show
+    the intact object on top of its fragments. A mesh inside an instance is reached through its
+    instance, since an instance proxy cannot be edited."""
+    found = []
+    root = stage.GetPrimAtPath(prim_path)
+    walk = iter(Usd.PrimRange(root))
+    next(walk)  # the tagged prim itself stays
+    for prim in walk:
+        if prim.GetParent() == root and prim.GetName() == FRACTURE_PRIM:
+            walk.PruneChildren()  # a seed variant selected on the stage being processed
+        elif prim.IsInstance() or prim.IsA(UsdGeom.Gprim) or prim.IsA(UsdGeom.PointInstancer):
+            found.append(prim.GetPath())
+            walk.PruneChildren()
+    for path in map(Sdf.Path, fractured):
+        prim = stage.GetPrimAtPath(path)
+        while prim and prim.IsInstanceProxy():
+            prim = prim.GetParent()
+        if prim and not any(prim.GetPath().HasPrefix(outer) for outer in found):
+            found.append(prim.GetPath())
+    return sorted(str(path) for path in found)
+
+
+def _deactivate(layer: Sdf.Layer, variant: Sdf.Path, prim_path: Sdf.Path, paths: Sequence[str]) -> None:
+    for path in paths:
+        over = Sdf.CreatePrimInLayer(layer, variant.AppendPath(Sdf.Path(path).MakeRelativePath(prim_path)))
+        over.active = False
+
+
+def _material_opinions(layer: Sdf.Layer, stage: Usd.Stage, looks: Sdf.Path, item: PrimOutput) -> None:
+    """Make the payload's materials the prim's own: each references its source material (the
+    exterior's bound material, usdfrac:interiorMaterial) so that DCCs that can read it use it. A
+    source whose surface cannot be read (missing, MDL or MaterialX only) keeps the payload's
+    UsdPreviewSurface connected; one that can be read replaces it. Without an interior material,
+    Interior becomes a darker, rougher tint of the exterior's UsdPreviewSurface colour."""
+    exterior_look = None
+    for name, source in ((EXTERIOR, item.exterior_material), (INTERIOR, item.interior_material)):
+        if not source:
+            continue
+        material_path = looks.AppendChild(name)
+        spec = Sdf.CreatePrimInLayer(layer, material_path)
+        spec.referenceList.prependedItems.append(Sdf.Reference(primPath=source))
+        surface = _source_surface(stage, source)
+        if surface is None:
+            output = Sdf.AttributeSpec(spec, "outputs:surface", Sdf.ValueTypeNames.Token)
+            target = material_path.StripAllVariantSelections().AppendChild(SURFACE)
+            output.connectionPathList.explicitItems = [target.AppendProperty("outputs:surface")]
+        elif not stage.GetPrimAtPath(source).GetChild(SURFACE):
+            Sdf.CreatePrimInLayer(layer, material_path.AppendChild(SURFACE)).active = False
+        if name == EXTERIOR and surface is not None:
+            exterior_look = _preview_look(surface)
+    if exterior_look and not item.interior_material:
+        shader = Sdf.CreatePrimInLayer(layer, looks.AppendChild(INTERIOR).AppendChild(SURFACE))
+        color, roughness = interior_look(*exterior_look)
+        Sdf.AttributeSpec(shader, "inputs:diffuseColor", Sdf.ValueTypeNames.Color3f).default = Gf.Vec3f(*color)
+        Sdf.AttributeSpec(shader, "inputs:roughness", Sdf.ValueTypeNames.Float).default = roughness
+
+
+def _source_surface(stage: Usd.Stage, material_path: str) -> UsdShade.Shader | None:
+    """The shader behind a material's universal surface output, or None when there is none to read."""
+    material = UsdShade.Material(stage.GetPrimAtPath(material_path))
+    if not material:
+        return None
+    shader = material.ComputeSurfaceSource()[0]
+    return shader if shader and shader.GetPrim().IsDefined() else None
+
+
+def _preview_look(shader: UsdShade.Shader) -> tuple[tuple[float, ...], float] | None:
+    """(diffuse colour, roughness) of a UsdPreviewSurface with a constant colour; None for other
+    shaders or a textured colour (the interior then keeps the neutral tint)."""
+    if shader.GetIdAttr().Get() != "UsdPreviewSurface":
+        return None
+    values = []
+    for name, fallback in (("diffuseColor", (0.18, 0.18, 0.18)), ("roughness", 0.5)):  # the spec's defaults
+        shader_input = shader.GetInput(name)
+        if shader_input and shader_input.HasConnectedSource():
+            if name == "diffuseColor":
+                return None
+            values.append(fallback)
+        else:
+            value = shader_input.Get() if shader_input else None
+            values.append(fallback if value is None else value)
+    return tuple(values[0]), float(values[1])
 
 
 def _relative(target: str, folder: Path) -> str:

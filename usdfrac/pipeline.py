@@ -219,7 +219,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     report.prims.sort(key=lambda r: r.prim)
     if not dry_run and prim_outputs:
         try:
-            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
+            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info, stage=stage)
             say(f"wrote {output_path}")
         except OSError as error:  # the previous output layer, if any, is still whole
             report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {output_path}: {error}"))
@@ -328,7 +328,8 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
                                               meters_per_unit=info.meters_per_unit,
                                               kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
                 author.write_payload(collection, pieces, files[seed], params=params, info=info,
-                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
+                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum,
+                                                                 prop=prim.path.rsplit("/", 1)[-1]))
                 groups[seed] = len(collection.groups)
             timings["author"] = clock.perf_counter() - started
             result.pieces = len(pieces.pieces)
