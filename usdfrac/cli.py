@@ -154,6 +154,25 @@ def inspect(scene, as_json):
             click.echo(f"  fracture variants: {', '.join(variants)} (selected: {entry.get('selection')})")
 
 
+@main.command("select")
+@click.argument("scene", type=click.Path(exists=True, dir_okay=False))
+@click.option("--variant", required=True, help="The fracture variant to select, e.g. seed_0 or intact.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="The view layer (default: SCENE's name + .VARIANT.usda, beside it).")
+@click.option("--flatten", is_flag=True, help="Write one self-contained layer (payloads and sublayers baked in).")
+def select(scene, variant, output, flatten):
+    """Write a layer that selects VARIANT on every fractured prim, for importers without variants."""
+    from .variants import select_variant
+
+    try:
+        selection = select_variant(scene, variant, output=output, flatten=flatten)
+    except InputError as error:
+        _fail(str(error))
+    for path in selection.missing:
+        click.echo(f"warning: {path} has no variant {variant}: left as it is", err=True)
+    click.echo(f"selected {variant} on {len(selection.selected)} prim(s) in {selection.output}")
+
+
 @main.command("plugin-path")
 def plugin_path():
     """Print the folder to add to PXR_PLUGINPATH_NAME so DCCs register the schema at start-up."""
