@@ -15,7 +15,7 @@ import traceback
 import click
 
 from . import author, discover, pipeline
-from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, InputError
+from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError
 
 
 def _seed_list(ctx, param, value):
@@ -171,6 +171,29 @@ def select(scene, variant, output, flatten):
     for path in selection.missing:
         click.echo(f"warning: {path} has no variant {variant}: left as it is", err=True)
     click.echo(f"selected {variant} on {len(selection.selected)} prim(s) in {selection.output}")
+
+
+@main.command()
+@click.argument("scene", type=click.Path(exists=True, dir_okay=False))
+@click.option("--prim", "prim_path", help="Only this tagged prim (default: all).")
+@click.option("--out", type=click.Path(file_okay=False),
+              help="Folder for the PNGs (default: SCENE's name + _previews, beside it).")
+def preview(scene, prim_path, out):
+    """Render PNG previews of each fractured prim: intact, exploded per seed, a contact sheet of methods."""
+    from .preview import preview as render_previews
+
+    try:
+        previews = render_previews(scene, prim=prim_path, out=out)
+    except InputError as error:
+        _fail(str(error))
+    for item in previews:
+        for name, path in item.files.items():
+            click.echo(f"{item.prim} {name}: {path}")
+        if item.problem:
+            click.echo(f"error: {item.prim}: no preview: {item.problem}", err=True)
+    if not previews:
+        _fail("no tagged prims found", EXIT_PRIM_FAILED)
+    sys.exit(EXIT_PRIM_FAILED if any(item.problem for item in previews) else 0)
 
 
 @main.command("plugin-path")
