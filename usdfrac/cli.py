@@ -64,6 +64,8 @@ def main(verbose: int) -> None:
 @click.option("--dry-run", is_flag=True, help="Discover and validate; write nothing.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Write the JSON report to this file, or - for stdout.")
+@click.option("--report-html", "report_html", type=click.Path(dir_okay=False),
+              help="Write the report as one HTML page with the previews embedded (needs the preview extra).")
 @click.option("-j", "--jobs", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Prims processed in parallel (output is identical for any value).")
 @click.option("--time", "time_code", type=float, help="Time code for animated points (default: the default time).")
@@ -71,7 +73,7 @@ def main(verbose: int) -> None:
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
 @click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
               help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
-def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
+def process(scene, output, seeds, dry_run, report_path, report_html, jobs, time_code, force, strict, max_memory):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
     previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
@@ -95,6 +97,10 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
         click.echo(report.to_json(), nl=False)
     elif report_path:
         report.write(report_path)
+    if report_html:
+        from .report_html import write_html_report
+
+        write_html_report(report, report_html)
     summary_to_stderr = report_path == "-"
     for prim in report.prims:
         groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())
