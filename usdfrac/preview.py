@@ -16,14 +16,22 @@ faces in [CUT_SHADE * EXTERIOR_SHADE, CUT_SHADE].
 from __future__ import annotations
 
 import colorsys
+import importlib.util
 import logging
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from pxr import Usd, UsdGeom, UsdShade
 
+from . import discover
+from .author import FRACTURE_PRIM, INTACT, INTERIOR, VARIANT_SET
+from .extract import extract, triangulate
+from .fracture import fracture, sample_sites
+from .pipeline import SITE_SEED
 from .report import InputError
 
 log = logging.getLogger(__name__)
@@ -73,9 +81,8 @@ def camera_basis(up_axis: str) -> np.ndarray:
     return np.stack([right, np.cross(right, forward), forward])  # right x forward: up on the screen
 
 
-def render(shape: Shape, *, up_axis: str = "Y", size: tuple[int, int] = VIEW_SIZE,
-           colors: np.ndarray | None = None) -> np.ndarray:
-    """(h, w, 3) uint8 image of `shape`, fitted to the frame with a margin."""
+def render(shape: Shape, *, up_axis: str = "Y", size: tuple[int, int] = VIEW_SIZE) -> np.ndarray:
+    """(h, w, 3) uint8 image of `shape` (group g in group_colors(groups)[g]), fitted to the frame."""
     width, height = size
     basis = camera_basis(up_axis)
     view = shape.corners @ basis.T  # (t, 3, 3): x right, y up, z depth
@@ -99,7 +106,7 @@ def render(shape: Shape, *, up_axis: str = "Y", size: tuple[int, int] = VIEW_SIZ
     shade = EXTERIOR_SHADE + (1 - EXTERIOR_SHADE) * np.clip(unit @ (to_light / np.linalg.norm(to_light)), 0, 1)
     shade = np.where(shape.interior[front], CUT_SHADE * shade, shade)
     groups = shape.group[front]
-    palette = group_colors(max(int(groups.max()) + 1, 1)) if colors is None else colors
+    palette = group_colors(max(int(shape.group.max()) + 1, 1))
     base = np.where(groups[:, None] < 0, np.array(INTACT_COLOR), palette[np.maximum(groups, 0)])
     covered = triangle >= 0
     image[covered] = (base * shade[:, None])[triangle[covered]]
@@ -193,10 +200,6 @@ def solid_shape(solid) -> Shape:
 def variant_shapes(stage, prim_path: str) -> dict[str, Shape]:
     """Per seed variant of a fractured prim, its fragments as authored (the default-purpose meshes
     under each group; cut faces from the `interior` subset), exploded by group."""
-    from pxr import Usd, UsdGeom, UsdShade
-
-    from .author import FRACTURE_PRIM, INTACT, INTERIOR, VARIANT_SET
-
     prim = stage.GetPrimAtPath(prim_path)
     variant_set = prim.GetVariantSets().GetVariantSet(VARIANT_SET)
     if not prim.GetVariantSets().HasVariantSet(VARIANT_SET):
@@ -230,10 +233,6 @@ def variant_shapes(stage, prim_path: str) -> dict[str, Shape]:
 
 def _mesh_corners(mesh_prim, root, cache, interior_material: str) -> tuple[np.ndarray, np.ndarray]:
     """(t, 3, 3) triangle corners in `root`'s frame and (t,) cut-face flags of a fragment mesh."""
-    from pxr import UsdGeom, UsdShade
-
-    from .extract import triangulate
-
     mesh = UsdGeom.Mesh(mesh_prim)
     points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64).reshape(-1, 3)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
@@ -280,14 +279,8 @@ def preview(scene, *, prim: str | None = None, out: str | Path | None = None,
     A prim that cannot be rendered gets a PrimPreview with its `problem` and no files. Raises
     InputError when the scene cannot be opened, `prim` is not a tagged prim, or Pillow is missing
     (install the `preview` extra)."""
-    try:
-        from PIL import Image  # noqa: F401
-    except ImportError:
-        raise InputError("previews need Pillow: pip install 'usdfrac[preview]'") from None
-    from pxr import Usd
-
-    from . import discover
-    from .author import INTACT, VARIANT_SET
+    if importlib.util.find_spec("PIL") is None:  # the user's to fix, not each prim's problem
+        raise InputError("previews need Pillow: pip install 'usdfrac[preview]'")
 
     scene = Path(scene)
     stage = discover.open_stage(str(scene))
@@ -316,10 +309,7 @@ def preview(scene, *, prim: str | None = None, out: str | Path | None = None,
 
 def preview_prim(stage, item, folder: Path, *, up_axis: str, methods: Sequence[str] | None = None) -> PrimPreview:
     """The intact view, one exploded view per seed variant and the contact sheet of one tagged prim."""
-    from .cluster import METHODS, cluster_seeds
-    from .extract import extract
-    from .fracture import fracture, sample_sites
-    from .pipeline import SITE_SEED
+    from .cluster import METHODS, cluster_seeds  # torch: only when a sheet is drawn
 
     params = item.params
     solid, _ = extract(item.meshes, prim=item.path, repair=params.repair == "repair", subdivision=params.subdivision)
@@ -363,8 +353,6 @@ def contact_sheet(title: str, rows: Sequence[tuple[str, Sequence[tuple[int, Shap
 
 def _save(image: np.ndarray, path: Path) -> Path:
     """Write a PNG atomically (temporary name, then rename), as every usdfrac output."""
-    import os
-
     from PIL import Image
 
     path.parent.mkdir(parents=True, exist_ok=True)
