@@ -269,3 +269,22 @@ def test_select_refuses_unknown_variants_and_input_layers(processed):
     assert result.exit_code == 2 and "is a layer of" in result.output
     with pytest.raises(InputError, match="no prim with a 'fracture' variant set"):
         select_variant(folder / "props.usda", "seed_0", output=folder / "x.usda")
+
+
+def test_an_in_memory_stage_gets_a_layer_to_sublayer(tmp_path, cube_arrays):
+    """As in a Houdini Python LOP: the stage lives in memory; the written layer holds the variant sets and
+    payloads only, and sublayered into that stage it fractures the prop there."""
+    points, triangles = cube_arrays
+    stage = new_stage()
+    tag_prim(UsdGeom.Xform.Define(stage, "/World/Crate").GetPrim(), cellCount=6, groupCount=2, seeds=[0])
+    add_mesh(stage, "/World/Crate/Geom", points, triangles)
+    report = usdfrac.process(stage, output=tmp_path / "crate.fracture.usda")
+    assert report.exit_code == EXIT_OK
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "crate.fracture.usda"))
+    assert not layer.subLayerPaths  # no path to an anonymous layer that nothing could open
+    stage.GetRootLayer().subLayerPaths.append(layer.identifier)
+    prim = stage.GetPrimAtPath("/World/Crate")
+    prim.GetVariantSets().SetSelection("fracture", "seed_0")
+    assert not stage.GetPrimAtPath("/World/Crate/Geom").IsActive()
+    names = [mesh.GetPrim().GetName() for _, mesh in fragments(stage, "/World/Crate")]
+    assert names == ["Crate_Group_000", "Crate_Group_001"]

@@ -300,9 +300,12 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
     """A layer that sublayers the input and adds the fracture variant set to each tagged prim.
 
     `stage` is the composed input: it says what other geometry a seed variant deactivates and what
-    the source materials look like."""
+    the source materials look like. An in-memory input (a DCC's session, a Houdini LOP) cannot be
+    sublayered from a file: the layer then holds only its own opinions, for the caller to sublayer
+    into that stage."""
     layer = Sdf.Layer.CreateAnonymous(output.name)
-    layer.subLayerPaths.append(_relative(input_layer.realPath or input_layer.identifier, output.parent))
+    if not input_layer.anonymous:
+        layer.subLayerPaths.append(_relative(input_layer.realPath, output.parent))
     if input_layer.defaultPrim:
         layer.defaultPrim = input_layer.defaultPrim
     layer.pseudoRoot.SetInfo("metersPerUnit", info.meters_per_unit)
