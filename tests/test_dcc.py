@@ -159,7 +159,8 @@ def test_one_kind_of_faces_binds_the_mesh_and_writes_no_subset(tmp_path, cube_ar
 
 
 def material_scene(tmp_path):
-    """The samples with a red UsdPreviewSurface on the hourglass and an MDL-only material on the table."""
+    """The samples with a red UsdPreviewSurface on the hourglass and an MDL-only material on the table; the
+    creature's cut faces get the red one (usdfrac:interiorMaterial)."""
     from build_samples import build_scene
 
     scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0,))
@@ -177,6 +178,7 @@ def material_scene(tmp_path):
     mdl.CreateSurfaceOutput("mdl").ConnectToSource(mdl_shader.ConnectableAPI(), "out")
     for prop, material in (("Hourglass", red), ("Table", mdl)):
         UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(f"/World/{prop}/Geom")).Bind(material)
+    stage.GetPrimAtPath("/World/Creature").CreateRelationship("usdfrac:interiorMaterial").SetTargets([red.GetPath()])
     stage.Save()
     return scene
 
@@ -199,6 +201,10 @@ def test_source_material_is_referenced_and_tints_the_interior(tmp_path):
     assert shader.GetPrim().GetName() == author.SURFACE and color == pytest.approx(author.NEUTRAL_COLOR)
     assert UsdShade.Material(table).GetSurfaceOutput("mdl").GetConnectedSources()[0]  # kept for MDL renderers
     assert any(spec.path == Sdf.Path("/World/Looks/Stone") for spec in table.GetPrimStack())
+    # usdfrac:interiorMaterial: the cut faces get that material.
+    out.GetPrimAtPath("/World/Creature").GetVariantSets().SetSelection("fracture", "seed_0")
+    color, _, shader = surface_inputs(out.GetPrimAtPath("/World/Creature/Fracture/Looks/Interior"))
+    assert shader.GetPrim().GetName() == "Shader" and color == pytest.approx((0.8, 0.1, 0.1))
     # No source material: the neutral default and its tint.
     color, _, _ = surface_inputs(out.GetPrimAtPath("/World/Mug/Fracture/Looks/Interior"))
     assert color == pytest.approx(author.interior_look(author.NEUTRAL_COLOR, author.NEUTRAL_ROUGHNESS)[0])
@@ -244,8 +250,8 @@ def test_select_writes_a_view_layer_and_a_flattened_file(processed, tmp_path):
         prim = view.GetPrimAtPath(f"/World/{prop}")
         assert prim.GetVariantSets().GetVariantSelection("fracture") == "seed_1"
         expected[prop] = sorted(m.GetPrim().GetName() for _, m in fragments(view, prim.GetPath()))
-    assert Sdf.Layer.FindOrOpen(str(tmp_path / "view.usda")).GetPrimAtPath("/World/Mug").ListInfoKeys() \
-        == ["specifier", "variantSelection"]  # a small layer: selections only
+    mug = Sdf.Layer.FindOrOpen(str(tmp_path / "view.usda")).GetPrimAtPath("/World/Mug")
+    assert sorted(mug.ListInfoKeys()) == ["specifier", "variantSelection"]  # a small layer: selections only
 
     result = run("select", scene, "--variant", "seed_1", "--flatten", "-o", tmp_path / "flat.usda")
     assert result.exit_code == 0, result.output
