@@ -214,19 +214,26 @@ def smooth_corner_normals(piece: Piece, *, crease_angle: float = CREASE_ANGLE) -
     vertex = piece.triangles[exterior].ravel()  # (c,) exterior corners, face-major
     corner_face = np.repeat(exterior, 3)
     weight = angle[exterior].ravel()
-    # Every pair of exterior corners around the same vertex (sum of degree^2 pairs: small on a surface).
+    # Every pair of exterior corners around the same vertex (sum of degree^2 pairs: small on a surface),
+    # a few hundred thousand pairs at a time so that large fragments stay within tens of MiB.
     order = np.argsort(vertex, kind="stable")
     starts = np.flatnonzero(np.r_[True, vertex[order][1:] != vertex[order][:-1]])
     sizes = np.diff(np.r_[starts, len(order)])
-    size = np.repeat(sizes, sizes)  # per sorted corner: its vertex's corner count
-    first = np.repeat(starts, sizes)
-    mine = np.repeat(np.arange(len(order)), size)
-    partner = np.repeat(first, size) + (np.arange(len(mine)) - np.repeat(np.cumsum(size) - size, size))
-    a, b = order[mine], order[partner]
-    n_a, n_b = face[corner_face[a]], face[corner_face[b]]
-    keep = np.einsum("ij,ij->i", n_a, n_b) >= np.cos(np.radians(crease_angle))
+    degree = np.repeat(sizes, sizes)  # per sorted corner: the corner count of its vertex
+    block = np.repeat(starts, sizes)  # per sorted corner: where its vertex's corners start
+    pairs = np.cumsum(degree)
     smooth = np.zeros((len(vertex), 3))
-    np.add.at(smooth, a[keep], weight[b[keep], None] * n_b[keep])
+    threshold = np.cos(np.radians(crease_angle))
+    bounds = np.unique(np.r_[0, np.searchsorted(pairs, np.arange(1, pairs[-1] // 2**18 + 1) * 2**18), len(order)])
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        count = degree[lo:hi]
+        mine = np.repeat(np.arange(lo, hi), count)
+        partner = np.repeat(block[lo:hi], count) + np.arange(len(mine)) - np.repeat(np.cumsum(count) - count, count)
+        a, b = order[mine], order[partner]
+        n_b = face[corner_face[b]]
+        keep = np.einsum("ij,ij->i", face[corner_face[a]], n_b) >= threshold
+        for k in range(3):
+            smooth[:, k] += np.bincount(a[keep], weights=weight[b[keep]] * n_b[keep, k], minlength=len(vertex))
     smooth = _unit(smooth)
     flat = np.linalg.norm(smooth, axis=1) == 0  # degenerate corners keep the face normal
     smooth[flat] = face[corner_face[flat]]
