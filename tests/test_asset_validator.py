@@ -5,6 +5,8 @@ import pytest
 import usdfrac
 from usdfrac.report import EXIT_OK
 
+from usd_helpers import material_scene
+
 validator = pytest.importorskip("omni.asset_validator", reason="omniverse-asset-validator is not installed "
                                 "(a dev extra on Python < 3.13: pip install -e '.[dev]')")
 
@@ -23,8 +25,6 @@ def findings(path, folder):
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    from test_dcc import material_scene
-
     folder = tmp_path_factory.mktemp("validator")
     scene = material_scene(folder)  # the samples, one with a UsdPreviewSurface, one with an MDL material
     report = usdfrac.process(scene)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from manifold3d import Manifold
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
+from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
 
 import usdfrac
 from usdfrac import author
@@ -12,7 +12,7 @@ from usdfrac.cli import main
 from usdfrac.report import EXIT_OK, InputError
 from usdfrac.variants import select_variant
 
-from usd_helpers import add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import add_mesh, manifold_arrays, material_scene, new_stage, tag_prim
 
 PROPS = ("Hourglass", "Table", "Mug", "Creature")
 
@@ -158,31 +158,6 @@ def test_one_kind_of_faces_binds_the_mesh_and_writes_no_subset(tmp_path, cube_ar
     assert UsdShade.MaterialBindingAPI(inside).ComputeBoundMaterial()[0].GetPrim().GetName() == "Interior"
 
 
-def material_scene(tmp_path):
-    """The samples with a red UsdPreviewSurface on the hourglass and an MDL-only material on the table; the
-    creature's cut faces get the red one (usdfrac:interiorMaterial)."""
-    from build_samples import build_scene
-
-    scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0,))
-    stage = Usd.Stage.Open(str(scene))
-    UsdGeom.Scope.Define(stage, "/World/Looks")
-    red = UsdShade.Material.Define(stage, "/World/Looks/Red")
-    shader = UsdShade.Shader.Define(stage, "/World/Looks/Red/Shader")
-    shader.CreateIdAttr("UsdPreviewSurface")
-    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.8, 0.1, 0.1))
-    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.2)
-    red.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
-    mdl = UsdShade.Material.Define(stage, "/World/Looks/Stone")
-    mdl_shader = UsdShade.Shader.Define(stage, "/World/Looks/Stone/Shader")
-    mdl_shader.SetSourceAsset(Sdf.AssetPath("./Stone.mdl"), "mdl")
-    mdl.CreateSurfaceOutput("mdl").ConnectToSource(mdl_shader.ConnectableAPI(), "out")
-    for prop, material in (("Hourglass", red), ("Table", mdl)):
-        UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(f"/World/{prop}/Geom")).Bind(material)
-    stage.GetPrimAtPath("/World/Creature").CreateRelationship("usdfrac:interiorMaterial").SetTargets([red.GetPath()])
-    stage.Save()
-    return scene
-
-
 def test_source_material_is_referenced_and_tints_the_interior(tmp_path):
     scene = material_scene(tmp_path)
     usdfrac.process(scene)
@@ -294,3 +269,26 @@ def test_an_in_memory_stage_gets_a_layer_to_sublayer(tmp_path, cube_arrays):
     assert not stage.GetPrimAtPath("/World/Crate/Geom").IsActive()
     names = [mesh.GetPrim().GetName() for _, mesh in fragments(stage, "/World/Crate")]
     assert names == ["Crate_Group_000", "Crate_Group_001"]
+
+
+def test_smooth_corner_normals_split_at_the_crease_angle():
+    from usdfrac.fracture import Piece
+
+    def piece(manifold):
+        points, triangles = manifold_arrays(manifold)
+        return Piece(points, triangles, np.zeros(len(triangles), dtype=bool), None, None, 0, 1.0, np.zeros(3))
+
+    def flat(p):
+        corners = p.positions[p.triangles]
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        return normal / np.linalg.norm(normal, axis=1, keepdims=True)
+
+    cube = piece(Manifold.cube([1, 2, 3]))
+    assert np.allclose(author.smooth_corner_normals(cube), flat(cube)[:, None, :])  # 90 degrees: every edge sharp
+    cylinder = piece(Manifold.cylinder(2, 1, 1, 32))
+    normals, faces = author.smooth_corner_normals(cylinder), flat(cylinder)
+    caps = np.abs(faces[:, 2]) > 0.99
+    assert np.allclose(normals[caps], faces[caps][:, None, :])  # the caps stay flat up to the rim
+    corners = cylinder.positions[cylinder.triangles][~caps]
+    radial = corners * [1, 1, 0]
+    assert np.allclose(normals[~caps], radial / np.linalg.norm(radial, axis=2, keepdims=True), atol=1e-9)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 import usdfrac  # noqa: F401  (registers the schema before any stage is opened)
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"
@@ -59,3 +59,26 @@ def new_stage(path: Path | None = None):
     return stage
 
 
+def material_scene(tmp_path):
+    """The samples with a red UsdPreviewSurface on the hourglass and an MDL-only material on the table; the
+    creature's cut faces get the red one (usdfrac:interiorMaterial)."""
+    from build_samples import build_scene
+
+    scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0,))
+    stage = Usd.Stage.Open(str(scene))
+    UsdGeom.Scope.Define(stage, "/World/Looks")
+    red = UsdShade.Material.Define(stage, "/World/Looks/Red")
+    shader = UsdShade.Shader.Define(stage, "/World/Looks/Red/Shader")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.8, 0.1, 0.1))
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.2)
+    red.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    mdl = UsdShade.Material.Define(stage, "/World/Looks/Stone")
+    mdl_shader = UsdShade.Shader.Define(stage, "/World/Looks/Stone/Shader")
+    mdl_shader.SetSourceAsset(Sdf.AssetPath("./Stone.mdl"), "mdl")
+    mdl.CreateSurfaceOutput("mdl").ConnectToSource(mdl_shader.ConnectableAPI(), "out")
+    for prop, material in (("Hourglass", red), ("Table", mdl)):
+        UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(f"/World/{prop}/Geom")).Bind(material)
+    stage.GetPrimAtPath("/World/Creature").CreateRelationship("usdfrac:interiorMaterial").SetTargets([red.GetPath()])
+    stage.Save()
+    return scene
