@@ -139,3 +139,19 @@ def test_html_report_in_headless_chromium(tmp_path):
     assert coloured.mean() > 0.01  # the browser decoded and drew the previews
     assert len(np.unique(np.round(hue[coloured] * 12))) >= 2  # in the group colours (two groups each)
     assert ((value < 0.2) & (saturation < 0.1)).mean() > 0.001  # and the text of the tables
+
+
+def test_html_report_escapes_and_says_why_pictures_are_missing(tmp_path):
+    from usdfrac.report import ERROR, Issue, PrimResult, Report
+    from usdfrac.report_html import render_html, write_html_report
+
+    report = Report(output=str(tmp_path / "missing.usda"), prims=[
+        PrimResult(prim="/World/A<b>", status="failed",
+                   issues=[Issue(ERROR, "open-boundary", "/World/A<b>", "12 open edges & <script>")])])
+    text = render_html(report, note="previews left out: a reason")
+    assert "<script>" not in text and "12 open edges &amp; &lt;script&gt;" in text
+    assert 'class="error">failed</td>' in text and "previews left out: a reason" in text
+    assert '<b id="exit-code">1</b>' in text
+    written = write_html_report(report, tmp_path / "report.html")  # no output scene: tables, no pictures
+    page = written.read_text()
+    assert "data:image/png" not in page and "/World/A&lt;b&gt;" in page and "no fractured output was written" in page

@@ -83,7 +83,10 @@ def write_html_report(report: Report, path: str | Path, *, previews: bool = True
     rendered, note = [], ""
     with tempfile.TemporaryDirectory(prefix="usdfrac-previews-") as folder:
         output = Path(report.output)
-        if previews and output.is_file() and any(p.status in ("done", "cached", "shared") for p in report.prims):
+        written = output.is_file() and any(p.status in ("done", "cached", "shared") for p in report.prims)
+        if previews and not written:
+            note = "previews left out: no fractured output was written (a dry run, or every prim failed)"
+        elif previews:
             from .preview import preview
 
             try:
