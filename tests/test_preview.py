@@ -155,3 +155,18 @@ def test_html_report_escapes_and_says_why_pictures_are_missing(tmp_path):
     written = write_html_report(report, tmp_path / "report.html")  # no output scene: tables, no pictures
     page = written.read_text()
     assert "data:image/png" not in page and "/World/A&lt;b&gt;" in page and "no fractured output was written" in page
+
+
+@pytest.mark.parametrize("up_axis", ["Y", "Z"])
+def test_views_stand_on_the_stage_up_axis(up_axis):
+    from manifold3d import Manifold
+
+    from usd_helpers import manifold_arrays
+
+    size = [1, 4, 1] if up_axis == "Y" else [1, 1, 4]  # a post standing on the up axis
+    points, triangles = manifold_arrays(Manifold.cube(size, center=True))
+    shape = previews.Shape(points[triangles], np.zeros(len(triangles), dtype=np.int64),
+                           np.zeros(len(triangles), dtype=bool))
+    image = previews.render(shape, up_axis=up_axis)
+    rows, columns = np.nonzero((image < 250).any(axis=2))
+    assert np.ptp(rows) > 2 * np.ptp(columns)  # drawn upright
