@@ -25,6 +25,7 @@ figure { display: inline-block; margin: 0 1em 1em 0; vertical-align: top; }
 figure.sheet { display: block; }
 figcaption { font-size: 90%; color: #555; }
 img { border: 1px solid #ddd; max-width: 100%; }
+figure:not(.sheet) img { width: 384px; }
 """
 
 
