@@ -5,7 +5,8 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH_PIN := torch==2.13.0
 # Blender's bpy 5 needs Python 3.13: python3.13 on PATH, else a pyenv one.
-PYTHON313 ?= $(firstword $(shell command -v python3.13) $(wildcard $(HOME)/.pyenv/versions/3.13*/bin/python3.13))
+PYTHON313 ?= $(firstword $(shell python3.13 -c 'import sys; print(sys.executable)' 2>/dev/null) \
+             $(wildcard $(HOME)/.pyenv/versions/3.13*/bin/python3.13))
 DCC_VENV := .venv-dcc
 
 .PHONY: demo test test-slow test-dcc chromium bench schema schema-check clean
