@@ -292,3 +292,19 @@ def test_smooth_corner_normals_split_at_the_crease_angle():
     corners = cylinder.positions[cylinder.triangles][~caps]
     radial = corners * [1, 1, 0]
     assert np.allclose(normals[~caps], radial / np.linalg.norm(radial, axis=2, keepdims=True), atol=1e-9)
+
+
+def test_select_names_prims_without_the_variant(tmp_path, cube_arrays):
+    points, triangles = cube_arrays
+    stage = new_stage(tmp_path / "crates.usda")
+    for name, seeds in (("A", [0, 1]), ("B", [0])):
+        tag_prim(UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim(), cellCount=6, groupCount=2, seeds=seeds)
+        add_mesh(stage, f"/World/{name}/Geom", points, triangles)
+    stage.Save()
+    assert usdfrac.process(tmp_path / "crates.usda").exit_code == EXIT_OK
+    result = CliRunner().invoke(main, ["select", str(tmp_path / "crates.fractured.usda"), "--variant", "seed_1"])
+    assert result.exit_code == 0
+    assert "warning: /World/B has no variant seed_1: left as it is" in result.stderr
+    assert "selected seed_1 on 1 prim(s)" in result.stdout
+    view = Usd.Stage.Open(str(tmp_path / "crates.fractured.seed_1.usda"))
+    assert view.GetPrimAtPath("/World/B").GetVariantSets().GetVariantSelection("fracture") == "intact"

@@ -97,10 +97,15 @@ def process(scene, output, seeds, dry_run, report_path, report_html, jobs, time_
         click.echo(report.to_json(), nl=False)
     elif report_path:
         report.write(report_path)
+    html_failed = False
     if report_html:
         from .report_html import write_html_report
 
-        write_html_report(report, report_html)
+        try:
+            write_html_report(report, report_html)
+        except OSError as error:  # the fractured output is written: say so, and fail the run
+            click.echo(f"usdfrac: error: could not write {report_html}: {error}", err=True)
+            html_failed = True
     summary_to_stderr = report_path == "-"
     for prim in report.prims:
         groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())
@@ -112,7 +117,7 @@ def process(scene, output, seeds, dry_run, report_path, report_html, jobs, time_
         click.echo("no tagged prims found (apply UsdFracFractureAPI, e.g. with `usdfrac tag`)", err=True)
     elif not dry_run and any(p.status in ("done", "cached") for p in report.prims):
         click.echo(f"wrote {report.output}", err=summary_to_stderr)
-    sys.exit(report.exit_code)
+    sys.exit(max(report.exit_code, EXIT_PRIM_FAILED) if html_failed else report.exit_code)
 
 
 @main.command()

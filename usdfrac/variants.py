@@ -7,7 +7,6 @@ self-contained layer instead (payloads, references and sublayers baked in).
 """
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,8 +14,6 @@ from pxr import Sdf, Usd, UsdGeom
 
 from .author import VARIANT_SET, _relative, atomic_export
 from .report import InputError
-
-log = logging.getLogger(__name__)
 
 LAYER_METADATA = ("defaultPrim", "metersPerUnit", "upAxis", "kilogramsPerUnit")
 
@@ -64,8 +61,6 @@ def select_variant(scene: str | Path, variant: str, *, output: str | Path | None
                             for name in prim.GetVariantSets().GetVariantSet(VARIANT_SET).GetVariantNames()})
         raise InputError(f"no fractured prim of {scene} has the variant {variant!r}; "
                          f"available: {', '.join(available)}")
-    for path in selection.missing:
-        log.warning("%s has no variant %r: left as it is", path, variant)
 
     root = stage.GetRootLayer()
     if flatten:
