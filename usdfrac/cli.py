@@ -15,7 +15,7 @@ import traceback
 import click
 
 from . import author, discover, pipeline
-from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, InputError
+from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError
 
 
 def _seed_list(ctx, param, value):
@@ -64,6 +64,8 @@ def main(verbose: int) -> None:
 @click.option("--dry-run", is_flag=True, help="Discover and validate; write nothing.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Write the JSON report to this file, or - for stdout.")
+@click.option("--report-html", "report_html", type=click.Path(dir_okay=False),
+              help="Write the report as one HTML page with the previews embedded (needs the preview extra).")
 @click.option("-j", "--jobs", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Prims processed in parallel (output is identical for any value).")
 @click.option("--time", "time_code", type=float, help="Time code for animated points (default: the default time).")
@@ -73,7 +75,8 @@ def main(verbose: int) -> None:
               help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
 @click.option("--physics-scene", is_flag=True, help="Add /PhysicsScene with Earth gravity in stage units to the "
               "output (for previews and tests; a level normally brings its own).")
-def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory, physics_scene):
+def process(scene, output, seeds, dry_run, report_path, report_html, jobs, time_code, force, strict, max_memory,
+            physics_scene):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
     previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
@@ -97,6 +100,15 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
         click.echo(report.to_json(), nl=False)
     elif report_path:
         report.write(report_path)
+    html_failed = False
+    if report_html:
+        from .report_html import write_html_report
+
+        try:
+            write_html_report(report, report_html)
+        except OSError as error:  # the fractured output is written: say so, and fail the run
+            click.echo(f"usdfrac: error: could not write {report_html}: {error}", err=True)
+            html_failed = True
     summary_to_stderr = report_path == "-"
     for prim in report.prims:
         groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())
@@ -108,7 +120,7 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
         click.echo("no tagged prims found (apply UsdFracFractureAPI, e.g. with `usdfrac tag`)", err=True)
     elif not dry_run and any(p.status in ("done", "cached") for p in report.prims):
         click.echo(f"wrote {report.output}", err=summary_to_stderr)
-    sys.exit(report.exit_code)
+    sys.exit(max(report.exit_code, EXIT_PRIM_FAILED) if html_failed else report.exit_code)
 
 
 @main.command()
@@ -154,6 +166,48 @@ def inspect(scene, as_json):
         variants = entry.get("variants")
         if variants:
             click.echo(f"  fracture variants: {', '.join(variants)} (selected: {entry.get('selection')})")
+
+
+@main.command("select")
+@click.argument("scene", type=click.Path(exists=True, dir_okay=False))
+@click.option("--variant", required=True, help="The fracture variant to select, e.g. seed_0 or intact.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="The view layer (default: SCENE's name + .VARIANT.usda, beside it).")
+@click.option("--flatten", is_flag=True, help="Write one self-contained layer (payloads and sublayers baked in).")
+def select(scene, variant, output, flatten):
+    """Write a layer that selects VARIANT on every fractured prim, for importers without variants."""
+    from .variants import select_variant
+
+    try:
+        selection = select_variant(scene, variant, output=output, flatten=flatten)
+    except InputError as error:
+        _fail(str(error))
+    for path in selection.missing:
+        click.echo(f"warning: {path} has no variant {variant}: left as it is", err=True)
+    click.echo(f"selected {variant} on {len(selection.selected)} prim(s) in {selection.output}")
+
+
+@main.command()
+@click.argument("scene", type=click.Path(exists=True, dir_okay=False))
+@click.option("--prim", "prim_path", help="Only this tagged prim (default: all).")
+@click.option("--out", type=click.Path(file_okay=False),
+              help="Folder for the PNGs (default: SCENE's name + _previews, beside it).")
+def preview(scene, prim_path, out):
+    """Render PNG previews of each fractured prim: intact, exploded per seed, a contact sheet of methods."""
+    from .preview import preview as render_previews
+
+    try:
+        previews = render_previews(scene, prim=prim_path, out=out)
+    except InputError as error:
+        _fail(str(error))
+    for item in previews:
+        for name, path in item.files.items():
+            click.echo(f"{item.prim} {name}: {path}")
+        if item.problem:
+            click.echo(f"error: {item.prim}: no preview: {item.problem}", err=True)
+    if not previews:
+        _fail("no tagged prims found", EXIT_PRIM_FAILED)
+    sys.exit(EXIT_PRIM_FAILED if any(item.problem for item in previews) else 0)
 
 
 @main.command("plugin-path")

@@ -220,7 +220,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     report.prims.sort(key=lambda r: r.prim)
     if not dry_run and prim_outputs:
         try:
-            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info,
+            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info, stage=stage,
                                       physics_scene=physics_scene)
             say(f"wrote {output_path}")
         except OSError as error:  # the previous output layer, if any, is still whole
@@ -339,7 +339,7 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
                 result.dust[author.variant_name(seed)] = dust
                 author.write_payload(collection, pieces, files[seed], params=params, info=info,
                                      payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum,
-                                                                dust))
+                                                                dust, prop=prim.path.rsplit("/", 1)[-1]))
                 groups[seed] = len(collection.groups)
             author.write_intact_payload(intact_body(pieces, colliders, density=params.density, **units),
                                         intact_file, params=params, info=info, content_hash=result.content_hash,
