@@ -57,6 +57,43 @@ def atomic_export(layer: Sdf.Layer, path: Path) -> None:
             temporary.unlink()
 
 
+def snapshot_text(layer: Sdf.Layer, folder: Path) -> str:
+    """`layer` as it is in memory (unsaved edits included), as usda text to be saved in `folder`:
+    relative asset paths (sublayers, references, textures) re-anchored so they still find their files."""
+    from pxr import UsdUtils
+
+    copy = Sdf.Layer.CreateAnonymous(".usda")
+    copy.TransferContent(layer)
+    if not layer.anonymous:
+        source = Path(layer.realPath).parent
+
+        def anchored(asset: str) -> str:
+            if not asset or os.path.isabs(asset) or ":" in asset:  # absolute, or a URI/resolver path
+                return asset
+            return _relative(str(source / asset), folder)
+
+        UsdUtils.ModifyAssetPaths(copy, anchored)
+    return copy.ExportToString()
+
+
+def write_snapshot(text: str, path: Path) -> Sdf.Layer:
+    """Save a snapshot atomically and return it as a layer, freshly read from the file."""
+    atomic_write_text(text, path)
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    layer.Reload(force=True)  # a layer of that name loaded earlier in this process is replaced
+    return layer
+
+
+def atomic_write_text(text: str, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        temporary.write_text(text)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
 @dataclass(frozen=True)
 class PayloadInfo:
     """What a payload layer records about how it was made (read back for caching)."""

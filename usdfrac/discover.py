@@ -13,6 +13,7 @@ import logging
 import math
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade
@@ -453,3 +454,34 @@ def _exterior_material(stage: Usd.Stage, meshes: list[SourceMesh], prim: str) ->
                                   f"its meshes use {len(distinct)} materials; fragments' exterior faces all get "
                                   f"{distinct[0]}")
     return (distinct[0] if distinct else None), None
+
+
+@dataclass(frozen=True)
+class OpenedScene:
+    """A scene to fracture, and what its output can sublayer."""
+
+    stage: Usd.Stage
+    path: str | None  # the root layer's file; None when it is anonymous
+    in_memory: bool  # anonymous or with unsaved edits: fractured as it is in memory
+    files: tuple[str, ...]  # the other layers' files, sorted
+
+
+def open_scene(scene) -> OpenedScene:
+    """Open a path, or take an open stage. Unsaved edits outside the root layer (a sublayer, an
+    anonymous layer, the session layer) could not be carried to the output: InputError saying so."""
+    if not isinstance(scene, Usd.Stage) and not Path(scene).exists():
+        raise InputError(f"{scene}: no such file")
+    stage = scene if isinstance(scene, Usd.Stage) else open_stage(str(scene))
+    root, session = stage.GetRootLayer(), stage.GetSessionLayer()
+    if session and not session.empty:
+        raise InputError("the stage's session layer holds edits, which the output cannot carry (it sublayers the "
+                         "root layer): move them into the root layer, or clear the session layer")
+    others = [layer for layer in stage.GetUsedLayers() if layer not in (root, session)]
+    unsaved = sorted(layer.identifier for layer in others if layer.dirty or layer.anonymous)
+    if unsaved:
+        one = len(unsaved) == 1
+        raise InputError(f"{', '.join(unsaved)} {'has' if one else 'have'} unsaved edits or no file on disk, so the "
+                         f"output could not reproduce what was fractured: save {'it' if one else 'them'} first "
+                         "(layer.Save())")
+    files = sorted(layer.realPath for layer in others if layer.realPath and Path(layer.realPath).is_file())
+    return OpenedScene(stage, None if root.anonymous else root.realPath, root.anonymous or root.dirty, tuple(files))

@@ -1,36 +1,44 @@
-"""Pipeline: orchestration of the stages for a whole stage, with caching, jobs and the report.
+"""Pipeline: orchestration of the stages for whole scenes, with the cache, jobs and the report.
 
-    discover -> extract -> fracture -> cluster -> collection -> author
+    discover -> (cache lookup) -> extract -> fracture -> cluster -> collection -> author -> (cache store)
 
-The fine pieces are cut once per prim (they do not depend on the seed); each seed groups them
-differently. Payloads are cached by a content hash of everything that determines them, so a CI
-re-run rebuilds only what changed. Work per prim is independent and may run in worker processes;
-results are gathered in prim order, so output bytes do not depend on the number of jobs.
+A scene is planned in this process: discovery reads the tagged prims' meshes as plain arrays, and
+each prim's payload keys (usdfrac.cache) are computed from them, so a prim whose payloads are
+cached needs no further work at all. The misses of every scene go through one scheduler; workers
+(processes, for jobs > 1) get plain arrays and send back plain arrays, and all USD authoring
+happens here, in the parent. The fine pieces are cut once per prim (they do not depend on the
+seed); each seed groups them differently. Payload files and the output layer depend only on
+their inputs, never on the order prims finish in, so output bytes do not depend on the job count.
 """
 from __future__ import annotations
 
+import contextlib
+import fnmatch
 import hashlib
-import json
 import logging
 import multiprocessing
 import os
 import platform
 import re
+import sys
 import time as clock
 import traceback
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+import types
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import __version__
-from .report import ERROR, WARNING, Issue, InputError, PrimError, PrimResult, Report, sha256_file
+from . import __version__, cache
+from .cache import SITE_SEED
+from .report import (ERROR, WARNING, BatchReport, InputError, Issue, PrimError, PrimResult, Report,
+                     sha256_file)
 
 log = logging.getLogger(__name__)
 
-SITE_SEED = 0  # the fine tessellation is fixed per prim content; seeds vary the grouping
+SCENE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 
 
 def default_output(scene: Path) -> Path:
@@ -43,28 +51,13 @@ def payload_folder(output: Path) -> Path:
     return output.with_name(f"{output.stem}_payloads")
 
 
+def snapshot_path(output: Path) -> Path:
+    """props.fractured.usda -> props.fractured_source.usda: an open stage's unsaved root layer."""
+    return output.with_name(f"{output.stem}_source.usda")
+
+
 def tool_versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    versions = {"usdfrac": __version__, "python": platform.python_version()}
-    for package in ("usd-core", "manifold3d", "numpy", "scipy", "torch"):
-        try:
-            versions[package] = version(package)
-        except PackageNotFoundError:
-            versions[package] = None
-    return versions
-
-
-def content_hash(solid, params, seed: int, model_checksum: str) -> str:
-    """Hash of everything that determines one payload file."""
-    digest = hashlib.sha256()
-    digest.update(json.dumps({"usdfrac": __version__, "params": {**params.as_dict(), "seeds": None},
-                              "seed": seed, "siteSeed": SITE_SEED, "model": model_checksum},
-                             sort_keys=True).encode())
-    for array in (solid.positions, solid.triangles, solid.corner_uvs, solid.corner_normals):
-        if array is not None:
-            digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
+    return {"usdfrac": __version__, "python": platform.python_version(), **cache.dependency_versions()}
 
 
 # Peak memory of a prim's job per output triangle (input plus cut faces): 375-430 bytes measured end
@@ -135,116 +128,525 @@ def _alive(pid: int) -> bool:
     return True
 
 
+@dataclass
+class ScenePlan:
+    """One scene between discovery and its output layer."""
+
+    stage: object  # Usd.Stage
+    source_layer: object  # Sdf.Layer the output sublayers: the root layer, or its snapshot
+    output: Path
+    info: object  # discover.StageInfo
+    report: Report
+    dry_run: bool
+    same: dict[str, list]  # first prim's path -> the tagged prims that are the same asset
+    owned: dict[str, list[Issue]]  # issues found in discovery, by tagged prim
+    keys: dict[str, tuple[str, dict[int, str]]] = field(default_factory=dict)  # prim path -> cache.prim_keys
+    outputs: list = field(default_factory=list)  # author.PrimOutput of each done or cached prim
+
+    @property
+    def folder(self) -> Path:
+        return payload_folder(self.output)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The run's options that every scene shares."""
+
+    seeds: tuple[int, ...] | None = None
+    dry_run: bool = False
+    time: float | None = None
+    force: bool = False
+    strict: bool = False
+    memory_limit: int | None = None
+    cache_dir: Path | None = None  # None: no cache
+    on_prim: Callable[[PrimResult], None] = lambda result: None
+    say: Callable[[str], None] = lambda message: None
+
+
 def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | None = None,
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
-            strict: bool = False, memory_limit: int | None = None,
-            progress: Callable[[str], None] | None = None) -> Report:
+            strict: bool = False, memory_limit: int | None = None, cache: bool = True,
+            cache_dir: str | Path | None = None, progress: Callable[[str], None] | None = None,
+            on_prim: Callable[[PrimResult], None] | None = None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
 
     `strict` turns mesh repair off for every prim (as usdfrac:repair = "strict" does for one).
     A prim whose estimated peak memory exceeds `memory_limit` bytes (default: 3/4 of this
-    machine's memory) is refused before any work starts.
+    machine's memory) is refused before any work starts. Payloads are looked up in and stored to
+    `cache_dir` (default: usdfrac.cache.default_cache_dir()) unless `cache` is False; `force`
+    rebuilds them all. `jobs` > 1 fractures prims in worker processes (safe from a script
+    without a main guard and from a DCC's embedded Python). `on_prim` is called with each prim's
+    result as it finishes.
 
     Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
     InputError when the scene cannot be opened or the options are unusable.
     """
-    from pxr import Usd
+    settings = _settings(seeds, dry_run, time, force, strict, memory_limit, cache, cache_dir, progress, on_prim)
+    _check_jobs(jobs)
+    plan = plan_scene(scene, output, settings)
+    run_plans([plan], settings, jobs=jobs)
+    return finish_scene(plan, settings)
 
+
+def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = None,
+                 include: Sequence[str] = (), exclude: Sequence[str] = (), shard: tuple[int, int] | None = None,
+                 seeds: Sequence[int] | None = None, dry_run: bool = False, jobs: int = 1,
+                 time: float | None = None, force: bool = False, strict: bool = False,
+                 memory_limit: int | None = None, cache: bool = True, cache_dir: str | Path | None = None,
+                 progress: Callable[[str], None] | None = None,
+                 on_prim: Callable[[PrimResult], None] | None = None) -> BatchReport:
+    """Fracture a library: scene files and folders (searched recursively for USD files, filtered by
+    the `include` and `exclude` globs on their paths relative to the folder). Every scene's prims
+    go through one scheduler. With `output`, outputs go to that folder mirroring the input tree;
+    without it, each beside its scene. `shard` = (i, n) keeps the i-th of n deterministic parts
+    (1 <= i <= n), so n runners together write exactly what one runner would.
+
+    Returns a BatchReport: one Report per scene, and the scenes that could not be opened (exit 2).
+    Raises InputError when the options are unusable or nothing matches.
+    """
+    settings = _settings(seeds, dry_run, time, force, strict, memory_limit, cache, cache_dir, progress, on_prim)
+    _check_jobs(jobs)
+    scenes = select_shard(expand_inputs(inputs, include=include, exclude=exclude), shard)
+    outputs = mirrored_outputs(scenes, output)
+    batch = BatchReport(shard=f"{shard[0]}/{shard[1]}" if shard else None)
+    plans = []
+    for (scene, _), scene_output in zip(scenes, outputs):
+        try:
+            plans.append(plan_scene(scene, scene_output, settings))
+        except InputError as error:  # one unreadable file: the others still go through
+            batch.errors.append({"scene": str(scene), "message": str(error)})
+    run_plans(plans, settings, jobs=jobs)
+    batch.reports = [finish_scene(plan, settings) for plan in plans]
+    return batch
+
+
+def _settings(seeds, dry_run, time, force, strict, memory_limit, use_cache, cache_dir, progress, on_prim):
+    if seeds is not None:
+        seeds = tuple(int(seed) for seed in seeds)
+    folder = (Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()) if use_cache else None
+    return Settings(seeds, dry_run, time, force, strict, memory_limit, folder,
+                    on_prim or (lambda result: None), progress or (lambda message: None))
+
+
+def _check_jobs(jobs: int) -> None:
+    if not isinstance(jobs, int) or jobs < 1:
+        raise InputError(f"jobs must be an integer of at least 1 (got {jobs!r})")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Libraries of files: which scenes, and where their outputs go
+
+
+def expand_inputs(inputs: Iterable[str | Path], *, include: Sequence[str] = (),
+                  exclude: Sequence[str] = ()) -> list[tuple[Path, Path]]:
+    """(scene, its path relative to the folder it was found in) for every input: a file as given,
+    a folder searched recursively for USD files that `include` (any glob, default all) and not
+    `exclude`, matched against the relative path and the file name. usdfrac's own outputs are
+    skipped. Sorted and without duplicates."""
+    found: dict[Path, Path] = {}
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            for scene in sorted(path.rglob("*")):
+                relative = scene.relative_to(path)
+                if (scene.is_file() and scene.suffix.lower() in SCENE_SUFFIXES and not _is_ours(relative)
+                        and _selected(relative, include, exclude)):
+                    found.setdefault(scene.resolve(), relative)
+        elif path.is_file():
+            found.setdefault(path.resolve(), Path(path.name))
+        else:
+            raise InputError(f"{path}: no such file or folder")
+    if not found:
+        raise InputError(f"no USD files in {', '.join(str(i) for i in inputs)}"
+                         + (" that match the --include/--exclude globs" if include or exclude else ""))
+    return sorted(found.items())
+
+
+def _is_ours(relative: Path) -> bool:
+    """A file usdfrac wrote: an output layer, a source snapshot, or anything in a payload folder."""
+    return (relative.name.endswith(".fractured.usda") or relative.name.endswith(".fractured_source.usda")
+            or any(part.endswith("_payloads") for part in relative.parts[:-1]))
+
+
+def _selected(relative: Path, include: Sequence[str], exclude: Sequence[str]) -> bool:
+    def matches(pattern: str) -> bool:
+        return fnmatch.fnmatch(relative.as_posix(), pattern) or fnmatch.fnmatch(relative.name, pattern)
+
+    return (not include or any(map(matches, include))) and not any(map(matches, exclude))
+
+
+def select_shard(scenes: list[tuple[Path, Path]], shard: tuple[int, int] | None) -> list[tuple[Path, Path]]:
+    """Shard i of n (1-based): every n-th scene of the sorted list, starting at the i-th. A whole scene
+    stays in one shard, since its output layer names all its prims."""
+    if shard is None:
+        return scenes
+    index, count = shard
+    if not (isinstance(index, int) and isinstance(count, int) and 1 <= index <= count):
+        raise InputError(f"shard must be I/N with 1 <= I <= N (got {index}/{count})")
+    return scenes[index - 1::count]
+
+
+def mirrored_outputs(scenes: list[tuple[Path, Path]], output: str | Path | None) -> list[Path]:
+    """Each scene's output layer: beside it without `output`; else under the folder `output`,
+    at the scene's path relative to the inputs' common folder."""
+    if output is None:
+        return [default_output(scene) for scene, _ in scenes]
+    common = Path(os.path.commonpath([scene.parent for scene, _ in scenes]))
+    return [Path(output) / default_output(scene.relative_to(common)) for scene, _ in scenes]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# One scene: open, discover, look up the cache (all here, in the parent)
+
+
+def open_scene(scene, output: str | Path | None, *, dry_run: bool):
+    """(stage, the layer the output sublayers, output path, report inputs) for a path or an open stage.
+
+    An open stage whose root layer is anonymous or has unsaved edits is fractured as it is in memory:
+    its root layer is exported beside the output, as a snapshot that the output sublayers and the
+    report hashes (discover.open_scene refuses what cannot be carried over)."""
     from . import author, discover
 
-    say = progress or (lambda message: None)
-    if isinstance(scene, Usd.Stage):
-        stage = scene
-        root = stage.GetRootLayer()
-        if root.anonymous and output is None:
-            raise InputError("the stage's root layer is anonymous: pass output= to say where to write")
-        scene_path = Path(root.realPath) if root.realPath else None
-    else:
-        scene_path = Path(scene)
-        if not scene_path.exists():
-            raise InputError(f"{scene_path}: no such file")
-        stage = discover.open_stage(str(scene_path))
-    if jobs < 1:
-        raise InputError(f"jobs must be at least 1 (got {jobs})")
-    output_path = Path(output) if output is not None else default_output(scene_path)
-    if scene_path is not None and output_path.resolve() == scene_path.resolve():
+    opened = discover.open_scene(scene)
+    if opened.path is None and output is None:
+        raise InputError("the stage's root layer is anonymous (never saved): pass output= to say where to write; "
+                         "its in-memory content is exported beside the output")
+    output_path = Path(output) if output is not None else default_output(Path(opened.path))
+    if opened.path and output_path.resolve() == Path(opened.path).resolve():
         raise InputError(f"output {output_path} would overwrite the input; choose another path")
+    source = opened.stage.GetRootLayer()
+    if opened.in_memory:
+        snapshot = snapshot_path(output_path)
+        text = author.snapshot_text(source, snapshot.parent)
+        inputs = [{"path": str(snapshot), "sha256": hashlib.sha256(text.encode()).hexdigest(),
+                   "inMemory": opened.path or source.identifier}]
+        if not dry_run:
+            source = author.write_snapshot(text, snapshot)
+    else:
+        inputs = [{"path": opened.path, "sha256": sha256_file(opened.path)}]
+    inputs += [{"path": path, "sha256": sha256_file(path)} for path in opened.files]
+    return opened.stage, source, output_path, inputs
 
-    report = Report(tool=tool_versions(), output=str(output_path))
-    for layer in sorted(stage.GetUsedLayers(), key=lambda l: l.identifier):
-        if layer.realPath and Path(layer.realPath).is_file():
-            report.inputs.append({"path": layer.realPath, "sha256": sha256_file(layer.realPath)})
+
+def plan_scene(scene, output, settings: Settings) -> ScenePlan:
+    """Open and discover one scene, and resolve every prim that needs no work: failed in discovery,
+    too large, or all its payloads cached (restored into the output's payload folder here)."""
+    from pxr import Usd
+
+    from . import discover
+
+    stage, source, output_path, inputs = open_scene(scene, output, dry_run=settings.dry_run)
+    report = Report(tool=tool_versions(), output=str(output_path), inputs=inputs)
     info = discover.stage_info(stage)
-    time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    tagged, issues = discover.discover(stage, time=time_code, seeds=tuple(seeds) if seeds else None)
-    if strict:
+    time_code = Usd.TimeCode.Default() if settings.time is None else Usd.TimeCode(settings.time)
+    tagged, issues = discover.discover(stage, time=time_code, seeds=settings.seeds)
+    if settings.strict:
         tagged = [replace(prim, params=replace(prim.params, repair="strict")) for prim in tagged]
     owned, failed = _sort_issues(issues, [prim.path for prim in tagged])
     report.issues = owned.pop("", [])
-    report.prims = [PrimResult(prim=path, status="failed", issues=found) for path, found in failed.items()]
-    limit = memory_limit if memory_limit is not None else default_memory_limit()
+    for path, found in failed.items():
+        _finish(settings, report, PrimResult(prim=path, status="failed", issues=found))
+    limit = settings.memory_limit if settings.memory_limit is not None else default_memory_limit()
     for prim in [prim for prim in tagged if limit and estimate_memory(prim) > limit]:
-        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, memory_limit is None))
-        report.prims.append(PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict(),
-                                       issues=owned.get(prim.path, []) + [issue]))
+        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, settings.memory_limit is None))
+        _finish(settings, report, PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict(),
+                                             issues=owned.get(prim.path, []) + [issue]))
         tagged.remove(prim)
-    say(f"{len(tagged)} tagged prim(s) to fracture")
-
-    folder = payload_folder(output_path)
-    if not dry_run:
-        for stale in (folder, output_path.parent):
+    if not settings.dry_run:
+        for stale in (payload_folder(output_path), output_path.parent):
             sweep_temporaries(stale)
-    # One asset referenced many times is fractured once: the others share its payloads.
-    same = _same_assets(tagged)
-    tagged = [prim for prim in tagged if prim.path in same]
-    tasks = [(prim, info, folder, dry_run, force) for prim in tagged]
+    keys = {prim.path: cache.prim_keys(prim, info) for prim in tagged}
+    plan = ScenePlan(stage, source, output_path, info, report, settings.dry_run, _same_assets(tagged, keys), owned,
+                     keys)
+    for first in [members[0] for members in plan.same.values()]:
+        result = PrimResult(prim=first.path, parameters=first.params.as_dict(), content_hash=keys[first.path][0])
+        if _restore_cached(plan, first, result, settings):
+            complete_prim(plan, first, result, settings)
+    settings.say(f"{scene if not isinstance(scene, Usd.Stage) else output_path}: {len(tagged)} tagged prim(s), "
+                 f"{len(pending_prims(plan))} to fracture")
+    return plan
+
+
+def _restore_cached(plan: ScenePlan, prim, result: PrimResult, settings: Settings) -> bool:
+    """Fill `result` from the cache when every seed's payload is there (copied into the payload
+    folder unless already identical); False on any miss."""
+    from . import author
+
+    if settings.cache_dir is None:
+        result.cache = "off"
+        return False
+    entries = {} if settings.force else {seed: cache.lookup(settings.cache_dir, key)
+                                         for seed, key in plan.keys[prim.path][1].items()}
+    if settings.force or not all(entries.values()):
+        result.cache = "miss"
+        return False
+    result.cache = "hit"
+    files = payload_files(plan, prim)
+    first = entries[prim.params.seeds[0]].record
+    result.pieces = int(first["pieces"])
+    result.issues = [_rebase(Issue(**issue), first["prim"], prim.path) for issue in first.get("issues", [])]
+    for seed, entry in entries.items():
+        result.groups[author.variant_name(seed)] = int(entry.record["groups"])
+        if entry.record.get("dust"):
+            result.dust[author.variant_name(seed)] = dict(entry.record["dust"])
+    result.outputs = [str(files[seed]) for seed in prim.params.seeds]
+    if settings.dry_run:
+        result.status = "planned"
+        return True
+    try:
+        for seed, entry in entries.items():
+            cache.restore(entry, files[seed])
+    except OSError as error:
+        result.status = "failed"
+        result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
+        return True
+    result.status = "cached"
+    return True
+
+
+def _rebase(issue: Issue, old: str, new: str) -> Issue:
+    """An issue found on prim `old`, said of prim `new` (the same asset at another path)."""
+    if old == new:
+        return issue
+
+    def rebase(text: str) -> str:
+        return text.replace(old + "/", new + "/")
+
+    return replace(issue, prim=new if issue.prim == old else rebase(issue.prim), message=rebase(issue.message))
+
+
+def payload_files(plan: ScenePlan, prim) -> dict[int, Path]:
+    from . import author
+
+    return {seed: plan.folder / author.payload_file_name(prim.path, seed) for seed in prim.params.seeds}
+
+
+def pending_prims(plan: ScenePlan) -> list:
+    """The first prim of each asset whose result is not known yet (it needs a worker)."""
+    done = {result.prim for result in plan.report.prims}
+    return [members[0] for members in plan.same.values() if members[0].path not in done]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The scheduler: every scene's pending prims, serially or in worker processes
+
+
+def run_plans(plans: Sequence[ScenePlan], settings: Settings, *, jobs: int) -> None:
+    """Compute every pending prim of every plan, biggest first, and author each as it comes back."""
+    tasks = [(plan, prim) for plan in plans for prim in pending_prims(plan)]
+    tasks.sort(key=lambda task: -_triangle_count(task[1]))  # long jobs first: the last one ends sooner
     if jobs > 1 and len(tasks) > 1:
-        # spawn, not fork: forking a process whose TBB and USD threads are running can deadlock.
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context) as pool:
-            outcomes = list(pool.map(_process_prim, *zip(*tasks)))
+        workers = min(jobs, len(tasks))
+        with _worker_pool(workers) as pool:
+            with _clean_spawn(threads=max(1, (os.cpu_count() or 1) // workers)):  # workers start at the first submit
+                futures = {pool.submit(compute_prim, prim, plan.info, plan.dry_run): (plan, prim)
+                           for plan, prim in tasks}
+            for future in as_completed(futures):
+                plan, prim = futures[future]
+                _author(plan, prim, future.result(), settings)
     else:
-        outcomes = []
-        for task in tasks:
-            say(f"fracturing {task[0].path}")
-            outcomes.append(_process_prim(*task))
-    prim_outputs = []
-    for prim, (result, prim_output) in zip(tagged, outcomes):
-        for member in same[prim.path]:
-            member_result, member_output = _share(result, prim_output, prim, member)
-            member_result.issues = owned.get(member.path, []) + member_result.issues
-            report.prims.append(member_result)
-            if member_output is not None:
-                prim_outputs.append(member_output)
-    report.prims.sort(key=lambda r: r.prim)
-    if not dry_run and prim_outputs:
+        for plan, prim in tasks:
+            settings.say(f"fracturing {prim.path}")
+            _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run), settings)
+
+
+def _worker_pool(jobs: int) -> ProcessPoolExecutor:
+    """Worker processes started by spawn, never fork: forking a process whose TBB and USD threads
+    are running can deadlock. _clean_spawn makes spawn safe from scripts and embedded Pythons."""
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+
+
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")  # workers do no USD work
+
+
+@contextlib.contextmanager
+def _clean_spawn(*, threads: int):
+    """While worker processes start (spawn): run a real Python, not the main module.
+
+    spawn's children re-run the parent's main module (multiprocessing.spawn._fixup_main_from_path or
+    _from_name), so a script without a `__main__` guard would call process() again in every worker;
+    forkserver's children do the same. The children are told about the main module while they
+    start, so for that moment `__main__` is a bare module and there is nothing to re-run: the worker
+    entry (compute_prim) lives in usdfrac, which the children import by name. sys.executable may be
+    a DCC (Maya, Houdini), so the children run worker_python(). Thread counts for BLAS, OpenMP
+    (torch) go in their environment: each worker gets its share of the cores."""
+    from multiprocessing import spawn
+
+    python = worker_python()
+    main, executable = sys.modules["__main__"], spawn.get_executable()
+    unset = [name for name in _THREAD_VARIABLES if name not in os.environ]  # a user's own setting is kept
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    spawn.set_executable(python)
+    os.environ.update({name: str(threads) for name in unset})
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
+        spawn.set_executable(executable)
+        for name in unset:
+            os.environ.pop(name, None)
+
+
+_PYTHON_NAME = re.compile(r"^(python|pythonw|mayapy|hython)(\d+(\.\d+)?)?(\.exe)?$", re.IGNORECASE)
+
+
+def worker_python() -> str:
+    """A Python interpreter for worker processes: $USDFRAC_PYTHON, else sys.executable when it is a
+    Python, else the interpreter of this Python's installation (sys.executable is the host
+    application inside a DCC). InputError when there is none."""
+    chosen = os.environ.get("USDFRAC_PYTHON")
+    if chosen:
+        return chosen
+    if _PYTHON_NAME.match(Path(sys.executable).name) and os.access(sys.executable, os.X_OK):
+        return sys.executable
+    version = f"{sys.version_info.major}.{sys.version_info.minor}"
+    folders = [Path(sys.exec_prefix) / "bin", Path(sys.exec_prefix), Path(sys.executable).parent]
+    names = [f"python{version}", f"python{sys.version_info.major}", "python", "python.exe"]
+    for candidate in [getattr(sys, "_base_executable", "")] + [str(f / n) for f in folders for n in names]:
+        if candidate and _PYTHON_NAME.match(Path(candidate).name) and os.access(candidate, os.X_OK):
+            return candidate
+    raise InputError(f"jobs > 1 needs a Python interpreter for its workers and {sys.executable} is not one: "
+                     "set USDFRAC_PYTHON to this application's Python (e.g. mayapy, hython), or use jobs=1")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# One prim: the heavy work (in a worker) on plain arrays, then USD authoring (in the parent)
+
+
+@dataclass
+class Computed:
+    """What compute_prim sends back: plain arrays, authored to USD by the parent."""
+
+    result: PrimResult
+    fracture: object = None  # fracture.Fracture
+    collections: dict = field(default_factory=dict)  # seed -> collection.GeometryCollection
+
+
+def compute_prim(prim, info, dry_run: bool) -> Computed:
+    """Extract, fracture, cluster and build the collections of one tagged prim (the worker entry:
+    plain arrays in, plain arrays out, no USD). A dry run stops after extract. Never raises but
+    InputError (unusable model weights: the whole run stops with exit code 2)."""
+    from .cluster import cluster_seeds
+    from .collection import build_collection
+    from .extract import extract
+    from .fracture import fracture, sample_sites
+
+    params = prim.params
+    result = PrimResult(prim=prim.path, parameters=params.as_dict())
+    timings = result.timings
+    try:
+        started = clock.perf_counter()
+        solid, repairs = extract(prim.meshes, prim=prim.path, repair=params.repair == "repair",
+                                 subdivision=params.subdivision)
+        result.issues += [Issue(WARNING, r.code, prim.path, r.message) for r in repairs]
+        timings["extract"] = clock.perf_counter() - started
+        if dry_run:
+            result.status = "planned"
+            return Computed(result)
+        started = clock.perf_counter()
+        pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
+        timings["fracture"] = clock.perf_counter() - started
+        started = clock.perf_counter()
+        labels = cluster_seeds(pieces, params.group_count, method=params.clustering, seeds=params.seeds)
+        timings["cluster"] = clock.perf_counter() - started
+        collections = {seed: build_collection(pieces, labels[seed], seed=seed, density=params.density,
+                                              meters_per_unit=info.meters_per_unit,
+                                              kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
+                       for seed in params.seeds}
+        result.pieces = len(pieces.pieces)
+        result.status = "done"
+        return Computed(result, pieces, collections)
+    except PrimError as error:
+        result.status = "failed"
+        result.issues.append(error.issue)
+    except InputError:
+        raise
+    except Exception as error:  # a bug: keep going with the other prims, report it as internal
+        log.debug("internal error on %s", prim.path, exc_info=True)
+        result.status = "failed"
+        result.issues.append(Issue(ERROR, "internal-error", prim.path,
+                                   f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=5)}"))
+    return Computed(result)
+
+
+def _author(plan: ScenePlan, prim, computed: Computed, settings: Settings) -> None:
+    """Write a computed prim's payloads, store them in the cache, and complete it."""
+    from . import author
+
+    result = computed.result
+    result.content_hash, keys = plan.keys[prim.path]
+    result.cache = "off" if settings.cache_dir is None else "miss"
+    files = payload_files(plan, prim)
+    if result.status == "planned":
+        result.outputs = [str(files[seed]) for seed in prim.params.seeds]
+    elif result.status == "done":
+        params = prim.params
+        checksum = cache.model_checksum(params.clustering)
+        started = clock.perf_counter()
         try:
-            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
-            say(f"wrote {output_path}")
+            for seed in params.seeds:
+                collection = computed.collections[seed]
+                author.write_payload(collection, computed.fracture, files[seed], params=params, info=plan.info,
+                                     payload=author.PayloadInfo(keys[seed], seed, params.clustering, checksum))
+                result.groups[author.variant_name(seed)] = len(collection.groups)
+        except OSError as error:  # a full disk, a read-only folder: what was written before stays whole
+            result.status = "failed"
+            result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
+        result.timings["author"] = clock.perf_counter() - started
+        result.outputs = [str(files[seed]) for seed in params.seeds]
+        if result.status == "done" and settings.cache_dir is not None:
+            issues = [vars(issue) for issue in result.issues]
+            for seed in params.seeds:
+                variant = author.variant_name(seed)
+                cache.store(settings.cache_dir, keys[seed], files[seed], pieces=result.pieces,
+                            groups=result.groups[variant], prim=prim.path, issues=issues,
+                            dust=result.dust.get(variant, {}))
+    complete_prim(plan, prim, result, settings)
+
+
+def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings) -> None:
+    """Record the result of the first prim of an asset for it and every prim that shares it."""
+    from . import author
+
+    output = None
+    if result.status in ("done", "cached"):
+        files = payload_files(plan, first)
+        output = author.PrimOutput(first.path, [(seed, files[seed]) for seed in first.params.seeds],
+                                   [mesh.path for mesh in first.meshes], first.exterior_material,
+                                   first.params.interior_material)
+    for member in plan.same[first.path]:
+        member_result, member_output = _share(result, output, first, member)
+        member_result.issues = plan.owned.get(member.path, []) + member_result.issues
+        if member_output is not None:
+            plan.outputs.append(member_output)
+        _finish(settings, plan.report, member_result)
+
+
+def _finish(settings: Settings, report: Report, result: PrimResult) -> None:
+    report.prims.append(result)
+    settings.on_prim(result)
+
+
+def finish_scene(plan: ScenePlan, settings: Settings) -> Report:
+    """Write the scene's output layer from its done and cached prims; the report, prims sorted."""
+    from . import author
+
+    report = plan.report
+    report.prims.sort(key=lambda r: r.prim)
+    if not plan.dry_run and plan.outputs:
+        try:
+            author.write_output_layer(plan.source_layer, plan.output, plan.outputs, info=plan.info)
+            settings.say(f"wrote {plan.output}")
         except OSError as error:  # the previous output layer, if any, is still whole
-            report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {output_path}: {error}"))
+            report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {plan.output}: {error}"))
     return report
 
 
-def source_hash(prim) -> str:
-    """Hash of what a tagged prim's payloads are made from, independent of where it sits: its
-    meshes in its own frame and its parameters (the interior material is bound outside them)."""
-    digest = hashlib.sha256()
-    params = {**prim.params.as_dict(), "interiorMaterial": None}
-    digest.update(json.dumps(params, sort_keys=True).encode())
-    for mesh in prim.meshes:
-        digest.update(json.dumps([mesh.left_handed, mesh.subdivision_scheme, len(mesh.points),
-                                  len(mesh.face_counts)]).encode())
-        for array in (mesh.points, mesh.face_counts, mesh.face_indices, mesh.uvs, mesh.normals):
-            digest.update(b"-" if array is None else np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
-
-
-def _same_assets(tagged) -> dict[str, list]:
-    """Tagged prims grouped by source_hash, under the first of each group (the one fractured)."""
-    groups: dict[str, list] = {}
+def _same_assets(tagged, keys: dict[str, tuple]) -> dict[str, list]:
+    """Tagged prims grouped by content and seeds, under the first of each group (the one fractured)."""
+    groups: dict[tuple, list] = {}
     for prim in tagged:
-        groups.setdefault(source_hash(prim), []).append(prim)
+        groups.setdefault((keys[prim.path][0], prim.params.seeds), []).append(prim)
     return {members[0].path: members for members in groups.values()}
 
 
@@ -254,11 +656,7 @@ def _share(result: PrimResult, output, first, member):
     if member is first:
         return result, output
 
-    def rebase(text: str) -> str:
-        return text.replace(first.path + "/", member.path + "/")
-
-    issues = [replace(issue, prim=member.path if issue.prim == first.path else rebase(issue.prim),
-                      message=rebase(issue.message)) for issue in result.issues]
+    issues = [_rebase(issue, first.path, member.path) for issue in result.issues]
     status = "shared" if result.status in ("done", "cached") else result.status
     shared = replace(result, prim=member.path, status=status, issues=issues, timings={})
     if output is None:
@@ -282,74 +680,3 @@ def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list
         else:
             owned.setdefault("", []).append(issue)
     return owned, failed
-
-
-def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
-    """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
-    from . import author
-    from .cluster import cluster_seeds, model_checksum
-    from .collection import build_collection
-    from .extract import extract
-    from .fracture import fracture, sample_sites
-
-    params = prim.params
-    result = PrimResult(prim=prim.path, parameters=params.as_dict())
-    timings = result.timings
-    try:
-        started = clock.perf_counter()
-        solid, repairs = extract(prim.meshes, prim=prim.path, repair=params.repair == "repair",
-                                 subdivision=params.subdivision)
-        result.issues += [Issue(WARNING, r.code, prim.path, r.message) for r in repairs]
-        timings["extract"] = clock.perf_counter() - started
-        checksum = model_checksum(params.clustering)
-        hashes = {seed: content_hash(solid, params, seed, checksum) for seed in params.seeds}
-        result.content_hash = content_hash(solid, replace(params, seeds=()), -1, checksum)
-        files = {seed: folder / author.payload_file_name(prim.path, seed) for seed in params.seeds}
-        if dry_run:
-            result.status = "planned"
-            result.outputs = [str(files[seed]) for seed in params.seeds]
-            return result, None
-        records = {seed: author.read_payload_record(files[seed]) for seed in params.seeds}
-        if not force and all(records[s].get("contentHash") == hashes[s] for s in params.seeds):
-            result.status = "cached"
-            groups = {seed: int(records[seed]["groups"]) for seed in params.seeds}
-            result.pieces = int(records[params.seeds[0]]["pieces"])
-        else:
-            started = clock.perf_counter()
-            pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
-            timings["fracture"] = clock.perf_counter() - started
-            started = clock.perf_counter()
-            labels = cluster_seeds(pieces, params.group_count, method=params.clustering, seeds=params.seeds)
-            timings["cluster"] = clock.perf_counter() - started
-            groups = {}
-            started = clock.perf_counter()
-            for seed in params.seeds:
-                collection = build_collection(pieces, labels[seed], seed=seed, density=params.density,
-                                              meters_per_unit=info.meters_per_unit,
-                                              kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
-                author.write_payload(collection, pieces, files[seed], params=params, info=info,
-                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
-                groups[seed] = len(collection.groups)
-            timings["author"] = clock.perf_counter() - started
-            result.pieces = len(pieces.pieces)
-            result.status = "done"
-        result.groups = {author.variant_name(seed): count for seed, count in groups.items()}
-        result.outputs = [str(files[seed]) for seed in params.seeds]
-        hidden = [mesh.path for mesh in prim.meshes]
-        return result, author.PrimOutput(prim.path, [(s, files[s]) for s in params.seeds], hidden,
-                                         prim.exterior_material, params.interior_material)
-    except PrimError as error:
-        result.status = "failed"
-        result.issues.append(error.issue)
-    except InputError:  # unusable model weights: the whole run stops with exit code 2
-        raise
-    except OSError as error:  # a full disk, a read-only folder: what was written before stays whole
-        result.status = "failed"
-        result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
-    except Exception as error:  # a bug: keep going with the other prims, report it as internal
-        log.debug("internal error on %s", prim.path, exc_info=True)
-        result.status = "failed"
-        result.issues.append(Issue(ERROR, "internal-error", prim.path,
-                                   f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=5)}"))
-    return result, None
-

@@ -52,7 +52,8 @@ class InputError(Exception):
 @dataclass
 class PrimResult:
     prim: str
-    status: str = "pending"  # "done", "cached", "failed", "planned" (dry run)
+    status: str = "pending"  # "done", "cached", "failed", "planned" (dry run), "shared"
+    cache: str = ""  # "hit": every payload came from the cache, "miss", "off" (no cache); "" not looked up
     parameters: dict = field(default_factory=dict)
     content_hash: str = ""
     pieces: int = 0
@@ -95,8 +96,37 @@ class Report:
         return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
     def write(self, path: str | Path) -> None:
-        """Write the JSON report atomically (temporary file, then rename)."""
-        path = Path(path)
-        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        temporary.write_text(self.to_json())
-        os.replace(temporary, path)
+        _write_atomic(Path(path), self.to_json())
+
+
+@dataclass
+class BatchReport:
+    """A library run: one Report per scene, and the scenes that could not be opened."""
+
+    reports: list[Report] = field(default_factory=list)
+    errors: list[dict] = field(default_factory=list)  # {"scene", "message"}: exit code 2 for the run
+    shard: str | None = None  # "I/N" when the run was one shard
+
+    @property
+    def prims(self) -> list[PrimResult]:
+        return [prim for report in self.reports for prim in report.prims]
+
+    @property
+    def exit_code(self) -> int:
+        codes = [report.exit_code for report in self.reports] + [EXIT_INPUT_ERROR] * bool(self.errors)
+        return max(codes, default=EXIT_OK)
+
+    def to_json(self, *, timings: bool = True) -> str:
+        data = {"scenes": [json.loads(report.to_json(timings=timings)) for report in self.reports],
+                "errors": self.errors, "shard": self.shard, "exit_code": self.exit_code}
+        return json.dumps(data, indent=2, sort_keys=True) + "\n"
+
+    def write(self, path: str | Path) -> None:
+        _write_atomic(Path(path), self.to_json())
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write a report atomically (temporary file, then rename)."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)

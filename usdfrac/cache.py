@@ -1,0 +1,204 @@
+"""Cache: payload files keyed by what determines them, looked up before any heavy work.
+
+The key of one payload (one tagged prim, one seed) hashes the source meshes as read from USD, the
+resolved parameters, the seed, the stage units, the usdfrac and dependency versions and the model's
+checksum as its card records it. All of these are known right after discovery, so a fully cached
+run does no extract, no fracture and never imports torch.
+
+Layout (content-addressed: one asset placed in many scenes or files is cut once):
+
+    <cache dir>/payloads/<key[:2]>/<key>.usdc   the payload layer, byte for byte as written to the output
+    <cache dir>/payloads/<key[:2]>/<key>.json   its record: sha256 and size of the .usdc, pieces, groups,
+                                                the prim's compute issues (replayed on a hit)
+
+The record is written last, each file atomically (temporary name, then rename), so a record
+only exists beside a whole payload. `verify` is the one check a record passes before use; an
+entry that fails it is a miss and is overwritten by the rebuild.
+
+This module imports neither pxr nor torch itself.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+log = logging.getLogger(__name__)
+
+CACHE_FORMAT = 1  # bump when the layout or the record changes
+SITE_SEED = 0  # the fine tessellation is fixed per prim content; seeds vary the grouping
+DEPENDENCIES = ("usd-core", "manifold3d", "numpy", "scipy", "torch")
+
+
+def default_cache_dir() -> Path:
+    """$XDG_CACHE_HOME/usdfrac, else ~/.cache/usdfrac (%LOCALAPPDATA%\\usdfrac on Windows)."""
+    base = os.environ.get("XDG_CACHE_HOME") or (os.environ.get("LOCALAPPDATA") if os.name == "nt" else None)
+    return Path(base) / "usdfrac" if base else Path.home() / ".cache" / "usdfrac"
+
+
+@functools.lru_cache(maxsize=1)
+def dependency_versions() -> dict[str, str | None]:
+    """Installed versions of what shapes the payload bytes, from package metadata (no imports)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {}
+    for package in DEPENDENCIES:
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = None
+    return versions
+
+
+@functools.lru_cache(maxsize=1)
+def _card_checksum() -> str:
+    card = json.loads((resources.files("usdfrac") / "model" / "model.json").read_text())
+    return str(card["sha256"])
+
+
+def model_checksum(clustering: str) -> str:
+    """The shipped weights' SHA-256 as their card records it when `clustering` uses them, else "".
+    The weights themselves are checked against the card when they are loaded (on a miss)."""
+    if clustering != "neural":
+        return ""
+    try:
+        return _card_checksum()
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unreadable-card"  # a miss; loading the model then stops the run with exit code 2
+
+
+def source_hash(prim) -> str:
+    """Hash of what a tagged prim's payloads are made from, independent of where it sits: its meshes
+    in its own frame and its parameters, less the seeds (one key per seed) and the interior material
+    (bound outside the payload)."""
+    digest = hashlib.sha256()
+    params = {**prim.params.as_dict(), "seeds": None, "interiorMaterial": None}
+    digest.update(json.dumps(params, sort_keys=True).encode())
+    for mesh in prim.meshes:
+        digest.update(json.dumps([mesh.left_handed, mesh.subdivision_scheme, len(mesh.points),
+                                  len(mesh.face_counts)]).encode())
+        for array in (mesh.points, mesh.face_counts, mesh.face_indices, mesh.uvs, mesh.normals):
+            digest.update(b"-" if array is None else np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def run_context(info, clustering: str) -> dict:
+    """What besides the prim determines its payloads: versions, model, stage units, site seed."""
+    return {"format": CACHE_FORMAT, "usdfrac": __version__, "dependencies": dependency_versions(),
+            "model": model_checksum(clustering), "siteSeed": SITE_SEED,
+            "stage": {"metersPerUnit": info.meters_per_unit, "kilogramsPerUnit": info.kilograms_per_unit,
+                      "upAxis": info.up_axis}}
+
+
+def payload_key(source: str, context: dict, seed: int | None) -> str:
+    """The cache key of one payload (`seed`), or of the prim as a whole (seed None: the report's hash)."""
+    text = json.dumps({"source": source, "context": context, "seed": seed}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def prim_keys(prim, info) -> tuple[str, dict[int, str]]:
+    """(the prim's hash for the report, {seed: payload key})."""
+    source, context = source_hash(prim), run_context(info, prim.params.clustering)
+    return payload_key(source, context, None), {seed: payload_key(source, context, seed)
+                                                for seed in prim.params.seeds}
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A cache entry that passed `verify`."""
+
+    payload: Path
+    record: dict  # {"key", "sha256", "size", "pieces", "groups", "prim", "issues", "dust"}
+
+
+def _paths(cache_dir: Path, key: str) -> tuple[Path, Path]:
+    folder = Path(cache_dir) / "payloads" / key[:2]
+    return folder / f"{key}.usdc", folder / f"{key}.json"
+
+
+def lookup(cache_dir: Path, key: str) -> Entry | None:
+    """The verified entry for `key`, or None (absent, unreadable or corrupt: a miss)."""
+    payload, record_path = _paths(cache_dir, key)
+    try:
+        record = json.loads(record_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("key") != key or not verify(payload, record):
+        if record_path.exists():
+            log.warning("cache entry %s is corrupt; rebuilding it", key[:12])
+        return None
+    return Entry(payload, record)
+
+
+def verify(payload: Path, record: dict) -> bool:
+    """Whether `payload` is the file `record` describes (size, then SHA-256 of its bytes)."""
+    try:
+        if payload.stat().st_size != record.get("size"):
+            return False
+        return file_sha256(payload) == record.get("sha256")
+    except OSError:
+        return False
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def store(cache_dir: Path, key: str, payload: Path, *, pieces: int, groups: int, prim: str,
+          issues: list[dict], dust: dict) -> None:
+    """Copy a freshly written payload into the cache with its record. A cache that cannot be
+    written (read-only, full) only costs the next run its hit: warn and go on."""
+    target, record_path = _paths(cache_dir, key)
+    record = {"key": key, "sha256": file_sha256(payload), "size": payload.stat().st_size, "pieces": pieces,
+              "groups": groups, "prim": prim, "issues": issues, "dust": dust}
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_copy(payload, target)
+        _atomic_write(record_path, json.dumps(record, sort_keys=True))
+    except OSError as error:
+        log.warning("could not store %s in the cache %s: %s", payload.name, cache_dir, error)
+
+
+def restore(entry: Entry, target: Path) -> None:
+    """Make `target` a copy of the cached payload, unless it already is one (left untouched)."""
+    if target.exists() and verify(target, entry.record):
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_copy(entry.payload, target)
+
+
+def _temporary(path: Path) -> Path:
+    # The pattern pipeline.sweep_temporaries removes when a killed run left one behind.
+    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+
+
+def _atomic_copy(source: Path, target: Path) -> None:
+    temporary = _temporary(target)
+    try:
+        shutil.copyfile(source, temporary)
+        os.replace(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def _atomic_write(target: Path, text: str) -> None:
+    temporary = _temporary(target)
+    try:
+        temporary.write_text(text)
+        os.replace(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
