@@ -103,7 +103,9 @@ def test_rerun_is_byte_identical_cached_and_jobs_independent(tmp_path):
     second = usdfrac.process(scene)
     assert [r.status for r in second.prims] == ["cached"] * 4
     assert folder_bytes(tmp_path) == snapshot
-    assert second.to_json(timings=False).replace("cached", "done") == first.to_json(timings=False)
+    assert [r.cache for r in first.prims] == ["miss"] * 4 and [r.cache for r in second.prims] == ["hit"] * 4
+    assert (second.to_json(timings=False).replace('"cached"', '"done"').replace('"hit"', '"miss"')
+            == first.to_json(timings=False))
     forced = usdfrac.process(scene, force=True, jobs=2)
     assert [r.status for r in forced.prims] == ["done"] * 4
     assert folder_bytes(tmp_path) == snapshot

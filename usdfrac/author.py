@@ -260,44 +260,150 @@ def _relative(target: str, folder: Path) -> str:
     return relative if relative.startswith("..") else f"./{relative}"
 
 
-def tag(scene: str, prim_path: str, *, cell_count: int | None = None, group_count: int | None = None,
-        seeds: Sequence[int] | None = None, clustering: str | None = None, density: float | None = None,
-        output: str | None = None) -> str:
-    """Apply UsdFracFractureAPI to `prim_path` and author the given parameters.
+# keyword of tag() -> (schema attribute, value type, conversion); values are checked by discover.read_params
+TAG_ATTRIBUTES = {
+    "cell_count": ("usdfrac:cellCount", "Int", int),
+    "group_count": ("usdfrac:groupCount", "Int", int),
+    "seeds": ("usdfrac:seeds", "IntArray", lambda seeds: Vt.IntArray([int(seed) for seed in seeds])),
+    "clustering": ("usdfrac:clustering", "Token", str),
+    "site_distribution": ("usdfrac:siteDistribution", "Token", str),
+    "density": ("usdfrac:density", "Float", float),
+    "strength": ("usdfrac:strength", "Float", float),
+    "min_fragment_size": ("usdfrac:minFragmentSize", "Double", float),
+    "levels": ("usdfrac:levels", "Int", int),
+    "collision_approximation": ("usdfrac:collisionApproximation", "Token", str),
+    "repair": ("usdfrac:repair", "Token", str),
+    "subdivision": ("usdfrac:subdivision", "Token", str),
+}
 
-    Edits `scene`'s root layer in place (atomically), or with `output` writes a new layer that
-    sublayers it. Returns the path written. Values are checked when the scene is processed.
+
+def tag(scene: str, prim_paths: str | Sequence[str], *, output: str | None = None,
+        interior_material: str | None = None, **values) -> str:
+    """Apply UsdFracFractureAPI to every prim of `prim_paths` (paths, or globs such as
+    "/World/Props/*" or "/World/**/Vase_?": `*` within one name, `**` across names) and author the
+    given parameters (keywords of TAG_ATTRIBUTES, e.g. cell_count=128, and interior_material, a
+    Material's path).
+
+    Edits `scene`'s root layer in place (atomically), or with `output` a layer that sublayers it: a
+    new one, or the existing `output`, whose earlier tags are kept. Values are checked before
+    anything is written, as `process` would check them: InputError lists every problem. Returns
+    the path written.
     """
     from .discover import open_stage
     from .report import InputError
-    from .schema import SCHEMA_NAME
 
+    unknown = sorted(set(values) - set(TAG_ATTRIBUTES))
+    if unknown:
+        raise InputError(f"unknown tag parameters {unknown}; choose from {sorted(TAG_ATTRIBUTES)}")
+    edits = {}
+    for keyword, value in values.items():
+        if value is not None:
+            name, type_name, convert = TAG_ATTRIBUTES[keyword]
+            try:
+                edits[name] = (getattr(Sdf.ValueTypeNames, type_name), convert(value))
+            except (TypeError, ValueError) as error:
+                raise InputError(f"{keyword} = {value!r}: {error}") from None
     stage = open_stage(scene)
-    if not Sdf.Path.IsValidPathString(prim_path) or not stage.GetPrimAtPath(prim_path):
-        raise InputError(f"{scene} has no prim at {prim_path}")
     root = stage.GetRootLayer()
-    if output:
-        target = Path(output)
+    target = Path(output) if output else Path(root.realPath)
+    if output and target.exists():
+        layer, stage = _existing_tag_layer(target, root)
+    elif output:
         layer = Sdf.Layer.CreateAnonymous(target.name)
         layer.subLayerPaths.append(_relative(root.realPath, target.parent))
         for key in ("defaultPrim", "metersPerUnit", "upAxis"):
             if root.pseudoRoot.HasInfo(key):
                 layer.pseudoRoot.SetInfo(key, root.pseudoRoot.GetInfo(key))
     else:
-        target, layer = Path(root.realPath), root
-    # Sdf rather than Usd: the tag is an opinion in exactly this layer, registered schema or not.
+        layer = root
+    paths = _matching_prims(stage, [prim_paths] if isinstance(prim_paths, str) else list(prim_paths), scene)
+    # Checked on the composed stage with the edits in its session layer, before the layer is touched.
+    for path in paths:
+        _author_tag(stage.GetSessionLayer(), path, edits, interior_material)
+    problems = _tag_problems(stage, paths)
+    stage.GetSessionLayer().Clear()
+    if problems:
+        raise InputError("; ".join(problems))
+    for path in paths:
+        _author_tag(layer, path, edits, interior_material)
+    atomic_export(layer, target)
+    return str(target)
+
+
+def _existing_tag_layer(target: Path, root: Sdf.Layer) -> tuple[Sdf.Layer, Usd.Stage]:
+    """An existing -o layer to add tags to: it must sublayer the scene."""
+    from .discover import open_stage
+    from .report import InputError
+
+    stage = open_stage(str(target))
+    layer = stage.GetRootLayer()
+    sublayers = [Sdf.ComputeAssetPathRelativeToLayer(layer, path) for path in layer.subLayerPaths]
+    if not any(os.path.realpath(path) == os.path.realpath(root.realPath) for path in sublayers):
+        raise InputError(f"{target} exists and does not sublayer {root.realPath}: choose another -o, or tag "
+                         f"{target} itself")
+    return layer, stage
+
+
+def _matching_prims(stage: Usd.Stage, patterns: list[str], scene: str) -> list[str]:
+    """Prim paths for paths and globs; InputError for a path that is not there or a glob that matches none."""
+    from .report import InputError
+
+    all_paths = None
+    found, missing = [], []
+    for pattern in patterns:
+        if any(char in pattern for char in "*?["):
+            all_paths = all_paths or [str(prim.GetPath()) for prim in stage.Traverse()]
+            expression = re.compile(_glob_regex(pattern))
+            matched = [path for path in all_paths if expression.fullmatch(path)]
+            found += matched
+            missing += [] if matched else [pattern]
+        elif Sdf.Path.IsValidPathString(pattern) and stage.GetPrimAtPath(pattern):
+            found.append(str(Sdf.Path(pattern)))
+        else:
+            missing.append(pattern)
+    if missing:
+        raise InputError(f"{scene} has no prim at {', '.join(missing)}")
+    return list(dict.fromkeys(found))
+
+
+def _glob_regex(pattern: str) -> str:
+    parts = re.split(r"(\*\*|\*|\?)", pattern)
+    wildcards = {"**": ".*", "*": "[^/]*", "?": "[^/]"}
+    return "".join(wildcards.get(part, re.escape(part)) for part in parts)
+
+
+def _author_tag(layer: Sdf.Layer, prim_path: str, edits: dict, interior_material: str | None) -> None:
+    """The tag as opinions in exactly this layer (Sdf rather than Usd: registered schema or not)."""
+    from .schema import INTERIOR_MATERIAL_REL, SCHEMA_NAME
+
     spec = layer.GetPrimAtPath(prim_path) or Sdf.CreatePrimInLayer(layer, prim_path)
     schemas = spec.GetInfo("apiSchemas")
     if SCHEMA_NAME not in schemas.ApplyOperations([]):
         schemas.prependedItems = list(schemas.prependedItems) + [SCHEMA_NAME]
         spec.SetInfo("apiSchemas", schemas)
-    T = Sdf.ValueTypeNames
-    values = {"usdfrac:cellCount": (T.Int, cell_count), "usdfrac:groupCount": (T.Int, group_count),
-              "usdfrac:seeds": (T.IntArray, None if seeds is None else Vt.IntArray(list(seeds))),
-              "usdfrac:clustering": (T.Token, clustering), "usdfrac:density": (T.Float, density)}
-    for name, (type_name, value) in values.items():
-        if value is not None:
-            attribute = spec.attributes.get(name) or Sdf.AttributeSpec(spec, name, type_name)
-            attribute.default = value
-    atomic_export(layer, target)
-    return str(target)
+    for name, (type_name, value) in edits.items():
+        attribute = spec.attributes.get(name) or Sdf.AttributeSpec(spec, name, type_name)
+        attribute.default = value
+    if interior_material:
+        relationship = spec.relationships.get(INTERIOR_MATERIAL_REL) or Sdf.RelationshipSpec(
+            spec, INTERIOR_MATERIAL_REL, custom=False)
+        relationship.targetPathList.explicitItems = [Sdf.Path(interior_material)]
+
+
+def _tag_problems(stage: Usd.Stage, paths: list[str]) -> list[str]:
+    """What `process` would refuse about each tagged prim: where the tag sits, and its values."""
+    from .discover import read_params, untaggable
+    from .report import PrimError
+
+    problems = []
+    for path in paths:
+        prim = stage.GetPrimAtPath(path)
+        problem = untaggable(prim)
+        if problem:
+            problems.append(f"{path} {problem[1]}")
+            continue
+        try:
+            read_params(prim)
+        except PrimError as error:
+            problems.append(error.issue.message)
+    return problems

@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import traceback
+from pathlib import Path
 
 import click
 
 from . import author, discover, pipeline
 from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, InputError
+from .schema import ALLOWED_TOKENS
 
 
 def _seed_list(ctx, param, value):
@@ -27,7 +30,39 @@ def _seed_list(ctx, param, value):
         raise click.BadParameter(f"{value!r}: give comma-separated integers, e.g. 0,1,2") from None
     if not seeds:
         raise click.BadParameter("give at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise click.BadParameter(f"{value!r} repeats a seed; each seed makes one variant")
+    if min(seeds) < 0 or len(seeds) > discover.MAX_SEEDS:
+        raise click.BadParameter(f"{value!r}: give 1 to {discover.MAX_SEEDS} seeds, each >= 0")
     return seeds
+
+
+def _shard(ctx, param, value):
+    if value is None:
+        return None
+    index, _, count = value.partition("/")
+    try:
+        shard = int(index), int(count)
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: give I/N, e.g. 2/4") from None
+    if not 1 <= shard[0] <= shard[1]:
+        raise click.BadParameter(f"{value!r}: I/N needs 1 <= I <= N")
+    return shard
+
+
+def _report_target(path: str | None) -> None:
+    """Make the report's folder, or stop with exit code 2 before any work."""
+    if not path or path == "-":
+        return
+    target = Path(path)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        _fail(f"--report {path}: cannot create its folder: {error.strerror or error}")
+    if target.is_dir():
+        _fail(f"--report {path} is a folder; give a file name")
+    if not os.access(target.parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        _fail(f"--report {path}: {target.parent} is not writable")
 
 
 class Interrupted(BaseException):
@@ -56,31 +91,56 @@ def main(verbose: int) -> None:
 
 
 @main.command()
-@click.argument("scene", type=click.Path(dir_okay=False))
-@click.option("-o", "--output", type=click.Path(dir_okay=False),
-              help="Output layer (default: SCENE's name + .fractured.usda, beside it).")
+@click.argument("scenes", nargs=-1, required=True, type=click.Path(), metavar="SCENE_OR_FOLDER...")
+@click.option("-o", "--output", type=click.Path(),
+              help="One scene file: the output layer (default: SCENE's name + .fractured.usda, beside it). "
+              "Several scenes or a folder: the output folder, mirroring the input tree (default: beside each).")
+@click.option("--include", multiple=True, metavar="GLOB", help="In folders, only USD files matching GLOB "
+              "(relative path or name; repeatable).")
+@click.option("--exclude", multiple=True, metavar="GLOB", help="In folders, skip USD files matching GLOB.")
+@click.option("--shard", callback=_shard, metavar="I/N", help="Process only part I of N (CI matrices): N runners "
+              "together write exactly what one runner would.")
 @click.option("--seeds", callback=_seed_list, help="Comma-separated seeds for every prim, e.g. 0,1,2 "
               "(default: each prim's usdfrac:seeds).")
 @click.option("--dry-run", is_flag=True, help="Discover and validate; write nothing.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Write the JSON report to this file, or - for stdout.")
-@click.option("-j", "--jobs", type=click.IntRange(1, 256), default=1, show_default=True,
-              help="Prims processed in parallel (output is identical for any value).")
+@click.option("-j", "--jobs", type=click.IntRange(1, 256), default=os.cpu_count() or 1,
+              show_default="the number of cores", help="Prims processed in parallel (output is identical for any value).")
 @click.option("--time", "time_code", type=float, help="Time code for animated points (default: the default time).")
-@click.option("--force", is_flag=True, help="Rebuild payloads even when the cache says they are current.")
+@click.option("--force", is_flag=True, help="Rebuild payloads even when the cache has them.")
+@click.option("--cache-dir", type=click.Path(file_okay=False),
+              help="Payload cache (default: $XDG_CACHE_HOME/usdfrac or ~/.cache/usdfrac).")
+@click.option("--no-cache", is_flag=True, help="Neither read nor write the payload cache.")
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
 @click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
               help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
-def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
-    """Fracture every tagged prim of SCENE and write the fractured layer."""
+def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path, jobs, time_code, force, cache_dir,
+            no_cache, strict, max_memory):
+    """Fracture every tagged prim of the scenes (files, or folders searched recursively) and write the
+    fractured layers. One line per prim is printed as it finishes."""
+    _report_target(report_path)
+    summary_to_stderr = report_path == "-"
+    library = len(scenes) > 1 or shard is not None or any(Path(scene).is_dir() for scene in scenes)
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
+
+    def finished(report, prim):
+        groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())
+        where = f"  [{report.inputs[0]['path']}]" if library and report.inputs else ""
+        line = f"{prim.status:7s} {prim.prim}" + (f"  ({prim.pieces} pieces; {groups})" if groups else "") + where
+        click.echo(line, err=summary_to_stderr)
+
+    options = dict(seeds=seeds, dry_run=dry_run, jobs=jobs, time=time_code, force=force, strict=strict,
+                   memory_limit=None if max_memory is None else int(max_memory * 2**30), cache=not no_cache,
+                   cache_dir=cache_dir, progress=progress, on_prim=finished)
     previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
                 if signal.getsignal(number) in (signal.SIG_DFL, signal.default_int_handler)}
     try:
-        report = pipeline.process(scene, output=output, seeds=seeds, dry_run=dry_run, jobs=jobs,
-                             time=time_code, force=force, strict=strict,
-                             memory_limit=None if max_memory is None else int(max_memory * 2**30),
-                             progress=progress)
+        if library:
+            report = pipeline.process_many(scenes, output=output, include=include, exclude=exclude, shard=shard,
+                                           **options)
+        else:
+            report = pipeline.process(scenes[0], output=output, **options)
     except InputError as error:
         _fail(str(error))
     except Interrupted as stop:
@@ -94,39 +154,57 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
     if report_path == "-":
         click.echo(report.to_json(), nl=False)
     elif report_path:
-        report.write(report_path)
-    summary_to_stderr = report_path == "-"
-    for prim in report.prims:
-        groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())
-        line = f"{prim.status:7s} {prim.prim}" + (f"  ({prim.pieces} pieces; {groups})" if groups else "")
-        click.echo(line, err=summary_to_stderr)
-    for issue in report.all_issues:
-        click.echo(f"{issue.severity}: {issue.prim or '(stage)'}: [{issue.code}] {issue.message}", err=True)
-    if not report.prims:
+        try:
+            report.write(report_path)
+        except OSError as error:
+            _fail(f"could not write the report {report_path}: {error}")
+    reports = report.reports if library else [report]
+    for error in getattr(report, "errors", []):
+        click.echo(f"error: {error['scene']}: {error['message']}", err=True)
+    for one in reports:
+        for issue in one.all_issues:
+            click.echo(f"{issue.severity}: {issue.prim or '(stage)'}: [{issue.code}] {issue.message}", err=True)
+        if not dry_run and any(p.status in ("done", "cached", "shared") for p in one.prims):
+            click.echo(f"wrote {one.output}", err=summary_to_stderr)
+    if not any(one.prims for one in reports):
         click.echo("no tagged prims found (apply UsdFracFractureAPI, e.g. with `usdfrac tag`)", err=True)
-    elif not dry_run and any(p.status in ("done", "cached") for p in report.prims):
-        click.echo(f"wrote {report.output}", err=summary_to_stderr)
     sys.exit(report.exit_code)
 
 
 @main.command()
 @click.argument("scene", type=click.Path(exists=True, dir_okay=False))
-@click.argument("prim_path")
+@click.argument("prim_paths", nargs=-1, required=True, metavar="PRIM_PATH...")
 @click.option("--cells", type=int, help="usdfrac:cellCount")
 @click.option("--groups", type=int, help="usdfrac:groupCount")
 @click.option("--seeds", callback=_seed_list, help="usdfrac:seeds, comma-separated")
-@click.option("--clustering", type=click.Choice(["neural", "kmeans", "voronoi"]), help="usdfrac:clustering")
+@click.option("--clustering", type=click.Choice(ALLOWED_TOKENS["usdfrac:clustering"]), help="usdfrac:clustering")
 @click.option("--density", type=float, help="usdfrac:density in kg/m^3")
+@click.option("--strength", type=float, help="usdfrac:strength in Pa")
+@click.option("--min-fragment-size", type=float, help="usdfrac:minFragmentSize, a fraction of the volume")
+@click.option("--levels", type=click.IntRange(1, 2), help="usdfrac:levels")
+@click.option("--collision", type=click.Choice(ALLOWED_TOKENS["usdfrac:collisionApproximation"]),
+              help="usdfrac:collisionApproximation")
+@click.option("--site-distribution", type=click.Choice(ALLOWED_TOKENS["usdfrac:siteDistribution"]),
+              help="usdfrac:siteDistribution")
+@click.option("--repair", type=click.Choice(ALLOWED_TOKENS["usdfrac:repair"]), help="usdfrac:repair")
+@click.option("--subdivision", type=click.Choice(ALLOWED_TOKENS["usdfrac:subdivision"]), help="usdfrac:subdivision")
+@click.option("--interior-material", metavar="PATH", help="usdfrac:interiorMaterial: the Material for cut faces")
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
-              help="Write the tag to a new layer that sublayers SCENE (default: edit SCENE in place).")
-def tag(scene, prim_path, cells, groups, seeds, clustering, density, output):
-    """Apply UsdFracFractureAPI to PRIM_PATH in SCENE, with optional parameters."""
+              help="Write the tags to a layer that sublayers SCENE: a new one, or add to OUTPUT if it exists "
+              "(default: edit SCENE in place).")
+def tag(scene, prim_paths, cells, groups, seeds, clustering, density, strength, min_fragment_size, levels,
+        collision, site_distribution, repair, subdivision, interior_material, output):
+    """Apply UsdFracFractureAPI to the prims PRIM_PATH... of SCENE (paths, or globs such as
+    '/World/Props/*'), with optional parameters. Values are checked before anything is written."""
     try:
-        written = author.tag(scene, prim_path, cell_count=cells, group_count=groups, seeds=seeds,
-                          clustering=clustering, density=density, output=output)
+        written = author.tag(scene, prim_paths, output=output, cell_count=cells, group_count=groups, seeds=seeds,
+                             clustering=clustering, density=density, strength=strength,
+                             min_fragment_size=min_fragment_size, levels=levels, collision_approximation=collision,
+                             site_distribution=site_distribution, repair=repair, subdivision=subdivision,
+                             interior_material=interior_material)
     except InputError as error:
         _fail(str(error))
-    click.echo(f"tagged {prim_path} in {written}")
+    click.echo(f"tagged {', '.join(prim_paths)} in {written}")
 
 
 @main.command()

@@ -133,7 +133,7 @@ def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
         if not is_tagged(prim):
             continue
         path = str(prim.GetPath())
-        problem = _untaggable(prim)
+        problem = untaggable(prim)
         if problem:
             issues.append(Issue(ERROR, problem[0], path, problem[1]))
         else:
@@ -141,7 +141,8 @@ def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
     return prims, issues
 
 
-def _untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
+def untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
+    """(issue code, message) when a tag on `prim` cannot be fractured, else None."""
     if prim.IsA(UsdGeom.Mesh):
         return ("tagged-mesh", f"is a Mesh; tag its parent Xform ({prim.GetParent().GetPath()}) "
                 "or the model root instead, so all its meshes fracture as one solid")
@@ -206,9 +207,10 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
             problems.append(f"{attr_path(name)} = {value!r} is not one of {', '.join(ALLOWED_TOKENS[name])}")
         return value
 
+    reported = len(problems)
     cell_count = integer("usdfrac:cellCount", 1, MAX_CELLS)
     group_count = integer("usdfrac:groupCount", 1, MAX_CELLS)
-    if group_count > cell_count:
+    if len(problems) == reported and group_count > cell_count:  # both in range: else one message says it
         problems.append(f"{attr_path('usdfrac:groupCount')} = {group_count} is more than "
                         f"usdfrac:cellCount = {cell_count}")
     if seeds is None:

@@ -159,7 +159,7 @@ class Settings:
     strict: bool = False
     memory_limit: int | None = None
     cache_dir: Path | None = None  # None: no cache
-    on_prim: Callable[[PrimResult], None] = lambda result: None
+    on_prim: Callable[[Report, PrimResult], None] = lambda report, result: None
     say: Callable[[str], None] = lambda message: None
 
 
@@ -167,7 +167,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
             strict: bool = False, memory_limit: int | None = None, cache: bool = True,
             cache_dir: str | Path | None = None, progress: Callable[[str], None] | None = None,
-            on_prim: Callable[[PrimResult], None] | None = None) -> Report:
+            on_prim: Callable[[Report, PrimResult], None] | None = None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
 
     `strict` turns mesh repair off for every prim (as usdfrac:repair = "strict" does for one).
@@ -175,8 +175,8 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     machine's memory) is refused before any work starts. Payloads are looked up in and stored to
     `cache_dir` (default: usdfrac.cache.default_cache_dir()) unless `cache` is False; `force`
     rebuilds them all. `jobs` > 1 fractures prims in worker processes (safe from a script
-    without a main guard and from a DCC's embedded Python). `on_prim` is called with each prim's
-    result as it finishes.
+    without a main guard and from a DCC's embedded Python). `on_prim(report, result)` is called as
+    each prim finishes.
 
     Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
     InputError when the scene cannot be opened or the options are unusable.
@@ -194,7 +194,7 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
                  time: float | None = None, force: bool = False, strict: bool = False,
                  memory_limit: int | None = None, cache: bool = True, cache_dir: str | Path | None = None,
                  progress: Callable[[str], None] | None = None,
-                 on_prim: Callable[[PrimResult], None] | None = None) -> BatchReport:
+                 on_prim: Callable[[Report, PrimResult], None] | None = None) -> BatchReport:
     """Fracture a library: scene files and folders (searched recursively for USD files, filtered by
     the `include` and `exclude` globs on their paths relative to the folder). Every scene's prims
     go through one scheduler. With `output`, outputs go to that folder mirroring the input tree;
@@ -225,7 +225,7 @@ def _settings(seeds, dry_run, time, force, strict, memory_limit, use_cache, cach
         seeds = tuple(int(seed) for seed in seeds)
     folder = (Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()) if use_cache else None
     return Settings(seeds, dry_run, time, force, strict, memory_limit, folder,
-                    on_prim or (lambda result: None), progress or (lambda message: None))
+                    on_prim or (lambda report, result: None), progress or (lambda message: None))
 
 
 def _check_jobs(jobs: int) -> None:
@@ -624,7 +624,7 @@ def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings
 
 def _finish(settings: Settings, report: Report, result: PrimResult) -> None:
     report.prims.append(result)
-    settings.on_prim(result)
+    settings.on_prim(report, result)
 
 
 def finish_scene(plan: ScenePlan, settings: Settings) -> Report:
