@@ -437,10 +437,16 @@ def run_plans(plans: Sequence[ScenePlan], settings: Settings, *, jobs: int) -> N
     tasks.sort(key=lambda task: -_triangle_count(task[1]))  # long jobs first: the last one ends sooner
     if jobs > 1 and len(tasks) > 1:
         workers = min(jobs, len(tasks))
-        with _worker_pool(workers) as pool:
-            with _clean_spawn(threads=max(1, (os.cpu_count() or 1) // workers)):  # workers start at the first submit
+        # The pool's queues start multiprocessing's resource tracker, its first submit the workers.
+        with _clean_spawn(threads=max(1, (os.cpu_count() or 1) // workers)):
+            pool = _worker_pool(workers)
+            try:
                 futures = {pool.submit(compute_prim, prim, plan.info, plan.dry_run): (plan, prim)
                            for plan, prim in tasks}
+            except BaseException:
+                pool.shutdown(cancel_futures=True)
+                raise
+        with pool:
             for future in as_completed(futures):
                 plan, prim = futures[future]
                 _author(plan, prim, future.result(), settings)

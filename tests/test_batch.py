@@ -1,0 +1,362 @@
+"""Batch builds: the payload cache, libraries of files, shards, jobs from plain scripts, open stages, tag."""
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from pxr import Sdf, Usd, UsdGeom
+
+import usdfrac
+from usdfrac import cache, pipeline
+from usdfrac.cli import main
+from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK
+
+from usd_helpers import ROOT, add_mesh, new_stage, tag_prim
+
+from library import build_library  # samples/library.py
+
+
+def folder_bytes(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def cube_scene(path, cube_arrays, *, names=("A", "B"), cells=6, clustering="kmeans", save=True):
+    points, triangles = cube_arrays
+    stage = new_stage(path)
+    for index, name in enumerate(names):
+        prop = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
+        tag_prim(prop, cellCount=cells, groupCount=2, clustering=clustering)
+        # Each prop its own solid (no two share payloads), so every prop is fractured.
+        add_mesh(stage, f"/World/{name}/Geom", points * (1 + 0.1 * index), triangles)
+    if save:
+        stage.Save()
+    return stage
+
+
+def python_env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), str(ROOT / "samples"),
+                                         env.get("PYTHONPATH", "")])
+    return env
+
+
+# ----------------------------------------------------------------------------------------------------- cache
+
+
+def test_cache_key_changes_with_each_component(tmp_path, cube_arrays, monkeypatch):
+    from usdfrac.discover import StageInfo, discover
+
+    stage = cube_scene(tmp_path / "s.usda", cube_arrays, names=("A",), clustering="neural")
+    (prim,), _ = discover(stage)
+    info = StageInfo(1.0, 1.0, "Y")
+    base, seeds = cache.prim_keys(prim, info)
+    assert cache.prim_keys(prim, info) == (base, seeds)  # deterministic
+    changed = {}
+    moved = prim.meshes[0].__class__(**{**vars(prim.meshes[0]), "points": prim.meshes[0].points + 1e-6})
+    changed["mesh"] = cache.prim_keys(prim.__class__(prim.path, prim.params, (moved,)), info)
+    params = prim.params.__class__(**{**vars(prim.params), "cell_count": 7})
+    changed["parameters"] = cache.prim_keys(prim.__class__(prim.path, params, prim.meshes), info)
+    changed["units"] = cache.prim_keys(prim, StageInfo(0.01, 1.0, "Y"))
+    monkeypatch.setattr(cache, "__version__", "9.9.9")
+    changed["usdfrac version"] = cache.prim_keys(prim, info)
+    monkeypatch.undo()
+    installed = cache.dependency_versions()
+    monkeypatch.setattr(cache, "dependency_versions", lambda: {**installed, "manifold3d": "0.0.1"})
+    changed["dependency version"] = cache.prim_keys(prim, info)
+    monkeypatch.undo()
+    monkeypatch.setattr(cache, "_card_checksum", lambda: "0" * 64)
+    changed["model checksum"] = cache.prim_keys(prim, info)
+    monkeypatch.undo()
+    for component, (whole, per_seed) in changed.items():
+        assert whole != base and per_seed[0] != seeds[0], component
+    # Another seed is another key; the interior material (bound outside the payload) is not in it.
+    other = prim.params.__class__(**{**vars(prim.params), "seeds": (0, 1), "interior_material": "/Looks/Inside"})
+    keys = cache.prim_keys(prim.__class__(prim.path, other, prim.meshes), info)[1]
+    assert keys[0] == seeds[0] and keys[1] != seeds[0]
+
+
+def test_fully_cached_run_does_no_work_and_no_torch(tmp_path, cube_arrays):
+    """Neural clustering: the first run loads the model; the cached re-run (a fresh process) imports
+    neither torch nor the extract/fracture stages, and writes the same bytes."""
+    cube_scene(tmp_path / "scene.usda", cube_arrays, clustering="neural")
+    first = usdfrac.process(tmp_path / "scene.usda")
+    assert first.exit_code == EXIT_OK and [p.cache for p in first.prims] == ["miss", "miss"]
+    before = folder_bytes(tmp_path)
+    script = textwrap.dedent(f"""
+        import json, sys
+        import usdfrac
+        report = usdfrac.process({str(tmp_path / 'scene.usda')!r})
+        loaded = sorted(name for name in ("torch", "usdfrac.extract", "usdfrac.fracture", "usdfrac.cluster",
+                                          "usdfrac.model") if name in sys.modules)
+        print(json.dumps({{"loaded": loaded, "status": [(p.status, p.cache) for p in report.prims],
+                           "exit": report.exit_code}}))
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=python_env(),
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result == {"loaded": [], "status": [["cached", "hit"]] * 2, "exit": 0}
+    assert folder_bytes(tmp_path) == before
+
+
+def test_corrupt_entry_is_detected_and_rebuilt(tmp_path, cube_arrays):
+    cube_scene(tmp_path / "scene.usda", cube_arrays)
+    cache_dir = tmp_path / "cache"
+    usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir)
+    outputs = folder_bytes(tmp_path / "scene.fractured_payloads")
+    payloads = sorted(cache_dir.rglob("*.usdc"))
+    records = sorted(cache_dir.rglob("*.json"))
+    assert len(payloads) == len(records) == 2
+    data = bytearray(payloads[0].read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, other bytes: only the checksum can tell
+    payloads[0].write_bytes(bytes(data))
+    records[1].write_text(records[1].read_text()[:20])  # a truncated record
+    for path in (tmp_path / "scene.fractured_payloads").iterdir():
+        path.write_bytes(b"garbage")  # the output's copies too: a hit must restore them
+    report = usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir)
+    assert [p.cache for p in report.prims] == ["miss", "miss"] and [p.status for p in report.prims] == ["done"] * 2
+    assert folder_bytes(tmp_path / "scene.fractured_payloads") == outputs
+    for path in (tmp_path / "scene.fractured_payloads").iterdir():
+        path.write_bytes(b"garbage")
+    again = usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir)
+    assert [p.cache for p in again.prims] == ["hit", "hit"]
+    assert folder_bytes(tmp_path / "scene.fractured_payloads") == outputs
+
+
+def test_no_cache_and_force(tmp_path, cube_arrays):
+    cube_scene(tmp_path / "scene.usda", cube_arrays, names=("A",))
+    cache_dir = tmp_path / "cache"
+    off = usdfrac.process(tmp_path / "scene.usda", cache=False, cache_dir=cache_dir)
+    assert off.prims[0].cache == "off" and not cache_dir.exists()
+    usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir)
+    forced = usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir, force=True)
+    assert (forced.prims[0].status, forced.prims[0].cache) == ("done", "miss")
+    planned = usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir, dry_run=True)
+    assert (planned.prims[0].status, planned.prims[0].cache) == ("planned", "hit")
+
+
+# ----------------------------------------------------------------------------------------------------- libraries
+
+
+def test_expand_inputs_globs_and_own_outputs(tmp_path):
+    for name in ("a/one.usda", "a/deep/two.usdc", "b/three.usd", "b/notes.txt", "x.fractured.usda",
+                 "x.fractured_payloads/p.usdc", "x.fractured_source.usda"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("")
+    relative = [str(r) for _, r in pipeline.expand_inputs([tmp_path])]
+    assert relative == ["a/deep/two.usdc", "a/one.usda", "b/three.usd"]
+    assert [str(r) for _, r in pipeline.expand_inputs([tmp_path], include=["a/*"], exclude=["*.usdc"])] == \
+        ["a/one.usda"]
+    scenes = pipeline.expand_inputs([tmp_path])
+    shards = [pipeline.select_shard(scenes, (i, 2)) for i in (1, 2)]
+    assert sorted(shards[0] + shards[1]) == scenes and not set(shards[0]) & set(shards[1])
+    with pytest.raises(usdfrac.InputError):
+        pipeline.expand_inputs([tmp_path], include=["*.nothing"])
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("library")
+    build_library(folder / "assets", files=4, props=2, cells=5, groups=2)
+    return folder
+
+
+def test_library_bytes_identical_for_jobs_and_shards(library):
+    """-o mirrors the input tree; the bytes do not depend on the job count or on sharding."""
+    assets = library / "assets"
+    serial = pipeline.process_many([assets], output=library / "serial", jobs=1, cache=False)
+    assert serial.exit_code == EXIT_OK and len(serial.reports) == 4 and len(serial.prims) == 8
+    written = folder_bytes(library / "serial")
+    assert "set_1/props_01.fractured.usda" in written and "props_00.fractured.usda" in written
+    parallel = pipeline.process_many([assets], output=library / "parallel", jobs=2, cache=False)
+    assert [p.status for p in parallel.prims] == ["done"] * 8
+    assert folder_bytes(library / "parallel") == written
+    for index in (1, 2):
+        shard = pipeline.process_many([assets], output=library / "sharded", shard=(index, 2), cache=False)
+        assert len(shard.reports) == 2
+    assert folder_bytes(library / "sharded") == written
+    stage = Usd.Stage.Open(str(library / "serial" / "set_1" / "props_01.fractured.usda"))
+    prop = stage.GetPrimAtPath("/World/Prop_00")
+    prop.GetVariantSets().SetSelection("fracture", "seed_0")
+    assert stage.GetPrimAtPath("/World/Prop_00/Fracture/Group_000")
+
+
+def test_touching_one_file_recomputes_only_its_prims(library, tmp_path):
+    import shutil
+
+    assets = tmp_path / "assets"
+    shutil.copytree(library / "assets", assets)
+    cold = pipeline.process_many([assets], output=tmp_path / "out")
+    assert {p.cache for p in cold.prims} == {"miss"}
+    touched = assets / "set_2" / "props_02.usda"
+    layer = Sdf.Layer.FindOrOpen(str(touched))
+    layer.GetAttributeAtPath("/World/Prop_01.usdfrac:cellCount").default = 6
+    layer.Save()
+    again = pipeline.process_many([assets], output=tmp_path / "out")
+    misses = {(Path(r.inputs[0]["path"]).name, p.prim) for r in again.reports for p in r.prims if p.cache == "miss"}
+    assert misses == {("props_02.usda", "/World/Prop_01")}
+    assert sum(p.cache == "hit" for p in again.prims) == 7
+
+
+def test_cli_library_run(library, tmp_path):
+    result = CliRunner().invoke(main, ["process", str(library / "assets"), "-o", str(tmp_path / "out"), "-j", "1",
+                                       "--include", "set_1/*", "--report", str(tmp_path / "new" / "r.json")])
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.stdout.splitlines() if line.startswith(("done", "cached"))]
+    assert len(lines) == 2 and all("props_01.usda" in line for line in lines)  # one line per prim
+    report = json.loads((tmp_path / "new" / "r.json").read_text())
+    assert report["exit_code"] == 0 and len(report["scenes"]) == 1
+
+
+# ----------------------------------------------------------------------------------------------------- jobs
+
+
+@pytest.mark.parametrize("how", ["script", "module", "embedded"])
+def test_jobs_2_never_reruns_the_callers_module(tmp_path, cube_arrays, how):
+    """A script without a main guard, run as a file, as a module (-m) and as if embedded in a DCC
+    (sys.executable is the host application, which must never be started)."""
+    cube_scene(tmp_path / "scene.usda", cube_arrays)
+    host = tmp_path / "dcc-host"
+    host.write_text(f"#!/bin/sh\necho started >> {tmp_path / 'host-started'}\nexit 1\n")
+    host.chmod(0o755)
+    (tmp_path / "caller.py").write_text(textwrap.dedent(f"""
+        import sys
+        with open({str(tmp_path / 'runs')!r}, "a") as handle:
+            handle.write("ran\\n")  # once per execution of this module
+        if {how == 'embedded'}:
+            sys.executable = {str(host)!r}
+        import usdfrac
+        report = usdfrac.process({str(tmp_path / 'scene.usda')!r}, jobs=2, cache=False)
+        print("RESULT", report.exit_code, [p.status for p in report.prims])
+    """))
+    command = [sys.executable, "-m", "caller"] if how == "module" else [sys.executable, "caller.py"]
+    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=python_env(), timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "RESULT 0 ['done', 'done']"
+    assert (tmp_path / "runs").read_text() == "ran\n"
+    assert not (tmp_path / "host-started").exists()
+
+
+def test_worker_python_is_a_python(monkeypatch, tmp_path):
+    assert Path(pipeline.worker_python()).name.startswith("python")
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "maya"))
+    assert Path(pipeline.worker_python()).name.startswith("python")
+    monkeypatch.setenv("USDFRAC_PYTHON", "/opt/dcc/bin/mayapy")
+    assert pipeline.worker_python() == "/opt/dcc/bin/mayapy"
+
+
+# ----------------------------------------------------------------------------------------------------- open stages
+
+
+def test_anonymous_stage_is_exported_as_fractured(tmp_path, cube_arrays):
+    stage = cube_scene(None, cube_arrays, names=("A",), save=False)
+    with pytest.raises(usdfrac.InputError, match="anonymous"):
+        usdfrac.process(stage)
+    report = usdfrac.process(stage, output=tmp_path / "out.usda")
+    assert report.exit_code == EXIT_OK, report.to_json()
+    snapshot = tmp_path / "out_source.usda"
+    assert report.inputs[0]["path"] == str(snapshot)
+    assert report.inputs[0]["sha256"] == hashlib.sha256(snapshot.read_bytes()).hexdigest()
+    result = Usd.Stage.Open(str(tmp_path / "out.usda"))
+    prop = result.GetPrimAtPath("/World/A")
+    assert prop and prop.GetVariantSets().GetVariantSet("fracture").GetVariantNames() == ["intact", "seed_0"]
+    prop.GetVariantSets().SetSelection("fracture", "seed_0")
+    assert result.GetPrimAtPath("/World/A/Fracture/Group_000")
+
+
+def test_dirty_stage_fractures_its_unsaved_state(tmp_path, cube_arrays):
+    (tmp_path / "assets").mkdir()
+    stage = cube_scene(tmp_path / "assets" / "scene.usda", cube_arrays, names=("A",))
+    on_disk = (tmp_path / "assets" / "scene.usda").read_bytes()
+    stage.GetPrimAtPath("/World/A").GetAttribute("usdfrac:cellCount").Set(9)  # unsaved
+    report = usdfrac.process(stage, output=tmp_path / "out" / "scene.fractured.usda")
+    assert report.exit_code == EXIT_OK
+    assert (tmp_path / "assets" / "scene.usda").read_bytes() == on_disk
+    snapshot = tmp_path / "out" / "scene.fractured_source.usda"
+    assert report.inputs[0] == {"path": str(snapshot), "sha256": hashlib.sha256(snapshot.read_bytes()).hexdigest(),
+                                "inMemory": str(tmp_path / "assets" / "scene.usda")}
+    assert report.prims[0].parameters["cellCount"] == 9
+    result = Usd.Stage.Open(str(tmp_path / "out" / "scene.fractured.usda"))
+    assert result.GetPrimAtPath("/World/A").GetAttribute("usdfrac:cellCount").Get() == 9
+
+
+def test_unsaved_sublayer_is_refused(tmp_path, cube_arrays):
+    cube_scene(tmp_path / "base.usda", cube_arrays, names=("A",))
+    top = Sdf.Layer.CreateNew(str(tmp_path / "top.usda"))
+    top.subLayerPaths.append("./base.usda")
+    top.Save()
+    stage = Usd.Stage.Open(str(tmp_path / "top.usda"))
+    Sdf.Layer.FindOrOpen(str(tmp_path / "base.usda")).GetPrimAtPath("/World/A").SetInfo("documentation", "edit")
+    with pytest.raises(usdfrac.InputError, match="base.usda has unsaved edits"):
+        usdfrac.process(stage)
+    Sdf.Layer.FindOrOpen(str(tmp_path / "base.usda")).Reload(force=True)
+
+
+# ----------------------------------------------------------------------------------------------------- tag & CLI
+
+
+def untagged(tmp_path, cube_arrays, names=("Crate_1", "Crate_2", "Barrel")):
+    points, triangles = cube_arrays
+    stage = new_stage(tmp_path / "scene.usda")
+    for name in names:
+        UsdGeom.Xform.Define(stage, f"/World/{name}")
+        add_mesh(stage, f"/World/{name}/Geom", points, triangles)
+    stage.Save()
+    return tmp_path / "scene.usda"
+
+
+def test_tag_several_prims_globs_and_output_keeps_earlier_tags(tmp_path, cube_arrays):
+    scene = untagged(tmp_path, cube_arrays)
+    out = tmp_path / "tags.usda"
+    result = run("tag", scene, "/World/Crate_*", "--cells", 6, "--groups", 2, "--clustering", "kmeans", "-o", out)
+    assert result.exit_code == 0, result.output
+    result = run("tag", scene, "/World/Barrel", "--cells", 7, "--groups", 3, "--strength", 5e5, "--min-fragment-size", 0.01,
+                 "--levels", 2, "--collision", "convexDecomposition", "--repair", "strict", "--subdivision", "cage",
+                 "--density", 700, "--seeds", "1,2", "-o", out)
+    assert result.exit_code == 0, result.output
+    entries = {e["prim"]: e["parameters"] for e in json.loads(run("inspect", out, "--json").output)}
+    assert sorted(entries) == ["/World/Barrel", "/World/Crate_1", "/World/Crate_2"]  # -o kept the first call's
+    assert entries["/World/Crate_2"]["cellCount"] == 6 and entries["/World/Crate_2"]["clustering"] == "kmeans"
+    barrel = entries["/World/Barrel"]
+    assert (barrel["cellCount"], barrel["strength"], barrel["minFragmentSize"], barrel["levels"],
+            barrel["collisionApproximation"], barrel["repair"], barrel["subdivision"], barrel["density"],
+            barrel["seeds"]) == (7, 5e5, 0.01, 2, "convexDecomposition", "strict", "cage", 700, [1, 2])
+
+
+def test_tag_checks_values_before_writing(tmp_path, cube_arrays):
+    scene = untagged(tmp_path, cube_arrays)
+    before = scene.read_bytes()
+    for args, message in (((scene, "/World/Barrel", "--cells", 0), "is outside 1..4096"),
+                          ((scene, "/World/Barrel/Geom"), "is a Mesh"),
+                          ((scene, "/World/Barrel", "--groups", 9, "--cells", 4), "is more than"),
+                          ((scene, "/World/Barrel", "--interior-material", "/World/Crate_1"), "not a Material"),
+                          ((scene, "/World/Nothing*"), "has no prim at /World/Nothing*")):
+        result = run("tag", *args)
+        assert result.exit_code == EXIT_INPUT_ERROR and message in result.output, (args, result.output)
+    assert scene.read_bytes() == before
+    other = tmp_path / "other.usda"
+    Sdf.Layer.CreateNew(str(other)).Save()
+    result = run("tag", scene, "/World/Barrel", "-o", other)
+    assert result.exit_code == EXIT_INPUT_ERROR and "does not sublayer" in result.output
+
+
+def test_cli_usage_errors_exit_2_before_any_work(tmp_path, cube_arrays):
+    cube_scene(tmp_path / "scene.usda", cube_arrays, names=("A",))
+    (tmp_path / "file").write_text("")
+    for args in (("--seeds", "1,1"), ("--seeds", "-3"), ("--report", tmp_path / "file" / "r.json"),
+                 ("--shard", "3/2")):
+        result = run("process", tmp_path / "scene.usda", *args)
+        assert result.exit_code == EXIT_INPUT_ERROR, (args, result.output)
+    assert not (tmp_path / "scene.fractured.usda").exists()
+    result = run("process", tmp_path / "scene.usda", "--report", tmp_path / "a" / "b" / "r.json")
+    assert result.exit_code == 0 and (tmp_path / "a" / "b" / "r.json").is_file()
+    assert result.stdout.startswith("done    /World/A")  # printed as the prim finished, no terminal needed
