@@ -15,14 +15,16 @@ import numpy as np
 from manifold3d import Manifold
 
 
-def prop_solid(file_index: int, prop_index: int) -> Manifold:
+def prop_solid(file_index: int, prop_index: int, *, segments: int = 48) -> Manifold:
+    """A box with a ball, a capsule-like cylinder or a sphere; `segments` sets the mesh resolution."""
     size = 1.0 + 0.07 * file_index + 0.013 * prop_index
     kind = (file_index + prop_index) % 3
     if kind == 0:
-        return Manifold.cube([size, 0.6 * size, 0.4 * size], center=True)
+        return Manifold.cube([size, 0.6 * size, 0.4 * size], center=True) + Manifold.sphere(0.3 * size, segments)
     if kind == 1:
-        return Manifold.cylinder(size, 0.3 * size, 0.3 * size, 12 + prop_index, center=True)
-    return Manifold.cube([size, size, 0.5 * size], center=True) + Manifold.sphere(0.35 * size, 16)
+        return (Manifold.cylinder(size, 0.3 * size, 0.3 * size, segments, center=True)
+                + Manifold.sphere(0.3 * size, segments).translate([0, 0, 0.5 * size]))
+    return Manifold.sphere(0.5 * size, segments)
 
 
 def scene_path(folder: Path, file_index: int) -> Path:
@@ -32,7 +34,7 @@ def scene_path(folder: Path, file_index: int) -> Path:
 
 
 def write_scene(path: Path, file_index: int, *, props: int, cells: int, groups: int, seeds=(0,),
-                clustering: str = "kmeans") -> Path:
+                clustering: str = "kmeans", segments: int = 48) -> Path:
     import usdfrac  # noqa: F401  (registers the schema before the stage is created)
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
@@ -42,7 +44,7 @@ def write_scene(path: Path, file_index: int, *, props: int, cells: int, groups: 
     world = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(world.GetPrim())
     for index in range(props):
-        solid = prop_solid(file_index, index).to_mesh64()
+        solid = prop_solid(file_index, index, segments=segments).to_mesh64()
         points = np.asarray(solid.vert_properties)[:, :3]
         triangles = np.asarray(solid.tri_verts, dtype=np.int64)
         prop = UsdGeom.Xform.Define(stage, f"/World/Prop_{index:02d}")
@@ -66,9 +68,9 @@ def write_scene(path: Path, file_index: int, *, props: int, cells: int, groups: 
 
 
 def build_library(folder: Path, *, files: int = 10, props: int = 5, cells: int = 8, groups: int = 2,
-                  seeds=(0,), clustering: str = "kmeans") -> list[Path]:
+                  seeds=(0,), clustering: str = "kmeans", segments: int = 48) -> list[Path]:
     return [write_scene(scene_path(folder, i), i, props=props, cells=cells, groups=groups, seeds=seeds,
-                        clustering=clustering) for i in range(files)]
+                        clustering=clustering, segments=segments) for i in range(files)]
 
 
 def main() -> None:
@@ -77,8 +79,10 @@ def main() -> None:
     parser.add_argument("--files", type=int, default=10)
     parser.add_argument("--props", type=int, default=5)
     parser.add_argument("--cells", type=int, default=8)
+    parser.add_argument("--segments", type=int, default=48, help="Circular segments of the props' curves.")
     args = parser.parse_args()
-    for path in build_library(args.out, files=args.files, props=args.props, cells=args.cells):
+    for path in build_library(args.out, files=args.files, props=args.props, cells=args.cells,
+                              segments=args.segments):
         print(path)
 
 
