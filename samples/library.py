@@ -28,9 +28,10 @@ def prop_solid(file_index: int, prop_index: int, *, segments: int = 48) -> Manif
 
 
 def scene_path(folder: Path, file_index: int) -> Path:
-    """Files spread over a small tree: props_00.usda, set_1/props_01.usda, set_2/props_02.usda, ..."""
+    """Files spread over a small tree: props_00.usdc, set_1/props_01.usdc, set_2/props_02.usdc, ... (binary
+    layers, as geometry usually is)."""
     sub = f"set_{file_index % 3}" if file_index % 3 else "."
-    return folder / sub / f"props_{file_index:02d}.usda"
+    return folder / sub / f"props_{file_index:02d}.usdc"
 
 
 def write_scene(path: Path, file_index: int, *, props: int, cells: int, groups: int, seeds=(0,),

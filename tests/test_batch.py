@@ -197,13 +197,13 @@ def test_touching_one_file_recomputes_only_its_prims(library, tmp_path):
     shutil.copytree(library / "assets", assets)
     cold = pipeline.process_many([assets], output=tmp_path / "out")
     assert {p.cache for p in cold.prims} == {"miss"}
-    touched = assets / "set_2" / "props_02.usda"
+    touched = assets / "set_2" / "props_02.usdc"
     layer = Sdf.Layer.FindOrOpen(str(touched))
     layer.GetAttributeAtPath("/World/Prop_01.usdfrac:cellCount").default = 6
     layer.Save()
     again = pipeline.process_many([assets], output=tmp_path / "out")
     misses = {(Path(r.inputs[0]["path"]).name, p.prim) for r in again.reports for p in r.prims if p.cache == "miss"}
-    assert misses == {("props_02.usda", "/World/Prop_01")}
+    assert misses == {("props_02.usdc", "/World/Prop_01")}
     assert sum(p.cache == "hit" for p in again.prims) == 7
 
 
@@ -212,7 +212,7 @@ def test_cli_library_run(library, tmp_path):
                                        "--include", "set_1/*", "--report", str(tmp_path / "new" / "r.json")])
     assert result.exit_code == 0, result.output
     lines = [line for line in result.stdout.splitlines() if line.startswith(("done", "cached"))]
-    assert len(lines) == 2 and all("props_01.usda" in line for line in lines)  # one line per prim
+    assert len(lines) == 2 and all("props_01.usdc" in line for line in lines)  # one line per prim
     report = json.loads((tmp_path / "new" / "r.json").read_text())
     assert report["exit_code"] == 0 and len(report["scenes"]) == 1
 

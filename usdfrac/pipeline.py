@@ -184,7 +184,12 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     settings = _settings(seeds, dry_run, time, force, strict, memory_limit, cache, cache_dir, progress, on_prim)
     _check_jobs(jobs)
     plan = plan_scene(scene, output, settings)
-    run_plans([plan], settings, jobs=jobs)
+    scheduler = Scheduler(settings, jobs=jobs, expected=len(pending_prims(plan)))
+    try:
+        scheduler.add(plan)
+        scheduler.finish()
+    finally:
+        scheduler.close()
     return finish_scene(plan, settings)
 
 
@@ -210,12 +215,18 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
     outputs = mirrored_outputs(scenes, output)
     batch = BatchReport(shard=f"{shard[0]}/{shard[1]}" if shard else None)
     plans = []
-    for (scene, _), scene_output in zip(scenes, outputs):
-        try:
-            plans.append(plan_scene(scene, scene_output, settings))
-        except InputError as error:  # one unreadable file: the others still go through
-            batch.errors.append({"scene": str(scene), "message": str(error)})
-    run_plans(plans, settings, jobs=jobs)
+    scheduler = Scheduler(settings, jobs=jobs)
+    try:
+        for (scene, _), scene_output in zip(scenes, outputs):
+            try:
+                plans.append(plan_scene(scene, scene_output, settings))
+            except InputError as error:  # one unreadable file: the others still go through
+                batch.errors.append({"scene": str(scene), "message": str(error)})
+                continue
+            scheduler.add(plans[-1])  # its prims start while the next scene is read
+        scheduler.finish()
+    finally:
+        scheduler.close()
     batch.reports = [finish_scene(plan, settings) for plan in plans]
     return batch
 
@@ -431,29 +442,53 @@ def pending_prims(plan: ScenePlan) -> list:
 # The scheduler: every scene's pending prims, serially or in worker processes
 
 
-def run_plans(plans: Sequence[ScenePlan], settings: Settings, *, jobs: int) -> None:
-    """Compute every pending prim of every plan, biggest first, and author each as it comes back."""
-    tasks = [(plan, prim) for plan in plans for prim in pending_prims(plan)]
-    tasks.sort(key=lambda task: -_triangle_count(task[1]))  # long jobs first: the last one ends sooner
-    if jobs > 1 and len(tasks) > 1:
-        workers = min(jobs, len(tasks))
+class Scheduler:
+    """One queue for the pending prims of every scene: `add` a plan as soon as it is discovered, so its
+    prims start while the next scene is read; `finish` waits for the rest. Results are authored here,
+    in the parent, as they come back. jobs > 1 runs prims in worker processes, started at the first
+    miss (a fully cached run starts none)."""
+
+    def __init__(self, settings: Settings, *, jobs: int, expected: int | None = None):
+        self.settings, self.jobs, self.expected = settings, jobs, expected
+        self.pool: ProcessPoolExecutor | None = None
+        self.futures: dict = {}
+
+    def add(self, plan: ScenePlan) -> None:
+        tasks = sorted(pending_prims(plan), key=lambda prim: -_triangle_count(prim))  # long jobs first
+        if tasks and self.jobs > 1 and (self.pool is not None or self.expected is None or len(tasks) > 1):
+            self._submit(plan, tasks)
+        else:
+            for prim in tasks:
+                self.settings.say(f"fracturing {prim.path}")
+                _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run), self.settings)
+        for future in [future for future in self.futures if future.done()]:
+            self._collect(future)
+
+    def _submit(self, plan: ScenePlan, tasks: list) -> None:
+        workers = min(self.jobs, self.expected or self.jobs)
         # The pool's queues start multiprocessing's resource tracker, its first submit the workers.
         with _clean_spawn(threads=max(1, (os.cpu_count() or 1) // workers)):
-            pool = _worker_pool(workers)
-            try:
-                futures = {pool.submit(compute_prim, prim, plan.info, plan.dry_run): (plan, prim)
-                           for plan, prim in tasks}
-            except BaseException:
-                pool.shutdown(cancel_futures=True)
-                raise
-        with pool:
-            for future in as_completed(futures):
-                plan, prim = futures[future]
-                _author(plan, prim, future.result(), settings)
-    else:
-        for plan, prim in tasks:
-            settings.say(f"fracturing {prim.path}")
-            _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run), settings)
+            if self.pool is None:
+                self.pool = _worker_pool(workers)
+            for prim in tasks:
+                self.futures[self.pool.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
+
+    def finish(self) -> None:
+        """Author every result still out, then stop the workers."""
+        try:
+            for future in as_completed(list(self.futures)):
+                self._collect(future)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+            self.pool = None
+
+    def _collect(self, future) -> None:
+        plan, prim = self.futures.pop(future)
+        _author(plan, prim, future.result(), self.settings)
 
 
 def _worker_pool(jobs: int) -> ProcessPoolExecutor:
