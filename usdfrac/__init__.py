@@ -5,6 +5,7 @@ Importing usdfrac registers the UsdFracFractureAPI schema, so import it before o
     import usdfrac
     report = usdfrac.process("scene.usda", seeds=[0, 1])   # or an open Usd.Stage
     print(report.exit_code, report.to_json())
+    batch = usdfrac.process_many(["assets/"], output="build/fractured", jobs=4)   # a library of files
 """
 __version__ = "0.1.0"
 
@@ -14,7 +15,8 @@ SCHEMA_REGISTERED = _register_schema()
 
 from .author import tag  # noqa: E402  (after registration, on purpose)
 from .discover import inspect  # noqa: E402
-from .pipeline import process  # noqa: E402
-from .report import InputError, Issue, PrimResult, Report  # noqa: E402
+from .pipeline import process, process_many  # noqa: E402
+from .report import BatchReport, InputError, Issue, PrimResult, Report  # noqa: E402
 
-__all__ = ["process", "tag", "inspect", "Report", "PrimResult", "Issue", "InputError", "SCHEMA_REGISTERED"]
+__all__ = ["process", "process_many", "tag", "inspect", "Report", "BatchReport", "PrimResult", "Issue", "InputError",
+           "SCHEMA_REGISTERED"]

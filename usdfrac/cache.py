@@ -133,11 +133,20 @@ def lookup(cache_dir: Path, key: str) -> Entry | None:
         record = json.loads(record_path.read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict) or record.get("key") != key or not verify(payload, record):
+    if not _well_formed(record, key) or not verify(payload, record):
         if record_path.exists():
             log.warning("cache entry %s is corrupt; rebuilding it", key[:12])
         return None
     return Entry(payload, record)
+
+
+def _well_formed(record, key: str) -> bool:
+    """A record of this key with the fields a hit reads, of the right types."""
+    issue_fields = {"severity", "code", "prim", "message"}
+    return (isinstance(record, dict) and record.get("key") == key and isinstance(record.get("pieces"), int)
+            and isinstance(record.get("groups"), int) and isinstance(record.get("prim"), str)
+            and isinstance(record.get("dust", {}), dict) and isinstance(record.get("issues"), list)
+            and all(isinstance(issue, dict) and set(issue) == issue_fields for issue in record["issues"]))
 
 
 def verify(payload: Path, record: dict) -> bool:
