@@ -170,12 +170,18 @@ def library(tmp_path_factory):
     return folder
 
 
-def test_library_bytes_identical_for_jobs_and_shards(library):
+@pytest.fixture(scope="module")
+def serial_bytes(library):
+    """The library fractured serially (the reference for every other way of running it)."""
+    serial = pipeline.process_many([library / "assets"], output=library / "serial", jobs=1, cache=False)
+    assert serial.exit_code == EXIT_OK and len(serial.reports) == 4 and len(serial.prims) == 8
+    return folder_bytes(library / "serial")
+
+
+def test_library_bytes_identical_for_jobs_and_shards(library, serial_bytes):
     """-o mirrors the input tree; the bytes do not depend on the job count or on sharding."""
     assets = library / "assets"
-    serial = pipeline.process_many([assets], output=library / "serial", jobs=1, cache=False)
-    assert serial.exit_code == EXIT_OK and len(serial.reports) == 4 and len(serial.prims) == 8
-    written = folder_bytes(library / "serial")
+    written = serial_bytes
     assert "set_1/props_01.fractured.usda" in written and "props_00.fractured.usda" in written
     parallel = pipeline.process_many([assets], output=library / "parallel", jobs=2, cache=False)
     assert [p.status for p in parallel.prims] == ["done"] * 8
@@ -360,3 +366,21 @@ def test_cli_usage_errors_exit_2_before_any_work(tmp_path, cube_arrays):
     result = run("process", tmp_path / "scene.usda", "--report", tmp_path / "a" / "b" / "r.json")
     assert result.exit_code == 0 and (tmp_path / "a" / "b" / "r.json").is_file()
     assert result.stdout.startswith("done    /World/A")  # printed as the prim finished, no terminal needed
+
+
+# ----------------------------------------------------------------------------------------------------- Dask
+
+
+def test_dask_cluster_writes_the_same_bytes(library, serial_bytes):
+    """A local Dask cluster (two worker processes) started here, behind the same scheduler."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with pipeline.dask_executor(cluster.scheduler_address) as executor:
+            report = pipeline.process_many([library / "assets"], output=library / "dask", cache=False,
+                                           executor=executor)
+        workers = set(cluster.scheduler_info["workers"])
+    assert report.exit_code == EXIT_OK and [p.status for p in report.prims] == ["done"] * 8 and len(workers) == 2
+    assert folder_bytes(library / "dask") == serial_bytes  # a sibling of serial/: the same relative paths
+    with pytest.raises(usdfrac.InputError, match="cannot reach the Dask scheduler"):
+        with pipeline.dask_executor("tcp://127.0.0.1:9"):
+            pass

@@ -6,6 +6,7 @@ messages and the stable exit codes (0 done, 1 some prims failed, 2 usage or inpu
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -112,11 +113,13 @@ def main(verbose: int) -> None:
 @click.option("--cache-dir", type=click.Path(file_okay=False),
               help="Payload cache (default: $XDG_CACHE_HOME/usdfrac or ~/.cache/usdfrac).")
 @click.option("--no-cache", is_flag=True, help="Neither read nor write the payload cache.")
+@click.option("--dask", "dask_address", metavar="ADDRESS", help="Run the prims on a Dask cluster (e.g. "
+              "tcp://host:8786; the distributed extra) instead of local worker processes.")
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
 @click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
               help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
 def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path, jobs, time_code, force, cache_dir,
-            no_cache, strict, max_memory):
+            no_cache, dask_address, strict, max_memory):
     """Fracture every tagged prim of the scenes (files, or folders searched recursively) and write the
     fractured layers. One line per prim is printed as it finishes."""
     _report_target(report_path)
@@ -136,11 +139,12 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
     previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
                 if signal.getsignal(number) in (signal.SIG_DFL, signal.default_int_handler)}
     try:
-        if library:
-            report = pipeline.process_many(scenes, output=output, include=include, exclude=exclude, shard=shard,
-                                           **options)
-        else:
-            report = pipeline.process(scenes[0], output=output, **options)
+        with pipeline.dask_executor(dask_address) if dask_address else contextlib.nullcontext() as executor:
+            if library:
+                report = pipeline.process_many(scenes, output=output, include=include, exclude=exclude, shard=shard,
+                                               executor=executor, **options)
+            else:
+                report = pipeline.process(scenes[0], output=output, executor=executor, **options)
     except InputError as error:
         _fail(str(error))
     except Interrupted as stop:

@@ -167,7 +167,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
             strict: bool = False, memory_limit: int | None = None, cache: bool = True,
             cache_dir: str | Path | None = None, progress: Callable[[str], None] | None = None,
-            on_prim: Callable[[Report, PrimResult], None] | None = None) -> Report:
+            on_prim: Callable[[Report, PrimResult], None] | None = None, executor=None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
 
     `strict` turns mesh repair off for every prim (as usdfrac:repair = "strict" does for one).
@@ -175,7 +175,8 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     machine's memory) is refused before any work starts. Payloads are looked up in and stored to
     `cache_dir` (default: usdfrac.cache.default_cache_dir()) unless `cache` is False; `force`
     rebuilds them all. `jobs` > 1 fractures prims in worker processes (safe from a script
-    without a main guard and from a DCC's embedded Python). `on_prim(report, result)` is called as
+    without a main guard and from a DCC's embedded Python); `executor` (a concurrent.futures
+    Executor, e.g. from dask_executor) runs them there instead. `on_prim(report, result)` is called as
     each prim finishes.
 
     Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
@@ -184,13 +185,13 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     settings = _settings(seeds, dry_run, time, force, strict, memory_limit, cache, cache_dir, progress, on_prim)
     _check_jobs(jobs)
     plan = plan_scene(scene, output, settings)
-    scheduler = Scheduler(settings, jobs=jobs, expected=len(pending_prims(plan)))
+    scheduler = Scheduler(settings, jobs=jobs, expected=len(pending_prims(plan)), executor=executor)
     try:
         scheduler.add(plan)
-        scheduler.finish()
+        scheduler.finish()  # writes the output layer
     finally:
         scheduler.close()
-    return finish_scene(plan, settings)
+    return plan.report
 
 
 def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = None,
@@ -199,12 +200,13 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
                  time: float | None = None, force: bool = False, strict: bool = False,
                  memory_limit: int | None = None, cache: bool = True, cache_dir: str | Path | None = None,
                  progress: Callable[[str], None] | None = None,
-                 on_prim: Callable[[Report, PrimResult], None] | None = None) -> BatchReport:
+                 on_prim: Callable[[Report, PrimResult], None] | None = None, executor=None) -> BatchReport:
     """Fracture a library: scene files and folders (searched recursively for USD files, filtered by
     the `include` and `exclude` globs on their paths relative to the folder). Every scene's prims
     go through one scheduler. With `output`, outputs go to that folder mirroring the input tree;
     without it, each beside its scene. `shard` = (i, n) keeps the i-th of n deterministic parts
-    (1 <= i <= n), so n runners together write exactly what one runner would.
+    (1 <= i <= n), so n runners together write exactly what one runner would. `executor` as for
+    `process`.
 
     Returns a BatchReport: one Report per scene, and the scenes that could not be opened (exit 2).
     Raises InputError when the options are unusable or nothing matches.
@@ -215,7 +217,7 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
     outputs = mirrored_outputs(scenes, output)
     batch = BatchReport(shard=f"{shard[0]}/{shard[1]}" if shard else None)
     plans = []
-    scheduler = Scheduler(settings, jobs=jobs)
+    scheduler = Scheduler(settings, jobs=jobs, executor=executor)
     try:
         for (scene, _), scene_output in zip(scenes, outputs):
             try:
@@ -224,10 +226,10 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
                 batch.errors.append({"scene": str(scene), "message": str(error)})
                 continue
             scheduler.add(plans[-1])  # its prims start while the next scene is read
-        scheduler.finish()
+        scheduler.finish()  # writes the output layers
     finally:
         scheduler.close()
-    batch.reports = [finish_scene(plan, settings) for plan in plans]
+    batch.reports = [plan.report for plan in plans]
     return batch
 
 
@@ -443,35 +445,49 @@ def pending_prims(plan: ScenePlan) -> list:
 
 
 class Scheduler:
-    """One queue for the pending prims of every scene: `add` a plan as soon as it is discovered, so its
-    prims start while the next scene is read; `finish` waits for the rest. Results are authored here,
-    in the parent, as they come back. jobs > 1 runs prims in worker processes, started at the first
-    miss (a fully cached run starts none)."""
+    """One queue for the pending prims of every scene. `add` a plan as soon as it is discovered: its
+    prims start while the next scene is read. Results are authored here, in the parent, as they come
+    back, and a scene's output layer is written (and its stage let go) once its last prim is in, so a
+    large library streams through. At most `window` prims are out at a time: memory stays bounded.
 
-    def __init__(self, settings: Settings, *, jobs: int, expected: int | None = None):
+    jobs > 1 runs prims in worker processes, started at the first miss (a fully cached run starts
+    none); `executor` (any concurrent.futures.Executor, e.g. a Dask cluster's, see executor_for)
+    runs them there instead."""
+
+    def __init__(self, settings: Settings, *, jobs: int, expected: int | None = None, executor=None):
         self.settings, self.jobs, self.expected = settings, jobs, expected
-        self.pool: ProcessPoolExecutor | None = None
-        self.futures: dict = {}
+        self.executor, self.own_pool = executor, executor is None
+        self.futures: dict = {}  # future -> (plan, prim)
+        self.remaining: dict[int, int] = {}  # id(plan) -> its prims not yet authored
+        self.window = 2 * jobs
 
     def add(self, plan: ScenePlan) -> None:
         tasks = sorted(pending_prims(plan), key=lambda prim: -_triangle_count(prim))  # long jobs first
-        if tasks and self.jobs > 1 and (self.pool is not None or self.expected is None or len(tasks) > 1):
-            self._submit(plan, tasks)
+        parallel = self.executor is not None or (self.jobs > 1 and (self.expected is None or len(tasks) > 1))
+        if tasks and parallel:
+            self.remaining[id(plan)] = len(tasks)
+            for prim in tasks:
+                while len(self.futures) >= self.window:
+                    self._collect(next(as_completed(self.futures)))
+                self._submit(plan, prim)
         else:
             for prim in tasks:
                 self.settings.say(f"fracturing {prim.path}")
                 _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run), self.settings)
+            finish_scene(plan, self.settings)
         for future in [future for future in self.futures if future.done()]:
             self._collect(future)
 
-    def _submit(self, plan: ScenePlan, tasks: list) -> None:
+    def _submit(self, plan: ScenePlan, prim) -> None:
+        if not self.own_pool:
+            self.futures[self.executor.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
+            return
         workers = min(self.jobs, self.expected or self.jobs)
-        # The pool's queues start multiprocessing's resource tracker, its first submit the workers.
+        # The pool's queues start multiprocessing's resource tracker; a submit may start a worker.
         with _clean_spawn(threads=max(1, (os.cpu_count() or 1) // workers)):
-            if self.pool is None:
-                self.pool = _worker_pool(workers)
-            for prim in tasks:
-                self.futures[self.pool.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
+            if self.executor is None:
+                self.executor = _worker_pool(workers)
+            self.futures[self.executor.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
 
     def finish(self) -> None:
         """Author every result still out, then stop the workers."""
@@ -482,13 +498,17 @@ class Scheduler:
             self.close()
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(cancel_futures=True)
-            self.pool = None
+        if self.own_pool and self.executor is not None:
+            self.executor.shutdown(cancel_futures=True)
+            self.executor = None
 
     def _collect(self, future) -> None:
         plan, prim = self.futures.pop(future)
         _author(plan, prim, future.result(), self.settings)
+        self.remaining[id(plan)] -= 1
+        if not self.remaining[id(plan)]:
+            del self.remaining[id(plan)]
+            finish_scene(plan, self.settings)
 
 
 def _worker_pool(jobs: int) -> ProcessPoolExecutor:
@@ -548,6 +568,26 @@ def worker_python() -> str:
             return candidate
     raise InputError(f"jobs > 1 needs a Python interpreter for its workers and {sys.executable} is not one: "
                      "set USDFRAC_PYTHON to this application's Python (e.g. mayapy, hython), or use jobs=1")
+
+
+@contextlib.contextmanager
+def dask_executor(address: str):
+    """A Dask cluster's executor for process(executor=...), connected to the scheduler at `address`
+    (e.g. tcp://10.0.0.5:8786) for the duration of the `with`. Workers get plain arrays and send back
+    plain arrays (all USD authoring and every file stay here), so they need usdfrac and the same
+    dependency versions installed, but no shared files. Needs the `distributed` extra."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise InputError("a Dask cluster needs the distributed extra: pip install 'usdfrac[distributed]'") from None
+    try:
+        client = Client(address, timeout=30)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise InputError(f"cannot reach the Dask scheduler at {address}: {error}") from None
+    try:
+        yield client.get_executor(pure=False)  # each prim once, even where two look alike
+    finally:
+        client.close()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -680,6 +720,8 @@ def finish_scene(plan: ScenePlan, settings: Settings) -> Report:
             settings.say(f"wrote {plan.output}")
         except OSError as error:  # the previous output layer, if any, is still whole
             report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {plan.output}: {error}"))
+    plan.stage = plan.source_layer = None  # a library streams: the scene's stage and meshes can go
+    plan.same, plan.outputs = {}, []
     return report
 
 
