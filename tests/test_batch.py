@@ -384,3 +384,16 @@ def test_dask_cluster_writes_the_same_bytes(library, serial_bytes):
     with pytest.raises(usdfrac.InputError, match="cannot reach the Dask scheduler"):
         with pipeline.dask_executor("tcp://127.0.0.1:9"):
             pass
+
+
+def test_outputs_mirror_the_input_tree(tmp_path):
+    for name in ("lib/set_1/a.usda", "lib/set_1/deep/b.usda", "other/c.usda"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("#usda 1.0\n")
+    one = pipeline.expand_inputs([tmp_path / "lib"])
+    assert [p.relative_to(tmp_path / "out").as_posix() for p in pipeline.mirrored_outputs(one, tmp_path / "out")] \
+        == ["set_1/a.fractured.usda", "set_1/deep/b.fractured.usda"]  # relative to the folder given
+    both = pipeline.expand_inputs([tmp_path / "lib", tmp_path / "other" / "c.usda"])
+    assert [p.relative_to(tmp_path / "out").as_posix() for p in pipeline.mirrored_outputs(both, tmp_path / "out")] \
+        == ["lib/set_1/a.fractured.usda", "lib/set_1/deep/b.fractured.usda", "other/c.fractured.usda"]
+    assert pipeline.mirrored_outputs(one, None)[0] == (tmp_path / "lib/set_1/a.fractured.usda").resolve()

@@ -300,11 +300,13 @@ def select_shard(scenes: list[tuple[Path, Path]], shard: tuple[int, int] | None)
 
 
 def mirrored_outputs(scenes: list[tuple[Path, Path]], output: str | Path | None) -> list[Path]:
-    """Each scene's output layer: beside it without `output`; else under the folder `output`,
-    at the scene's path relative to the inputs' common folder."""
+    """Each scene's output layer: beside it without `output`; else under the folder `output`, at
+    the scene's path relative to the common folder of the inputs (a folder input itself, or a
+    file input's folder), so the input tree is mirrored."""
     if output is None:
         return [default_output(scene) for scene, _ in scenes]
-    common = Path(os.path.commonpath([scene.parent for scene, _ in scenes]))
+    roots = [scene.parents[len(relative.parts) - 1] for scene, relative in scenes]
+    common = Path(os.path.commonpath(roots))
     return [Path(output) / default_output(scene.relative_to(common)) for scene, _ in scenes]
 
 
