@@ -9,6 +9,9 @@ max RSS of the command and its workers):
     cached     -j 2 again on the jobs-2 cache             (every prim a hit: no extract, no fracture, no torch)
     touched    after editing every prop of one file       (only that file's prims may miss)
 
+CPU seconds (user + system, the command and its workers) are printed beside wall times: on a shared machine the
+wall-clock gain of -j 2 depends on how many cores are free, which the load average before and after shows.
+
     python benchmarks/batch.py [--files 10] [--props 5] [--cells 24] [--segments 128] [--out build/bench-batch]
 """
 from __future__ import annotations
@@ -35,14 +38,16 @@ def run(library: Path, out: Path, cache_dir: Path, jobs: int) -> dict:
     started = time.perf_counter()
     # Each run's peak from its own short-lived helper, so one run's peak does not hide the next one's.
     helper = ("import resource, subprocess, sys; code = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL)"
-              ".returncode; print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(code)")
+              ".returncode; use = resource.getrusage(resource.RUSAGE_CHILDREN); "
+              "print(use.ru_maxrss, use.ru_utime + use.ru_stime); sys.exit(code)")
     done = subprocess.run([sys.executable, "-c", helper, *command], capture_output=True, text=True)
     seconds = time.perf_counter() - started
     if done.returncode != 0:
         raise SystemExit(f"usdfrac process failed ({done.returncode}):\n{done.stderr}")
     data = json.loads(report.read_text())
     prims = [(scene["inputs"][0]["path"], prim) for scene in data["scenes"] for prim in scene["prims"]]
-    return {"seconds": seconds, "peak_mib": int(done.stdout.split()[-1]) / 1024, "prims": prims}
+    peak_kib, cpu = done.stdout.split()[-2:]
+    return {"seconds": seconds, "peak_mib": int(peak_kib) / 1024, "cpu": float(cpu), "prims": prims}
 
 
 def folder_bytes(folder: Path) -> dict[str, bytes]:
@@ -68,6 +73,7 @@ def main() -> None:
     print(f"library: {args.files} files x {args.props} props = {args.files * args.props} tagged props, "
           f"{args.cells} cells, {args.segments} segments, kmeans; {os.cpu_count()} cores")
 
+    load = os.getloadavg()
     serial = run(library, args.out / "serial", args.out / "cache-serial", jobs=1)
     parallel = run(library, args.out / "jobs2", args.out / "cache-jobs2", jobs=2)
     identical = folder_bytes(args.out / "serial") == folder_bytes(args.out / "jobs2")
@@ -86,9 +92,11 @@ def main() -> None:
     def line(name, result, note=""):
         hits = sum(prim["cache"] == "hit" for _, prim in result["prims"])
         print(f"{name:8s} {result['seconds']:7.2f} s  {result['seconds'] / serial['seconds']:6.3f} x serial  "
-              f"peak {result['peak_mib']:6.0f} MiB  hits {hits:3d}/{len(result['prims'])}  {note}")
+              f"cpu {result['cpu']:6.2f} s  peak {result['peak_mib']:5.0f} MiB  hits {hits:3d}/{len(result['prims'])}  "
+              f"{note}")
 
-    print(f"{'run':8s} {'wall':>9s}  {'ratio':>14s}")
+    print(f"load average before: {load[0]:.1f} (1 min) on {os.cpu_count()} cores; after: {os.getloadavg()[0]:.1f}")
+    print(f"{'run':8s} {'wall':>9s}  {'ratio':>14s}  {'cpu (all processes)':>13s}")
     line("serial", serial, "(baseline)")
     line("jobs 2", parallel, f"speed-up {serial['seconds'] / parallel['seconds']:.2f}x; bytes identical: {identical}")
     line("cached", cached, f"{100 * cached['seconds'] / parallel['seconds']:.1f} % of the jobs-2 cold run, "

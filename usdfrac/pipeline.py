@@ -461,7 +461,8 @@ class Scheduler:
         self.executor, self.own_pool = executor, executor is None
         self.futures: dict = {}  # future -> (plan, prim)
         self.remaining: dict[int, int] = {}  # id(plan) -> its prims not yet authored
-        self.window = 2 * jobs
+        # Twice the workers: none waits for its next prim, and few results wait in memory.
+        self.window = 2 * getattr(executor, "usdfrac_slots", jobs)
 
     def add(self, plan: ScenePlan) -> None:
         tasks = sorted(pending_prims(plan), key=lambda prim: -_triangle_count(prim))  # long jobs first
@@ -587,7 +588,10 @@ def dask_executor(address: str):
     except (OSError, TimeoutError, ValueError) as error:
         raise InputError(f"cannot reach the Dask scheduler at {address}: {error}") from None
     try:
-        yield client.get_executor(pure=False)  # each prim once, even where two look alike
+        executor = client.get_executor(pure=False)  # each prim once, even where two look alike
+        executor.usdfrac_slots = max(1, sum(worker.get("nthreads", 1)
+                                            for worker in client.scheduler_info()["workers"].values()))
+        yield executor
     finally:
         client.close()
 
