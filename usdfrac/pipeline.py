@@ -555,14 +555,18 @@ _PYTHON_NAME = re.compile(r"^(python|pythonw|mayapy|hython)(\d+(\.\d+)?)?(\.exe)
 
 
 def worker_python() -> str:
-    """A Python interpreter for worker processes: $USDFRAC_PYTHON, else sys.executable when it is a
-    Python, else the interpreter of this Python's installation (sys.executable is the host
-    application inside a DCC). InputError when there is none."""
+    """A Python interpreter for worker processes: $USDFRAC_PYTHON, else multiprocessing's executable
+    (sys.executable unless the host set another) when it is a Python, else the interpreter of this
+    Python's installation (sys.executable is the host application inside a DCC). InputError when
+    there is none."""
+    from multiprocessing import spawn
+
     chosen = os.environ.get("USDFRAC_PYTHON")
     if chosen:
         return chosen
-    if _PYTHON_NAME.match(Path(sys.executable).name) and os.access(sys.executable, os.X_OK):
-        return sys.executable
+    for candidate in (os.fsdecode(spawn.get_executable() or ""), sys.executable):  # bytes once set, on POSIX
+        if candidate and _PYTHON_NAME.match(Path(candidate).name) and os.access(candidate, os.X_OK):
+            return candidate
     version = f"{sys.version_info.major}.{sys.version_info.minor}"
     folders = [Path(sys.exec_prefix) / "bin", Path(sys.exec_prefix), Path(sys.executable).parent]
     names = [f"python{version}", f"python{sys.version_info.major}", "python", "python.exe"]
