@@ -12,14 +12,13 @@ max RSS of the command and its workers):
 CPU seconds (user + system, the command and its workers) are printed beside wall times: on a shared machine the
 wall-clock gain of -j 2 depends on how many cores are free, which the load average before and after shows.
 
-    python benchmarks/batch.py [--files 10] [--props 5] [--cells 32] [--segments 160] [--out build/bench-batch]
+    python benchmarks/batch.py [--files 10] [--props 5] [--cells 48] [--segments 160] [--out build/bench-batch]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -59,7 +58,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--files", type=int, default=10)
     parser.add_argument("--props", type=int, default=5)
-    parser.add_argument("--cells", type=int, default=32)
+    parser.add_argument("--cells", type=int, default=48)
     parser.add_argument("--segments", type=int, default=160, help="Circular segments of the props' curves.")
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench-batch")
     args = parser.parse_args()

@@ -529,11 +529,12 @@ def _clean_spawn(*, threads: int):
 
     spawn's children re-run the parent's main module (multiprocessing.spawn._fixup_main_from_path or
     _from_name), so a script without a `__main__` guard would call process() again in every worker;
-    forkserver's children do the same. The children are told about the main module while they
+    forkserver's server (it preloads `__main__`) and children do the same. The children are told about the main module while they
     start, so for that moment `__main__` is a bare module and there is nothing to re-run: the worker
     entry (compute_prim) lives in usdfrac, which the children import by name. sys.executable may be
     a DCC (Maya, Houdini), so the children run worker_python(). Thread counts for BLAS, OpenMP
-    (torch) go in their environment: each worker gets its share of the cores."""
+    (torch) go in their environment: each worker gets its share of the cores (manifold3d's TBB has
+    no such setting)."""
     from multiprocessing import spawn
 
     python = worker_python()
