@@ -397,3 +397,14 @@ def test_outputs_mirror_the_input_tree(tmp_path):
     assert [p.relative_to(tmp_path / "out").as_posix() for p in pipeline.mirrored_outputs(both, tmp_path / "out")] \
         == ["lib/set_1/a.fractured.usda", "lib/set_1/deep/b.fractured.usda", "other/c.fractured.usda"]
     assert pipeline.mirrored_outputs(one, None)[0] == (tmp_path / "lib/set_1/a.fractured.usda").resolve()
+
+
+def test_cli_cache_options(tmp_path, cube_arrays):
+    cube_scene(tmp_path / "scene.usda", cube_arrays, names=("A",))
+    result = run("process", tmp_path / "scene.usda", "--cache-dir", tmp_path / "c", "--report", tmp_path / "1.json")
+    assert result.exit_code == 0 and len(list((tmp_path / "c" / "payloads").rglob("*.usdc"))) == 1
+    result = run("process", tmp_path / "scene.usda", "--cache-dir", tmp_path / "c", "--report", tmp_path / "2.json")
+    assert result.stdout.startswith("cached  /World/A")
+    run("process", tmp_path / "scene.usda", "--no-cache", "--report", tmp_path / "3.json")
+    caches = [json.loads((tmp_path / f"{n}.json").read_text())["prims"][0]["cache"] for n in (1, 2, 3)]
+    assert caches == ["miss", "hit", "off"]
