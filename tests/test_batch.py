@@ -252,6 +252,63 @@ def test_jobs_2_never_reruns_the_callers_module(tmp_path, cube_arrays, how):
     assert not (tmp_path / "host-started").exists()
 
 
+EMBEDDING_HOST = r"""
+#include <Python.h>
+#include <stdio.h>
+/* A minimal DCC: Python embedded in another program, so sys.executable is this program. */
+int main(int argc, char **argv) {
+    FILE *log = fopen(getenv("HOST_LOG"), "a");
+    fprintf(log, "started with %d arguments\n", argc);
+    fclose(log);
+    if (argc != 2) return 4;  /* started as a worker: never */
+    PyConfig config;
+    PyConfig_InitPythonConfig(&config);
+    PyConfig_SetBytesString(&config, &config.program_name, argv[0]);
+    PyStatus status = Py_InitializeFromConfig(&config);
+    PyConfig_Clear(&config);
+    if (PyStatus_Exception(status)) return 2;
+    FILE *script = fopen(argv[1], "r");
+    int failed = PyRun_SimpleFile(script, argv[1]);
+    fclose(script);
+    return Py_FinalizeEx() < 0 ? 3 : failed;
+}
+"""
+
+
+def test_jobs_2_from_a_real_embedded_interpreter(tmp_path, cube_arrays):
+    """Python embedded in a compiled host program (as in Maya or Houdini): the workers run a real Python."""
+    import shutil
+    import sysconfig
+
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    include, libdir = sysconfig.get_config_var("INCLUDEPY"), sysconfig.get_config_var("LIBDIR")
+    if not (compiler and sysconfig.get_config_var("Py_ENABLE_SHARED") and include and
+            (Path(include) / "Python.h").exists()):
+        pytest.skip("needs a C compiler and a shared libpython with its headers")
+    (tmp_path / "host.c").write_text(EMBEDDING_HOST)
+    host = tmp_path / "dcc"
+    subprocess.run([compiler, str(tmp_path / "host.c"), f"-I{include}", f"-L{libdir}",
+                    f"-lpython{sysconfig.get_config_var('VERSION')}", f"-Wl,-rpath,{libdir}", "-o", str(host)],
+                   check=True, timeout=120)
+    cube_scene(tmp_path / "scene.usda", cube_arrays)
+    (tmp_path / "tool.py").write_text(textwrap.dedent(f"""
+        import sys
+        assert sys.executable == {str(host)!r}, sys.executable
+        import usdfrac
+        report = usdfrac.process({str(tmp_path / 'scene.usda')!r}, jobs=2, cache=False)
+        print("RESULT", report.exit_code, [p.status for p in report.prims])
+    """))
+    env = python_env()
+    site = [path for path in sys.path if path.endswith("site-packages")]
+    env["PYTHONPATH"] = os.pathsep.join([env["PYTHONPATH"], *site])
+    env["HOST_LOG"] = str(tmp_path / "host.log")
+    done = subprocess.run([str(host), str(tmp_path / "tool.py")], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "RESULT 0 ['done', 'done']"
+    assert (tmp_path / "host.log").read_text() == "started with 2 arguments\n"  # only by us, never as a worker
+
+
 def test_worker_python_is_a_python(monkeypatch, tmp_path):
     assert Path(pipeline.worker_python()).name.startswith("python")
     monkeypatch.setattr(sys, "executable", str(tmp_path / "maya"))
