@@ -177,9 +177,16 @@ def store(cache_dir: Path, key: str, payload: Path, *, pieces: int, groups: int,
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         _atomic_copy(payload, target)
-        _atomic_write(record_path, json.dumps(record, sort_keys=True))
+        _atomic_write(record_path, json.dumps(record, sort_keys=True, default=_plain))
     except OSError as error:
         log.warning("could not store %s in the cache %s: %s", payload.name, cache_dir, error)
+
+
+def _plain(value):
+    """numpy scalars (counts from the stages) as the Python numbers they hold."""
+    if hasattr(value, "item"):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
 
 
 def restore(entry: Entry, target: Path) -> None:
