@@ -46,6 +46,6 @@ def test_output_adds_no_issue_to_the_input(scenes):
 def test_payloads_alone_are_clean(scenes):
     folder, _, _ = scenes
     payloads = sorted((folder / "props.fractured_payloads").iterdir())
-    assert len(payloads) == 4
+    assert len(payloads) == 8  # per prop: one seed payload and the intact one
     for payload in payloads:
         assert findings(payload, folder) == set(), payload.name

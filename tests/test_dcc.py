@@ -257,8 +257,8 @@ def test_select_refuses_unknown_variants_and_input_layers(processed):
 
 
 def test_an_in_memory_stage_gets_a_layer_to_sublayer(tmp_path, cube_arrays):
-    """As in a Houdini Python LOP: the stage lives in memory; the written layer holds the variant sets and
-    payloads only, and sublayered into that stage it fractures the prop there."""
+    """As in a Houdini Python LOP: the stage lives in memory; the written layer sublayers a snapshot of it
+    (what was fractured), and sublayered into that stage it fractures the prop there."""
     points, triangles = cube_arrays
     stage = new_stage()
     tag_prim(UsdGeom.Xform.Define(stage, "/World/Crate").GetPrim(), cellCount=6, groupCount=2, seeds=[0])
@@ -266,7 +266,7 @@ def test_an_in_memory_stage_gets_a_layer_to_sublayer(tmp_path, cube_arrays):
     report = usdfrac.process(stage, output=tmp_path / "crate.fracture.usda")
     assert report.exit_code == EXIT_OK
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "crate.fracture.usda"))
-    assert not layer.subLayerPaths  # no path to an anonymous layer that nothing could open
+    assert list(layer.subLayerPaths) == ["./crate.fracture_source.usda"]  # never an anon: path nothing could open
     stage.GetRootLayer().subLayerPaths.append(layer.identifier)
     prim = stage.GetPrimAtPath("/World/Crate")
     prim.GetVariantSets().SetSelection("fracture", "seed_0")

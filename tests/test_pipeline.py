@@ -31,7 +31,7 @@ def processed(tmp_path_factory):
     """The four sample props, fractured once for the tests that only read the result."""
     folder = tmp_path_factory.mktemp("props")
     scene = build_props(folder)
-    report = usdfrac.process(scene)
+    report = usdfrac.process(scene, cache=False)  # other modules may have cached the same props this session
     return folder, scene, report
 
 
@@ -113,7 +113,9 @@ def test_rerun_is_byte_identical_cached_and_jobs_independent(tmp_path):
     second = usdfrac.process(scene)
     assert [r.status for r in second.prims] == ["cached"] * 4
     assert folder_bytes(tmp_path) == snapshot
-    assert second.to_json(timings=False).replace("cached", "done") == first.to_json(timings=False)
+    assert [r.cache for r in first.prims] == ["miss"] * 4 and [r.cache for r in second.prims] == ["hit"] * 4
+    assert (second.to_json(timings=False).replace('"cached"', '"done"').replace('"hit"', '"miss"')
+            == first.to_json(timings=False))
     forced = usdfrac.process(scene, force=True, jobs=2)
     assert [r.status for r in forced.prims] == ["done"] * 4
     assert folder_bytes(tmp_path) == snapshot

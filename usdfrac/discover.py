@@ -13,6 +13,7 @@ import logging
 import math
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade
@@ -132,7 +133,7 @@ def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
         if not is_tagged(prim):
             continue
         path = str(prim.GetPath())
-        problem = _untaggable(prim)
+        problem = untaggable(prim)
         if problem:
             issues.append(Issue(ERROR, problem[0], path, problem[1]))
         else:
@@ -140,7 +141,8 @@ def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
     return prims, issues
 
 
-def _untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
+def untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
+    """(issue code, message) when a tag on `prim` cannot be fractured, else None."""
     if prim.IsA(UsdGeom.Mesh):
         return ("tagged-mesh", f"is a Mesh; tag its parent Xform ({prim.GetParent().GetPath()}) "
                 "or the model root instead, so all its meshes fracture as one solid")
@@ -205,9 +207,10 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
             problems.append(f"{attr_path(name)} = {value!r} is not one of {', '.join(ALLOWED_TOKENS[name])}")
         return value
 
+    reported = len(problems)
     cell_count = integer("usdfrac:cellCount", 1, MAX_CELLS)
     group_count = integer("usdfrac:groupCount", 1, MAX_CELLS)
-    if group_count > cell_count:
+    if len(problems) == reported and group_count > cell_count:  # both in range: else one message says it
         problems.append(f"{attr_path('usdfrac:groupCount')} = {group_count} is more than "
                         f"usdfrac:cellCount = {cell_count}")
     if seeds is None:
@@ -453,3 +456,34 @@ def _exterior_material(stage: Usd.Stage, meshes: list[SourceMesh], prim: str) ->
                                   f"its meshes use {len(distinct)} materials; fragments' exterior faces all get "
                                   f"{distinct[0]}")
     return (distinct[0] if distinct else None), None
+
+
+@dataclass(frozen=True)
+class OpenedScene:
+    """A scene to fracture, and what its output can sublayer."""
+
+    stage: Usd.Stage
+    path: str | None  # the root layer's file; None when it is anonymous
+    in_memory: bool  # anonymous or with unsaved edits: fractured as it is in memory
+    files: tuple[str, ...]  # the other layers' files, sorted
+
+
+def open_scene(scene) -> OpenedScene:
+    """Open a path, or take an open stage. Unsaved edits outside the root layer (a sublayer, an
+    anonymous layer, the session layer) could not be carried to the output: InputError saying so."""
+    if not isinstance(scene, Usd.Stage) and not Path(scene).exists():
+        raise InputError(f"{scene}: no such file")
+    stage = scene if isinstance(scene, Usd.Stage) else open_stage(str(scene))
+    root, session = stage.GetRootLayer(), stage.GetSessionLayer()
+    if session and not session.empty:
+        raise InputError("the stage's session layer holds edits, which the output cannot carry (it sublayers the "
+                         "root layer): move them into the root layer, or clear the session layer")
+    others = [layer for layer in stage.GetUsedLayers() if layer not in (root, session)]
+    unsaved = sorted(layer.identifier for layer in others if layer.dirty or layer.anonymous)
+    if unsaved:
+        one = len(unsaved) == 1
+        raise InputError(f"{', '.join(unsaved)} {'has' if one else 'have'} unsaved edits or no file on disk, so the "
+                         f"output could not reproduce what was fractured: save {'it' if one else 'them'} first "
+                         "(layer.Save())")
+    files = sorted(layer.realPath for layer in others if layer.realPath and Path(layer.realPath).is_file())
+    return OpenedScene(stage, None if root.anonymous else root.realPath, root.anonymous or root.dirty, tuple(files))
