@@ -1,0 +1,310 @@
+"""Load usdfrac's output into NVIDIA Newton 1.8 (CPU, through Warp) and simulate it: plain functions for the sim tests.
+
+What Newton's USD importer (`ModelBuilder.add_usd`) does with the output, and what these helpers do about it:
+
+- It reads the rigid bodies with their authored mass, centre of mass and inertia, the hull colliders and the
+  PhysicsScene's gravity. It converts no units: it warns on `metersPerUnit != 1` and simulates in stage units
+  (centimetres for the samples). That is consistent because usdfrac authors gravity, masses and break limits in
+  stage units too; thresholds given in metres are converted here with the stage's metersPerUnit.
+- It imports `PhysicsFixedJoint` but has no breakForce or breakTorque: its joints never break. `simulate` breaks
+  a bond itself (turns its joint off) once the constraint wrench the solver applied to it passes the authored limit.
+- Joint graphs: under a `PhysicsArticulationRootAPI` it refuses a bond graph with a cycle ("Joint graph contains
+  a cycle") unless the joints carry `physics:excludeFromArticulation = true`. Without an articulation root (as
+  usdfrac authors it) the joints become orphans that `finalize` refuses ("joint(s) not belonging to any
+  articulation"), and with the default Z-up builder their parent frames get the Y-up correction twice. So the
+  bonds are not imported: `load_prop` builds them with Newton's Python API (`add_joint_fixed`) from the authored
+  joints — body0, body1, localPos/localRot, breakForce, breakTorque read from the file — between the fragments the
+  importer gave free joints, and the model keeps the stage's own up axis (`apply_up_axis_from_stage`).
+- Solver: XPBD. It integrates free rigid bodies in maximal coordinates, so fixed joints that close loops among
+  them (the mug's and the creature's bond graphs have cycles) are plain constraints; `Model.joint_enabled` turns a
+  joint off mid-run; and it accumulates the constraint impulse of every joint. (Featherstone simulates trees only;
+  SemiImplicit's penalty joints and contacts need far smaller steps; MuJoCo needs the mujoco packages and its welds
+  are soft.) Its public report, `ObservableKind.BODY_PARENT_F`, sums those impulses per child body; a fragment is
+  the child of several bonds, so `bond_wrenches` reads the per-joint impulses before that sum (see there).
+"""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+VARIANT_SET = "fracture"
+# XPBD relaxation of joint corrections: each fragment has several bonds whose corrections add up in one iteration
+# (Jacobi), so Newton's defaults (0.7, 0.4) overshoot and diverge on the mug; these settle every sample.
+JOINT_LINEAR_RELAXATION, JOINT_ANGULAR_RELAXATION = 0.3, 0.2
+
+
+def open_variant(scene: str, prim_path: str, variant: str):
+    """The scene with `variant` selected on `prim_path` (in the session layer: no file changes) and every other
+    prop with a fracture variant set deactivated, so that one prop is simulated at a time."""
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(scene))
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for prim in stage.Traverse():
+            if prim.GetVariantSets().HasVariantSet(VARIANT_SET) and prim.GetPath() != prim_path:
+                prim.SetActive(False)
+        stage.GetPrimAtPath(prim_path).GetVariantSets().GetVariantSet(VARIANT_SET).SetVariantSelection(variant)
+    return stage
+
+
+@dataclass(frozen=True)
+class Bond:
+    """An authored breakable fixed joint, as the file says (lengths and forces in stage units)."""
+
+    path: str
+    body0: str
+    body1: str
+    pose0: tuple  # ((x, y, z), (qx, qy, qz, qw)): the joint frame in body0's frame
+    pose1: tuple  # the same in body1's frame
+    break_force: float
+    break_torque: float
+
+
+def read_bonds(stage, prim_path: str) -> list[Bond]:
+    from pxr import Usd, UsdPhysics
+
+    bonds = []
+    for prim in Usd.PrimRange(stage.GetPrimAtPath(prim_path)):
+        if not prim.IsA(UsdPhysics.FixedJoint):
+            continue
+        joint = UsdPhysics.FixedJoint(prim)
+        body0, body1 = (str(rel.GetTargets()[0]) for rel in (joint.GetBody0Rel(), joint.GetBody1Rel()))
+        poses = []
+        for position, rotation in ((joint.GetLocalPos0Attr(), joint.GetLocalRot0Attr()),
+                                   (joint.GetLocalPos1Attr(), joint.GetLocalRot1Attr())):
+            q = rotation.Get()
+            poses.append((tuple(position.Get()), (*q.GetImaginary(), q.GetReal())))
+        bonds.append(Bond(str(prim.GetPath()), body0, body1, poses[0], poses[1],
+                          float(joint.GetBreakForceAttr().Get()), float(joint.GetBreakTorqueAttr().Get())))
+    return bonds
+
+
+@dataclass
+class Prop:
+    """One prop's Newton model and what the tests read from it."""
+
+    model: object  # newton.Model, in stage units
+    bodies: np.ndarray  # the prop's rigid bodies: its fragments, or the intact object
+    corners: np.ndarray  # (len(bodies), 8, 3) each body's collider bounding-box corners, in its body frame
+    bonds: list[Bond]
+    bond_joints: np.ndarray  # (len(bonds),) the Newton joint of each bond
+    ball: int | None  # the ball's body, if any
+    meters_per_unit: float
+    gravity: np.ndarray  # as Newton read it from the PhysicsScene, stage units / s^2
+
+
+def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_density: float = 7800.0,
+              ball_speed: float = 5.0) -> tuple[Prop, object]:
+    """Import the prop at `prim_path` (its variant already selected) with Newton's USD importer, build its bonds
+    with Newton's API, stand it on a ground plane at its lowest collider point and, with `ball_radius` (stage
+    units), start a ball of `ball_density` (kg/m^3) just above its top centre moving down at `ball_speed` (m/s).
+    Returns the prop and its initial state."""
+    import newton
+    from pxr import UsdGeom, UsdPhysics
+
+    meters = UsdGeom.GetStageMetersPerUnit(stage)
+    kilograms = UsdPhysics.GetStageKilogramsPerUnit(stage)
+    up = "XYZ".index(UsdGeom.GetStageUpAxis(stage))
+    builder = newton.ModelBuilder()
+    builder.rigid_gap = 0.01 / meters  # contact detection distance: 1 cm in any unit (Newton's default is 0.1 unit)
+    bonds = read_bonds(stage, prim_path)
+    builder.add_usd(stage, apply_up_axis_from_stage=True, ignore_paths=[bond.path for bond in bonds])
+    label_body = {label: b for b, label in enumerate(builder.body_label)}
+    bodies = np.array(sorted(b for label, b in label_body.items() if label == prim_path
+                             or label.startswith(prim_path + "/")))
+    lower, upper = _collider_bounds(stage, prim_path)
+    builder.add_ground_plane(height=float(lower[up]))
+    corners = np.stack([_body_corners(stage, builder.body_label[b]) for b in bodies])
+    # Bonded fragments do not collide while the bond holds (add_joint_fixed filters the pair, as PhysX does for
+    # jointed bodies); the bond graph may have cycles: each joint is a loop closure between two free bodies.
+    bond_joints = [builder.add_joint_fixed(label_body[bond.body0], label_body[bond.body1],
+                                           parent_xform=_transform(bond.pose0), child_xform=_transform(bond.pose1),
+                                           label=bond.path) for bond in bonds]
+    ball = None
+    if ball_radius is not None:
+        center = (lower + upper) / 2
+        center[up] = upper[up] + 1.05 * ball_radius
+        ball = builder.add_body(xform=wp.transform(wp.vec3(*center), wp.quat_identity()), label="ball")
+        density = ball_density * meters**3 / kilograms  # kg/m^3 -> stage mass unit / stage unit^3
+        builder.add_shape_sphere(ball, radius=ball_radius, cfg=newton.ModelBuilder.ShapeConfig(density=density))
+    model = builder.finalize(device="cpu")
+    state = model.state()
+    if ball is not None:
+        body_qd = state.body_qd.numpy()
+        body_qd[ball, up] = -ball_speed / meters
+        state.body_qd.assign(body_qd)
+    prop = Prop(model, bodies, corners, bonds, np.array(bond_joints, dtype=int), ball, meters,
+                np.asarray(model.gravity.numpy(), dtype=float).ravel()[:3])
+    return prop, state
+
+
+@wp.kernel
+def _joint_impulse_to_wrench(joint_impulse: wp.array[wp.spatial_vector], joint_enabled: wp.array[bool],
+                             joint_type: wp.array[int], joint_child: wp.array[int], dt: float,
+                             joint_wrench: wp.array[wp.spatial_vector]):
+    """Drop-in for XPBD's convert_joint_impulse_to_parent_f (same arguments) that keeps one wrench per joint
+    instead of summing them per child body."""
+    tid = wp.tid()
+    joint_wrench[tid] = joint_impulse[tid] * (1.0 / dt)
+
+
+@contextmanager
+def bond_wrenches(solver):
+    """Observables whose `body_parent_f` holds, per JOINT, the wrench XPBD applied through it in the last step
+    (world frame, torque about the child body's centre of mass), while the context is open.
+
+    SolverXPBD accumulates every joint's constraint impulse (`joint_impulse`, one per joint) and its only public
+    report, BODY_PARENT_F, sums them per child body with the kernel `convert_joint_impulse_to_parent_f`. Newton
+    has no per-joint report, so for the duration this swaps that kernel in `newton`'s XPBD module for one with
+    the same arguments that writes each joint's own wrench; the array is sized per joint. `test_sim` checks that
+    summing these per child gives exactly Newton's own BODY_PARENT_F."""
+    from newton._src.solvers.xpbd import solver_xpbd
+
+    observables = solver.observables(kinds={solver.ObservableKind.BODY_PARENT_F})
+    observables.body_parent_f = wp.zeros(solver.model.joint_count, dtype=wp.spatial_vector, device="cpu")
+    stock = solver_xpbd.convert_joint_impulse_to_parent_f
+    solver_xpbd.convert_joint_impulse_to_parent_f = _joint_impulse_to_wrench
+    try:
+        yield observables
+    finally:
+        solver_xpbd.convert_joint_impulse_to_parent_f = stock
+
+
+def make_solver(model, *, iterations: int = 16):
+    import newton
+
+    return newton.solvers.SolverXPBD(model, iterations=iterations, joint_linear_relaxation=JOINT_LINEAR_RELAXATION,
+                                     joint_angular_relaxation=JOINT_ANGULAR_RELAXATION)
+
+
+@dataclass
+class Run:
+    """What one simulation measured, in metres and seconds."""
+
+    max_displacement: float  # the farthest any collider bounding-box corner of a prop body got from its start
+    max_speed: float  # the largest speed of such a corner at any step
+    broken: list[str]  # bond paths, in the order they broke
+    peak_load: np.ndarray  # per bond: the largest max(|force| / breakForce, |torque| / breakTorque) while it held
+    wall_time: float  # wall-clock seconds of the stepping loop
+    final_displacement: np.ndarray  # per prop body: how far its centre of mass ended from where it started
+
+
+def simulate(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, iterations: int = 16) -> Run:
+    """Step XPBD for `seconds` and break a bond (turn its joint off) in the step after the wrench the solver
+    applied through it passes its authored breakForce or breakTorque (torque taken about the joint's anchor)."""
+    import newton
+
+    model = prop.model
+    solver = make_solver(model, iterations=iterations)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    following = model.state()
+    limits = np.array([[bond.break_force, bond.break_torque] for bond in prop.bonds]).reshape(-1, 2)
+    holding = np.ones(len(prop.bonds), dtype=bool)
+    peak = np.zeros(len(prop.bonds))
+    broken = []
+    body_q = state.body_q.numpy()
+    start, start_com = _corner_positions(prop, body_q), _com_positions(prop, body_q)
+    max_displacement = max_speed = 0.0
+    began = time.perf_counter()
+    with bond_wrenches(solver) as observables:
+        for _ in range(int(round(seconds / dt))):
+            state.clear_forces()
+            pipeline.collide(state, contacts)
+            solver.step(state, following, None, contacts, dt, observables=observables)
+            state, following = following, state
+            body_q, body_qd = state.body_q.numpy(), state.body_qd.numpy()
+            displacement = np.linalg.norm(_corner_positions(prop, body_q) - start, axis=-1).max()
+            max_displacement = max(max_displacement, float(displacement))
+            max_speed = max(max_speed, float(_corner_speeds(prop, body_q, body_qd).max()))
+            if not len(prop.bonds):
+                continue
+            wrench = observables.body_parent_f.numpy()[prop.bond_joints]
+            force, torque = _anchor_wrench(prop, body_q, wrench)
+            load = (np.stack([force, torque], axis=1) / limits).max(axis=1)
+            peak = np.where(holding, np.maximum(peak, load), peak)
+            breaking = holding & (load > 1.0)
+            if breaking.any():
+                holding &= ~breaking
+                broken += [prop.bonds[k].path for k in np.flatnonzero(breaking)]
+                enabled = model.joint_enabled.numpy()
+                enabled[prop.bond_joints[breaking]] = False
+                model.joint_enabled.assign(enabled)
+    wall = time.perf_counter() - began
+    final = np.linalg.norm(_com_positions(prop, state.body_q.numpy()) - start_com, axis=1)
+    m = prop.meters_per_unit
+    return Run(max_displacement * m, max_speed * m, broken, peak, wall, final * m)
+
+
+def _anchor_wrench(prop: Prop, body_q: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|force| and |torque about the joint's anchor| of per-joint wrenches given about the child's centre of mass."""
+    model = prop.model
+    child = model.joint_child.numpy()[prop.bond_joints]
+    pose = body_q[child]
+    anchor_local = model.joint_X_c.numpy()[prop.bond_joints][:, :3]
+    anchor = pose[:, :3] + _rotate(pose[:, 3:], anchor_local[:, None, :])[:, 0]
+    com = pose[:, :3] + _rotate(pose[:, 3:], model.body_com.numpy()[child][:, None, :])[:, 0]
+    force, torque = wrench[:, :3], wrench[:, 3:]
+    torque_at_anchor = torque + np.cross(com - anchor, force)
+    return np.linalg.norm(force, axis=1), np.linalg.norm(torque_at_anchor, axis=1)
+
+
+def _collider_points(stage, root, *, relative_to=None) -> np.ndarray:
+    """All points of the collider meshes under `root`, in world space or in `relative_to`'s frame."""
+    from pxr import Usd, UsdGeom, UsdPhysics
+
+    cache = UsdGeom.XformCache()
+    points = []
+    for prim in Usd.PrimRange(root):
+        if prim.HasAPI(UsdPhysics.CollisionAPI) and prim.IsA(UsdGeom.Mesh):
+            local = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(), dtype=np.float64)
+            matrix = (cache.ComputeRelativeTransform(prim, relative_to)[0] if relative_to is not None
+                      else cache.GetLocalToWorldTransform(prim))
+            matrix = np.asarray(matrix, dtype=np.float64)  # row vectors: p' = p M
+            points.append(local @ matrix[:3, :3] + matrix[3, :3])
+    return np.concatenate(points)
+
+
+def _collider_bounds(stage, prim_path: str) -> tuple[np.ndarray, np.ndarray]:
+    points = _collider_points(stage, stage.GetPrimAtPath(prim_path))
+    return points.min(axis=0), points.max(axis=0)
+
+
+def _body_corners(stage, body_path: str) -> np.ndarray:
+    """The 8 corners of the body's colliders' bounding box, in the body's frame."""
+    body = stage.GetPrimAtPath(body_path)
+    points = _collider_points(stage, body, relative_to=body)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return np.array([[(lo, hi)[i >> k & 1][k] for k in range(3)] for i in range(8)])
+
+
+def _rotate(quaternions: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Rotate (n, m, 3) vectors by (n, 4) quaternions (x, y, z, w)."""
+    q, w = quaternions[:, None, :3], quaternions[:, None, 3:]
+    t = 2 * np.cross(q, vectors)
+    return vectors + w * t + np.cross(q, t)
+
+
+def _corner_positions(prop: Prop, body_q: np.ndarray) -> np.ndarray:
+    pose = body_q[prop.bodies]
+    return pose[:, None, :3] + _rotate(pose[:, 3:], prop.corners)
+
+
+def _com_positions(prop: Prop, body_q: np.ndarray) -> np.ndarray:
+    pose = body_q[prop.bodies]
+    return pose[:, :3] + _rotate(pose[:, 3:], prop.model.body_com.numpy()[prop.bodies][:, None, :])[:, 0]
+
+
+def _corner_speeds(prop: Prop, body_q: np.ndarray, body_qd: np.ndarray) -> np.ndarray:
+    """Speeds of the bounding-box corners; body_qd is (velocity of the centre of mass, angular velocity), world."""
+    velocity, omega = body_qd[prop.bodies, None, :3], body_qd[prop.bodies, None, 3:]
+    arm = _corner_positions(prop, body_q) - _com_positions(prop, body_q)[:, None, :]
+    return np.linalg.norm(velocity + np.cross(omega, arm), axis=-1)
+
+
+def _transform(pose: tuple):
+    return wp.transform(wp.vec3(*pose[0]), wp.quat(*pose[1]))

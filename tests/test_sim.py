@@ -1,0 +1,138 @@
+"""The output in a real physics engine: NVIDIA Newton 1.8 on CPU (through Warp) loads every fractured sample prop.
+
+Each seed variant, with its bond joints, on a ground plane under the authored PhysicsScene, stands whole and still
+for 1 s; so does the intact variant; a heavy ball dropped on a prop breaks bonds through their authored break
+limits. Newton imports fixed joints but ignores physics:breakForce and physics:breakTorque, so the harness
+(tests/sim_helpers.py) breaks a bond itself when the constraint wrench the solver applied to it passes the limit
+read from the file. Needs the `sim` extra, which `make test` installs; skipped (with the reason) without it.
+"""
+import numpy as np
+import pytest
+
+pytest.importorskip("newton", reason="NVIDIA Newton is not installed: pip install -e '.[sim]' (make test does)")
+
+import usd_helpers  # noqa: F401,E402  (puts samples/ on sys.path)
+import sim_helpers  # noqa: E402
+
+PROPS = ("Hourglass", "Table", "Mug", "Creature")
+SEEDS = (0, 1)
+REST_SECONDS = 1.0
+MAX_REST_DISPLACEMENT = 1e-3  # m: no fragment moves more than 1 mm
+MAX_REST_SPEED = 0.05  # m/s
+BALL_SECONDS = 0.25
+BALL_SPEED = 5.0  # m/s at release, just above the prop: a drop from about 1.3 m
+BALL_DENSITY = 7800.0  # kg/m^3, steel
+BALL_MAX_RADIUS = 0.06  # m
+
+
+@pytest.fixture(scope="module")
+def fractured(tmp_path_factory):
+    """The sample props as `make demo` builds them, fractured with seeds 0 and 1 and a PhysicsScene."""
+    import usdfrac
+    from build_samples import build_scene
+
+    folder = tmp_path_factory.mktemp("sim")
+    scene = build_scene(folder / "props.usda", seeds=SEEDS)
+    output = folder / "props.fractured.usda"
+    report = usdfrac.process(str(scene), output=str(output), physics_scene=True)
+    assert report.exit_code == 0, [(p.prim, p.issues) for p in report.prims]
+    return output
+
+
+def load(fractured, name, variant, **ball):
+    stage = sim_helpers.open_variant(fractured, f"/World/{name}", variant)
+    prop, state = sim_helpers.load_prop(stage, f"/World/{name}", **ball)
+    # The PhysicsScene's Earth gravity, in the stage's centimetres, reached Newton (without it: 9.81 cm/s^2).
+    np.testing.assert_allclose(prop.gravity, [0, -9.81 / prop.meters_per_unit, 0], rtol=1e-6)
+    return prop, state
+
+
+def assert_rests(run, label, record_property):
+    record_property("max_displacement_m", run.max_displacement)
+    record_property("max_speed_m_s", run.max_speed)
+    record_property("sim_wall_s", run.wall_time)
+    print(f"{label}: max displacement {run.max_displacement * 1e3:.3f} mm, max speed {run.max_speed:.4f} m/s, "
+          f"peak bond load {run.peak_load.max(initial=0):.3f} of its limit, {run.wall_time:.1f} s")
+    assert run.max_displacement < MAX_REST_DISPLACEMENT, label
+    assert run.max_speed < MAX_REST_SPEED, label
+    assert not run.broken, f"{label}: bonds broke at rest: {run.broken}"
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("name", PROPS)
+def test_seed_variant_stands_whole_at_rest(fractured, name, seed, record_property):
+    prop, state = load(fractured, name, f"seed_{seed}")
+    assert len(prop.bodies) >= 2 and len(prop.bonds) >= len(prop.bodies) - 1  # every fragment is bonded
+    assert_rests(sim_helpers.simulate(prop, state, REST_SECONDS), f"{name} seed_{seed}", record_property)
+
+
+@pytest.mark.parametrize("name", PROPS)
+def test_intact_variant_rests(fractured, name, record_property):
+    prop, state = load(fractured, name, "intact")
+    assert len(prop.bodies) == 1 and not prop.bonds  # the tagged prim itself is the one rigid body
+    assert_rests(sim_helpers.simulate(prop, state, REST_SECONDS), f"{name} intact", record_property)
+
+
+def ball_radius(fractured, name):
+    """Half the prop's narrower horizontal extent, at most 6 cm: a ball that lands on the prop (it does not fit in
+    the mug), of 4-7 kg in steel."""
+    from pxr import UsdGeom
+
+    stage = sim_helpers.open_variant(fractured, f"/World/{name}", "intact")
+    lower, upper = sim_helpers._collider_bounds(stage, f"/World/{name}")
+    meters = UsdGeom.GetStageMetersPerUnit(stage)
+    return min(float(np.min((upper - lower)[[0, 2]]) / 2), BALL_MAX_RADIUS / meters)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("name", PROPS)
+def test_heavy_ball_breaks_bonds_at_their_authored_limits(fractured, name, seed, record_property):
+    prop, state = load(fractured, name, f"seed_{seed}", ball_radius=ball_radius(fractured, name),
+                       ball_density=BALL_DENSITY, ball_speed=BALL_SPEED)
+    run = sim_helpers.simulate(prop, state, BALL_SECONDS)
+    record_property("bonds_broken", len(run.broken))
+    record_property("sim_wall_s", run.wall_time)
+    print(f"{name} seed_{seed}: ball of {prop.model.body_mass.numpy()[prop.ball]:.2f} kg broke {len(run.broken)} "
+          f"of {len(prop.bonds)} bonds, {run.wall_time:.1f} s")
+    assert run.broken, f"{name} seed_{seed}: no bond broke (peak load {run.peak_load.max():.3f} of the limit)"
+    assert run.final_displacement.max() > MAX_REST_DISPLACEMENT  # fragments came apart
+
+
+def test_bonds_as_strong_as_the_ball_hold(fractured):
+    """The same drop on the mug (a cyclic bond graph) with every authored limit raised 1000-fold breaks nothing:
+    bonds break because the solver's wrench passed the limit read from the file, not because they were struck."""
+    name = "Mug"
+    prop, state = load(fractured, name, "seed_0", ball_radius=ball_radius(fractured, name),
+                       ball_density=BALL_DENSITY, ball_speed=BALL_SPEED)
+    prop.bonds = [sim_helpers.Bond(b.path, b.body0, b.body1, b.pose0, b.pose1, b.break_force * 1e3,
+                                   b.break_torque * 1e3) for b in prop.bonds]
+    run = sim_helpers.simulate(prop, state, BALL_SECONDS)
+    assert not run.broken and 0 < run.peak_load.max() < 1
+
+
+def test_bond_wrenches_are_newtons_own_report_per_joint(fractured):
+    """The per-joint wrenches `bond_wrenches` reads, summed per child body, equal XPBD's public BODY_PARENT_F."""
+    import newton
+
+    prop, state = load(fractured, "Mug", "seed_0", ball_radius=ball_radius(fractured, "Mug"),
+                       ball_density=BALL_DENSITY, ball_speed=BALL_SPEED)
+    model = prop.model
+    solver = sim_helpers.make_solver(model)
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    after = [model.state(), model.state()]
+    for _ in range(30):  # until the ball loads the bonds
+        pipeline.collide(state, contacts)
+        solver.step(state, after[0], None, contacts, 1 / 1200)
+        state, after[0] = after[0], state
+    pipeline.collide(state, contacts)
+    public = solver.observables(kinds={solver.ObservableKind.BODY_PARENT_F})
+    solver.step(state, after[0], None, contacts, 1 / 1200, observables=public)
+    with sim_helpers.bond_wrenches(solver) as per_joint:
+        solver.step(state, after[1], None, contacts, 1 / 1200, observables=per_joint)
+    np.testing.assert_array_equal(after[0].body_q.numpy(), after[1].body_q.numpy())
+    summed = np.zeros((model.body_count, 6))
+    np.add.at(summed, model.joint_child.numpy(), per_joint.body_parent_f.numpy())
+    expected = public.body_parent_f.numpy()
+    assert np.abs(expected[prop.bodies]).max() > 0
+    np.testing.assert_allclose(summed, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
