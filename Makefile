@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed $(wildcard training/pyproject.toml)
-	$(PIP) install -q -e '.[dev]'
+	$(PIP) install -q -e '.[dev,sim]'
 	if [ -f training/pyproject.toml ]; then $(PIP) install -q -e training; fi
 	touch $@
 

@@ -120,16 +120,24 @@ def test_bond_wrenches_are_newtons_own_report_per_joint(fractured):
     solver = sim_helpers.make_solver(model)
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
-    after = [model.state(), model.state()]
+    following = model.state()
     for _ in range(30):  # until the ball loads the bonds
         pipeline.collide(state, contacts)
-        solver.step(state, after[0], None, contacts, 1 / 1200)
-        state, after[0] = after[0], state
-    pipeline.collide(state, contacts)
+        solver.step(state, following, None, contacts, 1 / 1200)
+        state, following = following, state
     public = solver.observables(kinds={solver.ObservableKind.BODY_PARENT_F})
-    solver.step(state, after[0], None, contacts, 1 / 1200, observables=public)
-    with sim_helpers.bond_wrenches(solver) as per_joint:
-        solver.step(state, after[1], None, contacts, 1 / 1200, observables=per_joint)
+    after = []
+    for reading in (None, sim_helpers.bond_wrenches(solver)):  # the same step twice, from copies of one state
+        before, result = model.state(), model.state()
+        before.body_q.assign(state.body_q)
+        before.body_qd.assign(state.body_qd)
+        pipeline.collide(before, contacts)
+        if reading is None:
+            solver.step(before, result, None, contacts, 1 / 1200, observables=public)
+        else:
+            with reading as per_joint:
+                solver.step(before, result, None, contacts, 1 / 1200, observables=per_joint)
+        after.append(result)
     np.testing.assert_array_equal(after[0].body_q.numpy(), after[1].body_q.numpy())
     summed = np.zeros((model.body_count, 6))
     np.add.at(summed, model.joint_child.numpy(), per_joint.body_parent_f.numpy())
