@@ -144,3 +144,40 @@ def test_bond_wrenches_are_newtons_own_report_per_joint(fractured):
     expected = public.body_parent_f.numpy()
     assert np.abs(expected[prop.bodies]).max() > 0
     np.testing.assert_allclose(summed, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+
+
+def test_newtons_usd_importer_and_the_authored_bonds(fractured):
+    """What Newton 1.8's own USD import does with the mug's bonds (a graph with cycles), as the README states it;
+    the first point is why the harness builds the bonds with Newton's API instead."""
+    import newton
+    from newton import JointType
+    from pxr import Usd, UsdPhysics
+
+    prim = "/World/Mug"
+    stage = sim_helpers.open_variant(fractured, prim, "seed_0")
+    bonds = sim_helpers.read_bonds(stage, prim)
+    assert len(bonds) >= 8  # 8 fragments, so the graph has cycles
+    # As authored (no articulation root): the bonds import as orphan joints, which finalize refuses.
+    builder = newton.ModelBuilder()
+    builder.add_usd(stage, apply_up_axis_from_stage=True)
+    with pytest.raises(ValueError, match="not belonging to any articulation"):
+        builder.finalize(device="cpu")
+    # Under a PhysicsArticulationRootAPI, excludeFromArticulation = true (as authored) keeps the bonds out of the
+    # articulation tree: every fragment gets a free joint and the bonds become loop joints at the authored frames.
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        UsdPhysics.ArticulationRootAPI.Apply(stage.GetPrimAtPath(f"{prim}/Fracture"))
+    builder = newton.ModelBuilder()
+    builder.add_usd(stage, apply_up_axis_from_stage=True)
+    model = builder.finalize(device="cpu")
+    types = model.joint_type.numpy()
+    fixed = np.flatnonzero(types == JointType.FIXED)
+    assert len(fixed) == len(bonds) and np.count_nonzero(types == JointType.FREE) == 8
+    frames = {builder.joint_label[j]: model.joint_X_p.numpy()[j][:3] for j in fixed}
+    for bond in bonds:
+        np.testing.assert_allclose(frames[bond.path], bond.pose0[0], atol=1e-4)
+    # Without excludeFromArticulation the cyclic graph is refused.
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for bond in bonds:
+            UsdPhysics.Joint(stage.GetPrimAtPath(bond.path)).GetExcludeFromArticulationAttr().Set(False)
+    with pytest.raises(ValueError, match="cycle"):
+        newton.ModelBuilder().add_usd(stage, apply_up_axis_from_stage=True)
