@@ -110,13 +110,13 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     kilograms = UsdPhysics.GetStageKilogramsPerUnit(stage)
     up = "XYZ".index(UsdGeom.GetStageUpAxis(stage))
     builder = newton.ModelBuilder()
-    builder.rigid_gap = 0.01 / meters  # contact detection distance: 1 cm in any unit (Newton's default is 0.1 unit)
+    builder.rigid_gap = 0.01 / meters  # contact detection distance: 1 cm (Newton's default 0.1 is meant in metres)
     bonds = read_bonds(stage, prim_path)
     builder.add_usd(stage, apply_up_axis_from_stage=True, ignore_paths=[bond.path for bond in bonds])
     label_body = {label: b for b, label in enumerate(builder.body_label)}
     bodies = np.array(sorted(b for label, b in label_body.items() if label == prim_path
                              or label.startswith(prim_path + "/")))
-    lower, upper = _collider_bounds(stage, prim_path)
+    lower, upper = collider_bounds(stage, prim_path)
     builder.add_ground_plane(height=float(lower[up]))
     corners = np.stack([_body_corners(stage, builder.body_label[b]) for b in bodies])
     # Bonded fragments do not collide while the bond holds (add_joint_fixed filters the pair, as PhysX does for
@@ -253,7 +253,7 @@ def _anchor_wrench(prop: Prop, body_q: np.ndarray, wrench: np.ndarray) -> tuple[
     return np.linalg.norm(force, axis=1), np.linalg.norm(torque_at_anchor, axis=1)
 
 
-def _collider_points(stage, root, *, relative_to=None) -> np.ndarray:
+def _collider_points(root, *, relative_to=None) -> np.ndarray:
     """All points of the collider meshes under `root`, in world space or in `relative_to`'s frame."""
     from pxr import Usd, UsdGeom, UsdPhysics
 
@@ -269,15 +269,16 @@ def _collider_points(stage, root, *, relative_to=None) -> np.ndarray:
     return np.concatenate(points)
 
 
-def _collider_bounds(stage, prim_path: str) -> tuple[np.ndarray, np.ndarray]:
-    points = _collider_points(stage, stage.GetPrimAtPath(prim_path))
+def collider_bounds(stage, prim_path: str) -> tuple[np.ndarray, np.ndarray]:
+    """World-space lower and upper corners of the colliders under `prim_path`."""
+    points = _collider_points(stage.GetPrimAtPath(prim_path))
     return points.min(axis=0), points.max(axis=0)
 
 
 def _body_corners(stage, body_path: str) -> np.ndarray:
     """The 8 corners of the body's colliders' bounding box, in the body's frame."""
     body = stage.GetPrimAtPath(body_path)
-    points = _collider_points(stage, body, relative_to=body)
+    points = _collider_points(body, relative_to=body)
     lo, hi = points.min(axis=0), points.max(axis=0)
     return np.array([[(lo, hi)[i >> k & 1][k] for k in range(3)] for i in range(8)])
 

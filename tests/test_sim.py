@@ -79,7 +79,7 @@ def ball_radius(fractured, name):
     from pxr import UsdGeom
 
     stage = sim_helpers.open_variant(fractured, f"/World/{name}", "intact")
-    lower, upper = sim_helpers._collider_bounds(stage, f"/World/{name}")
+    lower, upper = sim_helpers.collider_bounds(stage, f"/World/{name}")
     meters = UsdGeom.GetStageMetersPerUnit(stage)
     return min(float(np.min((upper - lower)[[0, 2]]) / 2), BALL_MAX_RADIUS / meters)
 
