@@ -17,10 +17,11 @@ What Newton's USD importer (`ModelBuilder.add_usd`) does with the output, and wh
   importer gave free joints, and the model keeps the stage's own up axis (`apply_up_axis_from_stage`).
 - Solver: XPBD. It integrates free rigid bodies in maximal coordinates, so fixed joints that close loops among
   them (the mug's and the creature's bond graphs have cycles) are plain constraints; `Model.joint_enabled` turns a
-  joint off mid-run; and it accumulates the constraint impulse of every joint. (Featherstone simulates trees only;
-  SemiImplicit's penalty joints and contacts need far smaller steps; MuJoCo needs the mujoco packages and its welds
-  are soft.) Its public report, `ObservableKind.BODY_PARENT_F`, sums those impulses per child body; a fragment is
-  the child of several bonds, so `bond_wrenches` reads the per-joint impulses before that sum (see there).
+  joint off mid-run; and it accumulates the constraint impulse of every joint. (Featherstone works in reduced
+  coordinates, a tree with no loop closures, and does not support joint_enabled; SemiImplicit's joints and contacts
+  are explicit penalty springs that need steps small enough for their stiffness; MuJoCo needs newton[sim]'s mujoco
+  packages, not tried here.) Its public report, `ObservableKind.BODY_PARENT_F`, sums those impulses per child body;
+  a fragment is the child of several bonds, so `bond_wrenches` reads the per-joint impulses before that sum.
 """
 from __future__ import annotations
 
