@@ -61,8 +61,15 @@ def assert_rests(run, label, record_property):
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("name", PROPS)
 def test_seed_variant_stands_whole_at_rest(fractured, name, seed, record_property):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     prop, state = load(fractured, name, f"seed_{seed}")
-    assert len(prop.bodies) >= 2 and len(prop.bonds) >= len(prop.bodies) - 1  # every fragment is bonded
+    pairs = np.array([[prop.model.joint_parent.numpy()[j], prop.model.joint_child.numpy()[j]]
+                      for j in prop.bond_joints]).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(prop.model.body_count,) * 2)
+    labels = connected_components(graph, directed=False)[1]
+    assert len(prop.bodies) >= 2 and len(set(labels[prop.bodies])) == 1  # the bonds hold every fragment
     assert_rests(sim_helpers.simulate(prop, state, REST_SECONDS), f"{name} seed_{seed}", record_property)
 
 
