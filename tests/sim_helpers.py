@@ -120,8 +120,9 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     lower, upper = collider_bounds(stage, prim_path)
     builder.add_ground_plane(height=float(lower[up]))
     corners = np.stack([_body_corners(stage, builder.body_label[b]) for b in bodies])
-    # Bonded fragments do not collide while the bond holds (add_joint_fixed filters the pair, as PhysX does for
-    # jointed bodies); the bond graph may have cycles: each joint is a loop closure between two free bodies.
+    # Bonded fragments do not collide (add_joint_fixed filters the pair, as PhysX does for jointed bodies), so the
+    # bonds carry compression too; the filter is fixed at finalize, so a pair whose bond broke stays filtered.
+    # The bond graph may have cycles: each joint is a loop closure between two free bodies.
     bond_joints = [builder.add_joint_fixed(label_body[bond.body0], label_body[bond.body1],
                                            parent_xform=_transform(bond.pose0), child_xform=_transform(bond.pose1),
                                            label=bond.path) for bond in bonds]
