@@ -8,6 +8,7 @@ Authoring order is fixed, so the same collections give byte-identical files.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -17,6 +18,9 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, Vt
+
+from . import files
+from .report import sha256_file
 
 if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
     from .collection import GeometryCollection
@@ -36,25 +40,49 @@ def variant_name(seed: int) -> str:
     return f"seed_{seed}"
 
 
+PAYLOAD_HASH_CHARS = 32  # 128 bits of the prim path's sha256: no two prims of any scene share a payload name
+# Our payload names (payload_file_name; an `intact` payload has the same form): the only files in a payload
+# folder a run ever removes.
+PAYLOAD_NAME = re.compile(r"^[A-Za-z0-9_]+_[0-9a-f]{8,32}\.[A-Za-z0-9_]+\.usdc$")
+
+
 def payload_file_name(prim_path: str, seed: int) -> str:
-    """A file name from a prim path that cannot escape its folder: only [A-Za-z0-9_] from the path,
-    plus a short hash of the path so /A_B and /A/B do not collide."""
-    stem = re.sub(r"[^A-Za-z0-9_]+", "_", prim_path).strip("_")[:80] or "root"
-    digest = hashlib.sha256(prim_path.encode()).hexdigest()[:8]
+    """A file name from a prim path that cannot escape its folder: up to 64 of [A-Za-z0-9_] from the path
+    (for people), plus 128 bits of the path's hash (for uniqueness: /A_B and /A/B, or two long paths that
+    agree in their first 64 characters, never share a name)."""
+    stem = re.sub(r"[^A-Za-z0-9_]+", "_", prim_path).strip("_")[:64] or "root"
+    digest = hashlib.sha256(prim_path.encode()).hexdigest()[:PAYLOAD_HASH_CHARS]
     return f"{stem}_{digest}.{variant_name(seed)}.usdc"
 
 
-def atomic_export(layer: Sdf.Layer, path: Path) -> None:
-    """Export to a temporary file in the same folder, then rename: readers never see half a file."""
+def atomic_export(layer: Sdf.Layer, path: Path, *, text: bool | None = None) -> None:
+    """Export to a temporary file in the same folder, then rename: readers never see half a file.
+    `text` picks usda or usdc for a .usd file (USD writes .usd as binary by default). Any failure to write
+    (USD's Tf.ErrorException for a full disk included) is raised as an OSError."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    temporary = files.temporary_path(path)
     try:
-        if not layer.Export(str(temporary)):
-            raise OSError(f"USD could not write {temporary}")
+        _export(layer, temporary, path, text=text)
         os.replace(temporary, path)
     finally:
-        if temporary.exists():
-            temporary.unlink()
+        temporary.unlink(missing_ok=True)
+
+
+def _export(layer: Sdf.Layer, temporary: Path, path: Path, *, text: bool | None) -> None:
+    """layer.Export to `temporary` (which stands for `path`), failures raised as OSError naming `path`."""
+    args = {"format": "usda" if text else "usdc"} if text is not None and path.suffix == ".usd" else {}
+    try:
+        written = layer.Export(str(temporary), args=args)
+    except Exception as error:  # Tf.ErrorException: USD's own error type for failed writes
+        raise files.write_error(path, error) from error
+    if not written:
+        raise OSError(errno.EIO, "USD could not write it", str(path))
+
+
+def is_text_layer(path: Path) -> bool:
+    """Whether a layer file is text (usda): its first bytes are the `#usda` header."""
+    with open(path, "rb") as handle:
+        return handle.read(5) == b"#usda"
 
 
 @dataclass(frozen=True)
@@ -70,13 +98,66 @@ class PayloadInfo:
 def read_payload_record(path: Path) -> dict:
     """What an existing payload layer records ({"contentHash", "pieces", "groups"}), or {} if it
     is absent, unreadable or not ours: such a file is simply rebuilt."""
-    if not path.exists():
+    if not path.is_file():
         return {}
     try:
         layer = Sdf.Layer.OpenAsAnonymous(str(path))
+        record = (layer.customLayerData or {}).get("usdfrac", {}) if layer else {}
     except Exception:  # Tf errors from a corrupt file
         return {}
-    return dict((layer.customLayerData or {}).get("usdfrac", {})) if layer else {}
+    return dict(record) if isinstance(record, dict) else {}
+
+
+def verified_record(path: Path, sha256: str | None) -> dict | None:
+    """The cache record of an existing payload when the file can be trusted: its bytes have the `sha256`
+    that the output layer recorded when it last referenced it, and its record is ours and well formed
+    ({"contentHash": str, "pieces": int >= 1, "groups": int >= 1}). None otherwise, never an exception:
+    a damaged, replaced or unknown payload is a cache miss and is rebuilt."""
+    if not sha256:
+        return None
+    try:
+        if sha256_file(path) != sha256:
+            return None
+    except OSError:
+        return None
+    record = read_payload_record(path)
+    ok = (isinstance(record.get("contentHash"), str)
+          and all(type(record.get(key)) is int and record[key] >= 1 for key in ("pieces", "groups")))
+    return record if ok else None
+
+
+def recorded_payloads(output: Path) -> dict[str, str]:
+    """{real path of a payload: sha256} as the output layer at `output` recorded them when it was written;
+    {} if it is absent, unreadable or records none."""
+    if not output.is_file():
+        return {}
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(output))
+        recorded = ((layer.customLayerData or {}).get("usdfrac") or {}).get("payloadSha256") or {}
+    except Exception:  # Tf errors, or a customLayerData that is not ours
+        return {}
+    if not isinstance(recorded, dict):
+        return {}
+    return {str(files.real(output.parent / asset)): digest for asset, digest in recorded.items()
+            if isinstance(asset, str) and isinstance(digest, str)}
+
+
+def referenced_files(output: Path) -> set[Path]:
+    """Real paths of the files the layer at `output` references or payloads (its sublayers excluded);
+    empty if it is absent or unreadable."""
+    if not output.is_file():
+        return set()
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(output))
+        return _referenced(layer, output.parent)
+    except Exception:  # Tf errors from a corrupt file
+        return set()
+
+
+def _referenced(layer: Sdf.Layer, folder: Path) -> set[Path]:
+    sublayers = set(layer.subLayerPaths)
+    return {files.real(folder / asset) for asset in layer.GetCompositionAssetDependencies()
+            if asset not in sublayers}
 
 
 def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path, *, params: FractureParams,
@@ -214,6 +295,10 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
                 if material:
                     look = Sdf.CreatePrimInLayer(layer, looks.AppendChild(name))
                     look.referenceList.prependedItems.append(Sdf.Reference(primPath=material))
+    # The sha256 of every payload as written: the cache reuses a payload only if its bytes still match.
+    hashes = {asset: sha256_file(output.parent / asset) for asset in sorted(layer.GetCompositionAssetDependencies())
+              if asset not in layer.subLayerPaths}
+    layer.customLayerData = {**layer.customLayerData, "usdfrac": {"payloadSha256": hashes}}
     atomic_export(layer, output)
 
 
@@ -225,29 +310,88 @@ def _relative(target: str, folder: Path) -> str:
 
 def tag(scene: str, prim_path: str, *, cell_count: int | None = None, group_count: int | None = None,
         seeds: Sequence[int] | None = None, clustering: str | None = None, density: float | None = None,
-        output: str | None = None) -> str:
+        output: str | None = None, lock_timeout: float = files.LOCK_TIMEOUT) -> str:
     """Apply UsdFracFractureAPI to `prim_path` and author the given parameters.
 
-    Edits `scene`'s root layer in place (atomically), or with `output` writes a new layer that
-    sublayers it. Returns the path written. Values are checked when the scene is processed.
+    Edits `scene`'s root layer in place, or with `output` writes a new layer that sublayers it. Returns the
+    path written. In place, the file stays what it was: a symlink's target is written (the link stays), its
+    mode bits, hardlinks and text or binary format are kept (see files.replace_keeping_file), and an advisory
+    lock serialises concurrent edits, so none is lost. USD does not keep `#` comments when it rewrites a
+    layer: `-o` leaves the scene's bytes alone. Values are range-checked here only as far as USD can store
+    them; the rest is checked when the scene is processed. Raises InputError for a usage error and OSError
+    when the file cannot be written.
     """
-    from .discover import open_stage
     from .report import InputError
-    from .schema import SCHEMA_NAME
 
-    stage = open_stage(scene)
-    if not Sdf.Path.IsValidPathString(prim_path) or not stage.GetPrimAtPath(prim_path):
-        raise InputError(f"{scene} has no prim at {prim_path}")
-    root = stage.GetRootLayer()
+    _check_storable(cell_count=cell_count, group_count=group_count, seeds=seeds, density=density)
     if output:
         target = Path(output)
+        files.check_writable_format(target, "output")
+        stage = _open_for_tag(scene, prim_path)
+        files.check_writes({"output": target}, _stage_layer_files(stage))
+        root = stage.GetRootLayer()
         layer = Sdf.Layer.CreateAnonymous(target.name)
         layer.subLayerPaths.append(_relative(root.realPath, target.parent))
         for key in ("defaultPrim", "metersPerUnit", "upAxis"):
             if root.pseudoRoot.HasInfo(key):
                 layer.pseudoRoot.SetInfo(key, root.pseudoRoot.GetInfo(key))
-    else:
-        target, layer = Path(root.realPath), root
+        _author_tag(layer, prim_path, cell_count, group_count, seeds, clustering, density)
+        atomic_export(layer, target)  # a new layer, made from nothing it reads: no lock needed
+        return str(target)
+    target = files.real(scene)  # a symlink: edit the file it points to and keep the link
+    if target.suffix.lower() not in files.WRITABLE_FORMATS:
+        raise InputError(f"{scene}: USD cannot rewrite a {target.suffix} file in place; use -o to write the tag "
+                         "to a new layer that sublayers it")
+    files.check_regular_file(target)
+    with files.locked(target, timeout=lock_timeout, what="scene"):
+        files.sweep_temporaries(target.parent, targets=[target], locked=True)
+        stage = _open_for_tag(scene, prim_path)  # read under the lock: a concurrent tag's edit is kept
+        layer = stage.GetRootLayer()
+        _author_tag(layer, prim_path, cell_count, group_count, seeds, clustering, density)
+        temporary = files.temporary_path(target)
+        try:
+            _export(layer, temporary, target, text=is_text_layer(target))
+            files.replace_keeping_file(target, temporary)
+        finally:
+            temporary.unlink(missing_ok=True)
+    return str(target)
+
+
+INT32 = (-2**31, 2**31 - 1)
+
+
+def _check_storable(*, cell_count, group_count, seeds, density) -> None:
+    from .report import InputError
+
+    for name, value in (("--cells", cell_count), ("--groups", group_count), *(("--seeds", s) for s in seeds or ())):
+        if value is not None and not INT32[0] <= value <= INT32[1]:
+            raise InputError(f"{name} {value} does not fit a 32-bit integer, which USD stores")
+    if density is not None and not (np.isfinite(density) and abs(density) < np.finfo(np.float32).max):
+        raise InputError(f"--density {density} does not fit a 32-bit float, which USD stores")
+
+
+def _open_for_tag(scene: str, prim_path: str) -> Usd.Stage:
+    from .discover import open_stage
+    from .report import InputError
+
+    cached = Sdf.Layer.Find(str(scene))
+    if cached:  # opened before in this process: read what is on disk now
+        cached.Reload()
+    stage = open_stage(scene)
+    if not Sdf.Path.IsValidPathString(prim_path) or not stage.GetPrimAtPath(prim_path):
+        raise InputError(f"{scene} has no prim at {prim_path}")
+    return stage
+
+
+def _stage_layer_files(stage: Usd.Stage) -> list[str]:
+    from .discover import layer_files
+
+    return layer_files(stage)
+
+
+def _author_tag(layer: Sdf.Layer, prim_path: str, cell_count, group_count, seeds, clustering, density) -> None:
+    from .schema import SCHEMA_NAME
+
     # Sdf rather than Usd: the tag is an opinion in exactly this layer, registered schema or not.
     spec = layer.GetPrimAtPath(prim_path) or Sdf.CreatePrimInLayer(layer, prim_path)
     schemas = spec.GetInfo("apiSchemas")
@@ -262,5 +406,3 @@ def tag(scene: str, prim_path: str, *, cell_count: int | None = None, group_coun
         if value is not None:
             attribute = spec.attributes.get(name) or Sdf.AttributeSpec(spec, name, type_name)
             attribute.default = value
-    atomic_export(layer, target)
-    return str(target)

@@ -15,7 +15,8 @@ import traceback
 import click
 
 from . import author, discover, pipeline
-from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, InputError
+from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError
+from .workers import Interrupted, raise_interrupted
 
 
 def _seed_list(ctx, param, value):
@@ -27,18 +28,14 @@ def _seed_list(ctx, param, value):
         raise click.BadParameter(f"{value!r}: give comma-separated integers, e.g. 0,1,2") from None
     if not seeds:
         raise click.BadParameter("give at least one seed")
+    outside = [seed for seed in seeds if not 0 <= seed <= MAX_SEED]
+    if outside:
+        raise click.BadParameter(f"{outside[0]} is outside 0..{MAX_SEED} (seeds are stored as 32-bit integers)")
     return seeds
 
 
-class Interrupted(BaseException):
-    """SIGTERM or SIGINT: unwinds the run (so `finally` removes temporary files) past the
-    `except Exception` that keeps one prim's bug from stopping the others."""
-
-
-def _interrupt(number, frame):
-    # Not KeyboardInterrupt: Python re-kills itself with SIGINT at exit when one passed through
-    # code run by exec (as pxr and torch imports do), which would hide the exit code.
-    raise Interrupted(number)
+MAX_SEED = 2**31 - 1
+INT32 = click.IntRange(-2**31, 2**31 - 1)
 
 
 def _fail(message: str, code: int = EXIT_INPUT_ERROR):
@@ -74,13 +71,13 @@ def main(verbose: int) -> None:
 def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
-    previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
+    previous = {number: signal.signal(number, raise_interrupted) for number in (signal.SIGTERM, signal.SIGINT)
                 if signal.getsignal(number) in (signal.SIG_DFL, signal.default_int_handler)}
     try:
         report = pipeline.process(scene, output=output, seeds=seeds, dry_run=dry_run, jobs=jobs,
-                             time=time_code, force=force, strict=strict,
-                             memory_limit=None if max_memory is None else int(max_memory * 2**30),
-                             progress=progress)
+                                  time=time_code, force=force, strict=strict,
+                                  memory_limit=None if max_memory is None else int(max_memory * 2**30),
+                                  report_path=report_path, progress=progress)
     except InputError as error:
         _fail(str(error))
     except Interrupted as stop:
@@ -94,7 +91,10 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
     if report_path == "-":
         click.echo(report.to_json(), nl=False)
     elif report_path:
-        report.write(report_path)
+        try:
+            report.write(report_path)
+        except OSError as error:
+            report.issues.append(report.write_failed(report_path, error))
     summary_to_stderr = report_path == "-"
     for prim in report.prims:
         groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())
@@ -112,20 +112,25 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
 @main.command()
 @click.argument("scene", type=click.Path(exists=True, dir_okay=False))
 @click.argument("prim_path")
-@click.option("--cells", type=int, help="usdfrac:cellCount")
-@click.option("--groups", type=int, help="usdfrac:groupCount")
+@click.option("--cells", type=INT32, help="usdfrac:cellCount")
+@click.option("--groups", type=INT32, help="usdfrac:groupCount")
 @click.option("--seeds", callback=_seed_list, help="usdfrac:seeds, comma-separated")
 @click.option("--clustering", type=click.Choice(["neural", "kmeans", "voronoi"]), help="usdfrac:clustering")
 @click.option("--density", type=float, help="usdfrac:density in kg/m^3")
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="Write the tag to a new layer that sublayers SCENE (default: edit SCENE in place).")
 def tag(scene, prim_path, cells, groups, seeds, clustering, density, output):
-    """Apply UsdFracFractureAPI to PRIM_PATH in SCENE, with optional parameters."""
+    """Apply UsdFracFractureAPI to PRIM_PATH in SCENE, with optional parameters.
+
+    In place, the file keeps its mode, hardlinks, symlink and text or binary format, but USD drops its
+    `#` comments; -o leaves SCENE's bytes alone."""
     try:
         written = author.tag(scene, prim_path, cell_count=cells, group_count=groups, seeds=seeds,
-                          clustering=clustering, density=density, output=output)
+                             clustering=clustering, density=density, output=output)
     except InputError as error:
         _fail(str(error))
+    except OSError as error:  # a full disk, a read-only folder: the file is as it was
+        _fail(f"[write-failed] {error}; {scene} is unchanged", EXIT_PRIM_FAILED)
     click.echo(f"tagged {prim_path} in {written}")
 
 

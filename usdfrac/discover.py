@@ -11,12 +11,16 @@ import functools
 import json
 import logging
 import math
+import os
+import re
 from dataclasses import dataclass
 from importlib import resources
+from typing import Callable
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
+from . import files
 from .report import ERROR, WARNING, InputError, Issue, PrimError
 from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME
 
@@ -24,6 +28,7 @@ log = logging.getLogger(__name__)
 
 MAX_CELLS = 4096  # above this the contact graph and authoring dominate and memory grows quickly
 MAX_SEEDS = 64
+MAX_SEED = 2**31 - 1  # seeds are stored as USD int (32-bit)
 RENDERED_PURPOSES = (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
 
 
@@ -99,14 +104,74 @@ class StageInfo:
 
 
 def open_stage(path: str) -> Usd.Stage:
-    """Open a stage, turning USD's errors into an InputError that names the file."""
+    """Open a stage, turning USD's errors into an InputError that names the file. Layers that are not
+    regular files (a FIFO, a device: USD would block or read forever) are refused before USD opens them."""
+    files.check_regular_file(path)
+    held = _regular_layers(str(path))  # opened once here; the stage reuses them while they are held
     try:
         stage = Usd.Stage.Open(str(path))
     except Exception as error:  # Tf.ErrorException carries USD's own message
         raise InputError(f"cannot open {path}: {str(error).strip()}") from error
+    del held
     if stage is None:
         raise InputError(f"cannot open {path}: not a USD layer")
     return stage
+
+
+def _regular_layers(path: str) -> list[Sdf.Layer]:
+    """Every layer reachable from `path` by sublayers, references, payloads and value clips, opened with
+    Sdf after checking that each is a regular file; raises InputError naming the first that is not. Missing
+    and corrupt layers are left for the stage to report."""
+    opened, seen, todo = [], {path}, [path]
+    while todo:
+        try:
+            layer = Sdf.Layer.FindOrOpen(todo.pop())
+        except Exception:  # Tf errors from a corrupt layer: the stage reports them
+            continue
+        if layer is None:
+            continue
+        opened.append(layer)
+        for asset in _dependencies(layer):
+            resolved = Sdf.Layer.SplitIdentifier(layer.ComputeAbsolutePath(asset))[0]
+            if resolved in seen or not os.path.exists(resolved):
+                continue
+            seen.add(resolved)
+            files.check_regular_file(resolved, f"layer {asset} (used by {layer.identifier}):")
+            todo.append(resolved)
+    return opened
+
+
+def _dependencies(layer: Sdf.Layer) -> list[str]:
+    """The asset paths of the layers `layer` composes: sublayers, references, payloads, value clips."""
+    assets = list(layer.GetCompositionAssetDependencies())
+
+    def clips(path):
+        spec = layer.GetObjectAtPath(path)
+        if isinstance(spec, Sdf.PrimSpec) and spec.HasInfo("clips"):
+            for clip_set in dict(spec.GetInfo("clips")).values():
+                for key in ("assetPaths", "manifestAssetPath"):
+                    value = dict(clip_set).get(key)
+                    values = value if isinstance(value, (list, tuple, Sdf.AssetPathArray)) else [value]
+                    assets.extend(v.path for v in values if isinstance(v, Sdf.AssetPath) and v.path)
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, clips)
+    return assets
+
+
+def layer_files(stage: Usd.Stage) -> list[str]:
+    """The files of every layer the stage uses or asks for: root, sublayers, references, payloads, value
+    clips, as absolute paths, including those that do not exist (yet): writing one would change the scene."""
+    found = set()
+    for layer in stage.GetUsedLayers():
+        if layer.anonymous:
+            continue
+        if layer.realPath:
+            found.add(layer.realPath)
+        for asset in _dependencies(layer):
+            resolved = Sdf.Layer.SplitIdentifier(layer.ComputeAbsolutePath(asset))[0]
+            if resolved and not Sdf.Layer.IsAnonymousLayerIdentifier(resolved):
+                found.add(resolved)
+    return sorted(found)
 
 
 def stage_info(stage: Usd.Stage) -> StageInfo:
@@ -184,6 +249,17 @@ def neural_group_limit() -> int | None:
         return None
 
 
+def _kind(value) -> str:
+    """What a value is, in words for a message: "string", "float", "bool", "float array"..."""
+    names = {str: "string", float: "float", bool: "bool", int: "integer"}
+    if type(value) in names:
+        return names[type(value)]
+    if value is None:
+        return "empty value"
+    name = type(value).__name__  # Vt.FloatArray, Gf.Vec3f...
+    return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", " ", name.replace("Array", " array")).lower().strip()
+
+
 def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> FractureParams:
     """Resolve the tag's parameters (fallbacks applied); all problems reported in one PrimError."""
     path = str(prim.GetPath())
@@ -192,18 +268,55 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
     def attr_path(name: str) -> str:
         return f"{path}.{name}"
 
+    def shown(value) -> str:
+        text = repr(value)
+        return text if len(text) <= 60 else text[:57] + "..."
+
     def integer(name: str, low: int, high: int) -> int:
         value = _value(prim, name)
-        if not isinstance(value, int) or not low <= value <= high:
+        if isinstance(value, bool) or not isinstance(value, int):
+            problems.append(f"{attr_path(name)} = {shown(value)} is a {_kind(value)}; it must be an integer "
+                            f"in {low}..{high}")
+            return low
+        if not low <= value <= high:
             problems.append(f"{attr_path(name)} = {value!r} is outside {low}..{high}")
             return low
         return value
 
+    def number(name: str, unit: str, valid: Callable[[float], bool], requirement: str) -> float:
+        value = _value(prim, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            problems.append(f"{attr_path(name)} = {shown(value)} is a {_kind(value)}; it must be {requirement}{unit}")
+            return float(FALLBACKS[name])
+        value = float(value)
+        if not (math.isfinite(value) and valid(value)):
+            problems.append(f"{attr_path(name)} = {value} must be {requirement}{unit}")
+        return value
+
     def token(name: str) -> str:
-        value = str(_value(prim, name))
+        value = _value(prim, name)
+        if not isinstance(value, str):
+            problems.append(f"{attr_path(name)} = {shown(value)} is a {_kind(value)}; it must be one of "
+                            f"{', '.join(ALLOWED_TOKENS[name])}")
+            return str(FALLBACKS[name])
         if value not in ALLOWED_TOKENS[name]:
             problems.append(f"{attr_path(name)} = {value!r} is not one of {', '.join(ALLOWED_TOKENS[name])}")
         return value
+
+    def seed_list() -> tuple[int, ...]:
+        value = _value(prim, "usdfrac:seeds")
+        if value is None:
+            return ()
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+            problems.append(f"{attr_path('usdfrac:seeds')} = {shown(value)} is a {_kind(value)}; it must be an "
+                            "array of integers (int[])")
+            return (0,)
+        wrong = [item for item in value if isinstance(item, bool) or not isinstance(item, int)]
+        if wrong:
+            problems.append(f"{attr_path('usdfrac:seeds')} = {shown(list(value))} holds {_kind(wrong[0])} values; "
+                            "it must be an array of integers (int[])")
+            return (0,)
+        return tuple(value)
 
     cell_count = integer("usdfrac:cellCount", 1, MAX_CELLS)
     group_count = integer("usdfrac:groupCount", 1, MAX_CELLS)
@@ -211,23 +324,17 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
         problems.append(f"{attr_path('usdfrac:groupCount')} = {group_count} is more than "
                         f"usdfrac:cellCount = {cell_count}")
     if seeds is None:
-        seeds = tuple(int(s) for s in (_value(prim, "usdfrac:seeds") or ()))
+        seeds = seed_list()
     if not seeds:
         problems.append(f"{attr_path('usdfrac:seeds')} is empty; give at least one seed")
     elif len(set(seeds)) != len(seeds):
         problems.append(f"{attr_path('usdfrac:seeds')} = {list(seeds)} has duplicates")
-    elif len(seeds) > MAX_SEEDS or min(seeds) < 0:
-        problems.append(f"{attr_path('usdfrac:seeds')} needs 1..{MAX_SEEDS} seeds, each >= 0")
-    density = float(_value(prim, "usdfrac:density"))
-    if not (math.isfinite(density) and density > 0):
-        problems.append(f"{attr_path('usdfrac:density')} = {density} must be a positive number (kg/m^3)")
-    strength = float(_value(prim, "usdfrac:strength"))
-    if not (math.isfinite(strength) and strength > 0):
-        problems.append(f"{attr_path('usdfrac:strength')} = {strength} must be a positive number (Pa)")
-    min_fragment_size = float(_value(prim, "usdfrac:minFragmentSize"))
-    if not (math.isfinite(min_fragment_size) and 0 <= min_fragment_size < 1):
-        problems.append(f"{attr_path('usdfrac:minFragmentSize')} = {min_fragment_size} must be a fraction "
-                        "of the object's volume in 0..1")
+    elif len(seeds) > MAX_SEEDS or min(seeds) < 0 or max(seeds) > MAX_SEED:
+        problems.append(f"{attr_path('usdfrac:seeds')} needs 1..{MAX_SEEDS} seeds, each in 0..{MAX_SEED}")
+    density = number("usdfrac:density", " (kg/m^3)", lambda v: v > 0, "a positive number")
+    strength = number("usdfrac:strength", " (Pa)", lambda v: v > 0, "a positive number")
+    min_fragment_size = number("usdfrac:minFragmentSize", "", lambda v: 0 <= v < 1,
+                               "a fraction of the object's volume in 0..1")
     levels = integer("usdfrac:levels", 1, 2)
     clustering = token("usdfrac:clustering")
     limit = neural_group_limit() if clustering == "neural" else None

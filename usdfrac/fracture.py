@@ -357,14 +357,16 @@ def _bounded_voronoi(sites: np.ndarray, lo: np.ndarray, hi: np.ndarray, toleranc
     for _ in range(2):
         points = np.vstack([sites] + [_mirror(sites[m], axis, plane) for m, (axis, plane) in zip(mirrored, faces)])
         try:
-            voronoi = Voronoi(points)
+            # About the box's centre: far from the origin qhull loses the digits the cells are made of.
+            voronoi = Voronoi(points - centre)
         except QhullError:  # too few or flat points: mirror everything
             leaking = np.ones(len(sites), dtype=bool)
         else:
             leaking = np.array([min(region, default=-1) < 0 or
-                                (np.abs(voronoi.vertices[region] - centre) > half + tolerance).any()
+                                (np.abs(voronoi.vertices[region]) > half + tolerance).any()
                                 for region in (voronoi.regions[r] for r in voronoi.point_region[:len(sites)])])
             if not leaking.any():
+                voronoi.vertices += centre
                 return voronoi, points
         mirrored = [m | leaking for m in mirrored]
     raise RuntimeError("could not bound the Voronoi cells of the sites by their box")

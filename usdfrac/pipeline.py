@@ -9,23 +9,20 @@ results are gathered in prim order, so output bytes do not depend on the number 
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
-import multiprocessing
-import os
 import platform
-import re
 import time as clock
 import traceback
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from . import __version__
+from . import __version__, files, workers
 from .report import ERROR, WARNING, Issue, InputError, PrimError, PrimResult, Report, sha256_file
 
 log = logging.getLogger(__name__)
@@ -43,6 +40,7 @@ def payload_folder(output: Path) -> Path:
     return output.with_name(f"{output.stem}_payloads")
 
 
+@functools.lru_cache(maxsize=1)
 def tool_versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -55,10 +53,20 @@ def tool_versions() -> dict:
     return versions
 
 
+def cache_versions(clustering: str) -> dict:
+    """The versions a payload's bytes depend on, for its cache key: a new manifold3d, usd-core, numpy or
+    scipy can cut or write differently, so its payloads are rebuilt (torch only matters to neural)."""
+    versions = {name: value for name, value in tool_versions().items() if name != "python"}
+    if clustering != "neural":
+        versions.pop("torch")
+    return versions
+
+
 def content_hash(solid, params, seed: int, model_checksum: str) -> str:
     """Hash of everything that determines one payload file."""
     digest = hashlib.sha256()
-    digest.update(json.dumps({"usdfrac": __version__, "params": {**params.as_dict(), "seeds": None},
+    digest.update(json.dumps({"versions": cache_versions(params.clustering),
+                              "params": {**params.as_dict(), "seeds": None},
                               "seed": seed, "siteSeed": SITE_SEED, "model": model_checksum},
                              sort_keys=True).encode())
     for array in (solid.positions, solid.triangles, solid.corner_uvs, solid.corner_normals):
@@ -67,9 +75,11 @@ def content_hash(solid, params, seed: int, model_checksum: str) -> str:
     return digest.hexdigest()
 
 
-# Peak memory of a prim's job per output triangle (input plus cut faces): 375-430 bytes measured end
-# to end (usdfrac.process, spheres of 45k-180k triangles, 256-512 cells, 2 seeds; manifold3d 3.5.5);
-# 1 KiB keeps a 2.5x margin.
+# Peak memory of a prim's job: the interpreter with its libraries (pxr, manifold3d, numpy, scipy; torch
+# too for neural clustering) plus bytes per output triangle (input plus cut faces). Calibrated by
+# benchmarks/memory.py against measured peaks (see its docstring for the numbers).
+BASE_BYTES = 200 * 2**20
+NEURAL_BASE_BYTES = 400 * 2**20
 BYTES_PER_TRIANGLE = 1024
 
 
@@ -79,7 +89,8 @@ def estimate_memory(prim) -> int:
     triangles = _triangle_count(prim)
     # Cut faces grow with the number of cells and with the mesh's resolution across each cut.
     output = triangles + params.cell_count * (60 + 1.5 * triangles ** 0.5)
-    return int(BYTES_PER_TRIANGLE * output * params.levels)  # levels = 2 also authors every fine piece
+    base = NEURAL_BASE_BYTES if params.clustering == "neural" else BASE_BYTES
+    return int(base + BYTES_PER_TRIANGLE * output * params.levels)  # levels = 2 also authors every fine piece
 
 
 def _triangle_count(prim) -> int:
@@ -92,83 +103,47 @@ def _triangle_count(prim) -> int:
     return sum(count(mesh) for mesh in prim.meshes)
 
 
-def default_memory_limit() -> int | None:
-    """Three quarters of this machine's physical memory, or None where that cannot be read."""
-    try:
-        return int(0.75 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, OSError, ValueError):
-        return None
+def default_memory_limit(jobs: int = 1) -> int | None:
+    """Three quarters of the memory this run may use (physical, cgroup, RLIMIT_AS), shared by the jobs."""
+    return workers.memory_limit(jobs)[0]
 
 
-def _too_large(prim, limit: int, default: bool) -> str:
+def _too_large(prim, limit: int, where: str) -> str:
     triangles = _triangle_count(prim)
-    where = "3/4 of this machine's memory" if default else "the memory limit"
     return (f"needs an estimated {estimate_memory(prim) / 2**30:.1f} GiB ({triangles:,} triangles, "
             f"usdfrac:cellCount = {prim.params.cell_count}), more than {where} ({limit / 2**30:.1f} GiB); "
-            "lower usdfrac:cellCount, decimate the mesh, or raise the limit (--max-memory)")
-
-
-_TEMPORARY = re.compile(r"^\..+\.(?P<pid>\d+)\.tmp(\.\w+)?$")  # author.atomic_export, Report.write
-
-
-def sweep_temporaries(folder: Path) -> list[Path]:
-    """Remove the temporary files that a killed run (SIGKILL, power loss) left in `folder`: only
-    names of our own pattern whose process is gone. Returns what was removed."""
-    removed = []
-    for path in sorted(folder.glob(".*.tmp*")) if folder.is_dir() else []:
-        match = _TEMPORARY.match(path.name)
-        if match and path.is_file() and not _alive(int(match["pid"])):
-            path.unlink(missing_ok=True)
-            removed.append(path)
-    if removed:
-        log.info("removed %d temporary files of an interrupted run in %s", len(removed), folder)
-    return removed
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OSError):  # exists but not ours, or cannot tell: leave its files alone
-        return True
-    return True
+            "lower usdfrac:cellCount, decimate the mesh, run fewer jobs, or raise the limit (--max-memory)")
 
 
 def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | None = None,
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
-            strict: bool = False, memory_limit: int | None = None,
-            progress: Callable[[str], None] | None = None) -> Report:
+            strict: bool = False, memory_limit: int | None = None, report_path: str | Path | None = None,
+            lock_timeout: float = 10.0, progress: Callable[[str], None] | None = None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
 
     `strict` turns mesh repair off for every prim (as usdfrac:repair = "strict" does for one).
-    A prim whose estimated peak memory exceeds `memory_limit` bytes (default: 3/4 of this
-    machine's memory) is refused before any work starts.
+    A prim whose estimated peak memory exceeds `memory_limit` bytes (default: 3/4 of the memory this run
+    may use, shared by the jobs) is refused before any work starts. `report_path` names where the caller
+    will write the report, so that it is checked with the other outputs before any work.
 
-    Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
-    InputError when the scene cannot be opened or the options are unusable.
+    Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises InputError when the
+    scene cannot be opened or the options are unusable: an output that would overwrite a layer the scene
+    uses, an unwritable format or folder, another run writing the same output for over `lock_timeout` s.
     """
     from pxr import Usd
 
-    from . import author, discover
+    from . import discover
 
     say = progress or (lambda message: None)
-    if isinstance(scene, Usd.Stage):
-        stage = scene
-        root = stage.GetRootLayer()
-        if root.anonymous and output is None:
-            raise InputError("the stage's root layer is anonymous: pass output= to say where to write")
-        scene_path = Path(root.realPath) if root.realPath else None
-    else:
-        scene_path = Path(scene)
-        if not scene_path.exists():
-            raise InputError(f"{scene_path}: no such file")
-        stage = discover.open_stage(str(scene_path))
+    stage, scene_path = _open(scene, output)
     if jobs < 1:
         raise InputError(f"jobs must be at least 1 (got {jobs})")
+    if seeds is not None and any(not 0 <= int(seed) <= discover.MAX_SEED for seed in seeds):
+        raise InputError(f"seeds must be integers in 0..{discover.MAX_SEED} (got {list(seeds)})")
     output_path = Path(output) if output is not None else default_output(scene_path)
-    if scene_path is not None and output_path.resolve() == scene_path.resolve():
-        raise InputError(f"output {output_path} would overwrite the input; choose another path")
+    folder = payload_folder(output_path)
+    report_file = Path(report_path) if report_path not in (None, "-") else None
+    check_outputs(stage, output_path, folder, report_file, dry_run=dry_run)
 
     report = Report(tool=tool_versions(), output=str(output_path))
     for layer in sorted(stage.GetUsedLayers(), key=lambda l: l.identifier):
@@ -182,27 +157,77 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     owned, failed = _sort_issues(issues, [prim.path for prim in tagged])
     report.issues = owned.pop("", [])
     report.prims = [PrimResult(prim=path, status="failed", issues=found) for path, found in failed.items()]
-    limit = memory_limit if memory_limit is not None else default_memory_limit()
+    if memory_limit is not None:
+        limit, where = memory_limit, "the memory limit"
+    else:
+        limit, where = workers.memory_limit(max(1, min(jobs, len(tagged))))
     for prim in [prim for prim in tagged if limit and estimate_memory(prim) > limit]:
-        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, memory_limit is None))
+        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, where))
         report.prims.append(PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict(),
                                        issues=owned.get(prim.path, []) + [issue]))
         tagged.remove(prim)
     say(f"{len(tagged)} tagged prim(s) to fracture")
+    run = dict(report=report, info=info, output_path=output_path, folder=folder, jobs=jobs, force=force, say=say)
+    if dry_run:
+        _fracture_all(stage, tagged, owned, dry_run=True, **run)
+        return report
+    folder.mkdir(parents=True, exist_ok=True)
+    # One writer per output at a time: a second run into the same output waits, then gives up.
+    with files.locked(folder, timeout=lock_timeout, what="output's payload folder"):
+        files.sweep_temporaries(folder, locked=True)
+        files.sweep_temporaries(output_path.parent, targets=[output_path], locked=True)
+        _fracture_all(stage, tagged, owned, dry_run=False, **run)
+    return report
 
-    folder = payload_folder(output_path)
+
+def _open(scene, output):
+    """(stage, path of its root layer or None) for a path or an open stage."""
+    from pxr import Usd
+
+    from . import discover
+
+    if isinstance(scene, Usd.Stage):
+        root = scene.GetRootLayer()
+        if root.anonymous and output is None:
+            raise InputError("the stage's root layer is anonymous: pass output= to say where to write")
+        return scene, (Path(root.realPath) if root.realPath else None)
+    scene_path = Path(scene)
+    if not scene_path.exists():
+        raise InputError(f"{scene_path}: no such file")
+    return discover.open_stage(str(scene_path)), scene_path
+
+
+def check_outputs(stage, output: Path, folder: Path, report: Path | None, *, dry_run: bool) -> None:
+    """Before any work: every path the run will write (output layer, payload folder, report) is neither a
+    layer the stage uses nor holds one, its format can be written, and its folder exists or can be made."""
+    from . import discover
+
+    files.check_writable_format(output, "output")
+    if report is not None and files.real(report).is_dir():
+        raise InputError(f"the report {report} is a folder; give a file name")
+    writes = {"output": output, "payload folder": folder, "report": report}
+    files.check_writes(writes, discover.layer_files(stage), folders=["payload folder"])
+    if report is not None:
+        files.prepare_folder(report, "report")
     if not dry_run:
-        for stale in (folder, output_path.parent):
-            sweep_temporaries(stale)
+        files.prepare_folder(output, "output")
+        if folder.exists() and not folder.is_dir():
+            raise InputError(f"the payload folder {folder} is a file; move it or choose another output")
+
+
+def _fracture_all(stage, tagged, owned, *, report: Report, info, output_path: Path, folder: Path, dry_run: bool,
+                  jobs: int, force: bool, say) -> None:
+    """Fracture the prims (in worker processes when jobs > 1), collect their results in prim order, write
+    the output layer and remove the payloads it no longer uses."""
+    from . import author
+
     # One asset referenced many times is fractured once: the others share its payloads.
     same = _same_assets(tagged)
     tagged = [prim for prim in tagged if prim.path in same]
-    tasks = [(prim, info, folder, dry_run, force) for prim in tagged]
+    recorded = {} if dry_run else author.recorded_payloads(output_path)
+    tasks = [(prim, info, folder, dry_run, force, recorded) for prim in tagged]
     if jobs > 1 and len(tasks) > 1:
-        # spawn, not fork: forking a process whose TBB and USD threads are running can deadlock.
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context) as pool:
-            outcomes = list(pool.map(_process_prim, *zip(*tasks)))
+        outcomes = workers.run_in_workers(_process_prim, tasks, jobs=jobs, on_death=_worker_died)
     else:
         outcomes = []
         for task in tasks:
@@ -217,13 +242,42 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
             if member_output is not None:
                 prim_outputs.append(member_output)
     report.prims.sort(key=lambda r: r.prim)
-    if not dry_run and prim_outputs:
-        try:
-            author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
-            say(f"wrote {output_path}")
-        except OSError as error:  # the previous output layer, if any, is still whole
-            report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {output_path}: {error}"))
-    return report
+    if dry_run or not prim_outputs:
+        return
+    before = author.referenced_files(output_path)
+    try:
+        author.write_output_layer(stage.GetRootLayer(), output_path, prim_outputs, info=info)
+        say(f"wrote {output_path}")
+    except OSError as error:  # the previous output layer, if any, is still whole
+        report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {output_path}: {error}"))
+        return
+    if report.exit_code == 0:
+        remove_stale_payloads(folder, before - author.referenced_files(output_path))
+
+
+def remove_stale_payloads(folder: Path, candidates) -> list[Path]:
+    """Delete the payloads the previous output layer used and the new one does not (removed seeds or prims):
+    only files in this output's payload folder with our payload naming."""
+    from .author import PAYLOAD_NAME
+
+    removed = []
+    real_folder = files.real(folder)
+    for path in sorted(candidates):
+        if path.parent == real_folder and PAYLOAD_NAME.match(path.name) and path.is_file():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    if removed:
+        log.info("removed %d payloads the output no longer uses from %s", len(removed), folder)
+    return removed
+
+
+def _worker_died(task, how: str):
+    """The result of a prim whose worker process died (killed, out of memory): an error on that prim."""
+    prim = task[0]
+    result = PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict())
+    result.issues.append(Issue(ERROR, "worker-died", prim.path, f"the worker process fracturing it {how}; "
+                               "nothing of it was written (a rerun retries it, or lower -j or --max-memory)"))
+    return result, None
 
 
 def source_hash(prim) -> str:
@@ -284,8 +338,9 @@ def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list
     return owned, failed
 
 
-def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
-    """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
+def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool, recorded: dict[str, str]):
+    """One tagged prim, end to end. `recorded` holds the sha256 of each payload (by real path) that the
+    previous output layer recorded. Returns (PrimResult, PrimOutput or None); never raises but InputError."""
     from . import author
     from .cluster import cluster_seeds, model_checksum
     from .collection import build_collection
@@ -304,16 +359,16 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
         checksum = model_checksum(params.clustering)
         hashes = {seed: content_hash(solid, params, seed, checksum) for seed in params.seeds}
         result.content_hash = content_hash(solid, replace(params, seeds=()), -1, checksum)
-        files = {seed: folder / author.payload_file_name(prim.path, seed) for seed in params.seeds}
+        payloads = {seed: folder / author.payload_file_name(prim.path, seed) for seed in params.seeds}
         if dry_run:
             result.status = "planned"
-            result.outputs = [str(files[seed]) for seed in params.seeds]
+            result.outputs = [str(payloads[seed]) for seed in params.seeds]
             return result, None
-        records = {seed: author.read_payload_record(files[seed]) for seed in params.seeds}
-        if not force and all(records[s].get("contentHash") == hashes[s] for s in params.seeds):
+        records = {} if force else cached_records(payloads, hashes, recorded)
+        if records:
             result.status = "cached"
-            groups = {seed: int(records[seed]["groups"]) for seed in params.seeds}
-            result.pieces = int(records[params.seeds[0]]["pieces"])
+            groups = {seed: records[seed]["groups"] for seed in params.seeds}
+            result.pieces = records[params.seeds[0]]["pieces"]
         else:
             started = clock.perf_counter()
             pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
@@ -327,16 +382,16 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
                 collection = build_collection(pieces, labels[seed], seed=seed, density=params.density,
                                               meters_per_unit=info.meters_per_unit,
                                               kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
-                author.write_payload(collection, pieces, files[seed], params=params, info=info,
+                author.write_payload(collection, pieces, payloads[seed], params=params, info=info,
                                      payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
                 groups[seed] = len(collection.groups)
             timings["author"] = clock.perf_counter() - started
             result.pieces = len(pieces.pieces)
             result.status = "done"
         result.groups = {author.variant_name(seed): count for seed, count in groups.items()}
-        result.outputs = [str(files[seed]) for seed in params.seeds]
+        result.outputs = [str(payloads[seed]) for seed in params.seeds]
         hidden = [mesh.path for mesh in prim.meshes]
-        return result, author.PrimOutput(prim.path, [(s, files[s]) for s in params.seeds], hidden,
+        return result, author.PrimOutput(prim.path, [(s, payloads[s]) for s in params.seeds], hidden,
                                          prim.exterior_material, params.interior_material)
     except PrimError as error:
         result.status = "failed"
@@ -346,6 +401,10 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     except OSError as error:  # a full disk, a read-only folder: what was written before stays whole
         result.status = "failed"
         result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
+    except MemoryError:  # RLIMIT_AS or a cgroup limit reached in spite of the estimate
+        result.status = "failed"
+        result.issues.append(Issue(ERROR, "out-of-memory", prim.path, "ran out of memory while fracturing it; "
+                                   "lower usdfrac:cellCount, decimate the mesh or run fewer jobs"))
     except Exception as error:  # a bug: keep going with the other prims, report it as internal
         log.debug("internal error on %s", prim.path, exc_info=True)
         result.status = "failed"
@@ -353,3 +412,17 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
                                    f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=5)}"))
     return result, None
 
+
+
+def cached_records(payloads: dict[int, Path], hashes: dict[int, str], recorded: dict[str, str]) -> dict[int, dict]:
+    """{seed: cache record} when every seed's payload can be reused: the file's bytes match the sha256 the
+    output layer recorded for it and its record carries this content hash; {} otherwise (rebuild them)."""
+    from . import author
+
+    records = {}
+    for seed, path in payloads.items():
+        record = author.verified_record(path, recorded.get(str(files.real(path))))
+        if record is None or record["contentHash"] != hashes[seed]:
+            return {}
+        records[seed] = record
+    return records

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -95,8 +94,11 @@ class Report:
         return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
     def write(self, path: str | Path) -> None:
-        """Write the JSON report atomically (temporary file, then rename)."""
-        path = Path(path)
-        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        temporary.write_text(self.to_json())
-        os.replace(temporary, path)
+        """Write the JSON report atomically (temporary file, then rename). Raises OSError."""
+        from .files import write_atomically
+
+        write_atomically(Path(path), self.to_json().encode())
+
+    def write_failed(self, path: str | Path, error: OSError) -> Issue:
+        """The stage-level issue for a report that could not be written (exit code 1)."""
+        return Issue(ERROR, "write-failed", "", f"could not write the report {path}: {error}")
