@@ -366,7 +366,7 @@ def _check_storable(*, cell_count, group_count, seeds, density) -> None:
     for name, value in (("--cells", cell_count), ("--groups", group_count), *(("--seeds", s) for s in seeds or ())):
         if value is not None and not INT32[0] <= value <= INT32[1]:
             raise InputError(f"{name} {value} does not fit a 32-bit integer, which USD stores")
-    if density is not None and not (np.isfinite(density) and abs(density) < np.finfo(np.float32).max):
+    if density is not None and not (np.isfinite(density) and abs(density) < float(np.finfo(np.float32).max)):
         raise InputError(f"--density {density} does not fit a 32-bit float, which USD stores")
 
 

@@ -201,8 +201,11 @@ def write_error(path: Path, error: BaseException) -> OSError:
     if isinstance(error, OSError):
         return error
     text = " ".join(str(error).split())
-    code = errno.ENOSPC if "space" in text.lower() else errno.EFBIG if "too large" in text.lower() else errno.EIO
-    return OSError(code, f"USD could not write it: {text}", str(path))
+    # "Error in 'Function' at line N in file F : 'what went wrong'", once per level of USD's call stack
+    reasons = list(dict.fromkeys(re.findall(r" : '(.*?)'(?= Error in |$)", text))) or [text]
+    lowered = text.lower()
+    code = errno.ENOSPC if "space" in lowered else errno.EFBIG if "too large" in lowered else errno.EIO
+    return OSError(code, f"USD could not write it: {'; '.join(reasons[:2])}", str(path))
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ import torch
 
 import usdfrac
 from usdfrac import model as M
+from usdfrac_training.train import load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +139,7 @@ def lineage(ckpt: dict) -> list[dict]:
     while runs[0]["args"].get("init"):
         start = Path(runs[0]["args"]["init"])
         try:
-            runs.insert(0, torch.load(start, map_location="cpu", weights_only=False))
+            runs.insert(0, load_checkpoint(start))
         except OSError as error:
             raise ValueError(f"cannot trace the training back through {start}: {error}") from error
     return [{"args": r["args"], "steps": r["step"], "train_shapes": r["train_shapes"],
@@ -157,7 +158,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
     """Write model.pt, model.json and MODEL_CARD.md for the run's checkpoint; returns the card.
 
     comparison: a markdown report of the evaluation harness (`usdfrac-train eval --report`), quoted in the card."""
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(checkpoint)
     config = M.ModelConfig.from_dict(ckpt["config"])
     model = M.PointTransformerUNet(config)
     model.load_state_dict(ckpt["model"])

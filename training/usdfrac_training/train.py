@@ -186,8 +186,26 @@ def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], **kwargs) -> di
 
 def _atomic_save(obj, path: Path) -> None:
     tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
+    torch.save(_plain(obj), tmp)
     os.replace(tmp, path)
+
+
+def _plain(obj):
+    """Tensors, and containers of Python numbers and strings only (numpy scalars become Python numbers), so
+    that the checkpoint loads with weights_only=True."""
+    if isinstance(obj, dict):
+        return {key: _plain(value) for key, value in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(value) for value in obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def load_checkpoint(path: Path | str) -> dict:
+    """A training checkpoint, loaded without running pickled code (torch's weights_only unpickler: tensors
+    and plain Python data only); a crafted file raises pickle.UnpicklingError instead of running code."""
+    return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def learning_rate(step: int, args: TrainArgs) -> float:
@@ -215,7 +233,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     last = run_dir / "last.pt"
     step, history = 0, []
     if last.exists():
-        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(last)
         if ckpt["args"] != dataclasses.asdict(args):
             raise click.UsageError(f"{last} was made with other arguments: {ckpt['args']}; use a new --run")
         model.load_state_dict(ckpt["model"])
@@ -223,7 +241,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         step, history = ckpt["step"], ckpt["history"]
         log.info("resumed at step %d", step)
     elif args.init:
-        start = torch.load(args.init, map_location="cpu", weights_only=False)
+        start = load_checkpoint(args.init)
         if M.ModelConfig.from_dict(start["config"]) != config:
             raise click.UsageError(f"{args.init} has another model configuration: {start['config']}")
         model.load_state_dict(start["model"])
@@ -318,7 +336,7 @@ def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
                      balance_k=balance_k, label_power=label_power, init=init or "")
     last = train(clouds, run_dir, args, data_info=info)
-    history = torch.load(last, map_location="cpu", weights_only=False)["history"]
+    history = load_checkpoint(last)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
 
 
