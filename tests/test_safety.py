@@ -473,6 +473,7 @@ def test_concurrent_tags_lose_no_update(tmp_path):
     for name in names:
         stage.GetPrimAtPath(f"/World/{name}").RemoveProperty("usdfrac:density")
     stage.Save()
+    del stage  # or Usd.Stage.Open below would serve this process's copy of the layer
     children = [subprocess.Popen(CLI + ["tag", str(scene), f"/World/{name}", "--density", str(100 + i)], cwd=ROOT,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i, name in enumerate(names)]
     for child in children:
