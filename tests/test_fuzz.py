@@ -8,6 +8,7 @@ every time; USDFRAC_FUZZ_EXAMPLES=5000 USDFRAC_FUZZ_RANDOM=1 explores further.
 """
 import os
 from datetime import timedelta
+from pathlib import Path
 
 import manifold3d
 import numpy as np
@@ -161,3 +162,138 @@ def test_whole_runs_write_nothing_half_written(tmp_path_factory, parts, cells, g
         assert ".tmp" not in path.name, path
         if path.suffix in (".usda", ".usdc"):
             assert Sdf.Layer.OpenAsAnonymous(str(path)) is not None, path
+
+
+# Hostile layer graphs and damaged caches (issue 14): whatever the graph, the attribute types, the output paths
+# and the state of the cache, usdfrac.process either refuses up front (InputError, nothing written) or runs with
+# a known outcome per prim; no input layer's bytes ever change and nothing is left half-written.
+
+BAD_VALUES = [
+    ("usdfrac:density", Sdf.ValueTypeNames.String, "heavy"), ("usdfrac:seeds", Sdf.ValueTypeNames.String, "0"),
+    ("usdfrac:cellCount", Sdf.ValueTypeNames.Float, 6.0), ("usdfrac:seeds", Sdf.ValueTypeNames.Int64Array, [2**40]),
+    ("usdfrac:strength", Sdf.ValueTypeNames.Double, float("nan")), ("usdfrac:groupCount", Sdf.ValueTypeNames.Bool, 1),
+    ("usdfrac:clustering", Sdf.ValueTypeNames.Int, 2), ("usdfrac:seeds", Sdf.ValueTypeNames.FloatArray, [0.5]),
+]
+CORRUPTIONS = ["none", "flip", "zero", "truncate", "swap", "record"]
+
+
+@st.composite
+def layer_graphs(draw):
+    """Up to four layers below a root: each a sublayer, reference or payload of an earlier one; one may be a FIFO;
+    the output, the report or the payload folder may point into the graph."""
+    count = draw(st.integers(1, 4))
+    arcs = [(draw(st.integers(0, i)), draw(st.sampled_from(["sublayer", "reference", "payload"])))
+            for i in range(count)]
+    fifo = draw(st.sampled_from([None] * 2 * count + list(range(1, count + 1))))
+    output = draw(st.sampled_from(["fresh"] * 4 + ["layer", "report-on-layer", "payloads-hold-layer", "usdz"]))
+    target = draw(st.integers(0, count))
+    bad = draw(st.sampled_from([None] + list(range(len(BAD_VALUES)))))
+    corruption = draw(st.sampled_from(CORRUPTIONS))
+    return arcs, fifo, output, target, bad, corruption
+
+
+def _write_graph(folder, arcs, fifo, bad):
+    """Layers written with Sdf (a stage would compose a FIFO, and hang); the root holds two tagged cubes."""
+    points, triangles = manifold_arrays(Manifold.cube([1, 1, 1], center=True))
+    names = ["scene.usda"] + [f"layer_{i}.usda" for i in range(1, len(arcs) + 1)]
+    layers = {}
+    for i, name in enumerate(names):
+        if i == fifo:
+            os.mkfifo(folder / name)
+            continue
+        layers[i] = Sdf.Layer.CreateNew(str(folder / name))
+    stage = new_stage()
+    for j, name in enumerate(("A", "B")):
+        prop = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
+        tag_prim(prop, cellCount=4, groupCount=2, clustering="kmeans")
+        add_mesh(stage, f"/World/{name}/Geom", points * (1 + 0.5 * j), triangles, uvs=False)
+    layers[0].TransferContent(stage.GetRootLayer())
+    if bad is not None:
+        name, type_name, value = BAD_VALUES[bad]
+        spec = layers[0].GetPrimAtPath("/World/A")
+        if name in spec.attributes:
+            spec.RemoveProperty(spec.attributes[name])
+        Sdf.AttributeSpec(spec, name, type_name).default = value
+    for child, (parent, arc) in enumerate(arcs, start=1):
+        if parent not in layers:
+            continue
+        path = f"./{names[child]}"
+        if arc == "sublayer":
+            layers[parent].subLayerPaths.append(path)
+        else:
+            spec = Sdf.CreatePrimInLayer(layers[parent], f"/Arc_{child}")
+            spec.specifier = Sdf.SpecifierDef
+            items = spec.referenceList if arc == "reference" else spec.payloadList
+            items.Prepend(Sdf.Reference(path) if arc == "reference" else Sdf.Payload(path))
+    for layer in layers.values():
+        layer.Save()
+    return [folder / name for name in names]
+
+
+def _corrupt(folder, corruption):
+    payloads = sorted((folder / "scene.fractured_payloads").glob("*.usdc"))
+    if corruption == "none" or not payloads:
+        return
+    first = payloads[0]
+    data = bytearray(first.read_bytes())
+    if corruption == "flip":
+        data[len(data) // 3] ^= 0x5A
+    elif corruption == "zero":
+        data[64:256] = bytes(192)
+    elif corruption == "truncate":
+        data = data[: len(data) // 2]
+    elif corruption == "swap" and len(payloads) > 1:
+        data = bytearray(payloads[1].read_bytes())
+    elif corruption == "record":
+        layer = Sdf.Layer.OpenAsAnonymous(str(first))
+        layer.customLayerData = {"usdfrac": {"contentHash": 3, "groups": "many", "pieces": -1}}
+        layer.Export(str(folder / "forged.usdc"))
+        data = bytearray((folder / "forged.usdc").read_bytes())
+        (folder / "forged.usdc").unlink()
+    first.write_bytes(bytes(data))
+
+
+@settings(FUZZ, max_examples=max(1, EXAMPLES // 20))
+@given(graph=layer_graphs())
+def test_hostile_layer_graphs_and_damaged_caches(tmp_path_factory, graph):
+    from usdfrac.report import InputError
+
+    arcs, fifo, output, target, bad, corruption = graph
+    folder = tmp_path_factory.mktemp("graph")
+    paths = _write_graph(folder, arcs, fifo, bad)
+    scene = paths[0]
+    layer_files = [p for p in paths if p.is_file()]
+    aimed = paths[target]
+    options = {"fresh": {}, "layer": {"output": aimed}, "report-on-layer": {"report_path": aimed},
+               "payloads-hold-layer": {"output": folder / "layer.usda"}, "usdz": {"output": folder / "x.usdz"}}
+    if output == "payloads-hold-layer":
+        (folder / "layer_payloads").symlink_to(folder)
+    kwargs = options[output]
+    before = {p: p.read_bytes() for p in layer_files}
+    reachable = {0}
+    for child, (parent, _) in enumerate(arcs, start=1):
+        if parent in reachable and parent != fifo:
+            reachable.add(child)
+    for run in range(2):  # the second run meets the cache, damaged or not
+        try:
+            report = usdfrac.process(scene, **kwargs)
+        except InputError as error:
+            event("refused: FIFO" if "FIFO" in str(error) else "refused: output")
+            assert output != "fresh" or fifo in reachable, error
+            break
+        assert output == "fresh" and fifo not in reachable, kwargs
+        assert report.exit_code in (0, 1), report.to_json()
+        assert "internal-error" not in {i.code for i in report.all_issues}, report.to_json()
+        if bad is not None:
+            assert {r.prim: r.status for r in report.prims}["/World/A"] == "failed"
+        event(f"run {run}: exit {report.exit_code}" + (f", cache {corruption}" if run else ""))
+        if run == 0:
+            _corrupt(folder, corruption)
+        else:  # what the output layer uses is what it recorded: no damaged payload was served from the cache
+            from usdfrac.author import recorded_payloads, verified_record
+
+            for path, digest in recorded_payloads(folder / "scene.fractured.usda").items():
+                assert verified_record(Path(path), digest) is not None, (path, corruption)
+    assert {p: p.read_bytes() for p in layer_files} == before
+    for path in folder.rglob("*"):
+        assert ".tmp" not in path.name, path

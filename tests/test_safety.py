@@ -454,7 +454,12 @@ def test_a_prim_too_large_for_rlimit_as_is_refused_not_killed(tmp_path):
     """Under ulimit -v, a prim whose estimate exceeds what the limit leaves is refused (too-large, exit 1)
     before any work, instead of dying of MemoryError."""
     scene = props_scene(tmp_path / "scene.usda", names=("Big",), cells=4096, shape=Manifold.sphere(1.0, 240))
-    cap = 3 * 2**30
+    (prim,), _ = usdfrac.discover.discover(Usd.Stage.Open(str(scene)))
+    probe = ("import re, sys, usdfrac; from pxr import Usd; usdfrac.discover.discover(Usd.Stage.Open(sys.argv[1])); "
+             "print(re.search(r'VmSize:\\s+(\\d+)', open('/proc/self/status').read())[1])")
+    mapped = int(subprocess.run([sys.executable, "-c", probe, str(scene)], cwd=ROOT, capture_output=True, text=True,
+                              timeout=120).stdout) * 1024
+    cap = mapped + pipeline.estimate_memory(prim)  # what a run maps when it checks, and less than 4/3 estimate
     result = subprocess.run(CLI + ["process", str(scene), "--dry-run"], cwd=ROOT, capture_output=True, text=True,
                             timeout=120, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (cap, cap)))
     assert result.returncode == EXIT_PRIM_FAILED, result.stderr

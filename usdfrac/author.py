@@ -157,7 +157,7 @@ def referenced_files(output: Path) -> set[Path]:
 def _referenced(layer: Sdf.Layer, folder: Path) -> set[Path]:
     sublayers = set(layer.subLayerPaths)
     return {files.real(folder / asset) for asset in layer.GetCompositionAssetDependencies()
-            if asset not in sublayers}
+            if asset and asset not in sublayers}  # "" is an internal reference (a material)
 
 
 def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path, *, params: FractureParams,
@@ -297,7 +297,7 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
                     look.referenceList.prependedItems.append(Sdf.Reference(primPath=material))
     # The sha256 of every payload as written: the cache reuses a payload only if its bytes still match.
     hashes = {asset: sha256_file(output.parent / asset) for asset in sorted(layer.GetCompositionAssetDependencies())
-              if asset not in layer.subLayerPaths}
+              if asset and asset not in layer.subLayerPaths}  # "" is an internal reference (a material)
     layer.customLayerData = {**layer.customLayerData, "usdfrac": {"payloadSha256": hashes}}
     atomic_export(layer, output)
 

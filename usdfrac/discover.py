@@ -141,11 +141,14 @@ def _regular_layers(path: str) -> list[Sdf.Layer]:
     return opened
 
 
-def _dependencies(layer: Sdf.Layer) -> list[str]:
-    """The asset paths of the layers `layer` composes: sublayers, references, payloads, value clips."""
+def _dependencies(layer: Sdf.Layer, *, clips: bool = True) -> list[str]:
+    """The asset paths of the layers `layer` composes: sublayers, references, payloads, and value clips
+    (found by visiting every spec: only where the stage has not opened them yet)."""
     assets = list(layer.GetCompositionAssetDependencies())
+    if not clips:
+        return assets
 
-    def clips(path):
+    def clip_assets(path):
         spec = layer.GetObjectAtPath(path)
         if isinstance(spec, Sdf.PrimSpec) and spec.HasInfo("clips"):
             for clip_set in dict(spec.GetInfo("clips")).values():
@@ -154,7 +157,7 @@ def _dependencies(layer: Sdf.Layer) -> list[str]:
                     values = value if isinstance(value, (list, tuple, Sdf.AssetPathArray)) else [value]
                     assets.extend(v.path for v in values if isinstance(v, Sdf.AssetPath) and v.path)
 
-    layer.Traverse(Sdf.Path.absoluteRootPath, clips)
+    layer.Traverse(Sdf.Path.absoluteRootPath, clip_assets)
     return assets
 
 
@@ -162,12 +165,12 @@ def layer_files(stage: Usd.Stage) -> list[str]:
     """The files of every layer the stage uses or asks for: root, sublayers, references, payloads, value
     clips, as absolute paths, including those that do not exist (yet): writing one would change the scene."""
     found = set()
-    for layer in stage.GetUsedLayers():
+    for layer in stage.GetUsedLayers():  # clip layers included, once the stage has opened them
         if layer.anonymous:
             continue
         if layer.realPath:
             found.add(layer.realPath)
-        for asset in _dependencies(layer):
+        for asset in _dependencies(layer, clips=False):
             resolved = Sdf.Layer.SplitIdentifier(layer.ComputeAbsolutePath(asset))[0]
             if resolved and not Sdf.Layer.IsAnonymousLayerIdentifier(resolved):
                 found.add(resolved)

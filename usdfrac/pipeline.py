@@ -76,21 +76,21 @@ def content_hash(solid, params, seed: int, model_checksum: str) -> str:
 
 
 # Peak memory of a prim's job: the interpreter with its libraries (pxr, manifold3d, numpy, scipy; torch
-# too for neural clustering) plus bytes per output triangle (input plus cut faces). Calibrated by
-# benchmarks/memory.py against measured peaks (see its docstring for the numbers).
+# too for neural clustering), plus bytes per input triangle (reading, extraction, the solid) and per cell
+# (its cut faces, contacts and authored meshes). benchmarks/memory.py measured, over 20 spheres of 512 to
+# 131k triangles and 8 to 4096 cells: base 171 MiB (kmeans) or 382 MiB (neural), about 750 bytes per input
+# triangle and 23-28 KiB per cell (little more with levels = 2). These constants keep a 1.1-1.6x margin.
 BASE_BYTES = 200 * 2**20
-NEURAL_BASE_BYTES = 400 * 2**20
+NEURAL_BASE_BYTES = 420 * 2**20
 BYTES_PER_TRIANGLE = 1024
+BYTES_PER_CELL = 40 * 2**10
 
 
 def estimate_memory(prim) -> int:
     """Estimated peak bytes of fracturing one tagged prim, from its triangle count and parameters."""
     params = prim.params
-    triangles = _triangle_count(prim)
-    # Cut faces grow with the number of cells and with the mesh's resolution across each cut.
-    output = triangles + params.cell_count * (60 + 1.5 * triangles ** 0.5)
     base = NEURAL_BASE_BYTES if params.clustering == "neural" else BASE_BYTES
-    return int(base + BYTES_PER_TRIANGLE * output * params.levels)  # levels = 2 also authors every fine piece
+    return int(base + BYTES_PER_TRIANGLE * _triangle_count(prim) + BYTES_PER_CELL * params.cell_count * params.levels)
 
 
 def _triangle_count(prim) -> int:
