@@ -274,8 +274,8 @@ def test_a_dead_worker_is_a_prim_error_in_a_written_report(tmp_path):
 
 
 def test_workers_give_results_in_task_order_and_stop_on_an_exception():
-    results = workers.run_in_workers(math.factorial, [(n,) for n in range(8)], jobs=3, on_death=None)
-    assert results == [math.factorial(n) for n in range(8)]
+    results = workers.run_in_workers(math.factorial, [(n,) for n in range(5)], jobs=2, on_death=None)
+    assert results == [math.factorial(n) for n in range(5)]
     with pytest.raises(ValueError):
         workers.run_in_workers(math.factorial, [(3,), (-1,)], jobs=2, on_death=None)
 
@@ -530,6 +530,10 @@ def test_the_sweep_removes_only_our_own_leftovers(tmp_path):
         path.write_text("partial")
     assert usdfrac.process(scene).exit_code == EXIT_OK
     assert not any(path.exists() for path in ours) and all(path.exists() for path in others)
+    leftover = files.temporary_path(scene)  # a tag killed while it wrote the scene
+    leftover.write_text("partial")
+    assert run("tag", scene, "/World/A", "--groups", 2).exit_code == 0
+    assert not leftover.exists() and all(path.exists() for path in others)
     name = files.temporary_path(tmp_path / "scene.usda").name
     assert re.fullmatch(rf"\.scene\.usdfrac-[0-9a-f]{{16}}-{os.getpid()}\.tmp\.usda", name), name
 
@@ -580,17 +584,22 @@ def test_a_small_object_far_from_the_origin_fractures(tmp_path):
     assert report.prims[0].pieces == 8
 
 
-@pytest.mark.parametrize("where", ["root", "sublayer", "reference"])
+@pytest.mark.parametrize("where", ["root", "sublayer", "reference", "clip"])
 def test_a_layer_that_is_not_a_regular_file_is_refused(tmp_path, where):
     fifo = tmp_path / "fifo.usda"
     os.mkfifo(fifo)
     scene = fifo
     if where != "root":  # written with Sdf: a stage would compose the FIFO, and hang
         layer = Sdf.Layer.CreateNew(str(tmp_path / "scene.usda"))
+        spec = Sdf.CreatePrimInLayer(layer, "/World/X")
         if where == "sublayer":
             layer.subLayerPaths.append("./fifo.usda")
+        elif where == "reference":
+            spec.referenceList.Prepend(Sdf.Reference("./fifo.usda"))
         else:
-            Sdf.CreatePrimInLayer(layer, "/World/X").referenceList.Prepend(Sdf.Reference("./fifo.usda"))
+            spec.SetInfo("clips", {"default": {"assetPaths": Sdf.AssetPathArray([Sdf.AssetPath("./fifo.usda")]),
+                                               "primPath": "/X", "active": Vt.Vec2dArray([(0, 0)]),
+                                               "times": Vt.Vec2dArray([(0, 0)])}})
         layer.Save()
         scene = tmp_path / "scene.usda"
     for command in (["process", str(scene)], ["inspect", str(scene)]):

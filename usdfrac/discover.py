@@ -148,9 +148,14 @@ def _dependencies(layer: Sdf.Layer, *, clips: bool = True) -> list[str]:
     if not clips:
         return assets
 
+    if not _may_have_clips(layer):
+        return assets
+
     def clip_assets(path):
-        spec = layer.GetObjectAtPath(path)
-        if isinstance(spec, Sdf.PrimSpec) and spec.HasInfo("clips"):
+        if not path.IsPrimPath() and not path.IsPrimVariantSelectionPath():
+            return  # attributes cannot hold clips
+        spec = layer.GetPrimAtPath(path)
+        if spec and spec.HasInfo("clips"):
             for clip_set in dict(spec.GetInfo("clips")).values():
                 for key in ("assetPaths", "manifestAssetPath"):
                     value = dict(clip_set).get(key)
@@ -159,6 +164,15 @@ def _dependencies(layer: Sdf.Layer, *, clips: bool = True) -> list[str]:
 
     layer.Traverse(Sdf.Path.absoluteRootPath, clip_assets)
     return assets
+
+
+def _may_have_clips(layer: Sdf.Layer) -> bool:
+    """False when a text layer's bytes never say "clips" (visiting every spec costs about 25 us a prim)."""
+    try:
+        with open(layer.realPath, "rb") as handle:
+            return handle.read(5) != b"#usda" or b"clips" in handle.read()
+    except (OSError, TypeError):
+        return True
 
 
 def layer_files(stage: Usd.Stage) -> list[str]:
