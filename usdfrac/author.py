@@ -55,21 +55,21 @@ def payload_file_name(prim_path: str, seed: int) -> str:
     return f"{stem}_{digest}.{variant_name(seed)}.usdc"
 
 
-def atomic_export(layer: Sdf.Layer, path: Path, *, text: bool | None = None) -> None:
+def atomic_export(layer: Sdf.Layer, path: Path) -> None:
     """Export to a temporary file in the same folder, then rename: readers never see half a file.
-    `text` picks usda or usdc for a .usd file (USD writes .usd as binary by default). Any failure to write
-    (USD's Tf.ErrorException for a full disk included) is raised as an OSError."""
+    Any failure to write (USD's Tf.ErrorException for a full disk included) is raised as an OSError."""
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = files.temporary_path(path)
     try:
-        _export(layer, temporary, path, text=text)
+        _export(layer, temporary, path)
         os.replace(temporary, path)
     finally:
         temporary.unlink(missing_ok=True)
 
 
-def _export(layer: Sdf.Layer, temporary: Path, path: Path, *, text: bool | None) -> None:
-    """layer.Export to `temporary` (which stands for `path`), failures raised as OSError naming `path`."""
+def _export(layer: Sdf.Layer, temporary: Path, path: Path, *, text: bool | None = None) -> None:
+    """layer.Export to `temporary` (which stands for `path`), failures raised as OSError naming `path`.
+    `text` picks usda or usdc for a .usd file (USD writes .usd as binary unless told)."""
     args = {"format": "usda" if text else "usdc"} if text is not None and path.suffix == ".usd" else {}
     try:
         written = layer.Export(str(temporary), args=args)

@@ -15,7 +15,7 @@ import traceback
 import click
 
 from . import author, discover, pipeline
-from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError
+from .report import ERROR, EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError, Issue
 from .workers import Interrupted, raise_interrupted
 
 
@@ -28,14 +28,14 @@ def _seed_list(ctx, param, value):
         raise click.BadParameter(f"{value!r}: give comma-separated integers, e.g. 0,1,2") from None
     if not seeds:
         raise click.BadParameter("give at least one seed")
-    outside = [seed for seed in seeds if not 0 <= seed <= MAX_SEED]
+    outside = [seed for seed in seeds if not 0 <= seed <= discover.MAX_SEED]
     if outside:
-        raise click.BadParameter(f"{outside[0]} is outside 0..{MAX_SEED} (seeds are stored as 32-bit integers)")
+        raise click.BadParameter(f"{outside[0]} is outside 0..{discover.MAX_SEED} (seeds are stored as 32-bit "
+                                 "integers)")
     return seeds
 
 
-MAX_SEED = 2**31 - 1
-INT32 = click.IntRange(-2**31, 2**31 - 1)
+INT32 = click.IntRange(-2**31, 2**31 - 1)  # what USD's int holds
 
 
 def _fail(message: str, code: int = EXIT_INPUT_ERROR):
@@ -67,7 +67,8 @@ def main(verbose: int) -> None:
 @click.option("--force", is_flag=True, help="Rebuild payloads even when the cache says they are current.")
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
 @click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
-              help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
+              help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the memory the run may "
+              "use: physical, cgroup or ulimit -v, shared by the jobs).")
 def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, strict, max_memory):
     """Fracture every tagged prim of SCENE and write the fractured layer."""
     progress = (lambda message: click.echo(message, err=True)) if sys.stderr.isatty() else None
@@ -94,7 +95,7 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
         try:
             report.write(report_path)
         except OSError as error:
-            report.issues.append(report.write_failed(report_path, error))
+            report.issues.append(Issue(ERROR, "write-failed", "", f"could not write the report: {error}"))
     summary_to_stderr = report_path == "-"
     for prim in report.prims:
         groups = ", ".join(f"{name}: {count} groups" for name, count in prim.groups.items())

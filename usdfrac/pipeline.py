@@ -40,8 +40,13 @@ def payload_folder(output: Path) -> Path:
     return output.with_name(f"{output.stem}_payloads")
 
 
-@functools.lru_cache(maxsize=1)
 def tool_versions() -> dict:
+    """usdfrac's, Python's and the dependencies' versions (in the report, and in the cache key)."""
+    return dict(_installed_versions())
+
+
+@functools.lru_cache(maxsize=1)  # looked up once per process, not once per prim
+def _installed_versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
     versions = {"usdfrac": __version__, "python": platform.python_version()}
@@ -101,11 +106,6 @@ def _triangle_count(prim) -> int:
         return int(np.maximum(mesh.face_counts - 2, 0).sum())
 
     return sum(count(mesh) for mesh in prim.meshes)
-
-
-def default_memory_limit(jobs: int = 1) -> int | None:
-    """Three quarters of the memory this run may use (physical, cgroup, RLIMIT_AS), shared by the jobs."""
-    return workers.memory_limit(jobs)[0]
 
 
 def _too_large(prim, limit: int, where: str) -> str:
@@ -225,7 +225,7 @@ def _fracture_all(stage, tagged, owned, *, report: Report, info, output_path: Pa
     same = _same_assets(tagged)
     tagged = [prim for prim in tagged if prim.path in same]
     recorded = {} if dry_run else author.recorded_payloads(output_path)
-    tasks = [(prim, info, folder, dry_run, force, recorded) for prim in tagged]
+    tasks = [(prim, info, folder, dry_run, force, _recorded_for(prim, folder, recorded)) for prim in tagged]
     if jobs > 1 and len(tasks) > 1:
         outcomes = workers.run_in_workers(_process_prim, tasks, jobs=jobs, on_death=_worker_died)
     else:
@@ -253,6 +253,14 @@ def _fracture_all(stage, tagged, owned, *, report: Report, info, output_path: Pa
         return
     if report.exit_code == 0:
         remove_stale_payloads(folder, before - author.referenced_files(output_path))
+
+
+def _recorded_for(prim, folder: Path, recorded: dict[str, str]) -> dict[str, str]:
+    """The recorded sha256 of this prim's payloads only (each task carries just its own)."""
+    from .author import payload_file_name
+
+    paths = (str(files.real(folder / payload_file_name(prim.path, seed))) for seed in prim.params.seeds)
+    return {path: recorded[path] for path in paths if path in recorded}
 
 
 def remove_stale_payloads(folder: Path, candidates) -> list[Path]:

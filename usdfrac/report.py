@@ -98,7 +98,3 @@ class Report:
         from .files import write_atomically
 
         write_atomically(Path(path), self.to_json().encode())
-
-    def write_failed(self, path: str | Path, error: OSError) -> Issue:
-        """The stage-level issue for a report that could not be written (exit code 1)."""
-        return Issue(ERROR, "write-failed", "", f"could not write the report {path}: {error}")
