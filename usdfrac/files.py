@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import logging
 import os
 import re
@@ -25,6 +24,11 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from .report import InputError
+
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks (README, "Data safety")
+    fcntl = None
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +112,10 @@ def locked(path: Path, *, timeout: float = LOCK_TIMEOUT, what: str = "file") -> 
 
     A writer that replaces a file by rename locks the old inode; one waiting for it then finds a new file at
     `path` and locks that instead, so every writer of `path` is serialised whatever the renames. Waits up to
-    `timeout` seconds, then raises LockTimeout."""
+    `timeout` seconds, then raises LockTimeout. Where flock does not exist (Windows) it locks nothing."""
+    if fcntl is None:
+        yield
+        return
     deadline = time.monotonic() + timeout
     while True:
         descriptor = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0))

@@ -12,7 +12,6 @@ import logging
 import multiprocessing
 import multiprocessing.connection
 import os
-import resource
 import signal
 import sys
 import threading
@@ -24,6 +23,7 @@ from typing import Any, Callable, Sequence
 log = logging.getLogger(__name__)
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_MASKABLE = hasattr(signal, "pthread_sigmask")  # POSIX
 STOP_GRACE = 3.0  # seconds a stopped worker has to clean up before it is killed
 
 
@@ -70,7 +70,8 @@ def _worker_main(connection, parent_pid: int, function: Callable) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides
     signal.signal(signal.SIGTERM, raise_interrupted)
     try:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # blocked by the parent while it started us
+        if _MASKABLE:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # blocked by the parent while it started us
         while True:
             try:
                 message = connection.recv()
@@ -95,12 +96,13 @@ class _Worker:
         self.process = context.Process(target=_worker_main, args=(theirs, os.getpid(), function), daemon=True)
         self.index: int | None = None  # the task it is working on
         # The child inherits this signal mask: a Ctrl-C during its start-up waits until it ignores SIGINT.
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS) if _MASKABLE else None
         try:
             self.process.start()
             started.append(self)  # before a pending signal can interrupt us, so it is stopped with the others
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+            if _MASKABLE:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
             theirs.close()  # so that its death reads as EOF here
 
     def give(self, index: int, task) -> bool:
@@ -253,6 +255,10 @@ def _read_limit(path: Path) -> int | None:
 def address_space_limit() -> int | None:
     """What RLIMIT_AS (ulimit -v) leaves of address space beyond what this process already maps; every
     worker inherits the same limit and starts from about the same size."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return None
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft == resource.RLIM_INFINITY:
         return None
