@@ -171,6 +171,16 @@ def _workers_of(pid: int) -> list[int]:
     return [c for c in _children(pid) if "spawn_main" in _cmdline(c)]
 
 
+def _working(pids) -> bool:
+    """Every worker has loaded manifold3d: past its start-up, into the fracture."""
+    def loaded(pid):
+        try:
+            return "manifold3d" in Path(f"/proc/{pid}/maps").read_text()
+        except OSError:
+            return False
+    return all(loaded(pid) for pid in pids)
+
+
 def _gone(pid: int) -> bool:
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -202,15 +212,20 @@ def slow_scene(tmp_path_factory):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("moment", ["start-up", "work"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_ctrl_c_and_sigterm_with_jobs_end_the_run_within_seconds(tmp_path, slow_scene, sig):
+def test_ctrl_c_and_sigterm_with_jobs_end_the_run_within_seconds(tmp_path, slow_scene, sig, moment):
+    """Signalled while the workers start (where a concurrent.futures pool used to hang) or while they work."""
     scene = tmp_path / "scene.usda"
     shutil.copy(slow_scene, scene)
     child = _start(scene)
     try:
-        found = _wait_for(lambda: len(_workers_of(child.pid)) == 2 and _workers_of(child.pid), 60)
+        found = _wait_for(lambda: _workers_of(child.pid), 60, step=0.005)
         assert found, "the workers did not start"
-        time.sleep(1.0)  # into the work
+        if moment == "work":
+            found = _wait_for(lambda: len(_workers_of(child.pid)) == 2 and _workers_of(child.pid), 60)
+            assert _wait_for(lambda: _working(found), 60), "the workers did not get to work"
+            time.sleep(0.5)
         os.killpg(child.pid, sig)  # as a terminal's Ctrl-C or a CI runner's SIGTERM: the whole group
         started = time.monotonic()
         _, err = child.communicate(timeout=30)
@@ -221,7 +236,7 @@ def test_ctrl_c_and_sigterm_with_jobs_end_the_run_within_seconds(tmp_path, slow_
     assert child.returncode == 128 + sig, err.decode()
     assert "interrupted" in err.decode() and "Traceback" not in err.decode(), err.decode()
     assert elapsed < 15, elapsed
-    assert all(_wait_for(lambda: _gone(pid), 5) for pid in found)
+    assert all(_wait_for(lambda: _gone(pid), 5) for pid in found + _workers_of(child.pid))
     assert not [p for p in tmp_path.rglob("*") if ".tmp" in p.name]
     assert not (tmp_path / "scene.fractured.usda").exists()
 
@@ -236,7 +251,8 @@ def test_workers_die_with_their_parent(tmp_path, slow_scene):
     try:
         found = _wait_for(lambda: len(_workers_of(child.pid)) == 2 and _workers_of(child.pid), 60)
         assert found, "the workers did not start"
-        time.sleep(1.0)
+        assert _wait_for(lambda: _working(found), 60), "the workers did not get to work"
+        time.sleep(0.5)
         os.kill(child.pid, signal.SIGKILL)
         killed = time.time()
         child.communicate(timeout=15)  # returns only when no process holds the pipes: tracker and workers gone

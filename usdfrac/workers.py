@@ -7,6 +7,7 @@ the prim it was working on, and a worker whose parent dies (SIGKILL) dies with i
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import multiprocessing
@@ -89,6 +90,28 @@ def _worker_main(connection, parent_pid: int, function: Callable) -> None:
         os._exit(128 + stop.args[0])
 
 
+@contextlib.contextmanager
+def _signals_deferred():
+    """Hold SIGINT and SIGTERM's Python handlers until the block ends, then run them. (A process-wide signal
+    reaches the handler through any thread, whatever the main thread's signal mask.) Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {number: signal.signal(number, lambda n, frame: caught.append(n)) for number in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        for number in caught[:1]:
+            handler = previous[number]
+            if callable(handler):
+                handler(number, None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(number)
+
+
 class _Worker:
     def __init__(self, context, function: Callable, started: list):
         ours, theirs = context.Pipe()
@@ -98,8 +121,9 @@ class _Worker:
         # The child inherits this signal mask: a Ctrl-C during its start-up waits until it ignores SIGINT.
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS) if _MASKABLE else None
         try:
-            self.process.start()
-            started.append(self)  # before a pending signal can interrupt us, so it is stopped with the others
+            with _signals_deferred():  # an interrupted start would leave the child reading half its set-up
+                self.process.start()
+                started.append(self)  # so that it is stopped with the others
         finally:
             if _MASKABLE:
                 signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
