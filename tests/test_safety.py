@@ -1,6 +1,7 @@
 """Data safety (issue 14): usdfrac never loses or corrupts the user's data. One test per promise, named after
 it (README, "Data safety"). Signals, orphans and concurrent writers use real subprocesses with bounded waits;
 a full disk is a real EFBIG from RLIMIT_FSIZE."""
+import hashlib
 import json
 import math
 import os
@@ -24,7 +25,7 @@ from pxr import Sdf, Usd, UsdGeom, Vt
 import usdfrac
 from usdfrac import author, files, pipeline, workers
 from usdfrac.cli import main
-from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK, EXIT_PRIM_FAILED, InputError
+from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK, EXIT_PRIM_FAILED, InputError, sha256_file
 
 from usd_helpers import ROOT, add_mesh, manifold_arrays, new_stage, tag_prim
 
@@ -305,10 +306,7 @@ def test_payload_names_carry_128_bits_of_the_prim_paths_hash():
     prefix = "/World/" + "Environment_Props_Destructible_" * 3
     first, second = prefix + "Crate_01", prefix + "Crate_02"
     a, b = author.payload_file_name(first, 0), author.payload_file_name(second, 0)
-    assert a.split("_")[:-1] != b.split("_")[:-1] or a != b
-    assert a[:64] == b[:64] and a != b
-    import hashlib
-
+    assert a[:64] == b[:64] and a != b  # the readable part agrees; the hash tells them apart
     assert hashlib.sha256(first.encode()).hexdigest()[:32] in a and author.PAYLOAD_NAME.match(a)
 
 
@@ -353,19 +351,13 @@ def test_a_bad_cache_record_is_a_miss_not_a_crash(tmp_path):
         layer.Save()
         out = Sdf.Layer.FindOrOpen(str(output))
         out.Reload()
-        hashes = dict(out.customLayerData["usdfrac"]["payloadSha256"])
-        hashes = {asset: files_sha(payload) for asset in hashes}
+        # the output layer vouches for the edited bytes: only the record itself is wrong
+        hashes = {asset: sha256_file(payload) for asset in out.customLayerData["usdfrac"]["payloadSha256"]}
         out.customLayerData = {"usdfrac": {"payloadSha256": hashes}}
         out.Save()
         report = usdfrac.process(scene)
         assert report.exit_code == EXIT_OK and report.prims[0].status == "done", bogus
         assert payload.read_bytes() == good
-
-
-def files_sha(path):
-    from usdfrac.report import sha256_file
-
-    return sha256_file(path)
 
 
 # --------------------------------------------------------------------------------------------------------------------
