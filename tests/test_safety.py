@@ -526,6 +526,16 @@ def test_a_second_writer_of_one_output_waits_then_fails_clearly(tmp_path):
         holder.join()
 
 
+def test_a_second_tag_of_one_file_waits_then_fails_clearly(tmp_path):
+    scene = props_scene(tmp_path / "scene.usda", names=("A",))
+    before = scene.read_bytes()
+    with files.locked(scene):  # another tag is editing the file
+        with pytest.raises(files.LockTimeout, match="another process has been writing this scene"):
+            author.tag(str(scene), "/World/A", group_count=3, lock_timeout=0.3)
+    assert scene.read_bytes() == before
+    assert author.tag(str(scene), "/World/A", group_count=3, lock_timeout=0.3) == str(files.real(scene))
+
+
 def test_the_sweep_removes_only_our_own_leftovers(tmp_path):
     scene = props_scene(tmp_path / "scene.usda", names=("A",))
     folder = tmp_path / "scene.fractured_payloads"
