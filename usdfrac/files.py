@@ -118,13 +118,19 @@ def locked(path: Path, *, timeout: float = LOCK_TIMEOUT, what: str = "file") -> 
         return
     deadline = time.monotonic() + timeout
     while True:
-        descriptor = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0))
+        try:
+            descriptor = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0))
+        except OSError as error:
+            raise InputError(f"cannot open {path} to lock it: {error.strerror}") from None
         try:
             while True:
                 try:
                     fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
-                except BlockingIOError:
+                except OSError as error:
+                    if error.errno not in (errno.EAGAIN, errno.EACCES):  # ENOLCK: a file system without locks
+                        log.warning("cannot lock %s (%s); going on without the lock", path, error.strerror)
+                        break
                     if time.monotonic() > deadline:
                         raise LockTimeout(f"{path}: another process has been writing this {what} for over "
                                           f"{timeout:g} s (an advisory lock is held on it); wait for it to "
