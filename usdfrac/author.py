@@ -9,6 +9,7 @@ collections give byte-identical files.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -18,6 +19,9 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, Vt
+
+from . import files
+from .report import sha256_file
 
 if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
     from .collection import GeometryCollection, Hull, IntactBody, Joints, MassProperties
@@ -48,25 +52,49 @@ def variant_name(seed: int) -> str:
     return f"seed_{seed}"
 
 
+PAYLOAD_HASH_CHARS = 32  # 128 bits of the prim path's sha256: no two prims of any scene share a payload name
+# Our payload names (payload_file_name; an `intact` payload has the same form): the only files in a payload
+# folder a run ever removes.
+PAYLOAD_NAME = re.compile(r"^[A-Za-z0-9_]+_[0-9a-f]{8,32}\.[A-Za-z0-9_]+\.usdc$")
+
+
 def payload_file_name(prim_path: str, seed: int | None) -> str:
-    """A file name from a prim path that cannot escape its folder: only [A-Za-z0-9_] from the path,
-    plus a short hash of the path so /A_B and /A/B do not collide. `seed` None names the intact payload."""
-    stem = re.sub(r"[^A-Za-z0-9_]+", "_", prim_path).strip("_")[:80] or "root"
-    digest = hashlib.sha256(prim_path.encode()).hexdigest()[:8]
+    """A file name from a prim path that cannot escape its folder: up to 64 of [A-Za-z0-9_] from the path
+    (for people), plus 128 bits of the path's hash (for uniqueness: /A_B and /A/B, or two long paths that
+    agree in their first 64 characters, never share a name). `seed` None names the intact payload."""
+    stem = re.sub(r"[^A-Za-z0-9_]+", "_", prim_path).strip("_")[:64] or "root"
+    digest = hashlib.sha256(prim_path.encode()).hexdigest()[:PAYLOAD_HASH_CHARS]
     return f"{stem}_{digest}.{INTACT if seed is None else variant_name(seed)}.usdc"
 
 
 def atomic_export(layer: Sdf.Layer, path: Path) -> None:
-    """Export to a temporary file in the same folder, then rename: readers never see half a file."""
+    """Export to a temporary file in the same folder, then rename: readers never see half a file.
+    Any failure to write (USD's Tf.ErrorException for a full disk included) is raised as an OSError."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    temporary = files.temporary_path(path)
     try:
-        if not layer.Export(str(temporary)):
-            raise OSError(f"USD could not write {temporary}")
+        _export(layer, temporary, path)
         os.replace(temporary, path)
     finally:
-        if temporary.exists():
-            temporary.unlink()
+        temporary.unlink(missing_ok=True)
+
+
+def _export(layer: Sdf.Layer, temporary: Path, path: Path, *, text: bool | None = None) -> None:
+    """layer.Export to `temporary` (which stands for `path`), failures raised as OSError naming `path`.
+    `text` picks usda or usdc for a .usd file (USD writes .usd as binary unless told)."""
+    args = {"format": "usda" if text else "usdc"} if text is not None and path.suffix == ".usd" else {}
+    try:
+        written = layer.Export(str(temporary), args=args)
+    except Exception as error:  # Tf.ErrorException: USD's own error type for failed writes
+        raise files.write_error(path, error) from error
+    if not written:
+        raise OSError(errno.EIO, "USD could not write it", str(path))
+
+
+def is_text_layer(path: Path) -> bool:
+    """Whether a layer file is text (usda): its first bytes are the `#usda` header."""
+    with open(path, "rb") as handle:
+        return handle.read(5) == b"#usda"
 
 
 def snapshot_text(layer: Sdf.Layer, folder: Path) -> str:
@@ -118,16 +146,38 @@ class PayloadInfo:
     prop: str = "Prop"  # the tagged prim's name: fragment meshes are named after it (see fragment_name)
 
 
-def read_payload_record(path: Path) -> dict:
-    """What an existing payload layer records ({"contentHash", "pieces", "groups", "dust"}), or {} if it
-    is absent, unreadable or not ours: such a file is simply rebuilt."""
-    if not path.exists():
+def recorded_payloads(output: Path) -> dict[str, str]:
+    """{real path of a payload: sha256} as the output layer at `output` recorded them when it was written;
+    {} if it is absent, unreadable or records none."""
+    if not output.is_file():
         return {}
     try:
-        layer = Sdf.Layer.OpenAsAnonymous(str(path))
-    except Exception:  # Tf errors from a corrupt file
+        layer = Sdf.Layer.OpenAsAnonymous(str(output))
+        recorded = ((layer.customLayerData or {}).get("usdfrac") or {}).get("payloadSha256") or {}
+    except Exception:  # Tf errors, or a customLayerData that is not ours
         return {}
-    return dict((layer.customLayerData or {}).get("usdfrac", {})) if layer else {}
+    if not isinstance(recorded, dict):
+        return {}
+    return {str(files.real(output.parent / asset)): digest for asset, digest in recorded.items()
+            if isinstance(asset, str) and isinstance(digest, str)}
+
+
+def referenced_files(output: Path) -> set[Path]:
+    """Real paths of the files the layer at `output` references or payloads (its sublayers excluded);
+    empty if it is absent or unreadable."""
+    if not output.is_file():
+        return set()
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(output))
+        return _referenced(layer, output.parent)
+    except Exception:  # Tf errors from a corrupt file
+        return set()
+
+
+def _referenced(layer: Sdf.Layer, folder: Path) -> set[Path]:
+    sublayers = set(layer.subLayerPaths)
+    return {files.real(folder / asset) for asset in layer.GetCompositionAssetDependencies()
+            if asset and asset not in sublayers}  # "" is an internal reference (a material)
 
 
 def _new_payload_stage(path: Path, info: StageInfo, record: dict) -> Usd.Stage:
@@ -460,6 +510,10 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
             fracture_spec.payloadList.prependedItems.append(Sdf.Payload(_relative(str(payload_path), output.parent)))
             _deactivate(layer, variant, prim_path, source_geometry)
             _material_opinions(layer, stage, variant.AppendChild(FRACTURE_PRIM).AppendChild(LOOKS), item)
+    # The sha256 of every payload as written: the cache reuses a payload only if its bytes still match.
+    hashes = {asset: sha256_file(output.parent / asset) for asset in sorted(layer.GetCompositionAssetDependencies())
+              if asset and asset not in layer.subLayerPaths}  # "" is an internal reference (a material)
+    layer.customLayerData = {**layer.customLayerData, "usdfrac": {"payloadSha256": hashes}}
     atomic_export(layer, output)
 
 
@@ -586,7 +640,7 @@ TAG_ATTRIBUTES = {
 
 
 def tag(scene: str, prim_paths: str | Sequence[str], *, output: str | None = None,
-        interior_material: str | None = None, **values) -> str:
+        interior_material: str | None = None, lock_timeout: float = files.LOCK_TIMEOUT, **values) -> str:
     """Apply UsdFracFractureAPI to every prim of `prim_paths` (paths, or globs such as
     "/World/Props/*" or "/World/**/Vase_?": `*` within one name, `**` across names) and author the
     given parameters (keywords of TAG_ATTRIBUTES, e.g. cell_count=128, and interior_material, a
@@ -595,14 +649,20 @@ def tag(scene: str, prim_paths: str | Sequence[str], *, output: str | None = Non
     Edits `scene`'s root layer in place (atomically), or with `output` a layer that sublayers it: a
     new one, or the existing `output`, whose earlier tags are kept. Values are checked before
     anything is written, as `process` would check them: InputError lists every problem. Returns
-    the path written.
+    the path written; OSError when the file cannot be written.
+
+    In place, the file stays what it was: a symlink's target is written (the link stays), its mode bits,
+    hardlinks and text or binary format are kept (see files.replace_keeping_file), and an advisory lock
+    serialises concurrent edits (of the scene, or of an existing `output`), so none is lost. USD does not
+    keep `#` comments when it rewrites a layer: `output` leaves the scene's bytes alone.
     """
-    from .discover import open_stage
     from .report import InputError
 
     unknown = sorted(set(values) - set(TAG_ATTRIBUTES))
     if unknown:
         raise InputError(f"unknown tag parameters {unknown}; choose from {sorted(TAG_ATTRIBUTES)}")
+    _check_storable(cell_count=values.get("cell_count"), group_count=values.get("group_count"),
+                    seeds=values.get("seeds"), density=values.get("density"))
     edits = {}
     for keyword, value in values.items():
         if value is not None:
@@ -611,21 +671,53 @@ def tag(scene: str, prim_paths: str | Sequence[str], *, output: str | None = Non
                 edits[name] = (getattr(Sdf.ValueTypeNames, type_name), convert(value))
             except (TypeError, ValueError) as error:
                 raise InputError(f"{keyword} = {value!r}: {error}") from None
-    stage = open_stage(scene)
-    root = stage.GetRootLayer()
-    target = Path(output) if output else Path(root.realPath)
-    if output and target.exists():
-        layer, stage = _existing_tag_layer(target, root)
-    elif output:
-        layer = Sdf.Layer.CreateAnonymous(target.name)
-        layer.subLayerPaths.append(_relative(root.realPath, target.parent))
-        for key in ("defaultPrim", "metersPerUnit", "upAxis"):
-            if root.pseudoRoot.HasInfo(key):
-                layer.pseudoRoot.SetInfo(key, root.pseudoRoot.GetInfo(key))
-    else:
-        layer = root
-    paths = _matching_prims(stage, [prim_paths] if isinstance(prim_paths, str) else list(prim_paths), scene)
-    # Checked on the composed stage with the edits in its session layer, before the layer is touched.
+    patterns = [prim_paths] if isinstance(prim_paths, str) else list(prim_paths)
+    if output:
+        target = Path(output)
+        files.check_writable_format(target, "output")
+        stage = _open_for_tag(scene)
+        files.check_writes({"output": target}, _stage_layer_files(stage))
+        root = stage.GetRootLayer()
+        if not target.exists():  # a new layer, made from nothing it reads: no lock needed
+            layer = Sdf.Layer.CreateAnonymous(target.name)
+            layer.subLayerPaths.append(_relative(root.realPath, target.parent))
+            for key in ("defaultPrim", "metersPerUnit", "upAxis"):
+                if root.pseudoRoot.HasInfo(key):
+                    layer.pseudoRoot.SetInfo(key, root.pseudoRoot.GetInfo(key))
+            _tag_prims(stage, layer, patterns, edits, interior_material, scene)
+            atomic_export(layer, target)
+            return str(target)
+        with files.locked(target, timeout=lock_timeout, what="layer"):
+            layer, stage = _existing_tag_layer(target, root)
+            _tag_prims(stage, layer, patterns, edits, interior_material, scene)
+            atomic_export(layer, target)
+        return str(target)
+    target = files.real(scene)  # a symlink: edit the file it points to and keep the link
+    if target.suffix.lower() not in files.WRITABLE_FORMATS:
+        raise InputError(f"{scene}: USD cannot rewrite a {target.suffix} file in place; use -o to write the tag "
+                         "to a new layer that sublayers it")
+    files.check_regular_file(target)
+    with files.locked(target, timeout=lock_timeout, what="scene"):
+        files.sweep_temporaries(target.parent, targets=[target], locked=True)
+        stage = _open_for_tag(scene)  # read under the lock: a concurrent tag's edit is kept
+        layer = stage.GetRootLayer()
+        _tag_prims(stage, layer, patterns, edits, interior_material, scene)
+        temporary = files.temporary_path(target)
+        try:
+            _export(layer, temporary, target, text=is_text_layer(target))
+            files.replace_keeping_file(target, temporary)
+        finally:
+            temporary.unlink(missing_ok=True)
+    return str(target)
+
+
+def _tag_prims(stage: Usd.Stage, layer: Sdf.Layer, patterns: list[str], edits: dict, interior_material: str | None,
+               scene: str) -> None:
+    """Author the tag on every prim the patterns match, in `layer`, after checking it on the composed stage
+    (with the edits in its session layer) as `process` would: InputError lists every problem."""
+    from .report import InputError
+
+    paths = _matching_prims(stage, patterns, scene)
     for path in paths:
         _author_tag(stage.GetSessionLayer(), path, edits, interior_material)
     problems = _tag_problems(stage, paths)
@@ -634,8 +726,34 @@ def tag(scene: str, prim_paths: str | Sequence[str], *, output: str | None = Non
         raise InputError("; ".join(problems))
     for path in paths:
         _author_tag(layer, path, edits, interior_material)
-    atomic_export(layer, target)
-    return str(target)
+
+
+INT32 = (-2**31, 2**31 - 1)
+
+
+def _check_storable(*, cell_count, group_count, seeds, density) -> None:
+    from .report import InputError
+
+    for name, value in (("--cells", cell_count), ("--groups", group_count), *(("--seeds", s) for s in seeds or ())):
+        if value is not None and not INT32[0] <= value <= INT32[1]:
+            raise InputError(f"{name} {value} does not fit a 32-bit integer, which USD stores")
+    if density is not None and not (np.isfinite(density) and abs(density) < float(np.finfo(np.float32).max)):
+        raise InputError(f"--density {density} does not fit a 32-bit float, which USD stores")
+
+
+def _open_for_tag(scene: str) -> Usd.Stage:
+    from .discover import open_stage
+
+    cached = Sdf.Layer.Find(str(scene))
+    if cached:  # opened before in this process: read what is on disk now
+        cached.Reload()
+    return open_stage(scene)
+
+
+def _stage_layer_files(stage: Usd.Stage) -> list[str]:
+    from .discover import layer_files
+
+    return layer_files(stage)
 
 
 def _existing_tag_layer(target: Path, root: Sdf.Layer) -> tuple[Sdf.Layer, Usd.Stage]:
@@ -643,6 +761,9 @@ def _existing_tag_layer(target: Path, root: Sdf.Layer) -> tuple[Sdf.Layer, Usd.S
     from .discover import open_stage
     from .report import InputError
 
+    cached = Sdf.Layer.Find(str(target))
+    if cached:  # read what is on disk now, under the lock
+        cached.Reload()
     stage = open_stage(str(target))
     layer = stage.GetRootLayer()
     sublayers = [Sdf.ComputeAssetPathRelativeToLayer(layer, path) for path in layer.subLayerPaths]

@@ -18,8 +18,9 @@ from pathlib import Path
 import click
 
 from . import author, discover, pipeline
-from .report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError
+from .report import ERROR, EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError, Issue
 from .schema import ALLOWED_TOKENS
+from .workers import Interrupted, raise_interrupted
 
 
 def _seed_list(ctx, param, value):
@@ -35,7 +36,14 @@ def _seed_list(ctx, param, value):
         raise click.BadParameter(f"{value!r} repeats a seed; each seed makes one variant")
     if min(seeds) < 0 or len(seeds) > discover.MAX_SEEDS:
         raise click.BadParameter(f"{value!r}: give 1 to {discover.MAX_SEEDS} seeds, each >= 0")
+    outside = [seed for seed in seeds if not 0 <= seed <= discover.MAX_SEED]
+    if outside:
+        raise click.BadParameter(f"{outside[0]} is outside 0..{discover.MAX_SEED} (seeds are stored as 32-bit "
+                                 "integers)")
     return seeds
+
+
+INT32 = click.IntRange(-2**31, 2**31 - 1)  # what USD's int holds
 
 
 def _shard(ctx, param, value):
@@ -64,17 +72,6 @@ def _report_target(path: str | None) -> None:
         _fail(f"--report {path} is a folder; give a file name")
     if not os.access(target.parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
         _fail(f"--report {path}: {target.parent} is not writable")
-
-
-class Interrupted(BaseException):
-    """SIGTERM or SIGINT: unwinds the run (so `finally` removes temporary files) past the
-    `except Exception` that keeps one prim's bug from stopping the others."""
-
-
-def _interrupt(number, frame):
-    # Not KeyboardInterrupt: Python re-kills itself with SIGINT at exit when one passed through
-    # code run by exec (as pxr and torch imports do), which would hide the exit code.
-    raise Interrupted(number)
 
 
 def _fail(message: str, code: int = EXIT_INPUT_ERROR):
@@ -119,7 +116,8 @@ def main(verbose: int) -> None:
               "tcp://host:8786; the distributed extra) instead of local worker processes.")
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
 @click.option("--max-memory", type=click.FloatRange(min=0, min_open=True), metavar="GIB",
-              help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the machine's memory).")
+              help="Refuse prims whose estimated peak memory exceeds this (default: 3/4 of the memory the run may "
+              "use: physical, cgroup or ulimit -v, shared by the jobs).")
 @click.option("--physics-scene", is_flag=True, help="Add /PhysicsScene with Earth gravity in stage units to the "
               "output (for previews and tests; a level normally brings its own).")
 def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path, report_html, jobs, time_code,
@@ -141,8 +139,9 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
 
     options = dict(seeds=seeds, dry_run=dry_run, jobs=jobs, time=time_code, force=force, strict=strict,
                    memory_limit=None if max_memory is None else int(max_memory * 2**30), cache=not no_cache,
-                   cache_dir=cache_dir, physics_scene=physics_scene, progress=progress, on_prim=finished)
-    previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)
+                   cache_dir=cache_dir, physics_scene=physics_scene, report_path=report_path, progress=progress,
+                   on_prim=finished)
+    previous = {number: signal.signal(number, raise_interrupted) for number in (signal.SIGTERM, signal.SIGINT)
                 if signal.getsignal(number) in (signal.SIG_DFL, signal.default_int_handler)}
     try:
         with pipeline.dask_executor(dask_address) if dask_address else contextlib.nullcontext() as executor:
@@ -167,7 +166,7 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
         try:
             report.write(report_path)
         except OSError as error:
-            _fail(f"could not write the report {report_path}: {error}")
+            report.issues.append(Issue(ERROR, "write-failed", "", f"could not write the report: {error}"))
     html_failed = False
     if report_html:
         from .report_html import write_html_report
@@ -193,8 +192,8 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
 @main.command()
 @click.argument("scene", type=click.Path(exists=True, dir_okay=False))
 @click.argument("prim_paths", nargs=-1, required=True, metavar="PRIM_PATH...")
-@click.option("--cells", type=int, help="usdfrac:cellCount")
-@click.option("--groups", type=int, help="usdfrac:groupCount")
+@click.option("--cells", type=INT32, help="usdfrac:cellCount")
+@click.option("--groups", type=INT32, help="usdfrac:groupCount")
 @click.option("--seeds", callback=_seed_list, help="usdfrac:seeds, comma-separated")
 @click.option("--clustering", type=click.Choice(ALLOWED_TOKENS["usdfrac:clustering"]), help="usdfrac:clustering")
 @click.option("--density", type=float, help="usdfrac:density in kg/m^3")
@@ -214,7 +213,10 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
 def tag(scene, prim_paths, cells, groups, seeds, clustering, density, strength, min_fragment_size, levels,
         collision, site_distribution, repair, subdivision, interior_material, output):
     """Apply UsdFracFractureAPI to the prims PRIM_PATH... of SCENE (paths, or globs such as
-    '/World/Props/*'), with optional parameters. Values are checked before anything is written."""
+    '/World/Props/*'), with optional parameters. Values are checked before anything is written.
+
+    In place, the file keeps its mode, hardlinks, symlink and text or binary format, but USD drops its
+    `#` comments; -o leaves SCENE's bytes alone."""
     try:
         written = author.tag(scene, prim_paths, output=output, cell_count=cells, group_count=groups, seeds=seeds,
                              clustering=clustering, density=density, strength=strength,
@@ -223,6 +225,8 @@ def tag(scene, prim_paths, cells, groups, seeds, clustering, density, strength, 
                              interior_material=interior_material)
     except InputError as error:
         _fail(str(error))
+    except OSError as error:  # a full disk, a read-only folder: the file is as it was
+        _fail(f"[write-failed] {error}; {scene} is unchanged", EXIT_PRIM_FAILED)
     click.echo(f"tagged {', '.join(prim_paths)} in {written}")
 
 

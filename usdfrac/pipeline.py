@@ -16,7 +16,6 @@ import contextlib
 import fnmatch
 import hashlib
 import logging
-import multiprocessing
 import os
 import platform
 import re
@@ -24,14 +23,14 @@ import sys
 import time as clock
 import traceback
 import types
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import __version__, cache
+from . import __version__, cache, files, workers
 from .cache import SITE_SEED
 from .report import (ERROR, WARNING, BatchReport, InputError, Issue, PrimError, PrimResult, Report,
                      sha256_file)
@@ -60,19 +59,22 @@ def tool_versions() -> dict:
     return {"usdfrac": __version__, "python": platform.python_version(), **cache.dependency_versions()}
 
 
-# Peak memory of a prim's job per output triangle (input plus cut faces): 375-430 bytes measured end
-# to end (usdfrac.process, spheres of 45k-180k triangles, 256-512 cells, 2 seeds; manifold3d 3.5.5);
-# 1 KiB keeps a 2.5x margin.
+# Peak memory of a prim's job: the interpreter with its libraries (pxr, manifold3d, numpy, scipy; torch
+# too for neural clustering), plus bytes per input triangle (reading, extraction, the solid) and per cell
+# (its cut faces, contacts and authored meshes). benchmarks/memory.py measured, over 20 spheres of 512 to
+# 131k triangles and 8 to 4096 cells: base 171 MiB (kmeans) or 382 MiB (neural), about 750 bytes per input
+# triangle and 23-28 KiB per cell (little more with levels = 2). These constants keep a 1.1-1.6x margin.
+BASE_BYTES = 200 * 2**20
+NEURAL_BASE_BYTES = 420 * 2**20
 BYTES_PER_TRIANGLE = 1024
+BYTES_PER_CELL = 40 * 2**10
 
 
 def estimate_memory(prim) -> int:
     """Estimated peak bytes of fracturing one tagged prim, from its triangle count and parameters."""
     params = prim.params
-    triangles = _triangle_count(prim)
-    # Cut faces grow with the number of cells and with the mesh's resolution across each cut.
-    output = triangles + params.cell_count * (60 + 1.5 * triangles ** 0.5)
-    return int(BYTES_PER_TRIANGLE * output * params.levels)  # levels = 2 also authors every fine piece
+    base = NEURAL_BASE_BYTES if params.clustering == "neural" else BASE_BYTES
+    return int(base + BYTES_PER_TRIANGLE * _triangle_count(prim) + BYTES_PER_CELL * params.cell_count * params.levels)
 
 
 def _triangle_count(prim) -> int:
@@ -85,47 +87,11 @@ def _triangle_count(prim) -> int:
     return sum(count(mesh) for mesh in prim.meshes)
 
 
-def default_memory_limit() -> int | None:
-    """Three quarters of this machine's physical memory, or None where that cannot be read."""
-    try:
-        return int(0.75 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, OSError, ValueError):
-        return None
-
-
-def _too_large(prim, limit: int, default: bool) -> str:
+def _too_large(prim, limit: int, where: str) -> str:
     triangles = _triangle_count(prim)
-    where = "3/4 of this machine's memory" if default else "the memory limit"
     return (f"needs an estimated {estimate_memory(prim) / 2**30:.1f} GiB ({triangles:,} triangles, "
             f"usdfrac:cellCount = {prim.params.cell_count}), more than {where} ({limit / 2**30:.1f} GiB); "
-            "lower usdfrac:cellCount, decimate the mesh, or raise the limit (--max-memory)")
-
-
-_TEMPORARY = re.compile(r"^\..+\.(?P<pid>\d+)\.tmp(\.\w+)?$")  # author.atomic_export, Report.write
-
-
-def sweep_temporaries(folder: Path) -> list[Path]:
-    """Remove the temporary files that a killed run (SIGKILL, power loss) left in `folder`: only
-    names of our own pattern whose process is gone. Returns what was removed."""
-    removed = []
-    for path in sorted(folder.glob(".*.tmp*")) if folder.is_dir() else []:
-        match = _TEMPORARY.match(path.name)
-        if match and path.is_file() and not _alive(int(match["pid"])):
-            path.unlink(missing_ok=True)
-            removed.append(path)
-    if removed:
-        log.info("removed %d temporary files of an interrupted run in %s", len(removed), folder)
-    return removed
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OSError):  # exists but not ours, or cannot tell: leave its files alone
-        return True
-    return True
+            "lower usdfrac:cellCount, decimate the mesh, run fewer jobs, or raise the limit (--max-memory)")
 
 
 @dataclass
@@ -142,6 +108,7 @@ class ScenePlan:
     owned: dict[str, list[Issue]]  # issues found in discovery, by tagged prim
     keys: dict[str, tuple[str, dict[int, str]]] = field(default_factory=dict)  # prim path -> cache.prim_keys
     outputs: list = field(default_factory=list)  # author.PrimOutput of each done or cached prim
+    lock: contextlib.ExitStack = field(default_factory=contextlib.ExitStack)  # the output's, until it is written
 
     @property
     def folder(self) -> Path:
@@ -158,6 +125,9 @@ class Settings:
     force: bool = False
     strict: bool = False
     memory_limit: int | None = None
+    jobs: int = 1
+    report_path: Path | None = None  # where the caller writes the report: checked with the outputs
+    lock_timeout: float = files.LOCK_TIMEOUT
     cache_dir: Path | None = None  # None: no cache
     physics_scene: bool = False  # add /PhysicsScene to each output layer
     on_prim: Callable[[Report, PrimResult], None] = lambda report, result: None
@@ -168,6 +138,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
             dry_run: bool = False, jobs: int = 1, time: float | None = None, force: bool = False,
             strict: bool = False, memory_limit: int | None = None, cache: bool = True,
             cache_dir: str | Path | None = None, physics_scene: bool = False,
+            report_path: str | Path | None = None, lock_timeout: float = 10.0,
             progress: Callable[[str], None] | None = None,
             on_prim: Callable[[Report, PrimResult], None] | None = None, executor=None) -> Report:
     """Fracture every tagged prim of `scene` (a path or an open Usd.Stage) and author the result.
@@ -180,14 +151,15 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
     without a main guard and from a DCC's embedded Python); `executor` (a concurrent.futures
     Executor, e.g. from dask_executor) runs them there instead. `on_prim(report, result)` is called as
     each prim finishes. `physics_scene` adds /PhysicsScene (Earth gravity in stage units) to the output
-    layer, for previews and tests.
+    layer, for previews and tests. `report_path` names where the caller will write the report, so that
+    it is checked with the other outputs before any work: no path written may be a layer the stage uses.
+    A second run into the same output waits up to `lock_timeout` seconds for the first.
 
     Returns a Report (its `exit_code` says what happened); never calls sys.exit. Raises
     InputError when the scene cannot be opened or the options are unusable.
     """
     settings = _settings(seeds, dry_run, time, force, strict, memory_limit, cache, cache_dir, physics_scene,
-                         progress, on_prim)
-    _check_jobs(jobs)
+                         progress, on_prim, jobs=jobs, report_path=report_path, lock_timeout=lock_timeout)
     plan = plan_scene(scene, output, settings)
     scheduler = Scheduler(settings, jobs=jobs, expected=len(pending_prims(plan)), executor=executor)
     try:
@@ -195,6 +167,7 @@ def process(scene, *, output: str | Path | None = None, seeds: Sequence[int] | N
         scheduler.finish()  # writes the output layer
     finally:
         scheduler.close()
+        plan.lock.close()
     return plan.report
 
 
@@ -203,7 +176,8 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
                  seeds: Sequence[int] | None = None, dry_run: bool = False, jobs: int = 1,
                  time: float | None = None, force: bool = False, strict: bool = False,
                  memory_limit: int | None = None, cache: bool = True, cache_dir: str | Path | None = None,
-                 physics_scene: bool = False, progress: Callable[[str], None] | None = None,
+                 physics_scene: bool = False, report_path: str | Path | None = None, lock_timeout: float = 10.0,
+                 progress: Callable[[str], None] | None = None,
                  on_prim: Callable[[Report, PrimResult], None] | None = None, executor=None) -> BatchReport:
     """Fracture a library: scene files and folders (searched recursively for USD files, filtered by
     the `include` and `exclude` globs on their paths relative to the folder). Every scene's prims
@@ -216,8 +190,7 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
     Raises InputError when the options are unusable or nothing matches.
     """
     settings = _settings(seeds, dry_run, time, force, strict, memory_limit, cache, cache_dir, physics_scene,
-                         progress, on_prim)
-    _check_jobs(jobs)
+                         progress, on_prim, jobs=jobs, report_path=report_path, lock_timeout=lock_timeout)
     scenes = select_shard(expand_inputs(inputs, include=include, exclude=exclude), shard)
     outputs = mirrored_outputs(scenes, output)
     batch = BatchReport(shard=f"{shard[0]}/{shard[1]}" if shard else None)
@@ -234,22 +207,26 @@ def process_many(inputs: Sequence[str | Path], *, output: str | Path | None = No
         scheduler.finish()  # writes the output layers
     finally:
         scheduler.close()
+        for plan in plans:
+            plan.lock.close()
     batch.reports = [plan.report for plan in plans]
     return batch
 
 
 def _settings(seeds, dry_run, time, force, strict, memory_limit, use_cache, cache_dir, physics_scene, progress,
-              on_prim):
-    if seeds is not None:
-        seeds = tuple(int(seed) for seed in seeds)
-    folder = (Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()) if use_cache else None
-    return Settings(seeds, dry_run, time, force, strict, memory_limit, folder, physics_scene,
-                    on_prim or (lambda report, result: None), progress or (lambda message: None))
+              on_prim, *, jobs, report_path, lock_timeout):
+    from . import discover
 
-
-def _check_jobs(jobs: int) -> None:
     if not isinstance(jobs, int) or jobs < 1:
         raise InputError(f"jobs must be an integer of at least 1 (got {jobs!r})")
+    if seeds is not None:
+        seeds = tuple(int(seed) for seed in seeds)
+        if any(not 0 <= seed <= discover.MAX_SEED for seed in seeds):
+            raise InputError(f"seeds must be integers in 0..{discover.MAX_SEED} (got {list(seeds)})")
+    folder = (Path(cache_dir) if cache_dir is not None else cache.default_cache_dir()) if use_cache else None
+    report = Path(report_path) if report_path not in (None, "-") else None
+    return Settings(seeds, dry_run, time, force, strict, memory_limit, jobs, report, lock_timeout, folder,
+                    physics_scene, on_prim or (lambda report, result: None), progress or (lambda message: None))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -320,7 +297,7 @@ def mirrored_outputs(scenes: list[tuple[Path, Path]], output: str | Path | None)
 # One scene: open, discover, look up the cache (all here, in the parent)
 
 
-def open_scene(scene, output: str | Path | None, *, dry_run: bool):
+def open_scene(scene, output: str | Path | None, *, dry_run: bool, report: Path | None = None):
     """(stage, the layer the output sublayers, output path, report inputs) for a path or an open stage.
 
     An open stage whose root layer is anonymous or has unsaved edits is fractured as it is in memory:
@@ -333,8 +310,7 @@ def open_scene(scene, output: str | Path | None, *, dry_run: bool):
         raise InputError("the stage's root layer is anonymous (never saved): pass output= to say where to write; "
                          "its in-memory content is exported beside the output")
     output_path = Path(output) if output is not None else default_output(Path(opened.path))
-    if opened.path and output_path.resolve() == Path(opened.path).resolve():
-        raise InputError(f"output {output_path} would overwrite the input; choose another path")
+    check_outputs(opened.stage, output_path, report, dry_run=dry_run)
     source = opened.stage.GetRootLayer()
     if opened.in_memory:
         snapshot = snapshot_path(output_path)
@@ -349,6 +325,25 @@ def open_scene(scene, output: str | Path | None, *, dry_run: bool):
     return opened.stage, source, output_path, inputs
 
 
+def check_outputs(stage, output: Path, report: Path | None, *, dry_run: bool) -> None:
+    """Before any work: every path the run will write (output layer, payload folder, report) is neither a
+    layer the stage uses nor holds one, its format can be written, and its folder exists or can be made."""
+    from . import discover
+
+    files.check_writable_format(output, "output")
+    if report is not None and files.real(report).is_dir():
+        raise InputError(f"the report {report} is a folder; give a file name")
+    folder = payload_folder(output)
+    writes = {"output": output, "payload folder": folder, "report": report, "source snapshot": snapshot_path(output)}
+    files.check_writes(writes, discover.layer_files(stage), folders=["payload folder"])
+    if report is not None:
+        files.prepare_folder(report, "report")
+    if not dry_run:
+        files.prepare_folder(output, "output")
+        if folder.exists() and not folder.is_dir():
+            raise InputError(f"the payload folder {folder} is a file; move it or choose another output")
+
+
 def plan_scene(scene, output, settings: Settings) -> ScenePlan:
     """Open and discover one scene, and resolve every prim that needs no work: failed in discovery,
     too large, or all its payloads cached (restored into the output's payload folder here)."""
@@ -356,7 +351,8 @@ def plan_scene(scene, output, settings: Settings) -> ScenePlan:
 
     from . import discover
 
-    stage, source, output_path, inputs = open_scene(scene, output, dry_run=settings.dry_run)
+    stage, source, output_path, inputs = open_scene(scene, output, dry_run=settings.dry_run,
+                                                    report=settings.report_path)
     report = Report(tool=tool_versions(), output=str(output_path), inputs=inputs)
     info = discover.stage_info(stage)
     time_code = Usd.TimeCode.Default() if settings.time is None else Usd.TimeCode(settings.time)
@@ -367,18 +363,24 @@ def plan_scene(scene, output, settings: Settings) -> ScenePlan:
     report.issues = owned.pop("", [])
     for path, found in failed.items():
         _finish(settings, report, PrimResult(prim=path, status="failed", issues=found))
-    limit = settings.memory_limit if settings.memory_limit is not None else default_memory_limit()
+    if settings.memory_limit is not None:
+        limit, where = settings.memory_limit, "the memory limit"
+    else:
+        limit, where = workers.memory_limit(max(1, min(settings.jobs, len(tagged))))
     for prim in [prim for prim in tagged if limit and estimate_memory(prim) > limit]:
-        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, settings.memory_limit is None))
+        issue = Issue(ERROR, "too-large", prim.path, _too_large(prim, limit, where))
         _finish(settings, report, PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict(),
                                              issues=owned.get(prim.path, []) + [issue]))
         tagged.remove(prim)
-    if not settings.dry_run:
-        for stale in (payload_folder(output_path), output_path.parent):
-            sweep_temporaries(stale)
     keys = {prim.path: cache.prim_keys(prim, info) for prim in tagged}
     plan = ScenePlan(stage, source, output_path, info, report, settings.dry_run, _same_assets(tagged, keys), owned,
                      keys)
+    if not settings.dry_run:  # one writer per output at a time: a second run waits for it, then gives up
+        plan.folder.mkdir(parents=True, exist_ok=True)
+        plan.lock.enter_context(files.locked(plan.folder, timeout=settings.lock_timeout,
+                                             what="output's payload folder"))
+        files.sweep_temporaries(plan.folder, locked=True)
+        files.sweep_temporaries(output_path.parent, targets=[output_path], locked=True)
     for first in [members[0] for members in plan.same.values()]:
         result = PrimResult(prim=first.path, parameters=first.params.as_dict(), content_hash=keys[first.path][0])
         if _restore_cached(plan, first, result, settings):
@@ -402,7 +404,7 @@ def _restore_cached(plan: ScenePlan, prim, result: PrimResult, settings: Setting
         result.cache = "miss"
         return False
     result.cache = "hit"
-    files = payload_files(plan, prim)
+    payloads = payload_files(plan, prim)
     first = entries[prim.params.seeds[0]].record
     result.pieces = int(first["pieces"])
     result.issues = [_rebase(Issue(**issue), first["prim"], prim.path) for issue in first.get("issues", [])]
@@ -411,13 +413,13 @@ def _restore_cached(plan: ScenePlan, prim, result: PrimResult, settings: Setting
         result.groups[author.variant_name(seed)] = int(record["groups"])
         if record.get("dust"):
             result.dust[author.variant_name(seed)] = dict(record["dust"])
-    result.outputs = [str(path) for path in files.values()]
+    result.outputs = [str(path) for path in payloads.values()]
     if settings.dry_run:
         result.status = "planned"
         return True
     try:
         for seed, entry in entries.items():
-            cache.restore(entry, files[seed])
+            cache.restore(entry, payloads[seed])
     except OSError as error:
         result.status = "failed"
         result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
@@ -479,7 +481,7 @@ class Scheduler:
             self.remaining[id(plan)] = len(tasks)
             for prim in tasks:
                 while len(self.futures) >= self.window:
-                    self._collect(next(as_completed(self.futures)))
+                    self._collect(self._next_done())
                 self._submit(plan, prim)
         else:
             for prim in tasks:
@@ -493,24 +495,29 @@ class Scheduler:
         if not self.own_pool:
             self.futures[self.executor.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
             return
-        workers = min(self.jobs, self.expected or self.jobs)
-        # The pool's queues start multiprocessing's resource tracker; a submit may start a worker.
-        with _clean_spawn(threads=max(1, (os.cpu_count() or 1) // workers)):
-            if self.executor is None:
-                self.executor = _worker_pool(workers)
-            self.futures[self.executor.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
+        if self.executor is None:
+            count = min(self.jobs, self.expected or self.jobs)
+            threads = max(1, (os.cpu_count() or 1) // count)
+            self.executor = workers.WorkerPool(compute_prim, jobs=count, on_death=_worker_died,
+                                               starting=lambda: _clean_spawn(threads=threads))
+        self.futures[self.executor.submit(prim, plan.info, plan.dry_run)] = (plan, prim)
+
+    def _next_done(self):
+        """The next finished prim's future: from our workers, or from a foreign executor."""
+        return self.executor.next_done() if self.own_pool else next(as_completed(self.futures))
 
     def finish(self) -> None:
         """Author every result still out, then stop the workers."""
         try:
-            for future in as_completed(list(self.futures)):
-                self._collect(future)
+            while self.futures:
+                self._collect(self._next_done())
         finally:
             self.close()
 
     def close(self) -> None:
+        """Stop the workers (ours within seconds, however they are busy)."""
         if self.own_pool and self.executor is not None:
-            self.executor.shutdown(cancel_futures=True)
+            self.executor.shutdown()
             self.executor = None
 
     def _collect(self, future) -> None:
@@ -520,12 +527,6 @@ class Scheduler:
         if not self.remaining[id(plan)]:
             del self.remaining[id(plan)]
             finish_scene(plan, self.settings)
-
-
-def _worker_pool(jobs: int) -> ProcessPoolExecutor:
-    """Worker processes started by spawn, never fork: forking a process whose TBB and USD threads
-    are running can deadlock. _clean_spawn makes spawn safe from scripts and embedded Pythons."""
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")  # workers do no USD work
@@ -667,11 +668,24 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         result.issues.append(error.issue)
     except InputError:
         raise
+    except MemoryError:  # RLIMIT_AS or a cgroup limit reached in spite of the estimate
+        result.status = "failed"
+        result.issues.append(Issue(ERROR, "out-of-memory", prim.path, "ran out of memory while fracturing it; "
+                                   "lower usdfrac:cellCount, decimate the mesh or run fewer jobs"))
     except Exception as error:  # a bug: keep going with the other prims, report it as internal
         log.debug("internal error on %s", prim.path, exc_info=True)
         result.status = "failed"
         result.issues.append(Issue(ERROR, "internal-error", prim.path,
                                    f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=5)}"))
+    return Computed(result)
+
+
+def _worker_died(task, how: str) -> Computed:
+    """The result of a prim whose worker process died (killed, out of memory): an error on that prim."""
+    prim = task[0]
+    result = PrimResult(prim=prim.path, status="failed", parameters=prim.params.as_dict())
+    result.issues.append(Issue(ERROR, "worker-died", prim.path, f"the worker process fracturing it {how}; "
+                               "nothing of it was written (a rerun retries it, or lower -j or --max-memory)"))
     return Computed(result)
 
 
@@ -682,9 +696,9 @@ def _author(plan: ScenePlan, prim, computed: Computed, settings: Settings) -> No
     result = computed.result
     result.content_hash, keys = plan.keys[prim.path]
     result.cache = "off" if settings.cache_dir is None else "miss"
-    files = payload_files(plan, prim)
+    payloads = payload_files(plan, prim)
     if result.status == "planned":
-        result.outputs = [str(files[seed]) for seed in prim.params.seeds]
+        result.outputs = [str(payloads[seed]) for seed in prim.params.seeds]
     elif result.status == "done":
         params = prim.params
         checksum = cache.model_checksum(params.clustering)
@@ -695,25 +709,25 @@ def _author(plan: ScenePlan, prim, computed: Computed, settings: Settings) -> No
                 variant = author.variant_name(seed)
                 result.dust[variant] = {"mergedGroups": collection.merged_groups,
                                         "droppedBonds": collection.dropped_bonds}
-                author.write_payload(collection, computed.fracture, files[seed], params=params, info=plan.info,
+                author.write_payload(collection, computed.fracture, payloads[seed], params=params, info=plan.info,
                                      payload=author.PayloadInfo(keys[seed], seed, params.clustering, checksum,
                                                                 result.dust[variant], prop=prim.path.rsplit("/", 1)[-1]))
                 result.groups[variant] = len(collection.groups)
-            author.write_intact_payload(computed.intact, files[None], params=params, info=plan.info,
+            author.write_intact_payload(computed.intact, payloads[None], params=params, info=plan.info,
                                         content_hash=keys[None], pieces=result.pieces)
         except OSError as error:  # a full disk, a read-only folder: what was written before stays whole
             result.status = "failed"
             result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
         result.timings["author"] = clock.perf_counter() - started
-        result.outputs = [str(path) for path in files.values()]
+        result.outputs = [str(path) for path in payloads.values()]
         if result.status == "done" and settings.cache_dir is not None:
             issues = [vars(issue) for issue in result.issues]
             for seed in params.seeds:
                 variant = author.variant_name(seed)
-                cache.store(settings.cache_dir, keys[seed], files[seed], pieces=result.pieces,
+                cache.store(settings.cache_dir, keys[seed], payloads[seed], pieces=result.pieces,
                             groups=result.groups[variant], prim=prim.path, issues=issues,
                             dust=result.dust.get(variant, {}))
-            cache.store(settings.cache_dir, keys[None], files[None], pieces=result.pieces, groups=1,
+            cache.store(settings.cache_dir, keys[None], payloads[None], pieces=result.pieces, groups=1,
                         prim=prim.path, issues=issues, dust={})
     complete_prim(plan, prim, result, settings)
 
@@ -724,10 +738,10 @@ def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings
 
     output = None
     if result.status in ("done", "cached"):
-        files = payload_files(plan, first)
-        output = author.PrimOutput(first.path, [(seed, files[seed]) for seed in first.params.seeds],
+        payloads = payload_files(plan, first)
+        output = author.PrimOutput(first.path, [(seed, payloads[seed]) for seed in first.params.seeds],
                                    [mesh.path for mesh in first.meshes], first.exterior_material,
-                                   first.params.interior_material, files[None])
+                                   first.params.interior_material, payloads[None])
     for member in plan.same[first.path]:
         member_result, member_output = _share(result, output, first, member)
         member_result.issues = plan.owned.get(member.path, []) + member_result.issues
@@ -748,15 +762,35 @@ def finish_scene(plan: ScenePlan, settings: Settings) -> Report:
     report = plan.report
     report.prims.sort(key=lambda r: r.prim)
     if not plan.dry_run and plan.outputs:
+        before = author.referenced_files(plan.output)
         try:
             author.write_output_layer(plan.source_layer, plan.output, plan.outputs, info=plan.info, stage=plan.stage,
                                       physics_scene=settings.physics_scene)
             settings.say(f"wrote {plan.output}")
+            if report.exit_code == 0:  # payloads of removed seeds or prims go; a failed run keeps what it had
+                remove_stale_payloads(plan.folder, before - author.referenced_files(plan.output))
         except OSError as error:  # the previous output layer, if any, is still whole
             report.issues.append(Issue(ERROR, "write-failed", "", f"could not write {plan.output}: {error}"))
+    plan.lock.close()
     plan.stage = plan.source_layer = None  # a library streams: the scene's stage and meshes can go
     plan.same, plan.outputs = {}, []
     return report
+
+
+def remove_stale_payloads(folder: Path, candidates) -> list[Path]:
+    """Delete the payloads the previous output layer used and the new one does not (removed seeds or prims):
+    only files in this output's payload folder with our payload naming."""
+    from .author import PAYLOAD_NAME
+
+    removed = []
+    real_folder = files.real(folder)
+    for path in sorted(candidates):
+        if path.parent == real_folder and PAYLOAD_NAME.match(path.name) and path.is_file():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    if removed:
+        log.info("removed %d payloads the output no longer uses from %s", len(removed), folder)
+    return removed
 
 
 def _same_assets(tagged, keys: dict[str, tuple]) -> dict[str, list]:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -126,7 +125,7 @@ class BatchReport:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    """Write a report atomically (temporary file, then rename)."""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    """Write a report atomically (temporary file, then rename). Raises OSError."""
+    from .files import write_atomically
+
+    write_atomically(path, text.encode())
