@@ -48,7 +48,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import QhullError, Voronoi, cKDTree
 
-from usdfrac.solid import Solid
+from usdfrac.solid import AUTHORED_STEPS, Solid, authored_step
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,9 @@ _WELD_TOLERANCE = 1e-9
 # Islands of less volume than this (times the solid's size cubed) are numerical debris, not pieces.
 _MIN_VOLUME = 1e-12
 _MAX_SAMPLING_ROUNDS = 64
+# More flat triangles than this in one piece are not fixed one by one (a mesh far from its origin, where float32
+# holds no detail): the validation before authoring reports them with a hint instead.
+_MAX_AUTHORED_FIXES = 2000
 
 
 @dataclass(frozen=True)
@@ -113,15 +116,18 @@ class Fracture:
     """The result of `fracture`.
 
     sites:    (c, 3) float64, the Voronoi sites as given
-    pieces:   the pieces, ordered by cell, then by centroid (x, then y, then z) among the islands of a cell
+    pieces:   the pieces, ordered by cell, then by centroid (x, then y, then z) among the islands of a cell, each
+              `authorable` (no triangle that float32 points would flatten)
     contacts: the contact graph between the pieces
 
-    _partners is what `merge` needs: per piece, (t,) int64 the piece across each triangle (-1 for exterior faces).
+    _cut and _partners are what `merge` needs: the pieces as cut (their shared faces match bit for bit, which
+    `authorable` would spoil) and, per piece, (t,) int64 the piece across each of their triangles (-1 for exterior).
     """
 
     sites: np.ndarray
     pieces: list[Piece]
     contacts: Contacts
+    _cut: list[Piece] = field(repr=False, compare=False)
     _partners: list[np.ndarray] = field(repr=False, compare=False)
 
     def merge(self, piece_indices: Sequence[int]) -> Piece:
@@ -130,6 +136,7 @@ class Fracture:
         piece_indices: indices into `pieces`; the pieces must be connected through `contacts`.
         Returns a Piece with cell = -1 (the piece itself for a single index) whose volume is the sum of the pieces'
         volumes; exterior faces keep their UVs and normals, interior faces are the cuts to pieces outside the group.
+        It is `authorable`: no triangle that float32 points would flatten.
         Raises ValueError for empty, out-of-range or unconnected indices.
         """
         indices = np.unique(np.asarray(piece_indices, dtype=np.int64))
@@ -138,7 +145,7 @@ class Fracture:
         if len(indices) == 1:
             return self.pieces[int(indices[0])]
         _check_connected(indices, self.contacts.pairs)
-        return _merge([self.pieces[i] for i in indices], [self._partners[i] for i in indices], indices)
+        return _merge([self._cut[i] for i in indices], [self._partners[i] for i in indices], indices)
 
 
 def piece_to_manifold(piece: Piece | Solid) -> manifold3d.Manifold:
@@ -258,7 +265,8 @@ def fracture(solid: Solid, sites: np.ndarray, *, padding: float = 0.05) -> Fract
     cuts = _CutFaces.concatenate(cut_faces, offsets)
     cuts = replace(cuts, piece=rank[cuts.piece])
     partner = _partners(cuts, cells)
-    return Fracture(sites=sites, pieces=pieces, contacts=_contacts(cuts, partner, cells, solid.size),
+    return Fracture(sites=sites, pieces=[authorable(p) for p in pieces],
+                    contacts=_contacts(cuts, partner, cells, solid.size), _cut=pieces,
                     _partners=_per_piece(pieces, cuts, partner))
 
 
@@ -792,16 +800,16 @@ def _check_connected(indices: np.ndarray, pairs: np.ndarray) -> None:
 
 def _merge(pieces: Sequence[Piece], partners: Sequence[np.ndarray], indices: np.ndarray) -> Piece:
     """One piece from `pieces` (those at `indices`): the cut faces between them are dropped and, per pair of pieces,
-    the vertices of their dropped faces are welded: the two sides agree bit for bit (to rounding for degenerate
-    sites such as grids). RuntimeError if they do not, which near-degenerate sites (a grid jittered by far less than
-    the weld tolerance) can cause."""
+    the vertices of their dropped faces are welded to the other piece's: the two sides agree bit for bit (to
+    rounding for degenerate sites such as grids). RuntimeError if they do not, which near-degenerate sites (a grid
+    jittered by far less than the weld tolerance) can cause. The result is made authorable (`authorable`)."""
     start = np.concatenate([[0], np.cumsum([len(p.positions) for p in pieces])])
     positions = np.vstack([p.positions for p in pieces])
     triangles = np.vstack([p.triangles + s for p, s in zip(pieces, start)])
     piece = np.repeat(indices, [len(p.triangles) for p in pieces])
     partner = np.concatenate(partners)
     shared = np.isin(partner, indices)
-    vertex = _weld(positions, triangles[shared], np.sort(np.stack([piece[shared], partner[shared]], axis=1), axis=1))
+    vertex = _weld(positions, triangles[shared], piece[shared], partner[shared])
 
     kept = ~shared
     used, welded = np.unique(vertex[triangles[kept]], return_inverse=True)
@@ -816,25 +824,162 @@ def _merge(pieces: Sequence[Piece], partners: Sequence[np.ndarray], indices: np.
                   else np.concatenate([getattr(p, name) for p in pieces])[kept]
                   for name in ("corner_uvs", "corner_normals")}
     volume, centroid = _volumes(positions[triangles], np.zeros(len(triangles), dtype=np.int64), 1)
-    return Piece(positions=positions, triangles=triangles, interior=np.concatenate([p.interior for p in pieces])[kept],
-                 cell=-1, volume=float(volume[0]), centroid=centroid[0], **attributes)
+    merged = Piece(positions=positions, triangles=triangles, interior=np.concatenate([p.interior for p in pieces])[kept],
+                   cell=-1, volume=float(volume[0]), centroid=centroid[0], **attributes)
+    return authorable(merged)
 
 
-def _weld(positions: np.ndarray, triangles: np.ndarray, pair: np.ndarray) -> np.ndarray:
-    """(v,) the vertex each vertex becomes when the corners of the dropped `triangles` (k, 3), each between the
-    pieces `pair` (k, 2), are welded to the corners of the same pair of pieces within a tolerance.
+def _weld(positions: np.ndarray, triangles: np.ndarray, piece: np.ndarray, partner: np.ndarray) -> np.ndarray:
+    """(v,) the vertex each vertex becomes when the corners of the dropped `triangles` (k, 3), each of `piece` (k,)
+    facing `partner` (k,), are welded within a tolerance to the corners of the partner's faces facing the piece.
 
-    Welding per pair keeps apart pieces that merely touch at an edge or vertex. Welds chain across pairs, so the
-    vertices on an edge shared by three pieces become one.
+    Welding per pair keeps apart pieces that merely touch at an edge or vertex, and welding only across the pair
+    keeps apart two vertices of one piece, however close (a cut passing a hair from a vertex leaves such edges;
+    welding them collapsed faces and left the fragment open). Welds chain across pairs, so the vertices on an edge
+    shared by three pieces become one.
     """
     corner = triangles.ravel()
-    _, pair_rank = np.unique(np.repeat(pair, 3, axis=0), axis=0, return_inverse=True)
+    owner = np.repeat(piece, 3)
+    _, pair_rank = np.unique(np.repeat(np.sort(np.stack([piece, partner], axis=1), axis=1), 3, axis=0), axis=0,
+                             return_inverse=True)
     span = np.ptp(positions, axis=0).max()
     # Each pair's corners are shifted far apart along a fourth axis, so one neighbour search welds within pairs only.
     points = np.column_stack([positions[corner], 4 * span * pair_rank.ravel()])
     close = cKDTree(points).query_pairs(_WELD_TOLERANCE * span, output_type="ndarray")
-    links = corner[close]
+    links = corner[close[owner[close[:, 0]] != owner[close[:, 1]]]]
     graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(len(positions),) * 2)
     _, vertex = connected_components(graph, directed=False)
     # Name each welded vertex by its first member, so positions come from the pieces unchanged.
     return np.unique(vertex, return_index=True)[1][vertex]
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Authorable meshes: what USD stores (float32 points) must still be a closed manifold without degenerate faces
+
+
+def authorable(piece: Piece) -> Piece:
+    """The piece without triangles that float32 points would flatten: edges shorter than `AUTHORED_STEPS` float32
+    steps of its largest coordinate are collapsed, and triangles flatter than that across a longer edge get that edge
+    flipped. Both keep the surface closed and manifold and move it by less than the tolerance; collapses that would
+    pinch it (the link condition) or turn a face over are skipped, and `usdfrac.solid.mesh_defects` then names what
+    is left. The piece itself when nothing is that small (the common case)."""
+    positions = piece.positions
+    tolerance = AUTHORED_STEPS * authored_step(positions)
+    flat = int((_heights(positions, piece.triangles) < tolerance).sum())
+    if flat == 0 or flat > _MAX_AUTHORED_FIXES:  # too many to fix one by one: mesh_defects reports them
+        return piece
+    mesh = _EditableMesh(positions, piece.triangles.copy(), piece)
+    for _ in range(4):  # a fix can leave a neighbour flat: a few rounds settle it
+        flat = np.flatnonzero(mesh.alive & (_heights(positions, mesh.triangles) < tolerance))
+        if not flat.size or not sum(mesh.fix(f, tolerance) for f in flat.tolist()):
+            break
+    alive = mesh.alive
+    used, triangles = np.unique(mesh.triangles[alive], return_inverse=True)
+    triangles = triangles.reshape(-1, 3)
+    volume, centroid = _volumes(positions[used][triangles], np.zeros(len(triangles), dtype=np.int64), 1)
+    log.debug("made a piece authorable: %d of %d triangles dropped", int((~alive).sum()), len(alive))
+    return replace(piece, positions=positions[used], triangles=triangles, interior=mesh.interior[alive],
+                   corner_uvs=None if mesh.uvs is None else mesh.uvs[alive],
+                   corner_normals=None if mesh.normals is None else mesh.normals[alive],
+                   volume=float(volume[0]), centroid=centroid[0])
+
+
+def _heights(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(t,) each triangle's smallest height (twice its area over its longest edge); 0 for a repeated vertex."""
+    corners = positions[triangles]
+    longest = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2).max(axis=1)
+    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    return np.divide(area2, longest, out=np.zeros_like(area2), where=longest > 0)
+
+
+class _EditableMesh:
+    """Triangles under edge collapses and flips; only the few faces near flat triangles are ever touched, so the
+    vertex-to-faces map is built from one sort and patched as faces change."""
+
+    def __init__(self, positions: np.ndarray, triangles: np.ndarray, piece: Piece):
+        self.positions, self.triangles = positions, triangles
+        self.alive = np.ones(len(triangles), dtype=bool)
+        self.interior = piece.interior.copy()
+        self.uvs = None if piece.corner_uvs is None else piece.corner_uvs.copy()
+        self.normals = None if piece.corner_normals is None else piece.corner_normals.copy()
+        flat = triangles.ravel()
+        order = np.argsort(flat, kind="stable")
+        self._order = order // 3
+        self._start = np.searchsorted(flat[order], np.arange(len(positions) + 1))
+        self._added: dict[int, set[int]] = {}
+
+    def faces(self, v: int) -> set[int]:
+        found = set(self._order[self._start[v]:self._start[v + 1]].tolist()) | self._added.get(v, set())
+        return {f for f in found if self.alive[f] and v in self.triangles[f]}
+
+    def ring(self, v: int) -> set[int]:
+        return {int(u) for f in self.faces(v) for u in self.triangles[f]} - {v}
+
+    def normal(self, triangle) -> np.ndarray:
+        a, b, c = self.positions[np.asarray(triangle)]
+        return np.cross(b - a, c - a)
+
+    def fix(self, f: int, tolerance: float) -> bool:
+        """Collapse the shortest edge of flat triangle f if it is short, else flip its longest; True if done."""
+        if not self.alive[f]:
+            return False
+        corners = self.positions[self.triangles[f]]
+        lengths = np.linalg.norm(corners[[1, 2, 0]] - corners, axis=1)
+        k = int(np.argmin(lengths))
+        a, b = int(self.triangles[f, k]), int(self.triangles[f, (k + 1) % 3])
+        if lengths[k] < tolerance:
+            return self.collapse(min(a, b), max(a, b))
+        k = int(np.argmax(lengths))
+        return self.flip(f, k)
+
+    def collapse(self, keep: int, drop: int) -> bool:
+        """Move vertex `drop` onto `keep`, removing the two faces on their edge."""
+        around_drop, around_keep = self.faces(drop), self.faces(keep)
+        on_edge = around_drop & around_keep
+        if len(on_edge) != 2:
+            return False
+        opposite = {int(u) for f in on_edge for u in self.triangles[f]} - {keep, drop}
+        if self.ring(drop) & self.ring(keep) != opposite:  # the link condition: anything else would pinch
+            return False
+        moved = around_drop - on_edge
+        for f in moved:
+            after = np.where(self.triangles[f] == drop, keep, self.triangles[f])
+            if np.dot(self.normal(after), self.normal(self.triangles[f])) <= 0:
+                return False  # the face would turn over
+        for f in moved:
+            self.triangles[f][self.triangles[f] == drop] = keep
+        self.alive[list(on_edge)] = False
+        self._added.setdefault(keep, set()).update(moved)
+        return True
+
+    def flip(self, f: int, k: int) -> bool:
+        """Flip edge k (corner k to k + 1) of face f with the face across it, when both have the same material and
+        attributes along it and the new faces keep the orientation."""
+        t = np.roll(self.triangles[f], -k)
+        a, b, c = (int(x) for x in t)
+        across = (self.faces(a) & self.faces(b)) - {f}
+        if len(across) != 1:
+            return False
+        g = across.pop()
+        u = np.roll(self.triangles[g], -int(np.flatnonzero(self.triangles[g] == b)[0]))  # (b, a, d)
+        d = int(u[2])
+        if self.interior[f] != self.interior[g] or int(u[1]) != a or d in self.ring(c):
+            return False
+        new_f, new_g = np.array([c, a, d]), np.array([c, d, b])
+        old = self.normal(t)
+        if np.dot(self.normal(new_f), old) <= 0 or np.dot(self.normal(new_g), old) <= 0:
+            return False
+        corner_f = {int(v): i for i, v in enumerate(self.triangles[f])}
+        corner_g = {int(v): i for i, v in enumerate(self.triangles[g])}
+        for values in (self.uvs, self.normals):
+            if values is None:
+                continue
+            if not (np.allclose(values[f, corner_f[a]], values[g, corner_g[a]])
+                    and np.allclose(values[f, corner_f[b]], values[g, corner_g[b]])):
+                return False  # a seam along the edge: flipping would smear it
+            values[f], values[g] = (np.stack([values[f, corner_f[c]], values[f, corner_f[a]], values[g, corner_g[d]]]),
+                                    np.stack([values[f, corner_f[c]], values[g, corner_g[d]], values[g, corner_g[b]]]))
+        self.triangles[f], self.triangles[g] = new_f, new_g
+        for v, face in ((d, f), (c, g)):
+            self._added.setdefault(v, set()).add(face)
+        return True

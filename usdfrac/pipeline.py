@@ -284,6 +284,30 @@ def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list
     return owned, failed
 
 
+def check_fragments(collection, pieces, *, prim: str, seed: int) -> None:
+    """PrimError (invalid-fragment) naming each mesh about to be authored that is not a closed, oriented 2-manifold
+    without degenerate faces in float32, or whose volume is not its pieces' (usdfrac.solid.mesh_defects)."""
+    from .author import group_name
+    from .solid import mesh_defects
+
+    found = []
+    for g, group in enumerate(collection.groups):
+        meshes = ([(f"{group_name(g)}/Fragment", group.mesh, sum(pieces.pieces[i].volume for i in group.pieces))]
+                  if group.mesh is not None else
+                  [(f"{group_name(g)}/Pieces/Piece_{i:04d}", pieces.pieces[i], pieces.pieces[i].volume)
+                   for i in group.pieces])
+        found += [f"{name}: {', '.join(problems)}" for name, mesh, volume in meshes
+                  if (problems := mesh_defects(mesh.positions, mesh.triangles, volume=volume))]
+    if found:
+        positions = pieces.pieces[0].positions
+        far = float(np.abs(positions).max())
+        raise PrimError("invalid-fragment", prim, f"seed {seed}: {len(found)} meshes would be authored broken, not "
+                        f"written: {'; '.join(found[:4])}{' …' if len(found) > 4 else ''}. Its points reach {far:.4g} "
+                        "from its origin: where that is far beyond its size, float32 points cannot hold the cuts; "
+                        "move the points near the prim's origin (the offset into its transform), else report this "
+                        "with the JSON report")
+
+
 def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
     from . import author
@@ -327,6 +351,7 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
                 collection = build_collection(pieces, labels[seed], seed=seed, density=params.density,
                                               meters_per_unit=info.meters_per_unit,
                                               kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
+                check_fragments(collection, pieces, prim=prim.path, seed=seed)
                 author.write_payload(collection, pieces, files[seed], params=params, info=info,
                                      payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
                 groups[seed] = len(collection.groups)

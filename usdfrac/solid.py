@@ -10,6 +10,12 @@ from functools import cached_property
 
 import manifold3d
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+# Fragments get no edge shorter, and no triangle flatter, than this many float32 steps of their largest coordinate:
+# USD stores points as float32, where such triangles (a cut passing a hair from a vertex) would have no area.
+AUTHORED_STEPS = 8
 
 
 @dataclass(frozen=True)
@@ -68,3 +74,82 @@ class Solid:
         reference = self.positions.mean(axis=0)
         a, b, c = (self.positions[self.triangles[:, k]] - reference for k in range(3))
         return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def authored_step(positions: np.ndarray) -> float:
+    """The float32 step at a mesh's largest coordinate (or extent): how finely USD's float32 points place it."""
+    scale = float(max(np.abs(positions).max(), np.ptp(positions, axis=0).max())) if len(positions) else 0.0
+    return float(np.spacing(np.float32(scale)))
+
+
+def mesh_defects(positions: np.ndarray, triangles: np.ndarray, *, volume: float | None = None) -> list[str]:
+    """What keeps a triangle mesh, as USD stores it (float32 points), from being a closed, oriented 2-manifold with
+    no degenerate faces, one phrase with its count per problem; [] for a valid mesh. `volume`, when given, is what
+    it must enclose (a fragment: the sum of its pieces), to within its area times AUTHORED_STEPS float32 steps."""
+    problems = []
+    triangles = np.asarray(triangles, dtype=np.int64)
+    if len(triangles) == 0:
+        return ["no faces"]
+    repeated = (triangles[:, 0] == triangles[:, 1]) | (triangles[:, 1] == triangles[:, 2]) | (
+        triangles[:, 2] == triangles[:, 0])
+    stored = np.asarray(positions, dtype=np.float32).astype(np.float64)[triangles]
+    flat = np.linalg.norm(np.cross(stored[:, 1] - stored[:, 0], stored[:, 2] - stored[:, 0]), axis=1) == 0
+    _count(problems, repeated, "faces repeat a vertex")
+    _count(problems, flat & ~repeated, "faces have zero area in float32")
+    start, end = triangles.ravel(), triangles[:, [1, 2, 0]].ravel()
+    n = int(triangles.max()) + 1
+    key = np.minimum(start, end) * n + np.maximum(start, end)
+    _, edge, uses = np.unique(key, return_inverse=True, return_counts=True)
+    forward = np.bincount(edge, weights=start < end, minlength=len(uses))
+    _count(problems, uses == 1, "open boundary edges")
+    _count(problems, uses > 2, "edges shared by more than two faces")
+    _count(problems, (uses == 2) & (forward != 1), "edges whose two faces disagree on the winding")
+    if not problems:
+        _count(problems, np.bincount(corner_fans(triangles)[1], minlength=n) > 1,
+               "vertices where separate fans of faces meet (pinched)")
+    if volume is not None:
+        a, b, c = (positions[triangles[:, k]] - positions.mean(axis=0) for k in range(3))
+        cross = np.cross(b - a, c - a)
+        enclosed = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+        allowed = 0.5 * np.linalg.norm(cross, axis=1).sum() * AUTHORED_STEPS * authored_step(positions)
+        if not abs(enclosed - volume) <= allowed + 1e-12 * abs(volume):
+            problems.append(f"encloses a volume of {enclosed:.6g}, not the {volume:.6g} of its pieces")
+    return problems
+
+
+def _count(problems: list[str], mask: np.ndarray, what: str) -> None:
+    if mask.any():
+        problems.append(f"{int(mask.sum())} {what}")
+
+
+def corner_fans(triangles: np.ndarray, pairs: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Split each vertex into its fans: the face corners at a vertex that are joined through paired edges.
+
+    pairs: (p, 2) int64 directed face edges (3 * face + k: corner k to k + 1) glued together, by default every edge
+    used by exactly two faces. Returns ((3t,) fan of each face corner, numbered 0.., (fans,) the vertex of each fan):
+    a vertex with more than one fan is pinched; giving each fan its own vertex separates the surface there."""
+    start, end = triangles.ravel(), triangles[:, [1, 2, 0]].ravel()
+    if pairs is None:
+        n = int(triangles.max()) + 1 if len(triangles) else 1
+        key = np.minimum(start, end) * n + np.maximum(start, end)
+        order = np.argsort(key, kind="stable")
+        sorted_key = key[order]
+        first = np.flatnonzero(np.concatenate([[True], sorted_key[1:] != sorted_key[:-1]]))
+        uses = np.diff(np.concatenate([first, [len(key)]]))
+        pairs = np.stack([order[first[uses == 2]], order[first[uses == 2] + 1]], axis=1)
+    h, g = pairs[:, 0], pairs[:, 1]
+    next_h, next_g = h - h % 3 + (h % 3 + 1) % 3, g - g % 3 + (g % 3 + 1) % 3  # the corners at each edge's end
+    same = start[h] == start[g]  # both faces run the edge the same way (inconsistent winding): glue alike
+    links = np.concatenate([np.stack([h, np.where(same, g, next_g)], 1), np.stack([next_h, np.where(same, next_g, g)], 1)])
+    corners = len(start)
+    graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(corners, corners))
+    _, fan = connected_components(graph, directed=False)
+    # Number fans by their first corner so the numbering follows the faces.
+    first_corner = np.full(fan.max() + 1 if corners else 0, corners)
+    np.minimum.at(first_corner, fan, np.arange(corners))
+    rank = np.empty_like(first_corner)
+    rank[np.argsort(first_corner, kind="stable")] = np.arange(len(first_corner))
+    fan = rank[fan]
+    vertex = np.empty(len(first_corner), dtype=np.int64)
+    vertex[fan] = start
+    return fan, vertex
