@@ -67,9 +67,11 @@ def rook_shells(*, gap: float = 1e-3, segments: int = 48):
     return [_shell(rb, rt, y0 + (gap if k else 0.0), y1, segments) for k, (rb, rt, y0, y1) in enumerate(levels)]
 
 
-def pawn_shells(*, segments: int = 48):
-    """A body and a head that share one ring of vertices: the body's top cap and the head's bottom cap are the same
-    ring, so its `segments` edges are each used by four faces (two of each shell). One mesh, one point array."""
+def pawn_shells(*, segments: int = 48, dip: float = 0.2):
+    """A body and a head that share one ring of vertices: the body's top cap and the head's bottom are on the same
+    ring, so its `segments` edges are each used by four faces (two of each shell). The head's bottom is a cone
+    reaching `dip` (cm) down into the body (0: a flat cap on the body's, coincident but fanned differently). One
+    mesh, one point array."""
     body = [(1.8, 0.0), (1.2, 1.0), (0.6, 2.4), (0.9, 2.6)]  # the top ring (0.9, 2.6) is shared
     head = [(0.9, 2.6), (1.0, 3.2), (0.6, 3.8)]
     ring_points = []
@@ -94,8 +96,12 @@ def pawn_shells(*, segments: int = 48):
     band(0, shared)  # the body: bottom cap, bands, top cap on the shared ring
     cap(0, up=False)
     cap(shared, up=True)
-    band(shared, len(body) + len(head) - 2)  # the head: bottom cap on the shared ring, bands, top cap
-    cap(shared, up=False)
+    band(shared, len(body) + len(head) - 2)  # the head: bottom cone on the shared ring, bands, top cap
+    apex = len(points)
+    points = np.vstack([points, [[0.0, body[-1][1] - dip, 0.0]]])
+    for k in range(segments):
+        indices.extend([shared * segments + (k + 1) % segments, shared * segments + k, apex])
+        counts.append(3)
     cap(len(body) + len(head) - 2, up=True)
     return points, np.array(counts, dtype=np.int64), np.array(indices, dtype=np.int64)
 

@@ -24,8 +24,10 @@ of the fill; faces out of a union are interpolated from the face they came from.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Sequence
 
+import igl
 import manifold3d
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -33,6 +35,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
 from .report import PrimError
+from .solid import corner_fans
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +48,8 @@ class RepairLimits:
     max_hole: float = 0.1  # any hole whose outline spans up to this is filled
     max_flat_hole: float = 0.5  # a flat hole (e.g. the rim of a pot) is filled up to this
     flatness: float = 0.1  # "flat": out of its best-fit plane by at most this times its span
+    max_gap: float = 1e-3  # closed shells whose surfaces come this close (or touch) are fused into one solid
+    overlap: float = 1e-5  # how far the slab that fuses them reaches into each shell
 
 
 @dataclass(frozen=True)
@@ -203,6 +208,72 @@ def drop_duplicate_faces(surface: Surface) -> tuple[Surface, int, int]:
     return surface.take(keep), repeats, cancelled
 
 
+def pair_edges(surface: Surface, census: EdgeCensus) -> tuple[np.ndarray, np.ndarray]:
+    """Glue the face edges of a surface in pairs: an edge used by two faces is one pair; around an edge used by more
+    (shells that share it, like a pawn's head on its body), faces are sorted by angle about the edge and each is
+    paired with its neighbour across the solid wedge between them.
+
+    Returns ((p, 2) pairs of directed face edges (3 * face + k: corner k to k + 1), (e,) bool edges that cannot be
+    paired that way: an odd number of faces, or as many running one way along the edge as the other)."""
+    rows = np.argsort(census.inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    two = np.flatnonzero(census.uses == 2)
+    pairs = [np.stack([rows[starts[two]], rows[starts[two] + 1]], axis=1)]
+    unpaired = np.zeros(len(census.uses), dtype=bool)
+    positions, triangles = surface.positions, surface.triangles
+    for e in np.flatnonzero(census.uses > 2):
+        edges = rows[starts[e]:starts[e] + census.uses[e]]
+        a, b = positions[census.keys[e]]
+        axis = _unit((b - a)[None])[0]
+        face = edges // 3
+        spoke = positions[triangles[face, (edges % 3 + 2) % 3]] - a  # towards each face's third corner
+        spoke -= np.outer(spoke @ axis, axis)
+        u = _unit(spoke[:1])[0]
+        angle = np.arctan2(spoke @ np.cross(axis, u), spoke @ u)
+        # +1 where a face's outside looks towards increasing angle; a solid wedge runs from a -1 face to a +1 face.
+        toward = np.sign(np.einsum("ij,ij->i", _face_normals(positions, triangles[face]), np.cross(axis, spoke)))
+        glued = _pair_around(edges, angle, toward)
+        if glued is None:
+            unpaired[e] = True
+        else:
+            pairs.append(glued)
+    return np.concatenate(pairs).astype(np.int64), unpaired
+
+
+def _pair_around(edges: np.ndarray, angle: np.ndarray, toward: np.ndarray) -> np.ndarray | None:
+    """(k/2, 2) the face edges around one edge paired across solid wedges, or None when they cannot be.
+
+    Going around the edge, a face whose outside looks back (-1) opens a solid wedge and one looking ahead (+1)
+    closes one; pairing them like brackets gives closed shells even where the shells overlap around the edge (the
+    union settles that later). At equal angles (coincident faces of two shells) an opening face comes first: the
+    two enclose nothing, and become a flat shell that is dropped."""
+    if len(edges) % 2 or toward.sum() != 0 or (toward == 0).any():
+        return None
+    by_angle = np.argsort(angle, kind="stable")
+    tied = np.concatenate([[0], np.cumsum(np.diff(angle[by_angle]) > 1e-9)])  # equal but for rounding: one angle
+    order = by_angle[np.lexsort((toward[by_angle], tied))]
+    edges, opens = edges[order], toward[order] < 0
+    depth = np.cumsum(np.where(opens, 1, -1))
+    start = (int(np.argmin(depth)) + 1) % len(edges)  # from here on the brackets never close more than they opened
+    stack, pairs = [], []
+    for k in np.roll(np.arange(len(edges)), -start):
+        if opens[k]:
+            stack.append(k)
+        else:
+            pairs.append((edges[stack.pop()], edges[k]))
+    return np.array(pairs, dtype=np.int64)
+
+
+def split_non_manifold(surface: Surface, pairs: np.ndarray) -> tuple[Surface, int]:
+    """Give every fan of faces at a vertex, as glued by `pairs` (pair_edges), a vertex of its own: shells that
+    shared edges or pinched at a vertex become separate closed shells. Returns (surface, vertices added)."""
+    fan, vertex = corner_fans(surface.triangles, pairs)
+    added = len(vertex) - len(np.unique(surface.triangles))
+    if added == 0:
+        return surface, 0
+    return replace(surface, positions=surface.positions[vertex], triangles=fan.reshape(-1, 3)), added
+
+
 def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, int, int]:
     """Flip faces so that every manifold edge is traversed once each way, with the fewest flips per
     shell. Returns (surface, faces flipped, edges that no orientation satisfies (non-orientable))."""
@@ -359,19 +430,13 @@ def signed_volumes(positions: np.ndarray, triangles: np.ndarray, label: np.ndarr
 
 
 def winding_numbers(points: np.ndarray, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(p,) generalized winding numbers of a triangle surface at points (Jacobson et al. 2013):
-    1 inside a closed outward shell, 0 outside, 2 inside two overlapping ones."""
-    a, b, c = (positions[triangles[:, k]] for k in range(3))
-    total = np.zeros(len(points))
-    chunk = max(1, 2_000_000 // max(len(points), 1))  # (points x chunk) temporaries, ~100 MB at most
-    for start in range(0, len(a), chunk):
-        pa, pb, pc = (v[None, start:start + chunk] - points[:, None] for v in (a, b, c))
-        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (pa, pb, pc))
-        numerator = np.einsum("ijk,ijk->ij", pa, np.cross(pb, pc))
-        denominator = (la * lb * lc + np.einsum("ijk,ijk->ij", pa, pb) * lc
-                       + np.einsum("ijk,ijk->ij", pb, pc) * la + np.einsum("ijk,ijk->ij", pc, pa) * lb)
-        total += 2 * np.arctan2(numerator, denominator).sum(axis=1)
-    return total / (4 * np.pi)
+    """(p,) generalized winding numbers of a triangle surface at points (Jacobson et al. 2013; libigl's fast
+    approximation, Barill et al. 2018): 1 inside a closed outward shell, 0 outside, 2 inside two overlapping ones."""
+    if len(points) == 0:
+        return np.zeros(0)
+    return igl.fast_winding_number(np.ascontiguousarray(positions, dtype=np.float64),
+                                   np.ascontiguousarray(triangles, dtype=np.int64),
+                                   np.ascontiguousarray(points, dtype=np.float64))
 
 
 def probes_inside(positions: np.ndarray, triangles: np.ndarray, count: int, depth: float) -> np.ndarray:
@@ -389,24 +454,32 @@ def probes_inside(positions: np.ndarray, triangles: np.ndarray, count: int, dept
 
 @dataclass(frozen=True)
 class ShellPlan:
-    """What to do with each closed shell, and the united solid when shells overlap.
+    """What to do with each closed shell, and the united solid when shells overlap, nest or touch.
 
-    flip:   (s,) bool, inside-out shells to turn outward
-    drop:   (s,) bool, shells that enclose nothing
-    cavity: (s,) bool, shells wholly inside another and authored inward: hollows, kept
-    united: the union of the outward shells minus the cavities when that differs from the shells
-            as they are (they overlap or nest), else None
+    flip:     (s,) bool, inside-out shells to turn outward
+    drop:     (s,) bool, shells that enclose nothing
+    cavity:   (s,) bool, shells wholly inside another and authored inward: hollows, kept
+    united:   the union of the outward shells (and of the slabs that bridge touching ones) minus the cavities when
+              that differs from the shells as they are, else None
+    overlap:  whether shells overlap or nest (their union holds less than the sum of their volumes)
+    touching: (k, 2) int64 pairs of shells whose surfaces come within `RepairLimits.max_gap` without overlapping
+              much, fused by a slab across the gap
+    gap:      the widest gap fused, in the object's units
     """
 
     flip: np.ndarray
     drop: np.ndarray
     cavity: np.ndarray
     united: manifold3d.Manifold | None
+    overlap: bool = False
+    touching: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    gap: float = 0.0
 
 
-def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, size: float) -> ShellPlan:
-    """Decide per shell. Containment comes from winding numbers at probes just inside each shell;
-    overlap from the exact union (manifold3d), which probes alone can miss."""
+def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, size: float,
+                limits: RepairLimits = RepairLimits()) -> ShellPlan:
+    """Decide per shell. Containment comes from winding numbers at probes just inside each shell; overlap from the
+    exact union (manifold3d), which probes alone can miss; touching from point-to-surface distances (libigl)."""
     volume = signed_volumes(surface.positions, surface.triangles, label, count)
     flat = np.abs(volume) <= 1e-9 * size ** 3
     drop = flat if not flat.all() else np.zeros(count, dtype=bool)
@@ -415,7 +488,7 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     keep = ~drop[label]
     kept_label = label[keep]
     outward = surface.take(keep).flip((volume < 0)[kept_label])
-    per_shell = max(2, min(8, 512 // count))
+    per_shell = max(2, min(8, 4096 // count))
     probes, owner = [], []
     for s in np.flatnonzero(~drop):
         points = probes_inside(outward.positions, outward.triangles[kept_label == s], per_shell, 1e-5 * size)
@@ -429,18 +502,125 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     contained = inside >= np.maximum(probed, 1)
     cavity = contained & (volume < 0) & ~drop
     flip = (volume < 0) & ~cavity & ~drop
-    united = unite(surface.positions, surface.triangles, label, np.where(cavity, -1, 1) * ~drop, prim=prim)
+    sign = np.where(cavity, -1, 1) * ~drop
+    united = unite(surface.positions, surface.triangles, label, sign, prim=prim)
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
-    if abs(united.volume() - expected) <= 1e-9 * max(abs(expected), size ** 3):
+    overlap = abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
+    solids = np.flatnonzero(sign > 0)
+    touching, gaps, slabs = touching_shells(outward, kept_label, solids, size=size, limits=limits)
+    if len(touching):
+        bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim, bridges=slabs)
+        if len(bridged.decompose()) < len(united.decompose()):  # the slabs joined what the union alone leaves apart
+            united = bridged
+        else:
+            touching, gaps = touching[:0], gaps[:0]
+    if not overlap and not len(touching):
         united = None
-    return ShellPlan(flip, drop, cavity, united)
+    return ShellPlan(flip, drop, cavity, united, overlap, touching, float(gaps.max()) if len(gaps) else 0.0)
+
+
+def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, size: float,
+                    limits: RepairLimits) -> tuple[np.ndarray, np.ndarray, list[manifold3d.Manifold]]:
+    """Pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts that
+    touch without overlapping: a rook's rings), the widest gap of each, and the slabs that bridge them.
+
+    A slab is the patch of one shell's faces that face the other across the gap, extruded outward to just past the
+    other's surface (and by as much into its own shell): the union then holds both shells as one solid, changed by
+    no more than the gap. Each pair gets a slab from both sides, so coarse faces on one side (a cap fanned from its
+    rim) are bridged by the finer side's vertices."""
+    tolerance = limits.max_gap * size
+    lo = np.array([outward.positions[np.unique(outward.triangles[label == s])].min(axis=0) for s in shells])
+    hi = np.array([outward.positions[np.unique(outward.triangles[label == s])].max(axis=0) for s in shells])
+    pairs, gaps, slabs = [], [], []
+    for i, j in zip(*np.triu_indices(len(shells), 1)):
+        if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
+            continue
+        found = []
+        for mine, theirs in ((shells[i], shells[j]), (shells[j], shells[i])):
+            slab, gap = _bridge(outward, label == mine, label == theirs, tolerance, limits.overlap * size)
+            if slab is not None:
+                slabs.append(slab)
+                found.append(gap)
+        if found:
+            pairs.append((shells[i], shells[j]))
+            gaps.append(max(found))
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(gaps), slabs
+
+
+def _bridge(outward: Surface, mine: np.ndarray, theirs: np.ndarray, tolerance: float,
+            overlap: float) -> tuple[manifold3d.Manifold | None, float]:
+    """The slab from the faces `mine` that lie within `tolerance` of the faces `theirs` and face them, and the widest
+    gap it crosses; (None, 0) when there are none."""
+    positions = outward.positions
+    own = np.flatnonzero(mine)
+    other = outward.triangles[theirs]
+    used = np.unique(outward.triangles[own])
+    distance, nearest, _ = igl.point_mesh_squared_distance(positions[used], positions, other)
+    distance = np.sqrt(distance)
+    near = np.zeros(len(positions), dtype=bool)
+    near[used[distance <= tolerance]] = True
+    gap_at = np.zeros(len(positions))
+    gap_at[used] = np.minimum(distance, tolerance)
+    faces = own[near[outward.triangles[own]].any(axis=1)]
+    if len(faces) == 0:
+        return None, 0.0
+    # A face faces the other shell where its normal opposes the other's at the points nearest its near corners.
+    normal = _unit(_face_normals(positions, outward.triangles[faces]))
+    their_normal = _unit(_face_normals(positions, other))
+    nearest_face = np.zeros(len(positions), dtype=np.int64)
+    nearest_face[used] = nearest
+    corners = outward.triangles[faces]
+    dots = np.einsum("kj,kcj->kc", normal, their_normal[nearest_face[corners]])
+    opposing = np.where(near[corners], dots, 1.0).min(axis=1)
+    faces = faces[opposing < -0.5]
+    if len(faces) == 0:
+        return None, 0.0
+    patch = outward.triangles[faces]
+    vertices, local = np.unique(patch, return_inverse=True)
+    local = local.reshape(-1, 3)
+    area_normal = _face_normals(positions, patch)
+    vertex_normal = np.zeros((len(vertices), 3))
+    for k in range(3):
+        np.add.at(vertex_normal, local[:, k], area_normal)
+    vertex_normal = _unit(vertex_normal)
+    base = positions[vertices]
+    outer = base + vertex_normal * (gap_at[vertices] + overlap)[:, None]
+    inner = base - vertex_normal * overlap
+    n = len(vertices)
+    directed = local[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = np.sort(directed, axis=1)
+    _, inverse, uses = unique_rows(key)
+    rim = directed[uses[inverse] == 1]  # the patch's boundary, in its faces' direction
+    rim_face = faces[np.flatnonzero(uses[inverse] == 1) // 3]
+    triangles = np.concatenate([local + n, local[:, ::-1],  # outer copy as the faces run, inner copy reversed
+                                np.stack([rim[:, 0], rim[:, 1], rim[:, 1] + n], 1),
+                                np.stack([rim[:, 0], rim[:, 1] + n, rim[:, 0] + n], 1)])
+    face_id = np.concatenate([faces, faces, rim_face, rim_face])
+    slab = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(np.vstack([inner, outer])),
+                                                 np.ascontiguousarray(triangles, dtype=np.uint64),
+                                                 face_id=face_id.astype(np.uint64)))
+    if slab.status() != manifold3d.Error.NoError or slab.volume() <= 0:
+        log.debug("a contact slab of %d faces is not a valid manifold (%s): not used", len(faces), slab.status())
+        return None, 0.0
+    return slab, float(distance[distance <= tolerance].max())
+
+
+def _face_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(t, 3) area-weighted normals (twice the area long)."""
+    a, b, c = (positions[triangles[:, k]] for k in range(3))
+    return np.cross(b - a, c - a)
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
 
 
 def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign: np.ndarray, *,
-          prim: str) -> manifold3d.Manifold:
-    """The union of the shells with sign +1 minus the union of those with sign -1 (0: left out), each
-    taken outward whatever its winding; every face keeps its index as manifold3d face ID."""
-    solids, hollows = [], []
+          prim: str, bridges: Sequence[manifold3d.Manifold] = ()) -> manifold3d.Manifold:
+    """The union of the shells with sign +1 (and of `bridges`) minus the union of those with sign -1 (0: left out),
+    each taken outward whatever its winding; every face keeps its index as manifold3d face ID."""
+    solids, hollows = list(bridges), []
     for s in np.flatnonzero(sign):
         faces = np.flatnonzero(label == s)
         used, local = np.unique(triangles[faces], return_inverse=True)
@@ -529,13 +709,25 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
     if len(surface.triangles) == 0:
         raise PrimError("empty-mesh", prim, f"nothing of {names} is left after dropping degenerate faces")
     census = edge_census(surface.triangles)
-    crowded = np.flatnonzero(census.uses > 2)
-    if len(crowded):
-        faces = np.flatnonzero(np.isin(census.inverse, crowded)) // 3
-        raise PrimError("non-manifold-edge", prim, f"{len(crowded)} non-manifold edges (shared by more than two "
-                        f"faces) in {_culprits(surface, faces, mesh_paths)} (first near "
-                        f"{_near(surface.positions[census.keys[crowded[0]]].mean(axis=0))}); not repaired "
-                        "automatically: separate the touching shells or remove internal faces in the DCC")
+    pairs, unpaired = pair_edges(surface, census)
+    if unpaired.any():
+        bad = np.flatnonzero(unpaired)
+        faces = np.flatnonzero(np.isin(census.inverse, bad)) // 3
+        odd = int((census.uses[bad] % 2 == 1).sum())
+        raise PrimError("non-manifold-edge", prim, f"{len(bad)} non-manifold edges (shared by more than two "
+                        f"faces; {odd} by an odd number, like a fin or a wall inside a solid) in "
+                        f"{_culprits(surface, faces, mesh_paths)} (first near "
+                        f"{_near(surface.positions[census.keys[bad[0]]].mean(axis=0))}); not repaired "
+                        "automatically: only shells that share edges (as many faces running one way along the edge "
+                        "as the other) are split apart; separate the touching shells or remove internal faces in "
+                        "the DCC")
+    crowded = int((census.uses > 2).sum())
+    surface, added = split_non_manifold(surface, pairs)
+    if added:
+        repairs.append(Repair("split-non-manifold", crowded + added, f"split {_n(crowded, 'non-manifold edge')} "
+                              f"(shared by more than two faces) and the vertices on them or where shells pinch "
+                              f"({_n(added, 'vertex', 'vertices')} added), so that each shell is closed on its own"))
+        census = edge_census(surface.triangles)
     surface, flipped, conflicts = orient_consistently(surface, census)
     if conflicts:
         raise PrimError("non-orientable", prim, f"{names} cannot be wound consistently ({conflicts} edges "
@@ -562,16 +754,24 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             raise PrimError("open-boundary", prim, f"closing the holes of {names} did not give a closed surface "
                             "(a hole's outline touches itself); close them in the DCC")
     count, label = shell_labels(surface.triangles, census)
-    plan = plan_shells(surface, label, count, prim=prim, size=size)
+    plan = plan_shells(surface, label, count, prim=prim, size=size, limits=limits)
     if plan.drop.any():
         flat = _n(int(plan.drop.sum()), "closed shell")
         repairs.append(Repair("dropped-flat-shells", int(plan.drop.sum()), f"dropped {flat} enclosing no volume "
                               "(double-sided sheets)"))
-    if plan.united is not None:  # overlapping or nested shells: the union settles winding and cavities too
+    if plan.united is not None:  # overlapping, nested or touching shells: the union settles winding and cavities too
         n = int((~plan.drop).sum())
-        repairs.append(Repair("unioned-shells", n, f"united {n} closed shells that overlap or nest into one "
-                              "solid with manifold3d"))
+        if plan.overlap:
+            repairs.append(Repair("unioned-shells", n, f"united {n} closed shells that overlap or nest into one "
+                                  "solid with manifold3d"))
         surface = united_surface(surface, plan.united)
+        if len(plan.touching):
+            fused = len(np.unique(plan.touching))
+            after, _ = shell_labels(surface.triangles, edge_census(surface.triangles))
+            repairs.append(Repair("fused-shells", fused, f"fused {fused} closed shells that touch or nearly touch "
+                                  f"({_n(len(plan.touching), 'contact')}, gaps up to {plan.gap:.3g}, within "
+                                  f"{limits.max_gap:g} of the object's size) by slabs across the gaps: {n} shells "
+                                  f"became {after}, so the fracture cuts across the seams"))
     else:
         keep = ~plan.drop[label]
         surface, label = surface.take(keep), label[keep]
