@@ -153,14 +153,22 @@ def test_flat_shells_are_dropped(cube):
     assert refused([sheet]).code == "zero-volume"
 
 
-def test_non_manifold_and_one_sided_surfaces_are_refused(cube):
+def test_shells_sharing_an_edge_are_split_and_a_fin_is_refused(cube):
     points, triangles = cube
     a, b = triangles[0, :2]
     n = len(points)
-    fin = np.vstack([points, [[0, 3, 0], [0, 3, 1]]])  # a closed tetrahedron hinged on one edge of the box
+    hinged = np.vstack([points, [[0, 3, 0], [0, 3, 1]]])  # a closed tetrahedron hinged on one edge of the box
     faces = np.vstack([triangles, [[a, b, n], [b, a, n + 1], [a, n, n + 1], [b, n + 1, n]]])
-    issue = refused([source(fin, faces)])
+    assert refused([source(hinged, faces)], repair=False).code == "non-manifold-edge"
+    solid, repairs = repaired([source(hinged, faces)])
+    assert repairs["split-non-manifold"].count == 1
+    assert "split 1 non-manifold edge (shared by more than two faces" in repairs["split-non-manifold"].message
+    tetra = abs(np.linalg.det(hinged[[b, n, n + 1]] - hinged[a])) / 6
+    assert solid.volume == pytest.approx(2.0 + tetra)
+    # A single face on an edge of the box: three faces there, which no pairing of shells explains.
+    issue = refused([source(hinged, np.vstack([triangles, [[a, b, n]]]))])
     assert issue.code == "non-manifold-edge" and "1 non-manifold edges" in issue.message
+    assert "1 by an odd number" in issue.message
     # A Moebius strip: no winding makes every edge agree.
     u = np.linspace(0, 2 * np.pi, 24, endpoint=False)
     ring = [np.stack([(1 + s * np.cos(u / 2)) * np.cos(u), (1 + s * np.cos(u / 2)) * np.sin(u),
@@ -207,9 +215,11 @@ def test_strict_from_the_schema_the_api_and_the_cli(tmp_path):
 
 
 # Real meshes: what each one is, and what repair does with it (README, "What is rejected, and how").
-CLOSED = ["cow", "cheburashka", "fandisk", "homer", "rocker-arm", "spot"]
-REPAIRED = {"stanford-bunny": {"closed-holes": 5}, "teapot": {"closed-holes": 6, "unioned-shells": 4},
-            "suzanne": {"dropped-internal-faces": 2, "closed-holes": 4, "unioned-shells": 3}}
+CLOSED = ["cheburashka", "fandisk", "homer", "rocker-arm", "spot"]
+REPAIRED = {"stanford-bunny": {"closed-holes": 5},
+            "teapot": {"split-non-manifold": 1, "closed-holes": 6, "unioned-shells": 4},
+            "suzanne": {"dropped-internal-faces": 2, "split-non-manifold": 2, "closed-holes": 4, "unioned-shells": 3}}
+PINCHED = {"cow": 1}  # closed, but two fans of faces meet at one vertex
 REFUSED = {"beetle": ("non-manifold-edge", "47 non-manifold edges"),
            "woody": ("open-boundary", "the largest spans 100% of the object's size")}
 
@@ -231,6 +241,14 @@ def assert_fractures(solid, cells=8):
 def test_closed_real_meshes_need_no_repair(name):
     solid, repairs = repaired([real_mesh(name)])
     assert repairs == {}
+    assert_fractures(solid)
+
+
+@pytest.mark.parametrize("name", sorted(PINCHED))
+def test_pinched_real_meshes_are_split(name):
+    solid, repairs = repaired([real_mesh(name)])
+    assert {code: r.count for code, r in repairs.items()} == {"split-non-manifold": PINCHED[name]}
+    assert "where the surface pinches" in repairs["split-non-manifold"].message
     assert_fractures(solid)
 
 

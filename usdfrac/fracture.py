@@ -838,15 +838,22 @@ def _weld(positions: np.ndarray, triangles: np.ndarray, piece: np.ndarray, partn
     welding them collapsed faces and left the fragment open). Welds chain across pairs, so the vertices on an edge
     shared by three pieces become one.
     """
-    corner = triangles.ravel()
-    owner = np.repeat(piece, 3)
-    _, pair_rank = np.unique(np.repeat(np.sort(np.stack([piece, partner], axis=1), axis=1), 3, axis=0), axis=0,
-                             return_inverse=True)
+    _, pair_rank = np.unique(np.sort(np.stack([piece, partner], axis=1), axis=1), axis=0, return_inverse=True)
+    # Each vertex once per pair it faces: (vertex, pair, its piece).
+    rows = np.unique(np.stack([triangles.ravel(), np.repeat(pair_rank.ravel(), 3), np.repeat(piece, 3)], axis=1),
+                     axis=0)
+    corner, owner = rows[:, 0], rows[:, 2]
     span = np.ptp(positions, axis=0).max()
-    # Each pair's corners are shifted far apart along a fourth axis, so one neighbour search welds within pairs only.
-    points = np.column_stack([positions[corner], 4 * span * pair_rank.ravel()])
-    close = cKDTree(points).query_pairs(_WELD_TOLERANCE * span, output_type="ndarray")
-    links = corner[close[owner[close[:, 0]] != owner[close[:, 1]]]]
+    # Each pair's corners are shifted far apart along a fourth axis, so one neighbour search welds within pairs only;
+    # each corner links to its nearest corner of the other piece only, so two close vertices of one piece never
+    # chain into one through the other side.
+    points = np.column_stack([positions[corner], 4 * span * rows[:, 1]])
+    k = min(8, len(points))
+    _, near = cKDTree(points).query(points, k=k, distance_upper_bound=_WELD_TOLERANCE * span)
+    near = near.reshape(len(points), k)
+    across = (near < len(points)) & (owner[np.minimum(near, len(points) - 1)] != owner[:, None])
+    found = across.any(axis=1)
+    links = np.stack([corner[found], corner[near[found, np.argmax(across[found], axis=1)]]], axis=1)
     graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(len(positions),) * 2)
     _, vertex = connected_components(graph, directed=False)
     # Name each welded vertex by its first member, so positions come from the pieces unchanged.

@@ -264,14 +264,18 @@ def _pair_around(edges: np.ndarray, angle: np.ndarray, toward: np.ndarray) -> np
     return np.array(pairs, dtype=np.int64)
 
 
-def split_non_manifold(surface: Surface, pairs: np.ndarray) -> tuple[Surface, int]:
+def split_non_manifold(surface: Surface, pairs: np.ndarray, census: EdgeCensus) -> tuple[Surface, int, int]:
     """Give every fan of faces at a vertex, as glued by `pairs` (pair_edges), a vertex of its own: shells that
-    shared edges or pinched at a vertex become separate closed shells. Returns (surface, vertices added)."""
+    shared edges, or met at a point, become separate shells. Returns (surface, edges split, pinched vertices split
+    that lie on none of those edges)."""
     fan, vertex = corner_fans(surface.triangles, pairs)
-    added = len(vertex) - len(np.unique(surface.triangles))
-    if added == 0:
-        return surface, 0
-    return replace(surface, positions=surface.positions[vertex], triangles=fan.reshape(-1, 3)), added
+    crowded = census.uses > 2
+    pinched = np.bincount(vertex, minlength=len(surface.positions)) > 1
+    pinched[census.keys[crowded].ravel()] = False
+    if len(vertex) == len(np.unique(surface.triangles)):
+        return surface, 0, 0
+    split = replace(surface, positions=surface.positions[vertex], triangles=fan.reshape(-1, 3))
+    return split, int(crowded.sum()), int(pinched.sum())
 
 
 def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, int, int]:
@@ -721,12 +725,12 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
                         "automatically: only shells that share edges (as many faces running one way along the edge "
                         "as the other) are split apart; separate the touching shells or remove internal faces in "
                         "the DCC")
-    crowded = int((census.uses > 2).sum())
-    surface, added = split_non_manifold(surface, pairs)
-    if added:
-        repairs.append(Repair("split-non-manifold", crowded + added, f"split {_n(crowded, 'non-manifold edge')} "
-                              f"(shared by more than two faces) and the vertices on them or where shells pinch "
-                              f"({_n(added, 'vertex', 'vertices')} added), so that each shell is closed on its own"))
+    surface, crowded, pinched = split_non_manifold(surface, pairs, census)
+    if crowded or pinched:
+        what = [f"{_n(crowded, 'non-manifold edge')} (shared by more than two faces: shells sharing edges)"] * bool(
+            crowded) + [f"{_n(pinched, 'vertex', 'vertices')} where the surface pinches"] * bool(pinched)
+        repairs.append(Repair("split-non-manifold", crowded + pinched, f"split {' and '.join(what)}, so that "
+                              "each shell is a closed manifold on its own"))
         census = edge_census(surface.triangles)
     surface, flipped, conflicts = orient_consistently(surface, census)
     if conflicts:
