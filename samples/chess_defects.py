@@ -106,7 +106,7 @@ def pawn_shells(*, segments: int = 48, dip: float = 0.2):
     return points, np.array(counts, dtype=np.int64), np.array(indices, dtype=np.int64)
 
 
-def build_scene(path: Path, *, king_quads: int = 2000, cells: int = 24, groups: int = 4):
+def build_scene(path: Path, *, king_quads: int = 2000, cells: int = 24, groups: int = 4, clustering: str = "neural"):
     """A stage with three tagged props: /World/King (one catmullClark cage), /World/Rook (five stacked shells as five
     meshes) and /World/Pawn (two shells sharing a ring, one mesh); metersPerUnit 0.01, Y up."""
     import usdfrac  # noqa: F401  (registers the schema before the stage is opened)
@@ -137,7 +137,8 @@ def build_scene(path: Path, *, king_quads: int = 2000, cells: int = 24, groups: 
         prop.GetPrim().ApplyAPI("UsdFracFractureAPI")
         for attribute, kind, value in (("cellCount", Sdf.ValueTypeNames.Int, cells),
                                        ("groupCount", Sdf.ValueTypeNames.Int, groups),
-                                       ("seeds", Sdf.ValueTypeNames.IntArray, [0])):
+                                       ("seeds", Sdf.ValueTypeNames.IntArray, [0]),
+                                       ("clustering", Sdf.ValueTypeNames.Token, clustering)):
             prop.GetPrim().CreateAttribute(f"usdfrac:{attribute}", kind).Set(value)
     stage.Save()
     return path

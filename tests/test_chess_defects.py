@@ -1,0 +1,94 @@
+"""The defects of a real chess set (issue 10), built procedurally (samples/chess_defects.py): stacked shells that
+touch (the rook), two shells that share edges (the pawn) and a catmullClark cage (the king). Each fractures as one
+solid, with pieces and contacts across the seams, and every authored fragment is a closed manifold."""
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+import usdfrac
+from usdfrac.discover import SourceMesh
+from usdfrac.extract import extract
+from usdfrac.fracture import fracture, sample_sites
+from usdfrac.repair import edge_census, shell_labels
+from usdfrac.report import EXIT_OK
+from usdfrac.solid import mesh_defects
+
+from chess_defects import build_scene, cage_with_quads, pawn_shells, rook_shells
+
+ROOK_SEAMS = [0.5, 0.7, 4.0, 4.2]
+
+
+def one_solid(meshes, prim):
+    solid, repairs = extract(meshes, prim=prim)
+    assert shell_labels(solid.triangles, edge_census(solid.triangles))[0] == 1
+    return solid, {r.code: r for r in repairs}
+
+
+def assert_cut_across(solid, seams, cells=12):
+    result = fracture(solid, sample_sites(solid, cells, seed=0))
+    low = np.array([p.positions[:, 1].min() for p in result.pieces])
+    high = np.array([p.positions[:, 1].max() for p in result.pieces])
+    for seam in seams:  # a piece reaches across every seam, bonded to its neighbours
+        across = np.flatnonzero((low < seam - 0.05) & (high > seam + 0.05))
+        assert len(across), seam
+        assert np.isin(result.contacts.pairs, across).any()
+    n = len(result.pieces)
+    adjacency = np.zeros((n, n), dtype=bool)
+    adjacency[tuple(result.contacts.pairs.T)] = True
+    reached = {0}
+    while True:  # the contact graph is connected: nothing falls apart at a seam
+        grown = reached | {int(j) for i in reached for j in np.flatnonzero(adjacency[i] | adjacency[:, i])}
+        if grown == reached:
+            break
+        reached = grown
+    assert len(reached) == n
+
+
+def test_stacked_shells_that_touch_are_fused():
+    meshes = [SourceMesh(f"/Rook/Shell_{k}", *shell, False, "none") for k, shell in enumerate(rook_shells())]
+    solid, repairs = one_solid(meshes, "/Rook")
+    fused = repairs["fused-shells"]
+    assert fused.count == 5 and "5 shells became 1" in fused.message and "4 contacts" in fused.message
+    assert set(repairs) == {"fused-shells"}
+    separate = sum(abs(extract([m], prim="/Rook")[0].volume) for m in meshes)
+    assert solid.volume == pytest.approx(separate, rel=1e-3)  # the slabs add no more than the gaps
+    assert_cut_across(solid, ROOK_SEAMS)
+    # Beyond the tolerance the shells stay apart (nothing is fused that does not touch).
+    apart = [SourceMesh(f"/Rook/Shell_{k}", *shell, False, "none") for k, shell in enumerate(rook_shells(gap=0.2))]
+    assert "fused-shells" not in {r.code for r in extract(apart, prim="/Rook")[1]}
+
+
+@pytest.mark.parametrize("dip", [0.2, 0.0])
+def test_shells_sharing_edges_are_split_and_united(dip):
+    """dip 0.2: the head's cone reaches into the body; 0: head and body caps coincide, fanned differently."""
+    solid, repairs = one_solid([SourceMesh("/Pawn/Geom", *pawn_shells(dip=dip), False, "none")], "/Pawn")
+    assert repairs["split-non-manifold"].count == 48
+    assert "split 48 non-manifold edges" in repairs["split-non-manifold"].message
+    assert ("unioned-shells" if dip else "dropped-flat-shells") in repairs
+    assert_cut_across(solid, [2.6])
+
+
+def test_catmull_clark_cage_is_refined_into_one_solid():
+    points, counts, indices = cage_with_quads(2000)
+    solid, repairs = one_solid([SourceMesh("/King/Geom", points, counts, indices, False, "catmullClark")], "/King")
+    assert set(repairs) == {"subdivision-refined"}
+    assert len(solid.triangles) == 2 * counts.sum()
+    assert_cut_across(solid, [3.0, 6.0])
+
+
+def test_chess_scene_processes_with_valid_fragments(tmp_path):
+    scene = build_scene(tmp_path / "chess.usda", king_quads=800, cells=16, groups=3, clustering="kmeans")
+    report = usdfrac.process(scene)
+    assert report.exit_code == EXIT_OK, report.to_json()
+    codes = {result.prim: {i.code for i in result.issues} for result in report.prims}
+    assert codes == {"/World/King": {"subdivision-refined"}, "/World/Rook": {"fused-shells"},
+                     "/World/Pawn": {"split-non-manifold", "unioned-shells"}}
+    for result in report.prims:
+        assert result.status == "done", result
+        stage = Usd.Stage.Open(result.outputs[0])
+        for prim in stage.Traverse():
+            if prim.IsA(UsdGeom.Mesh) and UsdGeom.Imageable(prim).ComputePurpose() == UsdGeom.Tokens.default_:
+                mesh = UsdGeom.Mesh(prim)
+                points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+                triangles = np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
+                assert mesh_defects(points, triangles) == [], prim.GetPath()
