@@ -220,3 +220,62 @@ def test_more_groups_than_the_neural_model_handles_is_a_parameter_error(cube_arr
     assert [t.path for t in tagged] == ["/World/Kmeans"]  # only neural has a group limit
     assert [i.code for i in issues] == ["bad-parameter"]
     assert "/World/Neural.usdfrac:groupCount = 33 is above the 32 groups the neural model handles" in issues[0].message
+
+
+MTLX = """<?xml version="1.0"?>
+<materialx version="1.38">
+  <standard_surface name="SR_wood" type="surfaceshader"/>
+  <surfacematerial name="Wood" type="material">
+    <input name="surfaceshader" type="surfaceshader" nodename="SR_wood"/>
+  </surfacematerial>
+</materialx>
+"""
+
+
+def test_usd_diagnostics_are_reported_once_with_their_prim_and_an_unreadable_material_is_named(tmp_path, capfd):
+    """A look referenced from a .mtlx file, which pip's usd-core cannot read (like the chess set's): USD's warning
+    is collected instead of printed, reported once on the material's prim, and the tagged prim that binds it is
+    warned; its fragments' Exterior material still references the source material."""
+    import usdfrac
+    from pxr import Sdf, UsdShade
+
+    (tmp_path / "wood.mtlx").write_text(MTLX)
+    stage = new_stage(tmp_path / "scene.usda")
+    material = UsdShade.Material.Define(stage, "/World/Looks/Wood")
+    material.GetPrim().GetReferences().AddReference("./wood.mtlx", "/MaterialX/Materials/Wood")
+    points, triangles = manifold_arrays(Manifold.cube([2, 1, 1], center=True))
+    UsdGeom.Xform.Define(stage, "/World/Prop")
+    mesh = add_mesh(stage, "/World/Prop/Geom", points, triangles)
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    tag_prim(stage.GetPrimAtPath("/World/Prop"), cellCount=4, groupCount=2, clustering="kmeans", seeds=[0])
+    stage.Save()
+    capfd.readouterr()
+    report = usdfrac.process(tmp_path / "scene.usda")
+    assert capfd.readouterr().err == ""  # nothing raw on stderr
+    assert report.exit_code == 0, report.to_json()
+    (layer,) = [i for i in report.all_issues if i.code == "unreadable-layer"]
+    assert layer.prim == "/World/Looks/Wood" and "wood.mtlx" in layer.message
+    (warning,) = [i for i in report.all_issues if i.code == "unreadable-material"]
+    assert warning.prim == "/World/Prop" and "/World/Looks/Wood cannot be read here" in warning.message
+    assert "wood.mtlx" in warning.message and "still references /World/Looks/Wood" in warning.message
+    assert not [i for i in report.all_issues if i.code == "usd-warning"]  # the same warning is not repeated
+    output = Sdf.Layer.FindOrOpen(report.output)
+    references = [spec.referenceList.prependedItems[0].primPath for spec in _all_specs(output)
+                  if spec.name == "Exterior"]
+    assert references and all(str(path) == "/World/Looks/Wood" for path in references)
+
+
+def _all_specs(layer):
+    found = []
+    layer.Traverse(layer.pseudoRoot.path, lambda path: found.append(layer.GetPrimAtPath(path))
+                   if path.IsPrimPath() or path.IsPrimVariantSelectionPath() else None)
+    return [spec for spec in found if spec is not None]
+
+
+def test_diagnostic_text_names_the_prim_and_drops_addresses():
+    from usdfrac.discover import _diagnostic_text
+
+    prim, message = _diagnostic_text("In </World/A>: Could not open asset @a.mtlx@ (instantiating stage on stage "
+                                     "@/x/scene.usda@ <0x55d1e049d090>)")
+    assert (prim, message) == ("/World/A", "Could not open asset @a.mtlx@")
+    assert _diagnostic_text("plain <0xdeadbeef> text") == ("", "plain text")

@@ -11,11 +11,13 @@ import functools
 import json
 import logging
 import math
+import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdShade
+from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from .report import ERROR, WARNING, InputError, Issue, PrimError
 from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME
@@ -99,14 +101,50 @@ class StageInfo:
 
 
 def open_stage(path: str) -> Usd.Stage:
-    """Open a stage, turning USD's errors into an InputError that names the file."""
+    """Open a stage, turning USD's errors into an InputError that names the file. USD's warnings while opening
+    are collected (not printed) and reported by `discover` on this stage."""
+    found: list[Issue] = []
     try:
-        stage = Usd.Stage.Open(str(path))
+        with usd_diagnostics(found):
+            stage = Usd.Stage.Open(str(path))
     except Exception as error:  # Tf.ErrorException carries USD's own message
         raise InputError(f"cannot open {path}: {str(error).strip()}") from error
     if stage is None:
         raise InputError(f"cannot open {path}: not a USD layer")
+    _OPENING_DIAGNOSTICS[stage.GetRootLayer().identifier] = found
     return stage
+
+
+# What USD said while `open_stage` opened a stage, by root layer, until `discover` reports it.
+_OPENING_DIAGNOSTICS: dict[str, list[Issue]] = {}
+
+
+@contextmanager
+def usd_diagnostics(issues: list[Issue]):
+    """Collect USD's own diagnostics (Tf warnings and status messages) while the block runs, instead of USD printing
+    them raw on stderr, and append each distinct one to `issues` as a warning `usd-warning` with the prim it is
+    about; the message keeps the layer it names. Errors still raise (Tf.ErrorException) as before."""
+    delegate = UsdUtils.CoalescingDiagnosticDelegate()
+    try:
+        yield
+    finally:
+        seen = {(issue.prim, issue.message) for issue in issues}
+        for diagnostic in delegate.TakeUncoalescedDiagnostics():
+            prim, message = _diagnostic_text(diagnostic.commentary)
+            if (prim, message) not in seen:
+                seen.add((prim, message))
+                issues.append(Issue(WARNING, "usd-warning", prim, f"USD: {message}"))
+        del delegate
+
+
+_ADDRESS = re.compile(r"\s*(\(instantiating stage on stage @[^@]*@ <0x[0-9a-f]+>\)|<0x[0-9a-f]+>)")
+
+
+def _diagnostic_text(commentary: str) -> tuple[str, str]:
+    """(prim path or "", message) of a diagnostic; memory addresses dropped so reports stay byte-identical."""
+    text = _ADDRESS.sub("", " ".join(str(commentary).split())).strip()
+    match = re.match(r"In <(/[^>]*)>: (.*)", text)
+    return (match.group(1), match.group(2)) if match else ("", text)
 
 
 def stage_info(stage: Usd.Stage) -> StageInfo:
@@ -331,8 +369,19 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
              seeds: tuple[int, ...] | None = None) -> tuple[list[TaggedPrim], list[Issue]]:
     """Every fracturable tagged prim with parameters and meshes, plus the issues found on the way."""
     time = Usd.TimeCode.Default() if time is None else time
+    said = _OPENING_DIAGNOSTICS.pop(stage.GetRootLayer().identifier, [])
+    with usd_diagnostics(said):
+        tagged, issues = _discover(stage, time, seeds)
+    # USD warns about composition errors too: those are reported once, as composition issues.
+    composed = {issue.message for issue in issues if issue.code in _LAYER_PROBLEMS.values() or
+                issue.code == "composition-error"}
+    return tagged, [issue for issue in said if issue.message.removeprefix("USD: ").rstrip(".") not in composed] + issues
+
+
+def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedPrim], list[Issue]]:
     prims, issues = find_tagged_prims(stage)
-    issues = composition_issues(stage) + issues
+    composition = composition_issues(stage)
+    issues = composition + issues
     tagged = []
     for prim in prims:
         path = str(prim.GetPath())
@@ -354,6 +403,8 @@ def discover(stage: Usd.Stage, *, time: Usd.TimeCode | None = None,
         material, material_issue = _exterior_material(stage, meshes, path)
         if material_issue:
             issues.append(material_issue)
+        if material:
+            issues += _unreadable_material(material, path, composition)
         issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
         tagged.append(TaggedPrim(path, params, tuple(meshes), material))
     return tagged, issues
@@ -364,10 +415,27 @@ _LAYER_PROBLEMS = {"ErrorInvalidSublayerPath": "missing-sublayer", "ErrorInvalid
 
 def composition_issues(stage: Usd.Stage) -> list[Issue]:
     """Layers that could not be loaded (missing or corrupt sublayers, references, payloads), as
-    stage-level warnings: what they held is simply absent, and the prims that needed it say so."""
-    return [Issue(WARNING, _LAYER_PROBLEMS.get(type(error).__name__, "composition-error"), "",
-                  " ".join(str(error).split()).rstrip("."))
-            for error in stage.GetCompositionErrors()]
+    warnings on the prim that brought them in ("" for the stage's own sublayers): what they held is simply
+    absent, and the prims that needed it say so."""
+    issues = []
+    for error in stage.GetCompositionErrors():
+        site = str(error.rootSite.path) if getattr(error, "rootSite", None) else ""
+        issues.append(Issue(WARNING, _LAYER_PROBLEMS.get(type(error).__name__, "composition-error"),
+                            site if site.startswith("/") and site != "/" else "",
+                            " ".join(str(error).split()).rstrip(".")))
+    return issues
+
+
+def _unreadable_material(material: str, prim: str, composition: list[Issue]) -> list[Issue]:
+    """A warning on the tagged prim when its bound material, or what composes it, failed to load (e.g. a .mtlx
+    reference, which pip's usd-core cannot read): the fragments' Exterior material still references it."""
+    reasons = [issue.message for issue in composition if issue.prim and (
+        issue.prim == material or material.startswith(issue.prim + "/") or issue.prim.startswith(material + "/"))]
+    if not reasons:
+        return []
+    return [Issue(WARNING, "unreadable-material", prim, f"its bound material {material} cannot be read here "
+                  f"({reasons[0]}); the fragments' Exterior material still references {material}, so it resolves "
+                  "wherever that can be read")]
 
 
 def missing_textures(stage: Usd.Stage, prim: Usd.Prim, meshes: list[SourceMesh]) -> list[Issue]:
