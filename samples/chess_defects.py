@@ -5,7 +5,8 @@ Each builder returns (points (n, 3), face_counts (f,), face_indices (c,)) of a p
     turned_cage(profile, segments)   a closed quad cage turned around +Y (the profile's ends are n-gon caps), to be
                                      refined as subdivisionScheme = catmullClark (the king: 20k quads)
     rook_shells(...)                 closed shells stacked along +Y, each one's top a hair (gap) below the next one's
-                                     bottom: they touch without overlapping (the rook's five shells, gaps ~1e-5 m)
+                                     bottom: they touch without overlapping (the rook's five shells, gaps ~1e-5 m);
+                                     polygonal (smoothing each shell apart would round them off each other)
     pawn_shells(...)                 a body and a top shell that share the vertices and edges of one ring (the pawn:
                                      96 edges shared by four faces)
 
@@ -55,16 +56,23 @@ def cage_with_quads(quads: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return turned_cage(profile, segments)
 
 
-def _shell(radius_bottom: float, radius_top: float, y0: float, y1: float, segments: int):
-    return turned_cage([(0, y0), (radius_bottom, y0), (radius_top, y1), (0, y1)], segments)
+def _shell(radius_bottom: float, radius_top: float, y0: float, y1: float, segments: int, rings: int):
+    """A closed frustum: `rings` concentric rings on each cap and along the side."""
+    steps = np.linspace(0, 1, rings + 1)[1:]
+    side = [(radius_bottom + (radius_top - radius_bottom) * t, y0 + (y1 - y0) * t) for t in steps[:-1]]
+    profile = ([(0.0, y0)] + [(radius_bottom * t, y0) for t in steps] + side
+               + [(radius_top * t, y1) for t in steps[::-1]] + [(0.0, y1)])
+    return turned_cage(profile, segments)
 
 
-def rook_shells(*, gap: float = 1e-3, segments: int = 48):
+def rook_shells(*, gap: float = 1e-3, segments: int = 48, rings: int = 1):
     """Five closed shells stacked along +Y with `gap` (cm) between one's top and the next one's bottom:
-    a base, a thin ring, the tower, a collar ring and the crown (the rook's thin rings came off as arcs)."""
+    a base, a thin ring, the tower, a collar ring and the crown (the rook's thin rings came off as arcs).
+    `rings` > 1 tessellates caps and sides finely (polygonal, subdivisionScheme none)."""
     levels = [(2.4, 2.4, 0.0, 0.5), (2.2, 2.2, 0.5, 0.7), (1.6, 1.3, 0.7, 4.0), (1.7, 1.7, 4.0, 4.2),
               (1.8, 1.8, 4.2, 5.0)]
-    return [_shell(rb, rt, y0 + (gap if k else 0.0), y1, segments) for k, (rb, rt, y0, y1) in enumerate(levels)]
+    return [_shell(rb, rt, y0 + (gap if k else 0.0), y1, segments, rings)
+            for k, (rb, rt, y0, y1) in enumerate(levels)]
 
 
 def pawn_shells(*, segments: int = 48, dip: float = 0.2):

@@ -553,11 +553,23 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
 
 def _bridge(outward: Surface, mine: np.ndarray, theirs: np.ndarray, tolerance: float,
             overlap: float) -> tuple[manifold3d.Manifold | None, float]:
-    """The slab from the faces `mine` that lie within `tolerance` of the faces `theirs` and face them, and the widest
-    gap it crosses; (None, 0) when there are none."""
+    """The slab from the faces `mine` whose corners all lie within `tolerance` of the faces `theirs` and that face
+    them, and the widest gap it crosses; (None, 0) when there are none."""
     positions = outward.positions
-    own = np.flatnonzero(mine)
-    other = outward.triangles[theirs]
+    own, other = np.flatnonzero(mine), outward.triangles[theirs]
+    # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
+    # a thin layer, so this keeps the distance queries to the contact.
+    mine_corners = positions[outward.triangles[own]]
+    mine_lo, mine_hi = mine_corners.min(axis=(0, 1)) - tolerance, mine_corners.max(axis=(0, 1)) + tolerance
+    corners = positions[other]
+    other = other[((corners.max(axis=1) >= mine_lo) & (corners.min(axis=1) <= mine_hi)).all(axis=1)]
+    if len(other) == 0:
+        return None, 0.0
+    their_lo = positions[other].min(axis=(0, 1)) - tolerance
+    their_hi = positions[other].max(axis=(0, 1)) + tolerance
+    own = own[((mine_corners >= their_lo) & (mine_corners <= their_hi)).all(axis=(1, 2))]
+    if len(own) == 0:
+        return None, 0.0
     used = np.unique(outward.triangles[own])
     distance, nearest, _ = igl.point_mesh_squared_distance(positions[used], positions, other)
     distance = np.sqrt(distance)
@@ -565,17 +577,16 @@ def _bridge(outward: Surface, mine: np.ndarray, theirs: np.ndarray, tolerance: f
     near[used[distance <= tolerance]] = True
     gap_at = np.zeros(len(positions))
     gap_at[used] = np.minimum(distance, tolerance)
-    faces = own[near[outward.triangles[own]].any(axis=1)]
+    faces = own[near[outward.triangles[own]].all(axis=1)]
     if len(faces) == 0:
         return None, 0.0
-    # A face faces the other shell where its normal opposes the other's at the points nearest its near corners.
+    # A face faces the other shell where its normal opposes the other's at the points nearest all its corners.
     normal = _unit(_face_normals(positions, outward.triangles[faces]))
     their_normal = _unit(_face_normals(positions, other))
     nearest_face = np.zeros(len(positions), dtype=np.int64)
     nearest_face[used] = nearest
     corners = outward.triangles[faces]
-    dots = np.einsum("kj,kcj->kc", normal, their_normal[nearest_face[corners]])
-    opposing = np.where(near[corners], dots, 1.0).min(axis=1)
+    opposing = np.einsum("kj,kcj->kc", normal, their_normal[nearest_face[corners]]).max(axis=1)
     faces = faces[opposing < -0.5]
     if len(faces) == 0:
         return None, 0.0
