@@ -31,7 +31,7 @@ import igl
 import manifold3d
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components, shortest_path
 from scipy.spatial import cKDTree
 
 from .report import PrimError
@@ -189,15 +189,14 @@ def drop_duplicate_faces(surface: Surface) -> tuple[Surface, int, int]:
     rotated = t[np.arange(len(t))[:, None], (start[:, None] + np.arange(3)) % 3]
     positive = rotated[:, 1] < rotated[:, 2]
     order = np.lexsort((np.arange(len(t)), positive, group))
-    keep = np.zeros(len(t), dtype=bool)
+    sizes = np.bincount(group)
+    keep = sizes[group] == 1  # the common case, without a Python loop
+    order = order[sizes[group[order]] > 1]
     groups = group[order]
-    bounds = np.flatnonzero(np.diff(np.concatenate([[-1], groups, [groups.max() + 1]])))
+    bounds = np.flatnonzero(np.diff(np.concatenate([[-1], groups, [groups.max() + 1 if len(groups) else 0]])))
     repeats = cancelled = 0
     for lo, hi in zip(bounds[:-1], bounds[1:]):
         faces = order[lo:hi]
-        if len(faces) == 1:
-            keep[faces[0]] = True
-            continue
         ups, downs = faces[positive[faces]], faces[~positive[faces]]
         pairs = min(len(ups), len(downs))
         cancelled += pairs
@@ -298,8 +297,15 @@ def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, 
         if len(order) == 1:
             continue
         relation = np.asarray(graph[predecessor[order[1:]], order[1:]]).ravel() == 2
-        for node, parent, differ in zip(order[1:], predecessor[order[1:]], relation):
-            flip[node] = flip[parent] ^ differ
+        # A face flips if its parent in the search tree does, or not, as their shared edge says: level by level
+        # (a parent is one level up), each level at once.
+        nodes, parents = order[1:], predecessor[order[1:]]
+        depth = shortest_path(graph, directed=False, unweighted=True, indices=face)[nodes]
+        by_depth = np.argsort(depth, kind="stable")
+        nodes, parents, relation, depth = nodes[by_depth], parents[by_depth], relation[by_depth], depth[by_depth]
+        bounds = np.flatnonzero(np.diff(np.concatenate([[0], depth, [np.inf]])))
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            flip[nodes[lo:hi]] = flip[parents[lo:hi]] ^ relation[lo:hi]
     # Fewest flips: keep the winding most of a shell's faces were authored with.
     flipped_share = np.bincount(label, weights=flip, minlength=count) / np.bincount(label, minlength=count)
     flip ^= flipped_share[label] > 0.5
@@ -507,14 +513,16 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     cavity = contained & (volume < 0) & ~drop
     flip = (volume < 0) & ~cavity & ~drop
     sign = np.where(cavity, -1, 1) * ~drop
-    united = unite(surface.positions, surface.triangles, label, sign, prim=prim)
+    built: dict[int, manifold3d.Manifold] = {}
+    united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
     overlap = abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
     solids = np.flatnonzero(sign > 0)
     touching, gaps, slabs = touching_shells(outward, kept_label, solids, size=size, limits=limits)
     if len(touching):
-        bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim, bridges=slabs)
-        if len(bridged.decompose()) < len(united.decompose()):  # the slabs joined what the union alone leaves apart
+        bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim, bridges=slabs, built=built)
+        apart = len(united.decompose()) if overlap else len(solids)  # without overlap the union is the shells
+        if len(bridged.decompose()) < apart:  # the slabs joined what the union alone leaves apart
             united = bridged
         else:
             touching, gaps = touching[:0], gaps[:0]
@@ -533,15 +541,18 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
     no more than the gap. Each pair gets a slab from both sides, so coarse faces on one side (a cap fanned from its
     rim) are bridged by the finer side's vertices."""
     tolerance = limits.max_gap * size
-    lo = np.array([outward.positions[np.unique(outward.triangles[label == s])].min(axis=0) for s in shells])
-    hi = np.array([outward.positions[np.unique(outward.triangles[label == s])].max(axis=0) for s in shells])
+    faces = [np.flatnonzero(label == s) for s in shells]
+    corners = [outward.positions[outward.triangles[f]] for f in faces]
+    lo = np.array([c.min(axis=(0, 1)) for c in corners])
+    hi = np.array([c.max(axis=(0, 1)) for c in corners])
     pairs, gaps, slabs = [], [], []
     for i, j in zip(*np.triu_indices(len(shells), 1)):
         if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
             continue
         found = []
-        for mine, theirs in ((shells[i], shells[j]), (shells[j], shells[i])):
-            slab, gap = _bridge(outward, label == mine, label == theirs, tolerance, limits.overlap * size)
+        for mine, theirs in ((i, j), (j, i)):
+            slab, gap = _bridge(outward, (faces[mine], corners[mine]), (faces[theirs], corners[theirs]), tolerance,
+                                limits.overlap * size)
             if slab is not None:
                 slabs.append(slab)
                 found.append(gap)
@@ -551,22 +562,20 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
     return np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(gaps), slabs
 
 
-def _bridge(outward: Surface, mine: np.ndarray, theirs: np.ndarray, tolerance: float,
-            overlap: float) -> tuple[manifold3d.Manifold | None, float]:
+def _bridge(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
+            tolerance: float, overlap: float) -> tuple[manifold3d.Manifold | None, float]:
     """The slab from the faces `mine` whose corners all lie within `tolerance` of the faces `theirs` and that face
     them, and the widest gap it crosses; (None, 0) when there are none."""
     positions = outward.positions
-    own, other = np.flatnonzero(mine), outward.triangles[theirs]
+    (own, mine_corners), (other, corners) = mine, theirs
     # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
     # a thin layer, so this keeps the distance queries to the contact.
-    mine_corners = positions[outward.triangles[own]]
     mine_lo, mine_hi = mine_corners.min(axis=(0, 1)) - tolerance, mine_corners.max(axis=(0, 1)) + tolerance
-    corners = positions[other]
-    other = other[((corners.max(axis=1) >= mine_lo) & (corners.min(axis=1) <= mine_hi)).all(axis=1)]
+    close = ((corners.max(axis=1) >= mine_lo) & (corners.min(axis=1) <= mine_hi)).all(axis=1)
+    other, corners = outward.triangles[other[close]], corners[close]
     if len(other) == 0:
         return None, 0.0
-    their_lo = positions[other].min(axis=(0, 1)) - tolerance
-    their_hi = positions[other].max(axis=(0, 1)) + tolerance
+    their_lo, their_hi = corners.min(axis=(0, 1)) - tolerance, corners.max(axis=(0, 1)) + tolerance
     own = own[((mine_corners >= their_lo) & (mine_corners <= their_hi)).all(axis=(1, 2))]
     if len(own) == 0:
         return None, 0.0
@@ -632,11 +641,17 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 
 def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign: np.ndarray, *,
-          prim: str, bridges: Sequence[manifold3d.Manifold] = ()) -> manifold3d.Manifold:
+          prim: str, bridges: Sequence[manifold3d.Manifold] = (),
+          built: dict[int, manifold3d.Manifold] | None = None) -> manifold3d.Manifold:
     """The union of the shells with sign +1 (and of `bridges`) minus the union of those with sign -1 (0: left out),
-    each taken outward whatever its winding; every face keeps its index as manifold3d face ID."""
+    each taken outward whatever its winding; every face keeps its index as manifold3d face ID. `built` keeps the
+    shells' manifolds between calls on the same surface."""
     solids, hollows = list(bridges), []
+    built = {} if built is None else built
     for s in np.flatnonzero(sign):
+        if s in built:
+            (solids if sign[s] > 0 else hollows).append(built[s])
+            continue
         faces = np.flatnonzero(label == s)
         used, local = np.unique(triangles[faces], return_inverse=True)
         local = local.reshape(-1, 3)
@@ -650,6 +665,7 @@ def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign:
             raise PrimError("not-manifold", prim, f"a closed shell of {len(faces)} faces is not a valid manifold "
                             f"for manifold3d ({manifold.status().name}), so overlapping shells cannot be checked or "
                             "united; union the shells in the DCC")
+        built[s] = manifold
         (solids if sign[s] > 0 else hollows).append(manifold)
     result = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)
     if hollows:
