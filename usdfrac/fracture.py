@@ -81,8 +81,9 @@ class Piece:
     corner_normals: (t, 3, 3) float64 or None (None when the solid has none): the solid's normals on exterior
                     faces, the flat outward cut-plane normal on interior faces
     cell:           index of the Voronoi site whose cell the piece lies in; -1 for a merge of several pieces
-    volume:         enclosed volume, in the solid's units cubed
-    centroid:       (3,) float64 center of mass at uniform density
+    volume:         volume of the piece as cut, in the solid's units cubed (its mesh, `authorable`, encloses it to
+                    within float32 rounding)
+    centroid:       (3,) float64 center of mass at uniform density, of the piece as cut
     """
 
     positions: np.ndarray
@@ -882,13 +883,11 @@ def authorable(piece: Piece) -> Piece:
             break
     alive = mesh.alive
     used, triangles = np.unique(mesh.triangles[alive], return_inverse=True)
-    triangles = triangles.reshape(-1, 3)
-    volume, centroid = _volumes(positions[used][triangles], np.zeros(len(triangles), dtype=np.int64), 1)
     log.debug("made a piece authorable: %d of %d triangles dropped", int((~alive).sum()), len(alive))
-    return replace(piece, positions=positions[used], triangles=triangles, interior=mesh.interior[alive],
+    # Volume and centroid stay those of the piece as cut, so the pieces still sum to the solid exactly.
+    return replace(piece, positions=positions[used], triangles=triangles.reshape(-1, 3), interior=mesh.interior[alive],
                    corner_uvs=None if mesh.uvs is None else mesh.uvs[alive],
-                   corner_normals=None if mesh.normals is None else mesh.normals[alive],
-                   volume=float(volume[0]), centroid=centroid[0])
+                   corner_normals=None if mesh.normals is None else mesh.normals[alive])
 
 
 def _heights(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
