@@ -516,7 +516,12 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     built: dict[int, manifold3d.Manifold] = {}
     united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
-    overlap = abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
+    # Shells whose bounding boxes are apart cannot overlap: then the union need not be computed to know.
+    corners = [outward.positions[outward.triangles[kept_label == s]] for s in np.flatnonzero(sign)]
+    lo, hi = np.array([c.min(axis=(0, 1)) for c in corners]), np.array([c.max(axis=(0, 1)) for c in corners])
+    boxes_meet = ((lo[:, None] < hi[None]) & (lo[None] < hi[:, None])).all(axis=2)
+    np.fill_diagonal(boxes_meet, False)
+    overlap = bool(boxes_meet.any()) and abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
     solids = np.flatnonzero(sign > 0)
     touching, gaps, slabs = touching_shells(outward, kept_label, solids, size=size, limits=limits)
     if len(touching):
