@@ -6,7 +6,8 @@ Each builder returns (points (n, 3), face_counts (f,), face_indices (c,)) of a p
                                      refined as subdivisionScheme = catmullClark (the king: 20k quads)
     rook_shells(...)                 closed shells stacked along +Y, each one's top a hair (gap) below the next one's
                                      bottom: they touch without overlapping (the rook's five shells, gaps ~1e-5 m);
-                                     polygonal (smoothing each shell apart would round them off each other)
+                                     as catmullClark cages they need rings on their caps (rings >= 3), or refining
+                                     each shell apart rounds them off each other
     pawn_shells(...)                 a body and a top shell that share the vertices and edges of one ring (the pawn:
                                      96 edges shared by four faces)
 
@@ -115,8 +116,9 @@ def pawn_shells(*, segments: int = 48, dip: float = 0.2):
 
 
 def build_scene(path: Path, *, king_quads: int = 2000, cells: int = 24, groups: int = 4, clustering: str = "neural"):
-    """A stage with three tagged props: /World/King (one catmullClark cage), /World/Rook (five stacked shells as five
-    meshes) and /World/Pawn (two shells sharing a ring, one mesh); metersPerUnit 0.01, Y up."""
+    """A stage with three tagged props: /World/King (one catmullClark cage), /World/Rook (five stacked catmullClark
+    shells as five meshes, caps with rings so that the refined shells still touch) and /World/Pawn (two shells sharing
+    a ring, one mesh); metersPerUnit 0.01, Y up."""
     import usdfrac  # noqa: F401  (registers the schema before the stage is opened)
     from pxr import Sdf, Usd, UsdGeom, Vt
 
@@ -135,7 +137,7 @@ def build_scene(path: Path, *, king_quads: int = 2000, cells: int = 24, groups: 
         m.CreateSubdivisionSchemeAttr(scheme)
 
     props = {"King": (-8.0, [("Geom", cage_with_quads(king_quads), "catmullClark")]),
-             "Rook": (0.0, [(f"Shell_{k}", shell, "none") for k, shell in enumerate(rook_shells())]),
+             "Rook": (0.0, [(f"Shell_{k}", shell, "catmullClark") for k, shell in enumerate(rook_shells(rings=3))]),
              "Pawn": (8.0, [("Geom", pawn_shells(), "none")])}
     for name, (x, meshes) in props.items():
         prop = UsdGeom.Xform.Define(stage, f"/World/{name}")

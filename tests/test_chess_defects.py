@@ -58,6 +58,19 @@ def test_stacked_shells_that_touch_are_fused():
     assert "fused-shells" not in {r.code for r in extract(apart, prim="/Rook")[1]}
 
 
+def test_refined_stacked_shells_still_fuse_and_smooth_ones_that_part_do_not():
+    """Refining each catmullClark shell on its own rounds its rims; with rings on the caps the caps stay in
+    contact, and the shells fuse; a bare cage's refined shells no longer touch, and stay apart."""
+    def meshes(rings):
+        return [SourceMesh(f"/Rook/Shell_{k}", *shell, False, "catmullClark")
+                for k, shell in enumerate(rook_shells(rings=rings))]
+
+    solid, repairs = one_solid(meshes(3), "/Rook")
+    assert repairs["fused-shells"].count == 5
+    assert_cut_across(solid, ROOK_SEAMS)
+    assert "fused-shells" not in {r.code for r in extract(meshes(1), prim="/Rook")[1]}
+
+
 @pytest.mark.parametrize("dip", [0.2, 0.0])
 def test_shells_sharing_edges_are_split_and_united(dip):
     """dip 0.2: the head's cone reaches into the body; 0: head and body caps coincide, fanned differently."""
@@ -81,7 +94,7 @@ def test_chess_scene_processes_with_valid_fragments(tmp_path):
     report = usdfrac.process(scene)
     assert report.exit_code == EXIT_OK, report.to_json()
     codes = {result.prim: {i.code for i in result.issues} for result in report.prims}
-    assert codes == {"/World/King": {"subdivision-refined"}, "/World/Rook": {"fused-shells"},
+    assert codes == {"/World/King": {"subdivision-refined"}, "/World/Rook": {"subdivision-refined", "fused-shells"},
                      "/World/Pawn": {"split-non-manifold", "unioned-shells"}}
     for result in report.prims:
         assert result.status == "done", result
