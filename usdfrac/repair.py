@@ -1,13 +1,15 @@
 """Repair: an almost-solid triangle surface -> a closed, consistently wound, outward one, with a record.
 
 Real assets are rarely clean solids: split vertices a hair apart, duplicated faces, a few flipped
-faces, small holes (scans), or several overlapping closed shells (kit-bashed props). Each step
+faces, small holes (scans), several overlapping closed shells (kit-bashed props), shells stacked so they
+touch, or shells that share edges (a chess set's rook and pawn). Each step
 below fixes one of these when that is safe and says what it did (a `Repair`, reported per prim as
 a warning); a problem beyond safe repair raises PrimError with the numbers and a hint.
 
     weld boundary vertices closer than `near_weld` x size      welded-vertices
     drop duplicate faces, cancel opposite pairs (internal)     dropped-duplicate-faces, dropped-internal-faces
-    refuse edges shared by 3+ faces                            non-manifold-edge (error)
+    split edges shared by 4, 6, ... faces (shells sharing      split-non-manifold / non-manifold-edge (error:
+      edges) and pinched vertices into separate shells           an odd number of faces, a fin)
     make the winding consistent per shell (fewest flips)       reoriented-faces / non-orientable (error)
     fill holes: any hole up to `max_hole`, a flat one up to     closed-holes / open-boundary (error)
       `max_flat_hole` (x size), by a 2D triangulation of the
@@ -15,6 +17,8 @@ a warning); a problem beyond safe repair raises PrimError with the numbers and a
     drop closed shells that enclose nothing                    dropped-flat-shells
     union shells that overlap or nest (found by comparing      unioned-shells
       their exact manifold3d union with the sum of volumes)
+    fuse shells that touch or come within `max_gap` x size     fused-shells
+      (a slab across the gap, then the union)
     otherwise turn inside-out top-level shells outward         flipped-shells
 
 Sizes are relative to the object: `size` is its bounding-box diagonal. Corner attributes (UVs,
@@ -569,69 +573,74 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
 
 def _bridge(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
             tolerance: float, overlap: float) -> tuple[manifold3d.Manifold | None, float]:
-    """The slab from the faces `mine` whose corners all lie within `tolerance` of the faces `theirs` and that face
-    them, and the widest gap it crosses; (None, 0) when there are none."""
+    """The slab across the gap from one shell (`mine`: its faces and their (k, 3, 3) corners) to another
+    (`theirs`), and the widest gap it crosses; (None, 0) when no face of mine faces theirs that closely."""
+    faces, gap = _facing_faces(outward, mine, theirs, tolerance)
+    if len(faces) == 0:
+        return None, 0.0
+    slab = _slab(outward.positions, outward.triangles[faces], faces, gap, overlap)
+    if slab.status() != manifold3d.Error.NoError or slab.volume() <= 0:
+        log.debug("a contact slab of %d faces is not a valid manifold (%s): not used", len(faces), slab.status())
+        return None, 0.0
+    return slab, float(gap[np.unique(outward.triangles[faces])].max())
+
+
+def _facing_faces(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
+                  tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Faces of mine whose corners all lie within `tolerance` of the faces of theirs and whose normal opposes
+    theirs at the nearest points, and (v,) each vertex's distance to theirs (where measured)."""
     positions = outward.positions
     (own, mine_corners), (other, corners) = mine, theirs
+    gap = np.zeros(len(positions))
     # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
     # a thin layer, so this keeps the distance queries to the contact.
     mine_lo, mine_hi = mine_corners.min(axis=(0, 1)) - tolerance, mine_corners.max(axis=(0, 1)) + tolerance
     close = ((corners.max(axis=1) >= mine_lo) & (corners.min(axis=1) <= mine_hi)).all(axis=1)
     other, corners = outward.triangles[other[close]], corners[close]
     if len(other) == 0:
-        return None, 0.0
+        return own[:0], gap
     their_lo, their_hi = corners.min(axis=(0, 1)) - tolerance, corners.max(axis=(0, 1)) + tolerance
     own = own[((mine_corners >= their_lo) & (mine_corners <= their_hi)).all(axis=(1, 2))]
     if len(own) == 0:
-        return None, 0.0
+        return own, gap
     used = np.unique(outward.triangles[own])
-    distance, nearest, _ = igl.point_mesh_squared_distance(positions[used], positions, other)
-    distance = np.sqrt(distance)
+    squared, nearest, _ = igl.point_mesh_squared_distance(positions[used], positions, other)
+    gap[used] = np.sqrt(squared)
     near = np.zeros(len(positions), dtype=bool)
-    near[used[distance <= tolerance]] = True
-    gap_at = np.zeros(len(positions))
-    gap_at[used] = np.minimum(distance, tolerance)
+    near[used[gap[used] <= tolerance]] = True
     faces = own[near[outward.triangles[own]].all(axis=1)]
-    if len(faces) == 0:
-        return None, 0.0
-    # A face faces the other shell where its normal opposes the other's at the points nearest all its corners.
-    normal = _unit(_face_normals(positions, outward.triangles[faces]))
-    their_normal = _unit(_face_normals(positions, other))
     nearest_face = np.zeros(len(positions), dtype=np.int64)
     nearest_face[used] = nearest
-    corners = outward.triangles[faces]
-    opposing = np.einsum("kj,kcj->kc", normal, their_normal[nearest_face[corners]]).max(axis=1)
-    faces = faces[opposing < -0.5]
-    if len(faces) == 0:
-        return None, 0.0
-    patch = outward.triangles[faces]
+    normal = _unit(_face_normals(positions, outward.triangles[faces]))
+    their_normal = _unit(_face_normals(positions, other))[nearest_face[outward.triangles[faces]]]  # (k, 3, 3)
+    return faces[np.einsum("kj,kcj->kc", normal, their_normal).max(axis=1) < -0.5], gap
+
+
+def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.ndarray,
+          overlap: float) -> manifold3d.Manifold:
+    """The patch of faces (k, 3) extruded along its vertex normals from `overlap` inside to `overlap` past the gap
+    at each vertex, closed by walls along its rim; face IDs are the patch faces it comes from, so the union carries
+    their attributes."""
     vertices, local = np.unique(patch, return_inverse=True)
     local = local.reshape(-1, 3)
-    area_normal = _face_normals(positions, patch)
     vertex_normal = np.zeros((len(vertices), 3))
     for k in range(3):
-        np.add.at(vertex_normal, local[:, k], area_normal)
+        np.add.at(vertex_normal, local[:, k], _face_normals(positions, patch))
     vertex_normal = _unit(vertex_normal)
-    base = positions[vertices]
-    outer = base + vertex_normal * (gap_at[vertices] + overlap)[:, None]
-    inner = base - vertex_normal * overlap
+    inner = positions[vertices] - vertex_normal * overlap
+    outer = positions[vertices] + vertex_normal * (gap[vertices] + overlap)[:, None]
     n = len(vertices)
     directed = local[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    key = np.sort(directed, axis=1)
-    _, inverse, uses = unique_rows(key)
-    rim = directed[uses[inverse] == 1]  # the patch's boundary, in its faces' direction
-    rim_face = faces[np.flatnonzero(uses[inverse] == 1) // 3]
-    triangles = np.concatenate([local + n, local[:, ::-1],  # outer copy as the faces run, inner copy reversed
+    _, inverse, uses = unique_rows(np.sort(directed, axis=1))
+    on_rim = uses[inverse] == 1
+    rim, rim_face = directed[on_rim], faces[np.flatnonzero(on_rim) // 3]  # the rim runs as its faces do
+    triangles = np.concatenate([local + n, local[:, ::-1],  # the outer copy as the faces run, the inner reversed
                                 np.stack([rim[:, 0], rim[:, 1], rim[:, 1] + n], 1),
                                 np.stack([rim[:, 0], rim[:, 1] + n, rim[:, 0] + n], 1)])
-    face_id = np.concatenate([faces, faces, rim_face, rim_face])
-    slab = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(np.vstack([inner, outer])),
+    return manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(np.vstack([inner, outer])),
                                                  np.ascontiguousarray(triangles, dtype=np.uint64),
-                                                 face_id=face_id.astype(np.uint64)))
-    if slab.status() != manifold3d.Error.NoError or slab.volume() <= 0:
-        log.debug("a contact slab of %d faces is not a valid manifold (%s): not used", len(faces), slab.status())
-        return None, 0.0
-    return slab, float(distance[distance <= tolerance].max())
+                                                 face_id=np.concatenate([faces, faces, rim_face, rim_face])
+                                                 .astype(np.uint64)))
 
 
 def _face_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
