@@ -547,8 +547,7 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
 
     A slab is the patch of one shell's faces that face the other across the gap, extruded outward to just past the
     other's surface (and by as much into its own shell): the union then holds both shells as one solid, changed by
-    no more than the gap. Each pair gets a slab from both sides, so coarse faces on one side (a cap fanned from its
-    rim) are bridged by the finer side's vertices."""
+    no more than the gap. One slab per pair, from the side with more facing area."""
     tolerance = limits.max_gap * size
     faces = [np.flatnonzero(label == s) for s in shells]
     corners = [outward.positions[outward.triangles[f]] for f in faces]
@@ -558,31 +557,22 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
     for i, j in zip(*np.triu_indices(len(shells), 1)):
         if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
             continue
-        found = []
-        for mine, theirs in ((i, j), (j, i)):
-            slab, gap = _bridge(outward, (faces[mine], corners[mine]), (faces[theirs], corners[theirs]), tolerance,
-                                limits.overlap * size)
-            if slab is not None:
-                slabs.append(slab)
-                found.append(gap)
-        if found:
-            pairs.append((shells[i], shells[j]))
-            gaps.append(max(found))
+        # Faces of either shell that face the other; the slab comes from the side whose faces cover more of the
+        # contact (a cap fanned from its rim has no corner inside the contact, the other side's faces do).
+        sides = [_facing_faces(outward, (faces[a], corners[a]), (faces[b], corners[b]), tolerance)
+                 for a, b in ((i, j), (j, i))]
+        area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum() for f, _ in sides]
+        facing, gap = sides[int(np.argmax(area))]
+        if len(facing) == 0:
+            continue
+        slab = _slab(outward.positions, outward.triangles[facing], facing, gap, limits.overlap * size)
+        if slab.status() != manifold3d.Error.NoError or slab.volume() <= 0:
+            log.debug("a contact slab of %d faces is not a valid manifold (%s): not used", len(facing), slab.status())
+            continue
+        slabs.append(slab)
+        pairs.append((shells[i], shells[j]))
+        gaps.append(float(gap[np.unique(outward.triangles[facing])].max()))
     return np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(gaps), slabs
-
-
-def _bridge(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
-            tolerance: float, overlap: float) -> tuple[manifold3d.Manifold | None, float]:
-    """The slab across the gap from one shell (`mine`: its faces and their (k, 3, 3) corners) to another
-    (`theirs`), and the widest gap it crosses; (None, 0) when no face of mine faces theirs that closely."""
-    faces, gap = _facing_faces(outward, mine, theirs, tolerance)
-    if len(faces) == 0:
-        return None, 0.0
-    slab = _slab(outward.positions, outward.triangles[faces], faces, gap, overlap)
-    if slab.status() != manifold3d.Error.NoError or slab.volume() <= 0:
-        log.debug("a contact slab of %d faces is not a valid manifold (%s): not used", len(faces), slab.status())
-        return None, 0.0
-    return slab, float(gap[np.unique(outward.triangles[faces])].max())
 
 
 def _facing_faces(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
