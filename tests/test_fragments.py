@@ -61,3 +61,27 @@ def test_every_fragment_is_a_closed_manifold_summing_to_the_solid(shape, scale, 
         assert mesh_defects(fragment.positions, fragment.triangles, volume=expected) == [], (g, members)
         total += fragment.volume
     assert total == pytest.approx(solid.volume, rel=1e-6)
+
+
+def test_mesh_defects_names_each_problem():
+    points, triangles = manifold_arrays(Manifold.cube([1, 1, 1]))
+    assert mesh_defects(points, triangles, volume=1.0) == []
+    assert mesh_defects(points, triangles[:-1]) == ["3 open boundary edges"]
+    assert mesh_defects(points, np.vstack([triangles, triangles[:1]])) == ["3 edges shared by more than two faces"]
+    flipped = triangles.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert mesh_defects(points, flipped) == ["3 edges whose two faces disagree on the winding"]
+    assert mesh_defects(points, np.vstack([triangles, [[0, 0, 1]]]))[0] == "1 faces repeat a vertex"
+    assert mesh_defects(points, triangles, volume=1.1) == ["encloses a volume of 1, not the 1.1 of its pieces"]
+    # Two cubes sharing one corner: closed and manifold along every edge, pinched at the vertex.
+    other = points + 1.0
+    shared = np.flatnonzero((points == 1.0).all(axis=1))[0]
+    corner = np.flatnonzero((other == 1.0).all(axis=1))[0]
+    index = np.arange(len(other)) + len(points)
+    index[corner] = shared
+    pinched = mesh_defects(np.vstack([points, other]), np.vstack([triangles, index[triangles]]))
+    assert pinched == ["1 vertices where separate fans of faces meet (pinched)"]
+    # A sliver that float32 points flatten: a vertex 1e-9 off the edge of a face, far from the origin.
+    far = np.array([[1000.0, 0, 0], [1000.0, 1.0, 0], [1000.0 + 1e-9, 0.5, 0], [999.5, 0.5, 1.0]])
+    tetra = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [2, 0, 3]])
+    assert mesh_defects(far, tetra) == ["1 faces have zero area in float32"]

@@ -299,13 +299,13 @@ def check_fragments(collection, pieces, *, prim: str, seed: int) -> None:
         found += [f"{name}: {', '.join(problems)}" for name, mesh, volume in meshes
                   if (problems := mesh_defects(mesh.positions, mesh.triangles, volume=volume))]
     if found:
-        positions = pieces.pieces[0].positions
-        far = float(np.abs(positions).max())
-        raise PrimError("invalid-fragment", prim, f"seed {seed}: {len(found)} meshes would be authored broken, not "
-                        f"written: {'; '.join(found[:4])}{' …' if len(found) > 4 else ''}. Its points reach {far:.4g} "
-                        "from its origin: where that is far beyond its size, float32 points cannot hold the cuts; "
-                        "move the points near the prim's origin (the offset into its transform), else report this "
-                        "with the JSON report")
+        points = np.concatenate([piece.positions for piece in pieces.pieces])
+        far, size = float(np.abs(points).max()), float(np.ptp(points, axis=0).max())
+        hint = (f"its points lie up to {far:.4g} from its origin at a size of {size:.4g}, too far out for float32 "
+                "points to hold its cuts: move the points near the prim's origin (the offset into its transform)"
+                if far > 100 * size else "please report this with the JSON report")
+        raise PrimError("invalid-fragment", prim, f"seed {seed}: {len(found)} meshes would be authored broken and "
+                        f"were not written: {'; '.join(found[:4])}{' …' if len(found) > 4 else ''}; {hint}")
 
 
 def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
