@@ -597,16 +597,25 @@ def test_tag_in_place_keeps_mode_symlink_hardlinks_and_format(tmp_path, text):
 # 9. Small fixes
 
 
-def test_a_small_object_far_from_the_origin_fractures(tmp_path):
+def test_a_small_object_far_from_the_origin_is_a_clear_error_not_a_crash(tmp_path):
+    """A 1-unit prop 3e6 units from its prim's origin: float32 points there are 0.25 apart, so no cut of it can
+    be authored. The prim fails with a message that says why and what to do; the run does not crash."""
     points, triangles = manifold_arrays(Manifold.cube([1, 1, 1], center=True))
     stage = new_stage(tmp_path / "scene.usda")
     prop = UsdGeom.Xform.Define(stage, "/World/Prop").GetPrim()
     tag_prim(prop, cellCount=8, groupCount=2, clustering="kmeans")
     add_mesh(stage, "/World/Prop/Geom", points + [3e6, 0, 0], triangles)
+    near = UsdGeom.Xform.Define(stage, "/World/Near").GetPrim()  # the same prop, its offset in its transform
+    tag_prim(near, cellCount=8, groupCount=2, clustering="kmeans")
+    UsdGeom.Xformable(near).AddTranslateOp().Set((3e6, 0, 0))
+    add_mesh(stage, "/World/Near/Geom", points, triangles)
     stage.Save()
     report = usdfrac.process(tmp_path / "scene.usda")
-    assert report.exit_code == EXIT_OK, report.to_json()
-    assert report.prims[0].pieces == 8
+    assert report.exit_code == EXIT_PRIM_FAILED, report.to_json()
+    far, near = sorted(report.prims, key=lambda r: r.prim != "/World/Prop")
+    (issue,) = far.issues
+    assert issue.code == "invalid-fragment" and "too far out for float32" in issue.message
+    assert near.status == "done" and near.pieces == 8
 
 
 @pytest.mark.parametrize("where", ["root", "sublayer", "reference", "clip"])

@@ -87,10 +87,14 @@ class IntactBody:
 
 def mass_properties(positions: np.ndarray, triangles: np.ndarray, *, density: float) -> MassProperties:
     """Mass, center of mass and inertia of a closed outward mesh of uniform `density`
-    (mass per distance unit cubed), by summing signed tetrahedra from the origin."""
-    a, b, c = (positions[triangles[:, k]] for k in range(3))
+    (mass per distance unit cubed), by summing signed tetrahedra from a point of the mesh's box: from the stage
+    origin, a small prop far out (3e6 units) would lose every digit of its volume to cancellation."""
+    reference = (positions.min(axis=0) + positions.max(axis=0)) / 2 if len(positions) else np.zeros(3)
+    a, b, c = (positions[triangles[:, k]] - reference for k in range(3))
     six_volume = np.einsum("ij,ij->i", a, np.cross(b, c))  # (t,) 6 x signed tet volume
     volume = six_volume.sum() / 6
+    if not (np.isfinite(volume) and volume > 0):  # a mesh float32 flattened: check_fragments refuses it
+        return MassProperties(0.0, reference, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
     com = (six_volume[:, None] * (a + b + c)).sum(axis=0) / (24 * volume)
     # Second moments of each tet (origin, a, b, c): sum over vertex pairs, see Tonon 2004.
     s = a + b + c
@@ -103,7 +107,7 @@ def mass_properties(positions: np.ndarray, triangles: np.ndarray, *, density: fl
     moments, axes = np.linalg.eigh(inertia)
     if np.linalg.det(axes) < 0:
         axes[:, 2] *= -1
-    return MassProperties(float(mass), com, moments, _quaternion(axes))
+    return MassProperties(float(mass), com + reference, moments, _quaternion(axes))
 
 
 def _quaternion(rotation: np.ndarray) -> np.ndarray:

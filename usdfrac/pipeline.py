@@ -659,6 +659,8 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
                                               min_fragment_size=params.min_fragment_size, colliders=colliders,
                                               **units)
                        for seed in params.seeds}
+        for seed, collection in collections.items():
+            check_fragments(collection, pieces, prim=prim.path, seed=seed)
         timings["collection"] = clock.perf_counter() - started
         result.pieces = len(pieces.pieces)
         result.status = "done"
@@ -831,3 +833,27 @@ def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list
         else:
             owned.setdefault("", []).append(issue)
     return owned, failed
+
+
+def check_fragments(collection, pieces, *, prim: str, seed: int) -> None:
+    """PrimError (invalid-fragment) naming each mesh about to be authored that is not a closed, oriented 2-manifold
+    without degenerate faces in float32, or whose volume is not its pieces' (usdfrac.solid.mesh_defects)."""
+    from .solid import mesh_defects
+
+    found = []
+    for g, group in enumerate(collection.groups):
+        group_name = f"Group_{g:03d}"  # as author.group_name (no USD import here: this runs in the workers)
+        meshes = ([(group_name, group.mesh, sum(pieces.pieces[i].volume for i in group.pieces))]
+                  if group.mesh is not None else
+                  [(f"{group_name}/Pieces/Piece_{i:04d}", pieces.pieces[i], pieces.pieces[i].volume)
+                   for i in group.pieces])
+        found += [f"{name}: {', '.join(problems)}" for name, mesh, volume in meshes
+                  if (problems := mesh_defects(mesh.positions, mesh.triangles, volume=volume))]
+    if found:
+        points = pieces.sites  # they span the solid (its pieces may have collapsed altogether)
+        far, size = float(np.abs(points).max()), float(np.ptp(points, axis=0).max())
+        hint = (f"its points lie up to {far:.4g} from its origin at a size of {size:.4g}, too far out for float32 "
+                "points to hold its cuts: move the points near the prim's origin (the offset into its transform)"
+                if far > 100 * size else "please report this with the JSON report")
+        raise PrimError("invalid-fragment", prim, f"seed {seed}: {len(found)} meshes would be authored broken and "
+                        f"were not written: {'; '.join(found[:4])}{' …' if len(found) > 4 else ''}; {hint}")
