@@ -213,12 +213,12 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
         _write_rigid_body(group_prim, group.mass)
         if group.mesh is not None:
             _write_mesh(stage, group_prim.GetPath().AppendChild(fragment_name(payload.prop, g)), group.mesh,
-                        params, level=1, materials=materials)
+                        level=1, materials=materials)
         else:
             pieces_path = group_prim.GetPath().AppendChild("Pieces")
             UsdGeom.Scope.Define(stage, pieces_path)
             for i in group.pieces:
-                _write_mesh(stage, pieces_path.AppendChild(piece_name(payload.prop, i)), fracture.pieces[i], params,
+                _write_mesh(stage, pieces_path.AppendChild(piece_name(payload.prop, i)), fracture.pieces[i],
                             level=2, materials=materials)
         _write_colliders(stage, group_prim.GetPath().AppendChild(COLLISION), group.colliders,
                          params.collision_approximation)
@@ -249,19 +249,25 @@ def _write_rigid_body(prim: Usd.Prim, mass: MassProperties) -> None:
     api.CreatePrincipalAxesAttr(Gf.Quatf(*mass.principal_axes))
 
 
+def _triangle_mesh(stage: Usd.Stage, path: Sdf.Path, positions: np.ndarray, triangles: np.ndarray) -> UsdGeom.Mesh:
+    """A polygonal (subdivisionScheme none), right-handed triangle Mesh with its extent."""
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    points = positions.astype(np.float32)
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
+    mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([points.min(axis=0), points.max(axis=0)])))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(triangles), 3, dtype=np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(triangles.astype(np.int32).ravel()))
+    mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # fragments and hulls are polygonal
+    return mesh
+
+
 def _write_colliders(stage: Usd.Stage, path: Sdf.Path, hulls: Sequence[Hull], approximation: str) -> None:
     """A compound collider: one guide-purpose convex Mesh per hull (so renderers skip them), each a collider
     of the nearest rigid-body ancestor."""
     UsdGeom.Scope.Define(stage, path)
     for k, hull in enumerate(hulls):
-        mesh = UsdGeom.Mesh.Define(stage, path.AppendChild(f"Hull_{k:04d}"))
-        points = hull.positions.astype(np.float32)
-        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
-        mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([points.min(axis=0), points.max(axis=0)])))
-        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(hull.triangles), 3, dtype=np.int32)))
-        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(hull.triangles.astype(np.int32).ravel()))
-        mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
-        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        mesh = _triangle_mesh(stage, path.AppendChild(f"Hull_{k:04d}"), hull.positions, hull.triangles)
         mesh.CreatePurposeAttr(UsdGeom.Tokens.guide)
         corners = hull.positions[hull.triangles]  # flat normals: validators ask every polygonal mesh for them
         face = _unit(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
@@ -326,16 +332,9 @@ def _write_bonds(prim: Usd.Prim, namespace: str, bonds: Contacts) -> None:
          Vt.Vec3fArray.FromNumpy(bonds.normal.astype(np.float32).reshape(-1, 3)))
 
 
-def _write_mesh(stage: Usd.Stage, path: Sdf.Path, piece: Piece, params: FractureParams, *, level: int,
+def _write_mesh(stage: Usd.Stage, path: Sdf.Path, piece: Piece, *, level: int,
                 materials: tuple[UsdShade.Material, UsdShade.Material]) -> None:
-    mesh = UsdGeom.Mesh.Define(stage, path)
-    points = piece.positions.astype(np.float32)
-    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
-    mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([points.min(axis=0), points.max(axis=0)])))
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(piece.triangles), 3, dtype=np.int32)))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(piece.triangles.astype(np.int32).ravel()))
-    mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
-    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # fragments are polygonal
+    mesh = _triangle_mesh(stage, path, piece.positions, piece.triangles)
     if piece.corner_uvs is not None:
         _indexed_primvar(mesh, "st", Sdf.ValueTypeNames.TexCoord2fArray, piece.corner_uvs.reshape(-1, 2))
     _write_normals(mesh, piece)
