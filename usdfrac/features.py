@@ -27,14 +27,14 @@ from typing import Sequence
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
-from scipy.sparse.linalg import eigsh
+from scipy.sparse.linalg import LinearOperator, eigsh, splu
 
 BASE_FEATURES = ("log_volume", "exterior_fraction", "log_degree", "log_contact_area")
 SPECTRAL_COUNT = 8
 SPECTRAL_FEATURES = tuple(f"spectral_{i + 1}" for i in range(SPECTRAL_COUNT))
 FEATURE_NAMES = BASE_FEATURES + SPECTRAL_FEATURES  # what a model trained today takes
 _TINY = 1e-12
-_DENSE_UP_TO = 800  # pieces; dense eigh below (exact, fast), shift-invert Lanczos above
+_DENSE_UP_TO = 300  # pieces; dense eigh up to here (exact, fast), shift-invert Lanczos above (2x faster at 400)
 
 
 def unit_cube_frame(centroids: np.ndarray) -> np.ndarray:
@@ -71,20 +71,30 @@ def spectral_features(volumes: np.ndarray, centroids: np.ndarray, pairs: np.ndar
         return out
     mass = np.maximum(volumes / max(volumes.mean(), _TINY), 1e-9)
     lap = contact_laplacian(volumes, np.asarray(centroids, dtype=np.float64), pairs, np.asarray(areas, float))
-    if n <= _DENSE_UP_TO:
-        _, vecs = scipy.linalg.eigh(lap.toarray(), np.diag(mass), subset_by_index=[0, m])
-    else:
-        v0 = np.random.default_rng(0).standard_normal(n)  # ARPACK is otherwise seeded randomly
-        shift = -1e-6 * lap.diagonal().mean()
-        vals, vecs = eigsh(lap, k=m + 1, M=sp.diags(mass), sigma=shift, which="LM", v0=v0)
-        vecs = vecs[:, np.argsort(vals)]
-    vecs = vecs[:, 1:m + 1]  # drop the constant
+    vecs = _smallest_eigenvectors(lap, mass, m + 1)[:, 1:]  # drop the constant
     vecs = vecs - (mass @ vecs) / mass.sum()  # exactly M-orthogonal to the constant (components, round-off)
     rms = np.sqrt((mass @ vecs ** 2) / mass.sum())
     vecs = vecs / np.maximum(rms, _TINY)
     sign = np.where(mass @ vecs ** 3 < 0, -1.0, 1.0)
     out[:, :m] = np.clip(vecs * sign, -4.0, 4.0)
     return out
+
+
+def _smallest_eigenvectors(lap: sp.csr_matrix, mass: np.ndarray, count: int) -> np.ndarray:
+    """(n, count) generalised eigenvectors of L u = lambda M u with the smallest eigenvalues, in increasing order."""
+    n = lap.shape[0]
+    if n <= _DENSE_UP_TO:
+        return scipy.linalg.eigh(lap.toarray(), np.diag(mass), subset_by_index=[0, count - 1])[1]
+    shift = -1e-6 * lap.diagonal().mean()  # just below 0: L - shift M is positive definite, even for several components
+    # L - shift M is symmetric positive definite, so SuperLU needs no pivoting, and a minimum-degree ordering of
+    # A + A^T fills in half as much as its default (COLAMD): the factorisation took 6 ms instead of 14 at 1,000
+    # pieces, the whole solve 19 ms instead of 31, with the same eigenvectors to 1e-14.
+    factor = splu((lap - shift * sp.diags(mass)).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options={"SymmetricMode": True})
+    v0 = np.random.default_rng(0).standard_normal(n)  # ARPACK is otherwise seeded randomly
+    vals, vecs = eigsh(lap, k=count, M=sp.diags(mass), sigma=shift, which="LM", v0=v0,
+                       OPinv=LinearOperator((n, n), matvec=factor.solve, dtype=np.float64))
+    return vecs[:, np.argsort(vals)]
 
 
 def piece_features(volumes: np.ndarray, surface_areas: np.ndarray, cut_areas: np.ndarray,
