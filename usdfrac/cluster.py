@@ -1,24 +1,37 @@
-"""Cluster: fine pieces -> per-seed group labels, post-processed as in the paper.
+"""Cluster: fine pieces -> per-seed group labels, post-processed as in the paper, then held to the group count.
 
-Methods are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend:
-- `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i].
+Methods give raw labels per seed:
+- `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i] (see below).
+- `modes`:   fracture modes on the piece contact graph (usdfrac.modes, not learned): the atoms of the shortest
+             prefix of modes giving at least 2K of them, merged at random, an adjacent pair drawn by contact area.
 - `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
-Every method's labels then go through `split_disconnected` (a group's pieces that do not touch
-through the contact graph become separate groups), so every group is one connected fragment.
-Labels are renumbered by first piece, so equal partitions give equal arrays.
+The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
+
+Every method's labels then go through `hold_group_count`, the group-count contract: groups are split into connected
+ones (`split_disconnected`); groups under the minimum fragment size join the neighbour they share the most contact
+with; while more than K groups remain, the smallest joins its most-touching neighbour; while fewer remain, the
+largest group that can be cut is cut along its weakest cut on the contact graph. So every seed gets exactly K
+connected groups unless the contact graph does not allow it (fewer pieces, more separate parts than K, or no cut
+leaving both sides above the minimum size); `Grouping.shortfall` then says why. For `neural` the contact areas are
+weighted by how alike the network's distributions of the two pieces are, so merges and cuts follow its
+probabilities. Labels are renumbered by first piece, so equal partitions give equal arrays.
 """
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .features import smallest_eigenvectors
 from .fracture import Contacts, Fracture
+from .modes import PieceGraphModes
 
 log = logging.getLogger(__name__)
 
@@ -196,29 +209,297 @@ def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: i
 
 
 def neural_seeds(probabilities: np.ndarray, contacts: Contacts, seeds: Sequence[int]) -> dict[int, np.ndarray]:
-    """Post-processed labels per seed from the model's probabilities: draws, smoothing, split."""
+    """Labels per seed from the model's probabilities (draws, smoothing, split), before `hold_group_count`."""
     return {seed: neural_seed_labels(probabilities, contacts, seed=seed) for seed in seeds}
 
 
-METHODS: dict[str, Callable[..., np.ndarray]] = {
-    "voronoi": voronoi_labels,
-    "kmeans": kmeans_labels,
+# How much an edge between pieces the network gives disjoint distributions still weighs, against one between pieces
+# with the same distribution: merges and cuts prefer the boundaries the network draws, yet a large contact the
+# network is sure about still outweighs a thin one.
+AFFINITY_FLOOR = 0.05
+
+
+def probability_affinity(probabilities: np.ndarray, contacts: Contacts) -> np.ndarray:
+    """(e,) in [FLOOR, 1] per contact: the Bhattacharyya coefficient sum_k sqrt(P[i, k] P[j, k]) of its two pieces'
+    distributions (1 when alike, 0 when disjoint), lifted to the floor."""
+    pairs = contacts.pairs.reshape(-1, 2)
+    root = np.sqrt(np.clip(probabilities, 0.0, None))
+    overlap = np.clip(np.einsum("ek,ek->e", root[pairs[:, 0]], root[pairs[:, 1]]), 0.0, 1.0)
+    return AFFINITY_FLOOR + (1.0 - AFFINITY_FLOOR) * overlap
+
+
+# ------------------------------------------------------------------------------------------------ modes
+
+
+def modes_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
+                graph: PieceGraphModes | None = None) -> dict[int, np.ndarray]:
+    """Per seed: the atoms of the shortest prefix of fracture modes with at least 2K atoms, merged at random down to
+    K (`random_merges`). `graph` reuses modes already computed for this fracture (they do not depend on K)."""
+    if graph is None:
+        graph = piece_graph_modes(fracture)
+    atoms = graph.prefix_atoms(2 * group_count)
+    return {seed: random_merges(atoms, fracture.contacts, group_count, rng=np.random.default_rng(seed))
+            for seed in seeds}
+
+
+def piece_graph_modes(fracture: Fracture) -> PieceGraphModes:
+    """The (lazily computed) fracture modes of a fracture's piece contact graph."""
+    centroids, volumes = _piece_arrays(fracture)
+    return PieceGraphModes(volumes, fracture.contacts.pairs.reshape(-1, 2), np.asarray(fracture.contacts.area),
+                           centroids)
+
+
+def random_merges(labels: np.ndarray, contacts: Contacts, group_count: int, *,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Merge adjacent groups, a pair drawn with probability proportional to the contact area between them, until
+    `group_count` remain or no two groups touch."""
+    labels = renumber(labels)
+    pairs, area = contacts.pairs.reshape(-1, 2), contacts.area
+    while labels.max() + 1 > group_count:
+        a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+        cross = a != b
+        if not cross.any():
+            break
+        count = labels.max() + 1
+        key, inverse = np.unique(np.minimum(a[cross], b[cross]) * count + np.maximum(a[cross], b[cross]),
+                                 return_inverse=True)
+        shared = np.bincount(inverse.ravel(), weights=area[cross])
+        keep, gone = divmod(int(key[rng.choice(len(key), p=shared / shared.sum() if shared.sum() > 0 else None)]),
+                            count)
+        labels = renumber(np.where(labels == gone, keep, labels))
+    return labels
+
+
+# ------------------------------------------------------------------------------------------------ the contract
+
+
+@dataclass(frozen=True)
+class Grouping:
+    """One seed's result: labels (n,) int, groups numbered by first piece; merged_groups: groups under the minimum
+    fragment size merged into a neighbour; shortfall: why the group count differs from the one asked ("" if not)."""
+
+    labels: np.ndarray
+    merged_groups: int = 0
+    shortfall: str = ""
+
+    @property
+    def groups(self) -> int:
+        return int(self.labels.max()) + 1 if len(self.labels) else 0
+
+
+def hold_group_count(labels: np.ndarray, contacts: Contacts, volumes: np.ndarray, group_count: int, *,
+                     min_volume: float = 0.0, affinity: np.ndarray | None = None) -> Grouping:
+    """Connected groups, none under `min_volume` where a neighbour can take it, exactly `group_count` of them
+    where the contact graph allows it. Merges go to the neighbour sharing the most contact area (times `affinity`
+    (e,) when given), cuts follow the weakest cut of the largest group that can be cut with both sides at least
+    `min_volume`."""
+    pairs = contacts.pairs.reshape(-1, 2)
+    weight = np.asarray(contacts.area, dtype=np.float64) * (1.0 if affinity is None else affinity)
+    labels, merged = merge_small_groups(split_disconnected(labels, contacts), pairs, weight, volumes, min_volume)
+    uncuttable: set[bytes] = set()
+    while True:
+        labels = merge_to_count(labels, pairs, weight, volumes, group_count)
+        count = labels.max() + 1
+        if count >= group_count:
+            break
+        cut = cut_largest_group(labels, pairs, weight, volumes, min_volume, uncuttable)
+        if cut is None:
+            break
+        # A side of the cut may fall apart into pieces that do not touch; those under the size join a neighbour.
+        labels, _ = merge_small_groups(split_disconnected(cut, contacts), pairs, weight, volumes, min_volume)
+    return Grouping(labels, merged, _shortfall(labels, contacts, group_count))
+
+
+def _shortfall(labels: np.ndarray, contacts: Contacts, group_count: int) -> str:
+    count = labels.max() + 1
+    if count == group_count:
+        return ""
+    parts = split_disconnected(np.zeros(len(labels), dtype=np.int64), contacts).max() + 1
+    if count > group_count:
+        return f"the pieces form {parts} separate parts that share no contact"
+    if len(labels) < group_count:
+        return f"there are only {len(labels)} pieces"
+    return "no group can be cut into connected parts that are each at least the minimum fragment size"
+
+
+def _merge_into_neighbour(group: int, labels: np.ndarray, pairs: np.ndarray,
+                          weight: np.ndarray) -> np.ndarray | None:
+    """Labels with `group` joined to the group it shares the most contact weight with; None if it touches none."""
+    a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    inside_a = a == group
+    touching = inside_a != (b == group)
+    if not touching.any():
+        return None
+    other = np.where(inside_a[touching], b[touching], a[touching])
+    shared = np.bincount(other, weights=weight[touching], minlength=labels.max() + 1)
+    shared[group] = -np.inf
+    return renumber(np.where(labels == group, int(np.argmax(shared)), labels))
+
+
+def merge_small_groups(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                       min_volume: float) -> tuple[np.ndarray, int]:
+    """Groups under `min_volume`, smallest first, join the neighbour they share the most weight with (a group that
+    touches none stays). Returns (labels, how many groups were merged)."""
+    merged, stuck = 0, set()
+    while True:
+        volume = np.bincount(labels, weights=volumes)
+        small = [g for g in np.argsort(volume, kind="stable") if volume[g] < min_volume and g not in stuck]
+        if not small or len(volume) == 1:
+            return labels, merged
+        joined = _merge_into_neighbour(int(small[0]), labels, pairs, weight)
+        if joined is None:
+            stuck.add(int(small[0]))  # group numbers stay valid: nothing was renumbered
+            continue
+        labels, merged, stuck = joined, merged + 1, set()
+
+
+
+
+def merge_to_count(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                   group_count: int) -> np.ndarray:
+    """While more than `group_count` groups remain, the smallest one that touches another joins the neighbour it
+    shares the most weight with."""
+    while labels.max() + 1 > group_count:
+        volume = np.bincount(labels, weights=volumes)
+        for group in np.argsort(volume, kind="stable"):
+            joined = _merge_into_neighbour(int(group), labels, pairs, weight)
+            if joined is not None:
+                labels = joined
+                break
+        else:  # no group touches another: separate parts
+            return labels
+    return labels
+
+
+def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                      min_volume: float, uncuttable: set[bytes]) -> np.ndarray | None:
+    """Labels with the largest group that has a cut (both sides at least `min_volume`) cut along its weakest one,
+    the cut side as a new group; None when no group can be cut. Groups whose members are in `uncuttable` (their
+    index bytes) are skipped, and the group cut is added to it, so a cut that the clean-up undoes is not retried."""
+    volume = np.bincount(labels, weights=volumes)
+    for group in np.argsort(-volume, kind="stable"):
+        if volume[group] < 2 * min_volume:
+            return None
+        members = np.flatnonzero(labels == group)
+        key = members.tobytes()
+        if len(members) < 2 or key in uncuttable:
+            continue
+        uncuttable.add(key)
+        side = weakest_cut(members, pairs, weight, volumes, min_volume)
+        if side is not None:
+            out = labels.copy()
+            out[members[side]] = labels.max() + 1
+            return renumber(out)
+    return None
+
+
+# Sweep cuts along this many of the group's smallest Laplacian eigenvectors are compared: the first alone often
+# runs along the longest axis of a table (two legs and half the top) where the third frees one leg.
+CUT_VECTORS = 3
+
+
+def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                min_volume: float) -> np.ndarray | None:
+    """(len(members),) bool, the side of the weakest cut of the group `members` (a connected set of pieces), or
+    None when no sweep cut leaves both sides at least `min_volume`.
+
+    Candidates are the sweep cuts of the group's smallest generalised eigenvectors of L u = lambda V u (L the
+    contact-weight Laplacian, V the piece volumes): pieces ordered by the vector, every prefix a side. The weakest
+    is the one with the least contact weight across it per (smaller side's volume)^(2/3), a cross-section against
+    the size of what it frees: a leg's thin joint beats halving the top, and halving a cube beats chipping a corner.
+    """
+    n = len(members)
+    local = np.full(len(volumes), -1)
+    local[members] = np.arange(n)
+    inside = (local[pairs[:, 0]] >= 0) & (local[pairs[:, 1]] >= 0)
+    i, j, w = local[pairs[inside, 0]], local[pairs[inside, 1]], weight[inside]
+    volume = volumes[members]
+    if n == 2:
+        vectors = np.array([[0.0], [1.0]])
+    else:
+        lap = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+        lap = lap + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))
+        mass = np.maximum(volume / volume.mean(), 1e-9)
+        vectors = smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n))[:, 1:]
+    best, best_score = None, np.inf
+    for vector in vectors.T:
+        order = np.argsort(vector, kind="stable")
+        position = np.empty(n, dtype=np.int64)
+        position[order] = np.arange(n)
+        lo, hi = np.minimum(position[i], position[j]), np.maximum(position[i], position[j])
+        # the prefix of the first p pieces (p = 1 .. n-1) is crossed by every edge with lo < p <= hi
+        crossing = np.cumsum(np.bincount(lo + 1, w, n + 1) - np.bincount(hi + 1, w, n + 1))[1:n]
+        first = np.cumsum(volume[order])[:-1]
+        smaller = np.minimum(first, volume.sum() - first)
+        score = np.where(smaller >= min_volume, crossing / np.maximum(smaller, 1e-300) ** (2 / 3), np.inf)
+        p = int(np.argmin(score))
+        if score[p] < best_score:
+            best, best_score = order[:p + 1], score[p]
+    if best is None:
+        return None
+    side = np.zeros(n, dtype=bool)
+    side[best] = True
+    return side
+
+
+# ------------------------------------------------------------------------------------------------ entry points
+
+
+def _each_seed(labels_of: Callable[..., np.ndarray]) -> Callable[..., dict[int, np.ndarray]]:
+    """A method drawing one seed at a time -> one taking all seeds."""
+    return lambda fracture, group_count, seeds: {seed: labels_of(fracture, group_count, seed=seed) for seed in seeds}
+
+
+# name -> (fracture, K, seeds) -> raw labels per seed; `neural` is handled by cluster_groupings (it needs a model)
+METHODS: dict[str, Callable[..., dict[int, np.ndarray]]] = {
+    "voronoi": _each_seed(voronoi_labels),
+    "kmeans": _each_seed(kmeans_labels),
+    "modes": modes_seeds,
 }
+MIN_FRAGMENT_SIZE = 0.005  # the fallback of usdfrac:minFragmentSize: a fraction of the object's volume
+
+
+def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
+                      min_fragment_size: float = MIN_FRAGMENT_SIZE, threads: int = 1, model=None,
+                      mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
+    """Every seed's groups under the group-count contract (`hold_group_count`); the neural model (`model`, default
+    the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
+    modes across calls for `modes`."""
+    _, volumes = _piece_arrays(fracture)
+    if method == "neural":
+        probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
+        return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
+    if method == "modes":
+        raw = modes_seeds(fracture, group_count, seeds, graph=mode_graph)
+    elif method in METHODS:
+        raw = METHODS[method](fracture, group_count, seeds)
+    else:
+        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
+    min_volume = min_fragment_size * float(volumes.sum())
+    return {seed: hold_group_count(labels, fracture.contacts, volumes, group_count, min_volume=min_volume)
+            for seed, labels in raw.items()}
+
+
+def neural_groupings(probabilities: np.ndarray, contacts: Contacts, volumes: np.ndarray, seeds: Sequence[int], *,
+                     min_fragment_size: float = MIN_FRAGMENT_SIZE) -> dict[int, Grouping]:
+    """`neural`'s groups per seed from the model's (n, K) probabilities: the draws (`neural_seeds`), then the
+    group-count contract with contacts weighted by the network's affinity (usdfrac_training scores models so)."""
+    affinity = probability_affinity(probabilities, contacts)
+    min_volume = min_fragment_size * float(np.sum(volumes))
+    return {seed: hold_group_count(labels, contacts, volumes, probabilities.shape[1], min_volume=min_volume,
+                                   affinity=affinity)
+            for seed, labels in neural_seeds(probabilities, contacts, seeds).items()}
 
 
 def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
-                  threads: int = 1, model=None) -> dict[int, np.ndarray]:
-    """Post-processed labels for every seed; the neural model (`model`, default the shipped one) runs once for
-    all seeds."""
-    if method == "neural":
-        probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
-        return neural_seeds(probabilities, fracture.contacts, seeds)
-    if method not in METHODS:
-        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
-    raw = {seed: METHODS[method](fracture, group_count, seed=seed) for seed in seeds}
-    return {seed: split_disconnected(labels, fracture.contacts) for seed, labels in raw.items()}
+                  min_fragment_size: float = MIN_FRAGMENT_SIZE, threads: int = 1, model=None) -> dict[int, np.ndarray]:
+    """Post-processed labels (n,) for every seed (see `cluster_groupings`)."""
+    groupings = cluster_groupings(fracture, group_count, method=method, seeds=seeds,
+                                  min_fragment_size=min_fragment_size, threads=threads, model=model)
+    return {seed: grouping.labels for seed, grouping in groupings.items()}
 
 
-def cluster_labels(fracture: Fracture, group_count: int, *, method: str, seed: int) -> np.ndarray:
+def cluster_labels(fracture: Fracture, group_count: int, *, method: str, seed: int,
+                   min_fragment_size: float = MIN_FRAGMENT_SIZE) -> np.ndarray:
     """Post-processed labels (n,) for one seed."""
-    return cluster_seeds(fracture, group_count, method=method, seeds=[seed])[seed]
+    return cluster_seeds(fracture, group_count, method=method, seeds=[seed], min_fragment_size=min_fragment_size)[seed]

@@ -71,7 +71,7 @@ def spectral_features(volumes: np.ndarray, centroids: np.ndarray, pairs: np.ndar
         return out
     mass = np.maximum(volumes / max(volumes.mean(), _TINY), 1e-9)
     lap = contact_laplacian(volumes, np.asarray(centroids, dtype=np.float64), pairs, np.asarray(areas, float))
-    vecs = _smallest_eigenvectors(lap, mass, m + 1)[:, 1:]  # drop the constant
+    vecs = smallest_eigenvectors(lap, mass, m + 1)[:, 1:]  # drop the constant
     vecs = vecs - (mass @ vecs) / mass.sum()  # exactly M-orthogonal to the constant (components, round-off)
     rms = np.sqrt((mass @ vecs ** 2) / mass.sum())
     vecs = vecs / np.maximum(rms, _TINY)
@@ -80,7 +80,7 @@ def spectral_features(volumes: np.ndarray, centroids: np.ndarray, pairs: np.ndar
     return out
 
 
-def _smallest_eigenvectors(lap: sp.csr_matrix, mass: np.ndarray, count: int) -> np.ndarray:
+def smallest_eigenvectors(lap: sp.csr_matrix, mass: np.ndarray, count: int) -> np.ndarray:
     """(n, count) generalised eigenvectors of L u = lambda M u with the smallest eigenvalues, in increasing order."""
     n = lap.shape[0]
     if n <= _DENSE_UP_TO:

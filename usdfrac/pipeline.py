@@ -287,7 +287,7 @@ def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list
 def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
     from . import author
-    from .cluster import cluster_seeds, model_checksum
+    from .cluster import cluster_groupings, model_checksum
     from .collection import build_collection
     from .extract import extract
     from .fracture import fracture, sample_sites
@@ -319,7 +319,17 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
             pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
             timings["fracture"] = clock.perf_counter() - started
             started = clock.perf_counter()
-            labels = cluster_seeds(pieces, params.group_count, method=params.clustering, seeds=params.seeds)
+            groupings = cluster_groupings(pieces, params.group_count, method=params.clustering, seeds=params.seeds,
+                                          min_fragment_size=params.min_fragment_size)
+            labels = {seed: grouping.labels for seed, grouping in groupings.items()}
+            for seed, grouping in groupings.items():
+                result.dust.setdefault(author.variant_name(seed), {})["mergedGroups"] = grouping.merged_groups
+            short = {author.variant_name(s): g for s, g in groupings.items() if g.groups != params.group_count}
+            if short:
+                got = ", ".join(f"{variant} has {g.groups}" for variant, g in short.items())
+                result.issues.append(Issue(WARNING, "group-count", prim.path,
+                                           f"asked for {params.group_count} groups, {got}: "
+                                           f"{next(iter(short.values())).shortfall}"))
             timings["cluster"] = clock.perf_counter() - started
             groups = {}
             started = clock.perf_counter()

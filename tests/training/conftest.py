@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from usdfrac_training.impacts import ImpactConfig, simulate
-from usdfrac_training.modes import fracture_modes, segment
+from usdfrac.modes import fracture_modes, segment
 from usdfrac_training.shapes import make_shape
 from usdfrac_training.tetmesh import tetrahedralise
 

@@ -48,14 +48,17 @@ def test_weighted_coverage_counts_each_truth_as_often_as_the_impacts_give_it():
     assert np.isclose(even, plain["coverage"])
 
 
-def test_merge_atoms_reaches_k_connected_groups():
-    # A chain of 6 pieces: merging keeps groups contiguous.
-    pairs = np.array([[i, i + 1] for i in range(5)])
-    area, volume = np.ones(5), np.ones(6)
-    for rng in (None, np.random.default_rng(0)):
-        labels = E.merge_atoms(np.arange(6), pairs, area, volume, 3, rng=rng)
-        assert labels.max() + 1 == 3
-        assert (np.diff(labels) >= 0).all()
+def test_bootstrap_interval_resamples_shapes_and_pairs_methods():
+    def cells(method, values):
+        return [E.CellScore(method, f"s{i // 2}", "f", 2, 2, {"ari_coverage": v}) for i, v in enumerate(values)]
+
+    a = cells("a", [0.5, 0.7, 0.4, 0.6, 0.8, 0.0])
+    b = cells("b", [0.4, 0.6, 0.3, 0.5, 0.7, -0.1])
+    mean, low, high = E.bootstrap_ci(a + b, "a", "ari_coverage")
+    assert np.isclose(mean, 0.5) and low < 0.5 < high
+    diff = E.bootstrap_ci(a + b, "a", "ari_coverage", baseline="b")
+    assert np.allclose(diff, 0.1)  # the same 0.1 on every cell: no spread at all
+    assert "| a − b |" not in E.ci_table(a + b) and "+0.100 [+0.100, +0.100]" in E.ci_table(a + b, baseline="b")
 
 
 def test_every_method_scores_the_tiny_dataset(tiny_dataset):
@@ -65,9 +68,10 @@ def test_every_method_scores_the_tiny_dataset(tiny_dataset):
     assert result.weak_spots and "modes-graph" in result.weak_spots[0][1]  # dumbbells have a neck
     assert "| dumbbell |" in E.summarise_weak_spots(result.weak_spots)
     names = {c.method for c in cells}
-    assert {"voronoi", "kmeans", "modes-graph", "modes-graph-random", "random", "oracle", "ground truth"} <= names
+    assert {"voronoi", "kmeans", "modes-graph", "modes", "random", "oracle", "ground truth"} <= names
     summary = E.summarise(cells)
     assert summary["overall"]["modes-graph"]["ari_diversity"] == 0.0  # deterministic
+    assert all(summary["overall"][n]["exact_k"] == 1.0 for n in ("voronoi", "kmeans", "modes", "oracle"))
     assert 0.0 <= summary["overall"]["ground truth"].get("ari_weighted_coverage", 0.0) <= 1.0
     assert all("ground truth by impacts" in hits for _, hits in result.weak_spots)
     for name in names - {"ground truth"}:
@@ -126,5 +130,5 @@ def test_eval_scores_a_candidate_model_running_it_once_per_cell(tiny_dataset, tm
     real = M.group_probabilities
     monkeypatch.setattr(M, "group_probabilities", lambda *a, **k: calls.append(1) or real(*a, **k))
     example = next(iter(iter_dataset(tiny_dataset)))
-    E.evaluate([example], {"neural": E.neural_method(M.load_model(weights))}, samples=4, ks_per_example=1)
+    E.evaluate([example], {"neural": E.runtime_method("neural", model=M.load_model(weights))}, samples=4, ks_per_example=1)
     assert len(calls) == 1 + 1  # the cell's K, then K = 2 for the weak-spot check (a dumbbell has a neck)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdfrac_training.modes import segment
+from usdfrac.modes import segment
 from usdfrac_training.shapes import FAMILIES, make_shape
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from .dataset import GeneratorConfig, load_physics
 from .impacts import ImpactConfig, simulate
-from .modes import segment
+from usdfrac.modes import segment
 
 VARIANTS: dict[str, dict] = {
     "default": {},

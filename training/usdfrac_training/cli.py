@@ -81,7 +81,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
               help="Dataset folder (from gen-data).")
 @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test", "all"]),
               help="Held-out split to score (by shape).")
-@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes-graph-random,oracle",
+@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes,oracle",
               show_default=True, help="Comma-separated methods (add 'neural' to score the shipped model).")
 @click.option("--samples", default=10, show_default=True, type=click.IntRange(min=2), help="Seeds per cell.")
 @click.option("--ks-per-example", default=3, show_default=True, type=click.IntRange(min=1),
@@ -104,7 +104,7 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
     from pathlib import Path
 
     from .dataset import iter_dataset
-    from .evaluate import ORACLE, evaluate, markdown_table, methods, summarise, summarise_weak_spots
+    from .evaluate import ORACLE, ci_table, evaluate, markdown_table, methods, summarise, summarise_weak_spots
 
     wanted = [n.strip() for n in names.split(",") if n.strip()]
     model = None
@@ -135,6 +135,8 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
     summary = summarise(cells)
     text = [f"Scored {len({c.shape_id for c in cells})} shapes, {summary['overall'][wanted[0]]['cells']} cells "
             f"(example x K), {samples} samples each, split '{split}', in {time.perf_counter() - start:.0f} s.", ""]
+    text += ["### overall, 95 % confidence intervals (bootstrap over shapes)", "",
+             ci_table(cells, baseline="modes" if "modes" in wanted else None), ""]
     for group in summary:
         text += [f"### {group}", "", markdown_table(summary, group), ""]
     if result.weak_spots:

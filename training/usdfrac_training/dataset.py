@@ -35,7 +35,7 @@ import numpy as np
 from . import GENERATOR_VERSION
 from .impacts import Fractures, ImpactConfig, simulate
 from .labelling import Labellings, PieceCloud, label_pieces, tessellate
-from .modes import fracture_modes, segment
+from usdfrac.modes import fracture_modes, segment
 from .shapes import FAMILIES, Shape, load_mesh, make_shape
 from .tetmesh import TetMesh, from_tets, tetrahedralise
 

@@ -16,11 +16,12 @@ sampler that knows the physics of other impacts reaches. A cell (example, K) is 
 ground-truth labellings; each example contributes up to `ks_per_example` values of K.
 
 Methods are callables `(fracture, k, seed) -> (n,) labels` on a usdfrac Fracture, picked from `methods()`, a plain
-dict: usdfrac's baselines (`voronoi`, `kmeans`, and `neural` when a model is shipped), random labels, and the
-non-learned "fracture modes on the piece contact graph" (the same L1 problem with pieces as cells and contact areas
-as weights): `modes-graph` takes the shortest prefix of modes whose atoms number at least K and merges the smallest
-atom into its most-touching neighbour until K remain (deterministic); `modes-graph-random` merges atoms of a longer
-prefix at random, adjacent pairs drawn by contact area.
+dict: usdfrac's runtime methods exactly as the pipeline calls them, group-count contract and default minimum
+fragment size included (`voronoi`, `kmeans`, `modes`: the fracture modes of the piece contact graph, atoms of the
+shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; and `neural`),
+random labels, and `modes-graph`: the shortest prefix of modes whose atoms number at least K, the smallest atom
+merged into its most-touching neighbour until K remain (deterministic). Every cell also records `exact_k`, the share
+of samples with exactly K groups.
 """
 from __future__ import annotations
 
@@ -30,12 +31,12 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from usdfrac.cluster import cluster_groupings, hold_group_count, piece_graph_modes
 from usdfrac.fracture import Fracture, fracture, sample_sites
 
 from .dataset import Example, build_shape
 from .impacts import canonical
 from .labelling import split_disconnected
-from .modes import iter_modes, segment
 
 log = logging.getLogger(__name__)
 
@@ -125,10 +126,27 @@ def set_diversity(labellings: np.ndarray, *, similarity: str = "ari") -> float:
 # ---------------------------------------------------------------------------------------------------- methods
 
 
-def _usdfrac_method(name: str) -> Method:
-    from usdfrac.cluster import cluster_labels
+# Seeds a runtime method makes at once (the harness asks for seeds 0, 1, ... in turn).
+SEED_BATCH = 10
 
-    return lambda fr, k, seed: cluster_labels(fr, k, method=name, seed=seed)
+
+def runtime_method(name: str, *, model=None) -> Method:
+    """usdfrac's clustering `name` as the pipeline runs it (usdfrac.cluster.cluster_groupings). Seeds are made
+    SEED_BATCH at a time and kept for the last fracture, so the network runs once per (fracture, K) and the
+    fracture modes of `modes` are computed once per fracture, as far as the largest K needs them."""
+    last: dict = {}
+
+    def run(fr: Fracture, k: int, seed: int) -> np.ndarray:
+        if last.get("fracture") is not fr:
+            last.clear()
+            last.update(fracture=fr, graph=piece_graph_modes(fr) if name == "modes" else None, labels={})
+        if (k, seed) not in last["labels"]:
+            made = cluster_groupings(fr, k, method=name, seeds=range(seed, seed + SEED_BATCH), model=model,
+                                     mode_graph=last["graph"])
+            last["labels"].update({(k, s): grouping.labels for s, grouping in made.items()})
+        return last["labels"][(k, seed)]
+
+    return run
 
 
 def random_labels(fr: Fracture, k: int, seed: int) -> np.ndarray:
@@ -137,86 +155,16 @@ def random_labels(fr: Fracture, k: int, seed: int) -> np.ndarray:
     return split_disconnected(labels, np.asarray(fr.contacts.pairs))
 
 
-@dataclass
-class PieceGraphModes:
-    """Fracture modes on the piece contact graph of one Fracture at a time, computed lazily: methods see many K
-    and seeds, and a prefix of a few modes usually gives enough atoms (each LP costs ~0.1-0.3 s at 256 pieces)."""
-
-    count: int = 20
-    iterations: int = 2
-    _state: tuple | None = field(default=None, repr=False)
-
-    def _graph(self, fr: Fracture):
-        if self._state is None or self._state[0] is not fr:
-            volume = np.array([p.volume for p in fr.pieces])
-            centroid = np.array([p.centroid for p in fr.pieces])
-            pairs, area = np.asarray(fr.contacts.pairs), np.asarray(fr.contacts.area)
-            modes = iter_modes(volume, pairs, area, centroid, count=self.count, iterations=self.iterations)
-            self._state = (fr, pairs, area, volume, modes, [])
-        return self._state[1:]
-
-    def prefix_atoms(self, fr: Fracture, k: int) -> np.ndarray:
-        """Atoms of the shortest prefix of modes giving at least `k` of them (all modes when none does)."""
-        pairs, _, _, modes, values = self._graph(fr)
-        j = 1
-        while True:
-            while len(values) < j:
-                mode = next(modes, None)
-                if mode is None:
-                    return segment(np.array(values), pairs)
-                values.append(mode[0])
-            atoms = segment(np.array(values[:j]), pairs)
-            if atoms.max() + 1 >= k:
-                return atoms
-            j += 1
-
-    def deterministic(self, fr: Fracture, k: int, seed: int) -> np.ndarray:
-        pairs, area, volume, _, _ = self._graph(fr)
-        return merge_atoms(self.prefix_atoms(fr, k), pairs, area, volume, k)
-
-    def randomised(self, fr: Fracture, k: int, seed: int) -> np.ndarray:
-        pairs, area, volume, _, _ = self._graph(fr)
-        return merge_atoms(self.prefix_atoms(fr, 2 * k), pairs, area, volume, k, rng=np.random.default_rng(seed))
-
-
-def merge_atoms(atoms: np.ndarray, pairs: np.ndarray, area: np.ndarray, volume: np.ndarray, k: int, *,
-                rng: np.random.Generator | None = None) -> np.ndarray:
-    """Merge adjacent atoms until `k` groups remain (or no adjacent pair is left).
-
-    Without `rng` the smallest group joins the neighbour it shares most contact area with; with `rng` an adjacent
-    pair of groups is drawn with probability proportional to their contact area."""
-    labels = canonical(atoms)
-    while labels.max() + 1 > k:
-        a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
-        cross = a != b
-        if not cross.any():
-            break
-        ga, gb = np.minimum(a[cross], b[cross]), np.maximum(a[cross], b[cross])
-        count = labels.max() + 1
-        shared = np.zeros((count, count))
-        np.add.at(shared, (ga, gb), area[cross])
-        shared += shared.T
-        if rng is None:
-            small = int(np.argmin(np.where(shared.sum(1) > 0, np.bincount(labels, volume, count), np.inf)))
-            other = int(np.argmax(shared[small]))
-        else:
-            upper = np.triu(shared, 1).ravel()
-            small, other = divmod(int(rng.choice(len(upper), p=upper / upper.sum())), count)
-        labels = canonical(np.where(labels == small, other, labels))
-    return labels
-
-
-def neural_method(model=None) -> Method:
-    """usdfrac's `neural` clustering with `model` (default: the shipped one), exactly the runtime's sampler and
-    post-processing; the model runs once per (fracture, K), not once per seed, as in usdfrac.cluster.cluster_seeds."""
-    from usdfrac.cluster import neural_probabilities, neural_seeds
-
+def modes_graph_method() -> Method:
+    """`modes-graph`: the atoms of the shortest prefix of fracture modes giving at least K, the smallest joining its
+    most-touching neighbour until K remain (usdfrac.cluster.hold_group_count without a minimum size)."""
     last: dict = {}
 
     def run(fr: Fracture, k: int, seed: int) -> np.ndarray:
-        if last.get("fracture") is not fr or last.get("k") != k:
-            last.update(fracture=fr, k=k, probabilities=neural_probabilities(fr, k, model=model))
-        return neural_seeds(last["probabilities"], fr.contacts, [seed])[seed]
+        if last.get("fracture") is not fr:
+            last.update(fracture=fr, graph=piece_graph_modes(fr))
+        volumes = np.array([p.volume for p in fr.pieces])
+        return hold_group_count(last["graph"].prefix_atoms(k), fr.contacts, volumes, k).labels
 
     return run
 
@@ -224,16 +172,15 @@ def neural_method(model=None) -> Method:
 def methods(*, neural: bool = False, model=None) -> dict[str, Method]:
     """The clustering methods the harness knows, by name (the oracle is handled by `evaluate`); `neural` scores
     `model` (a usdfrac.model.PointTransformerUNet) or, by default, the shipped weights."""
-    graph = PieceGraphModes()
     table: dict[str, Method] = {
         "random": random_labels,
-        "voronoi": _usdfrac_method("voronoi"),
-        "kmeans": _usdfrac_method("kmeans"),
-        "modes-graph": graph.deterministic,
-        "modes-graph-random": graph.randomised,
+        "voronoi": runtime_method("voronoi"),
+        "kmeans": runtime_method("kmeans"),
+        "modes-graph": modes_graph_method(),
+        "modes": runtime_method("modes"),
     }
     if neural:
-        table["neural"] = neural_method(model)
+        table["neural"] = runtime_method("neural", model=model)
     return table
 
 
@@ -288,7 +235,7 @@ def score_example(example: Example, fr: Fracture, table: dict[str, Method], *, s
             drawn = np.random.default_rng(k).choice(len(truths), size=samples, replace=len(truths) < samples)
             runs[ORACLE] = (truths[drawn], drawn[:, None] == np.arange(len(truths))[None])
         for name, (sampled, exclude) in runs.items():
-            scores = {}
+            scores = {"exact_k": float(np.mean(sampled.max(axis=1) + 1 == k))}
             for similarity in SIMILARITIES:
                 for measure, value in set_scores(sampled, truths, similarity=similarity, exclude=exclude,
                                                  weights=weights).items():
@@ -336,7 +283,7 @@ def summarise_weak_spots(weak: Sequence[tuple[str, dict[str, float]]]) -> str:
 
 
 COLUMNS = ("ari_plausibility", "ari_coverage", "ari_diversity", "ari_pair", "ari_weighted_coverage",
-           "f1_plausibility", "f1_coverage", "f1_diversity")
+           "f1_plausibility", "f1_coverage", "f1_diversity", "exact_k")
 
 
 def summarise(cells: Sequence[CellScore]) -> dict[str, dict[str, dict[str, float]]]:
@@ -352,6 +299,53 @@ def summarise(cells: Sequence[CellScore]) -> dict[str, dict[str, dict[str, float
                      for col in COLUMNS if any(col in r.scores for r in rows)}
             out[group][name] = dict(means, cells=len(rows))
     return out
+
+
+def bootstrap_ci(cells: Sequence[CellScore], method: str, column: str, *, baseline: str | None = None,
+                 resamples: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, low, high): the mean of `column` over `method`'s cells, minus `baseline`'s on the same cells when
+    given, with its `level` confidence interval by the percentile bootstrap over shapes (the cells of one shape
+    share its physics, so they are resampled together)."""
+    rows = [c for c in cells if c.method == method]
+    values = np.array([c.scores.get(column, np.nan) for c in rows], dtype=np.float64)
+    if baseline is not None:
+        base = [c for c in cells if c.method == baseline]
+        if [(c.shape_id, c.k) for c in base] != [(c.shape_id, c.k) for c in rows]:
+            raise ValueError(f"{method} and {baseline} were not scored on the same cells")
+        values = values - np.array([c.scores.get(column, np.nan) for c in base], dtype=np.float64)
+    kept = np.isfinite(values)
+    _, shape = np.unique(np.array([c.shape_id for c in rows])[kept], return_inverse=True)
+    if not kept.any():
+        return float("nan"), float("nan"), float("nan")
+    sums = np.bincount(shape, weights=values[kept])
+    counts = np.bincount(shape).astype(np.float64)
+    draws = np.random.default_rng(seed).integers(len(sums), size=(resamples, len(sums)))
+    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(values[kept].mean()), float(low), float(high)
+
+
+CI_COLUMNS = ("ari_plausibility", "ari_coverage", "ari_diversity", "exact_k")
+
+
+def ci_table(cells: Sequence[CellScore], *, baseline: str | None = None) -> str:
+    """Markdown: every method's means with 95 % bootstrap intervals over shapes (CI_COLUMNS), then each method's
+    paired difference to `baseline` on the same cells."""
+    names = [n for n in dict.fromkeys(c.method for c in cells) if n != "ground truth"]
+
+    def cell(method, column, against=None):
+        mean, low, high = bootstrap_ci(cells, method, column, baseline=against)
+        return f"{mean:+.3f} [{low:+.3f}, {high:+.3f}]" if against else f"{mean:.3f} [{low:.3f}, {high:.3f}]"
+
+    header = "| method | " + " | ".join(c.replace("_", " ") for c in CI_COLUMNS) + " |"
+    lines = [header, "|---|" + "---:|" * len(CI_COLUMNS)]
+    lines += [f"| {n} | " + " | ".join(cell(n, c) for c in CI_COLUMNS) + " |" for n in names]
+    if baseline in names:
+        lines += ["", f"Paired differences to `{baseline}` (same cells), 95 % bootstrap intervals over shapes:", "",
+                  header.replace("| method |", "| method − " + baseline + " |"), lines[1]]
+        lines += [f"| {n} | " + " | ".join(cell(n, c, baseline) for c in CI_COLUMNS) + " |"
+                  for n in names if n != baseline]
+    return "\n".join(lines)
 
 
 def markdown_table(summary: dict, group: str) -> str:

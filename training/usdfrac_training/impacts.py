@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
-from .modes import dual_laplacian, segment
+from usdfrac.modes import dual_laplacian, segment
 from .tetmesh import TetMesh
 
 log = logging.getLogger(__name__)

@@ -148,10 +148,11 @@ def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: 
                 ks_per_cloud: int = 3) -> list[tuple[Cloud, int, dict]]:
     """(cloud, K, set scores) per cell (ARI; usdfrac_training.evaluate.set_scores), cells chosen like the harness
     does (K with at least two ground-truth labellings, at most `ks_per_cloud` per cloud): P once per cell,
-    `samples` draws with seeds 0.. through usdfrac.cluster's sampler and split, exactly as the runtime does."""
+    `samples` draws with seeds 0.. through usdfrac.cluster's sampler and group-count contract, exactly as the
+    runtime does (piece volumes from the log_volume feature, for the minimum fragment size)."""
     from types import SimpleNamespace
 
-    from usdfrac.cluster import neural_seeds
+    from usdfrac.cluster import neural_groupings
     from usdfrac_training.evaluate import set_scores
 
     model.eval()
@@ -165,7 +166,8 @@ def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: 
         for k in sorted(chosen.tolist()):
             probs = M.predict(model, cloud.centroids, feats, k)
             contacts = SimpleNamespace(pairs=cloud.pairs, area=cloud.contact_area)
-            drawn = np.array(list(neural_seeds(probs, contacts, range(samples)).values()))
+            volumes = np.exp(cloud.features[:, FEATURE_NAMES.index("log_volume")].astype(np.float64))
+            drawn = np.array([g.labels for g in neural_groupings(probs, contacts, volumes, range(samples)).values()])
             cells.append((cloud, k, set_scores(drawn, cloud.labellings[counts == k])))
     return cells
 

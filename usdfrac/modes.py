@@ -17,11 +17,14 @@ the previous iterate is kept, or for a first iterate the guess is dropped and th
 
 Modes are scaled to unit M-weighted RMS (u^T M u = sum M), so segmentation thresholds do not depend on the
 object's volume.
+
+The runtime's `modes` clustering (usdfrac.cluster) solves the same problem with the Voronoi pieces as cells and
+their contact areas as face weights (`PieceGraphModes`); usdfrac_training uses it on tetrahedra for the ground truth.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
@@ -146,3 +149,39 @@ def segment(values: np.ndarray, pairs: np.ndarray, *, threshold: float = 0.1) ->
     kept = pairs[join]
     graph = sp.coo_matrix((np.ones(len(kept)), (kept[:, 0], kept[:, 1])), shape=(n, n))
     return connected_components(graph, directed=False)[1]
+
+
+@dataclass
+class PieceGraphModes:
+    """Fracture modes of one contact graph (volume (n,), pairs (m, 2), area (m,), centroid (n, 3)), computed one at
+    a time and only as far as asked: the atoms of a short prefix of modes are usually enough, and each LP costs
+    ~0.1-0.3 s at 256 pieces."""
+
+    volume: np.ndarray
+    pairs: np.ndarray
+    area: np.ndarray
+    centroid: np.ndarray
+    count: int = 20
+    iterations: int = 2
+    _modes: Iterator | None = field(default=None, repr=False)
+    _values: list = field(default_factory=list, repr=False)
+
+    def prefix_atoms(self, k: int) -> np.ndarray:
+        """(n,) atoms of the shortest prefix of modes giving at least `k` of them (all modes when none does)."""
+        n = len(self.volume)
+        if n < 3:  # too few cells for a starting guess: every piece is an atom
+            return np.arange(n)
+        if self._modes is None:
+            self._modes = iter_modes(self.volume, self.pairs, self.area, self.centroid, count=self.count,
+                                     iterations=self.iterations)
+        j = 1
+        while True:
+            while len(self._values) < j:
+                mode = next(self._modes, None)
+                if mode is None:
+                    return segment(np.array(self._values), self.pairs)
+                self._values.append(mode[0])
+            atoms = segment(np.array(self._values[:j]), self.pairs)
+            if atoms.max() + 1 >= k:
+                return atoms
+            j += 1
