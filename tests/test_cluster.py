@@ -96,10 +96,9 @@ def test_smoothing_removes_a_lone_piece_and_keeps_large_groups(bar):
     assert np.array_equal(smooth_labels(labels, bar.contacts, passes=2), labels)  # a clean split stays
 
 
-def test_neural_sampling_keeps_the_requested_count_near_k(bar):
+def test_neural_sampling_gives_the_requested_count(bar):
     labels = cluster_seeds(bar, 3, method="neural", seeds=range(5))
-    counts = [l.max() + 1 for l in labels.values()]
-    assert max(counts) <= 2 * 3, counts  # independent draws without smoothing scatter to 3x K
+    assert [l.max() + 1 for l in labels.values()] == [3] * 5
 
 
 def test_a_seed_never_leaves_the_object_whole_when_the_network_hesitates(bar):
@@ -116,3 +115,129 @@ def test_a_seed_never_leaves_the_object_whole_when_the_network_hesitates(bar):
     assert len(split) >= 20  # most seeds cut where the network puts the two halves apart
     again = neural_seeds(probabilities, bar.contacts, [7, 3])
     assert np.array_equal(again[7], labels[7]) and np.array_equal(again[3], labels[3])  # per seed, not per call
+
+
+# ------------------------------------------------------------------------------------------ the group-count contract
+
+from types import SimpleNamespace  # noqa: E402
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from usdfrac.cluster import METHODS, cluster_groupings, hold_group_count, random_merges  # noqa: E402
+
+ALL_METHODS = ["neural", *METHODS]
+
+
+@st.composite
+def contact_graphs(draw):
+    """A random contact graph: n pieces, random volumes and contact areas, raw labels, a K and a minimum size."""
+    n = draw(st.integers(1, 24))
+    possible = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    chosen = draw(st.lists(st.sampled_from(possible), unique=True, max_size=3 * n)) if possible else []
+    pairs = np.array(sorted(chosen), dtype=np.int64).reshape(-1, 2)
+    area = np.array(draw(st.lists(st.floats(0.01, 10.0), min_size=len(pairs), max_size=len(pairs))))
+    volumes = np.array(draw(st.lists(st.floats(0.01, 10.0), min_size=n, max_size=n)))
+    labels = np.array(draw(st.lists(st.integers(0, 5), min_size=n, max_size=n)))
+    k = draw(st.integers(1, 8))
+    min_fraction = draw(st.sampled_from([0.0, 0.0, 0.02, 0.1, 0.3]))
+    return SimpleNamespace(pairs=pairs, area=area), volumes, labels, k, min_fraction * volumes.sum()
+
+
+def components(labels, contacts):
+    return split_disconnected(np.zeros(len(labels), dtype=np.int64), contacts).max() + 1
+
+
+@settings(max_examples=150, deadline=None)
+@given(contact_graphs())
+def test_group_count_contract_on_random_graphs(graph):
+    contacts, volumes, labels, k, min_volume = graph
+    grouping = hold_group_count(labels, contacts, volumes, k, min_volume=min_volume)
+    out = grouping.labels
+    assert groups_connected(out, contacts)
+    assert np.array_equal(out, renumber(out))
+    parts = components(out, contacts)
+    count = out.max() + 1
+    assert count <= max(k, parts)  # merges always reach K unless separate parts forbid it
+    if min_volume == 0 and parts <= k <= len(out):
+        assert count == k  # nothing stands in the way: exactly K
+    volume = np.bincount(out, weights=volumes)
+    for g in np.flatnonzero(volume < min_volume):  # a group under the size touches no other group
+        members = out == g
+        assert not (members[contacts.pairs[:, 0]] != members[contacts.pairs[:, 1]]).any()
+    assert (grouping.shortfall == "") == (count == k)
+    again = hold_group_count(labels, contacts, volumes, k, min_volume=min_volume)
+    assert np.array_equal(again.labels, out) and again.merged_groups == grouping.merged_groups
+
+
+def test_the_contract_cuts_along_the_weakest_cut_and_counts_merges():
+    # Two blocks of four pieces joined by one thin contact; the raw labels keep them whole plus a tiny group.
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [0, 3], [3, 4], [4, 5], [5, 6], [6, 7], [4, 7], [7, 8]])
+    area = np.r_[np.ones(4), 0.05, np.ones(4), 1.0]
+    contacts = SimpleNamespace(pairs=pairs, area=area)
+    volumes = np.r_[np.ones(8), 0.01]
+    grouping = hold_group_count(np.r_[np.zeros(8, int), 1], contacts, volumes, 2, min_volume=0.1)
+    assert grouping.merged_groups == 1  # piece 8 joined the block it touches
+    assert grouping.labels.tolist() == [0, 0, 0, 0, 1, 1, 1, 1, 1]  # cut at the thin contact
+    assert grouping.shortfall == ""
+
+
+def test_the_contract_says_why_when_k_cannot_be_met():
+    chain = SimpleNamespace(pairs=np.array([[0, 1], [1, 2]]), area=np.ones(2))
+    few = hold_group_count(np.zeros(3, int), chain, np.ones(3), 5)
+    assert few.groups == 3 and "only 3 pieces" in few.shortfall
+    big = hold_group_count(np.zeros(3, int), chain, np.ones(3), 2, min_volume=2.0)
+    assert big.groups == 1 and "minimum fragment size" in big.shortfall
+    apart = SimpleNamespace(pairs=np.array([[0, 1]]), area=np.ones(1))
+    parts = hold_group_count(np.zeros(4, int), apart, np.ones(4), 2)
+    assert parts.groups == 3 and "3 separate parts" in parts.shortfall
+
+
+@pytest.fixture(scope="module")
+def cube8():
+    """The issue's case: a cube tagged 8 cells, 2 groups."""
+    points, triangles = manifold_arrays(Manifold.cube([1, 1, 1]))
+    solid = Solid(points, triangles)
+    return fracture(solid, sample_sites(solid, 8, seed=0))
+
+
+@pytest.mark.parametrize("method", ALL_METHODS)
+def test_a_cube_at_two_groups_never_stays_whole(cube8, method):
+    groupings = cluster_groupings(cube8, 2, method=method, seeds=range(40))
+    assert [g.groups for g in groupings.values()] == [2] * 40
+    assert all(groups_connected(g.labels, cube8.contacts) for g in groupings.values())
+
+
+@pytest.mark.parametrize("method", ALL_METHODS)
+def test_every_method_gives_exactly_k_and_respects_the_minimum_size(bar, method):
+    volumes = np.array([p.volume for p in bar.pieces])
+    for k, min_size in ((3, 0.005), (6, 0.05), (4, 0.1)):
+        groupings = cluster_groupings(bar, k, method=method, seeds=range(8), min_fragment_size=min_size)
+        for grouping in groupings.values():
+            assert grouping.groups == k and grouping.shortfall == ""
+            assert groups_connected(grouping.labels, bar.contacts)
+            assert np.bincount(grouping.labels, weights=volumes).min() >= min_size * volumes.sum()
+
+
+def test_small_groups_are_merged_and_counted(bar):
+    volumes = np.array([p.volume for p in bar.pieces])
+    merged = cluster_groupings(bar, 12, method="voronoi", seeds=range(6), min_fragment_size=0.06)
+    assert sum(g.merged_groups for g in merged.values()) > 0  # 12 sites on 24 pieces leave groups of 1 piece
+    for grouping in merged.values():
+        assert np.bincount(grouping.labels, weights=volumes).min() >= 0.06 * volumes.sum()
+
+
+def test_modes_is_deterministic_per_seed_and_varies_across_seeds(bar):
+    first = cluster_groupings(bar, 4, method="modes", seeds=[0, 1, 2, 3])
+    again = cluster_groupings(bar, 4, method="modes", seeds=[3, 1])
+    assert np.array_equal(first[3].labels, again[3].labels) and np.array_equal(first[1].labels, again[1].labels)
+    assert all(g.groups == 4 for g in first.values())
+    assert len({g.labels.tobytes() for g in first.values()}) > 1
+
+
+def test_random_merges_follow_contact_area():
+    # A chain of 6 pieces; merges keep groups contiguous, and a pair with more area is merged more often.
+    pairs = np.array([[i, i + 1] for i in range(5)])
+    contacts = SimpleNamespace(pairs=pairs, area=np.array([1.0, 1.0, 20.0, 1.0, 1.0]))
+    draws = [random_merges(np.arange(6), contacts, 3, rng=np.random.default_rng(s)) for s in range(200)]
+    assert all(d.max() + 1 == 3 and (np.diff(d) >= 0).all() for d in draws)
+    assert np.mean([d[2] == d[3] for d in draws]) > 0.8
