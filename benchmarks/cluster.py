@@ -1,37 +1,59 @@
-"""Neural clustering inference per prim: the shipped configuration beside the paper's reference default.
+"""The whole neural clustering step per prim, one core: features, network, sampling and post-processing.
 
-For N = 100, 500, 1,000, 2,000 pieces (random centroids with their Delaunay graph as the contact graph; the time
-does not depend on the weights), one thread, median of several runs: the per-piece features (usdfrac.features, the
-spectral ones included; the same for both configurations), the neighbourhoods (FPS + k-d tree, numpy/scipy), the
-network forward, and the total; then the ratio reference / shipped. Peak memory (max RSS) is measured in a fresh subprocess per
-configuration, so one configuration's peak does not hide the other's.
+For N = 100, 500, 1,000, 2,000 pieces (random centroids with their Delaunay graph as the contact graph), BLAS and
+torch held to one thread, median of several runs:
+
+- features:        usdfrac.features.piece_features (the spectral ones included), and the ratio against the solver
+                   they used before (ARPACK shift-invert with SuperLU's default COLAMD ordering, dense below 800)
+- neighbourhoods:  FPS + k-d trees (numpy/scipy), forward: the shipped network
+- sample + post:   one seed's draws, smoothing and group-count contract at K = 8 (usdfrac.cluster.neural_groupings)
+                   on the shipped model's probabilities for that cloud
+- total:           all of it, for the shipped configuration and for the paper's reference default (random weights,
+                   the same features and post-processing), and the ratio reference / shipped.
+
+Peak memory (max RSS) is measured in a fresh subprocess per configuration, so one configuration's peak does not hide
+the other's.
 
     python benchmarks/cluster.py [--repeats 7]
 """
 from __future__ import annotations
 
-import argparse
-import json
-import resource
-import subprocess
-import sys
-import time
+import os
 
-import numpy as np
-import torch
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy loads BLAS
+    os.environ[_name] = "1"
 
-from usdfrac import model as M
-from usdfrac.features import FEATURE_NAMES, piece_features
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
+
+import numpy as np  # noqa: E402
+import scipy.linalg  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+import torch  # noqa: E402
+from scipy.sparse.linalg import eigsh  # noqa: E402
+
+from usdfrac import features as F  # noqa: E402
+from usdfrac import model as M  # noqa: E402
+from usdfrac.cluster import neural_groupings  # noqa: E402
 
 SIZES = (100, 500, 1000, 2000)
+GROUPS = 8
 
 
-def configs() -> dict[str, M.ModelConfig]:
+def configs() -> dict[str, tuple[M.ModelConfig, M.PointTransformerUNet]]:
     try:
-        shipped = M.shipped_model().config
+        shipped = M.shipped_model()
     except M.ModelLoadError:
-        shipped = M.small_config(FEATURE_NAMES)
-    return {"shipped": shipped, "reference": M.reference_config(shipped.features, k_max=shipped.k_max)}
+        torch.manual_seed(0)
+        shipped = M.PointTransformerUNet(M.small_config(F.FEATURE_NAMES)).eval()
+    torch.manual_seed(0)
+    reference = M.PointTransformerUNet(M.reference_config(shipped.config.features, k_max=shipped.config.k_max))
+    return {"shipped": (shipped.config, shipped), "reference": (reference.config, reference.eval())}
 
 
 def random_pieces(n: int) -> tuple:
@@ -47,35 +69,54 @@ def random_pieces(n: int) -> tuple:
         centroids
 
 
-def time_features(n: int, repeats: int, names) -> float:
-    """Median seconds of usdfrac.features.piece_features on n pieces."""
-    inputs = random_pieces(n)
+def previous_eigenvectors(lap, mass, count):
+    """The solver the spectral features used before (the baseline): dense up to 800 pieces, else ARPACK's
+    shift-invert with SuperLU's default ordering."""
+    n = lap.shape[0]
+    if n <= 800:
+        return scipy.linalg.eigh(lap.toarray(), np.diag(mass), subset_by_index=[0, count - 1])[1]
+    shift = -1e-6 * lap.diagonal().mean()
+    vals, vecs = eigsh(lap, k=count, M=sp.diags(mass), sigma=shift, which="LM",
+                       v0=np.random.default_rng(0).standard_normal(n))
+    return vecs[:, np.argsort(vals)]
+
+
+def median_seconds(run, repeats: int) -> float:
     times = []
-    for _ in range(repeats + 1):
+    for _ in range(repeats + 1):  # the first run warms up allocators and is dropped
         t0 = time.perf_counter()
-        piece_features(*inputs, names=names)
+        run()
         times.append(time.perf_counter() - t0)
     return float(np.median(times[1:]))
 
 
-def time_config(config: M.ModelConfig, n: int, repeats: int) -> dict[str, float]:
-    """Median seconds for the neighbourhoods, the forward pass and both, on one random cloud of n points."""
-    torch.manual_seed(0)
-    net = M.PointTransformerUNet(config).eval()
+def time_features(n: int, repeats: int, names) -> tuple[float, float]:
+    """Median seconds of usdfrac.features.piece_features on n pieces, with today's solver and the previous one."""
     inputs = random_pieces(n)
-    xyz, feats = inputs[-1], torch.from_numpy(piece_features(*inputs, names=config.features))
-    prep, forward = [], []
-    for _ in range(repeats + 1):  # the first run warms up allocators and is dropped
-        t0 = time.perf_counter()
-        levels = M.pack([M.neighbourhoods(xyz, config)])
-        t1 = time.perf_counter()
-        with torch.no_grad():
-            net(feats, torch.tensor([8]), levels)
-        t2 = time.perf_counter()
-        prep.append(t1 - t0)
-        forward.append(t2 - t1)
-    prep, forward = np.median(prep[1:]), np.median(forward[1:])
-    return {"neighbourhoods": prep, "forward": forward, "total": prep + forward}
+    now = median_seconds(lambda: F.piece_features(*inputs, names=names), repeats)
+    current = F.smallest_eigenvectors
+    F.smallest_eigenvectors = previous_eigenvectors
+    try:
+        before = median_seconds(lambda: F.piece_features(*inputs, names=names), repeats)
+    finally:
+        F.smallest_eigenvectors = current
+    return now, before
+
+
+def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repeats: int) -> dict[str, float]:
+    """Median seconds for the neighbourhoods, the forward pass, and one seed's sampling and post-processing."""
+    inputs = random_pieces(n)
+    volume, pairs, areas, xyz = inputs[0], inputs[3], inputs[4], inputs[5]
+    feats = torch.from_numpy(F.piece_features(*inputs, names=config.features))
+    levels = M.pack([M.neighbourhoods(xyz, config)])
+    with torch.no_grad():
+        probabilities = (net(feats, torch.tensor([GROUPS]), levels)[:, :GROUPS] / net.temperature).softmax(1).double()
+    contacts = SimpleNamespace(pairs=pairs, area=areas)
+    out = {"neighbourhoods": median_seconds(lambda: M.pack([M.neighbourhoods(xyz, config)]), repeats)}
+    with torch.no_grad():
+        out["forward"] = median_seconds(lambda: net(feats, torch.tensor([GROUPS]), levels), repeats)
+    out["sample"] = median_seconds(lambda: neural_groupings(probabilities.numpy(), contacts, volume, [0]), repeats)
+    return out
 
 
 def peak_memory_mib(name: str) -> dict[str, float]:
@@ -87,28 +128,32 @@ def peak_memory_mib(name: str) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--sizes", default=",".join(map(str, SIZES)))
     parser.add_argument("--peak", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    cfgs = configs()
     if args.peak:
-        config = configs()[args.peak]
+        config, net = cfgs[args.peak]
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # python + torch + usdfrac imported
-        time_config(config, max(SIZES), 1)
+        time_config(config, net, max(SIZES), 1)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps({"peak_mib": peak, "above_imports_mib": peak - before}))
         return
-    cfgs = configs()
-    params = {k: sum(p.numel() for p in M.PointTransformerUNet(c).parameters()) for k, c in cfgs.items()}
-    print(f"torch {torch.__version__}, 1 thread; shipped {cfgs['shipped'].widths} {params['shipped'] / 1e6:.2f}M "
-          f"params, reference {cfgs['reference'].widths} {params['reference'] / 1e6:.2f}M params")
-    print(f"{'N':>5} | {'features ms':>11} | {'shipped ms (nbhd + fwd)':>24} | {'reference ms (nbhd + fwd)':>26} | "
-          "ref/shipped (total, features included)")
-    for n in SIZES:
-        features = time_features(n, args.repeats, cfgs["shipped"].features)
-        s, r = (time_config(cfgs[k], n, args.repeats) for k in ("shipped", "reference"))
-        cell = lambda t: f"{t['total'] * 1e3:7.1f} ({t['neighbourhoods'] * 1e3:5.1f} + {t['forward'] * 1e3:6.1f})"  # noqa: E731
-        ratio = (r["total"] + features) / (s["total"] + features)
-        print(f"{n:>5} | {features * 1e3:11.1f} | {cell(s):>24} | {cell(r):>26} | {ratio:6.2f}x")
+    params = {k: sum(p.numel() for p in net.parameters()) for k, (_, net) in cfgs.items()}
+    print(f"torch {torch.__version__}, 1 thread (BLAS too), K = {GROUPS}; shipped {cfgs['shipped'][0].widths} "
+          f"{params['shipped'] / 1e6:.2f}M params, reference {cfgs['reference'][0].widths} "
+          f"{params['reference'] / 1e6:.2f}M params")
+    print(f"{'N':>5} | {'features ms (previous solver)':>29} | {'nbhd ms':>7} | {'forward ms':>10} | "
+          f"{'sample+post ms':>14} | {'total ms':>8} | {'reference total ms':>18} | ref/shipped")
+    for n in [int(s) for s in args.sizes.split(",")]:
+        features, previous = time_features(n, args.repeats, cfgs["shipped"][0].features)
+        s, r = (time_config(*cfgs[k], n, args.repeats) for k in ("shipped", "reference"))
+        total = {k: features + sum(t.values()) for k, t in (("shipped", s), ("reference", r))}
+        cell = f"{features * 1e3:6.1f} ({previous * 1e3:6.1f}, {previous / features:4.1f}x)"
+        print(f"{n:>5} | {cell:>29} | {s['neighbourhoods'] * 1e3:7.1f} | {s['forward'] * 1e3:10.1f} | "
+              f"{s['sample'] * 1e3:14.1f} | {total['shipped'] * 1e3:8.1f} | {total['reference'] * 1e3:18.1f} | "
+              f"{total['reference'] / total['shipped']:6.2f}x", flush=True)
     mem = {k: peak_memory_mib(k) for k in cfgs}
     print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']['peak_mib']:.0f} MiB "
           f"(+{mem['shipped']['above_imports_mib']:.0f} over the imports), reference {mem['reference']['peak_mib']:.0f} "

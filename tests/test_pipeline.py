@@ -186,3 +186,27 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
     assert "holes" in error.message and "/Teapot/" in error.message
     report = json.loads(utah.to_json())
     assert report["exit_code"] == 1 and report["inputs"] and all(len(i["sha256"]) == 64 for i in report["inputs"])
+
+
+def test_group_count_shortfall_is_a_warning_with_the_counts(tmp_path, cube_arrays):
+    """Groups of at least 30 % of the volume cannot number 4: done, with a group-count warning naming the prim and
+    both counts, also when the result comes from the cache; the dust counts come back from the cache too."""
+    points, triangles = cube_arrays
+    stage = new_stage(tmp_path / "scene.usda")
+    prop = UsdGeom.Xform.Define(stage, "/World/Cube").GetPrim()
+    tag_prim(prop, cellCount=12, groupCount=4, clustering="kmeans", seeds=[0, 1])
+    prop.CreateAttribute("usdfrac:minFragmentSize", Sdf.ValueTypeNames.Double).Set(0.3)
+    add_mesh(stage, "/World/Cube/Geom", points, triangles)
+    stage.Save()
+    first = usdfrac.process(tmp_path / "scene.usda")
+    (result,) = first.prims
+    assert result.status == "done" and first.exit_code == EXIT_OK, first.to_json()
+    (issue,) = [i for i in result.issues if i.code == "group-count"]
+    assert issue.prim == "/World/Cube" and issue.severity == "warning"
+    assert issue.message.startswith("asked for 4 groups, seed_0 has ")
+    assert "seed_1 has " in issue.message and "minimum fragment size" in issue.message
+    assert set(result.dust) == {"seed_0", "seed_1"} and all(d["mergedGroups"] >= 0 for d in result.dust.values())
+    again = usdfrac.process(tmp_path / "scene.usda")
+    assert again.prims[0].status == "cached"
+    assert [(i.code, i.message) for i in again.prims[0].issues] == [(i.code, i.message) for i in result.issues]
+    assert again.prims[0].dust == result.dust

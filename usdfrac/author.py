@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
@@ -65,10 +65,11 @@ class PayloadInfo:
     seed: int
     clustering: str
     model_checksum: str  # "" unless clustering = neural
+    dust: dict = field(default_factory=dict)  # PrimResult.dust of this variant, reported again from the cache
 
 
 def read_payload_record(path: Path) -> dict:
-    """What an existing payload layer records ({"contentHash", "pieces", "groups"}), or {} if it
+    """What an existing payload layer records ({"contentHash", "pieces", "groups", "dust"}), or {} if it
     is absent, unreadable or not ours: such a file is simply rebuilt."""
     if not path.exists():
         return {}
@@ -84,7 +85,7 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
     stage = Usd.Stage.CreateInMemory(path.name)
     layer = stage.GetRootLayer()
     layer.customLayerData = {"usdfrac": {"contentHash": payload.content_hash, "groups": len(collection.groups),
-                                         "pieces": len(fracture.pieces)}}
+                                         "pieces": len(fracture.pieces), "dust": dict(payload.dust)}}
     UsdGeom.SetStageMetersPerUnit(stage, info.meters_per_unit)
     UsdGeom.SetStageUpAxis(stage, info.up_axis)
     UsdPhysics.SetStageKilogramsPerUnit(stage, info.kilograms_per_unit)

@@ -311,14 +311,18 @@ def hold_group_count(labels: np.ndarray, contacts: Contacts, volumes: np.ndarray
 
 
 def _shortfall(labels: np.ndarray, contacts: Contacts, group_count: int) -> str:
-    count = labels.max() + 1
-    if count == group_count:
+    return group_count_shortfall(group_count, int(labels.max()) + 1, len(labels))
+
+
+def group_count_shortfall(asked: int, given: int, pieces: int) -> str:
+    """Why the contract gave `given` groups of `pieces` pieces where `asked` were asked for ("" when equal). More
+    groups remain only when no two touch (each is a separate part); fewer, when no group had a cut left."""
+    if given == asked:
         return ""
-    parts = split_disconnected(np.zeros(len(labels), dtype=np.int64), contacts).max() + 1
-    if count > group_count:
-        return f"the pieces form {parts} separate parts that share no contact"
-    if len(labels) < group_count:
-        return f"there are only {len(labels)} pieces"
+    if given > asked:
+        return f"the pieces form {given} separate parts that share no contact"
+    if pieces < asked:
+        return f"there are only {pieces} pieces"
     return "no group can be cut into connected parts that are each at least the minimum fragment size"
 
 

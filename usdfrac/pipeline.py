@@ -287,7 +287,7 @@ def _sort_issues(issues: list[Issue], tagged: list[str]) -> tuple[dict[str, list
 def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
     """One tagged prim, end to end. Returns (PrimResult, PrimOutput or None); never raises."""
     from . import author
-    from .cluster import cluster_groupings, model_checksum
+    from .cluster import cluster_groupings, group_count_shortfall, model_checksum
     from .collection import build_collection
     from .extract import extract
     from .fracture import fracture, sample_sites
@@ -313,6 +313,7 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
         if not force and all(records[s].get("contentHash") == hashes[s] for s in params.seeds):
             result.status = "cached"
             groups = {seed: int(records[seed]["groups"]) for seed in params.seeds}
+            result.dust = {author.variant_name(s): dict(records[s].get("dust", {})) for s in params.seeds}
             result.pieces = int(records[params.seeds[0]]["pieces"])
         else:
             started = clock.perf_counter()
@@ -324,12 +325,6 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
             labels = {seed: grouping.labels for seed, grouping in groupings.items()}
             for seed, grouping in groupings.items():
                 result.dust.setdefault(author.variant_name(seed), {})["mergedGroups"] = grouping.merged_groups
-            short = {author.variant_name(s): g for s, g in groupings.items() if g.groups != params.group_count}
-            if short:
-                got = ", ".join(f"{variant} has {g.groups}" for variant, g in short.items())
-                result.issues.append(Issue(WARNING, "group-count", prim.path,
-                                           f"asked for {params.group_count} groups, {got}: "
-                                           f"{next(iter(short.values())).shortfall}"))
             timings["cluster"] = clock.perf_counter() - started
             groups = {}
             started = clock.perf_counter()
@@ -338,12 +333,19 @@ def _process_prim(prim, info, folder: Path, dry_run: bool, force: bool):
                                               meters_per_unit=info.meters_per_unit,
                                               kilograms_per_unit=info.kilograms_per_unit, levels=params.levels)
                 author.write_payload(collection, pieces, files[seed], params=params, info=info,
-                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum))
+                                     payload=author.PayloadInfo(hashes[seed], seed, params.clustering, checksum,
+                                                                dust=result.dust[author.variant_name(seed)]))
                 groups[seed] = len(collection.groups)
             timings["author"] = clock.perf_counter() - started
             result.pieces = len(pieces.pieces)
             result.status = "done"
         result.groups = {author.variant_name(seed): count for seed, count in groups.items()}
+        short = {variant: count for variant, count in result.groups.items() if count != params.group_count}
+        if short:  # the contact graph did not allow exactly K (usdfrac.cluster.hold_group_count)
+            reason = group_count_shortfall(params.group_count, next(iter(short.values())), result.pieces)
+            got = ", ".join(f"{variant} has {count}" for variant, count in short.items())
+            result.issues.append(Issue(WARNING, "group-count", prim.path,
+                                       f"asked for {params.group_count} groups, {got}: {reason}"))
         result.outputs = [str(files[seed]) for seed in params.seeds]
         hidden = [mesh.path for mesh in prim.meshes]
         return result, author.PrimOutput(prim.path, [(s, files[s]) for s in params.seeds], hidden,
