@@ -40,6 +40,13 @@ def mug() -> Manifold:
     return (body + handle).rotate([-90, 0, 0])
 
 
+def bottle() -> Manifold:
+    """A wine bottle: a body of radius 4 and a neck of radius 1.2 (y = 24 to 31.5, then a lip): it should break at
+    the neck. (Not in SAMPLES: the sample scene keeps its four props; samples/weak_spots.py cuts it on its own.)"""
+    profile = [(0, 0), (4, 0), (4, 18), (3.2, 21), (1.3, 24), (1.2, 31.5), (1.5, 31.5), (1.5, 32.5), (0, 32.5)]
+    return CrossSection([profile]).revolve(SEGMENTS).rotate([-90, 0, 0])  # axis along +Y
+
+
 def creature() -> Manifold:
     """A four-legged animal with a thin neck: legs and head are weak spots."""
     body = Manifold.sphere(1, SEGMENTS).scale([14, 7, 7]).translate([0, 18, 0])

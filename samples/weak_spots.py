@@ -2,6 +2,11 @@
 
 - Hourglass, K = 2: a seed passes when at least 80 % of the contact area between the two groups lies within 10 %
   of the height of the neck (y = 16 of 0..32).
+- Bottle, K = 2: a seed passes when at least 80 % of the contact area between the two groups lies on the neck
+  (y = 23 to 32; the shoulder ends at 24, the lip begins at 31.5).
+- Mug, K = 3 (a hollow cup with a handle): a seed passes when no group holds both a piece of the handle (wholly
+  outside the cup's outer radius, 5) and a piece of the cup (wholly inside it): the handle comes off whole or in
+  parts, never with a piece of the wall.
 - Table, K = 5 (a top and four legs): a seed passes when no group holds both a piece of the top (wholly above the
   top's underside, y = 40) and a piece of a leg (wholly below it). A piece that straddles the joint (a Voronoi cell
   holding the head of a leg and a corner of the top) can go either way: the break then runs through the leg just
@@ -11,18 +16,19 @@
 Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
 result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
 
-    python samples/weak_spots.py [--methods neural,kmeans,voronoi] [--site-seeds 5] [--model model.pt]
+    python samples/weak_spots.py [--methods neural,modes,kmeans,voronoi] [--site-seeds 3] [--model model.pt]
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from build_samples import hourglass, table  # noqa: E402
+from build_samples import bottle, hourglass, mug, table  # noqa: E402
 
 from usdfrac.cluster import cluster_seeds  # noqa: E402
 from usdfrac.fracture import Fracture, fracture, sample_sites  # noqa: E402
@@ -32,6 +38,8 @@ from usdfrac.solid import Solid  # noqa: E402
 CELLS = 64  # build_samples.build_scene's default cellCount
 NECK_Y, HEIGHT = 16.0, 32.0
 TABLE_UNDERSIDE_Y = 40.0
+BOTTLE_NECK_Y = (23.0, 32.0)
+MUG_RADIUS = 5.0
 
 
 def cut_fracture(build, site_seed: int, cells: int = CELLS) -> Fracture:
@@ -40,13 +48,21 @@ def cut_fracture(build, site_seed: int, cells: int = CELLS) -> Fracture:
     return fracture(solid, sample_sites(solid, cells, seed=site_seed))
 
 
-def cut_at_neck(fr: Fracture, labels: np.ndarray) -> bool:
-    pairs, area, centroid = fr.contacts.pairs, fr.contacts.area, fr.contacts.centroid
-    cut = labels[pairs[:, 0]] != labels[pairs[:, 1]]
-    if not cut.any():
-        return False
-    near = np.abs(centroid[cut, 1] - NECK_Y) < 0.1 * HEIGHT
-    return float(area[cut][near].sum()) >= 0.8 * float(area[cut].sum())
+def cut_between(low: float, high: float) -> Callable[[Fracture, np.ndarray], bool]:
+    """A check: at least 80 % of the contact area between different groups lies at heights y in [low, high]."""
+    def check(fr: Fracture, labels: np.ndarray) -> bool:
+        pairs, area, centroid = fr.contacts.pairs, fr.contacts.area, fr.contacts.centroid
+        cut = labels[pairs[:, 0]] != labels[pairs[:, 1]]
+        if not cut.any():
+            return False
+        near = (centroid[cut, 1] >= low) & (centroid[cut, 1] <= high)
+        return float(area[cut][near].sum()) >= 0.8 * float(area[cut].sum())
+
+    return check
+
+
+cut_at_neck = cut_between(NECK_Y - 0.1 * HEIGHT, NECK_Y + 0.1 * HEIGHT)
+cut_at_bottle_neck = cut_between(*BOTTLE_NECK_Y)
 
 
 def legs_off_the_top(fr: Fracture, labels: np.ndarray) -> bool:
@@ -58,7 +74,16 @@ def legs_off_the_top(fr: Fracture, labels: np.ndarray) -> bool:
     return not (top & legs)
 
 
-CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off_the_top)}
+def handle_off_the_cup(fr: Fracture, labels: np.ndarray) -> bool:
+    radius = [np.hypot(p.positions[:, 0], p.positions[:, 2]) for p in fr.pieces]  # the cup's axis is y
+    tolerance = 1e-6 * MUG_RADIUS
+    handle = set(labels[np.array([r.min() >= MUG_RADIUS - tolerance for r in radius])].tolist())
+    cup = set(labels[np.array([r.max() <= MUG_RADIUS + tolerance for r in radius])].tolist())
+    return bool(handle) and not (handle & cup)
+
+
+CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off_the_top),
+          "bottle": (bottle, 2, cut_at_bottle_neck), "mug": (mug, 3, handle_off_the_cup)}
 
 
 def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10), model=None) -> float:
@@ -72,8 +97,9 @@ def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--methods", default="neural,kmeans,voronoi")
-    parser.add_argument("--site-seeds", type=int, default=5, help="Tessellations per prop (the first is SITE_SEED).")
+    parser.add_argument("--methods", default="neural,modes,kmeans,voronoi")
+    parser.add_argument("--props", default=",".join(CHECKS), help="Comma-separated props to check.")
+    parser.add_argument("--site-seeds", type=int, default=3, help="Tessellations per prop (the first is SITE_SEED).")
     parser.add_argument("--model", type=Path, help="model.pt (with its model.json) to score instead of the shipped one")
     args = parser.parse_args()
     model = None
@@ -84,7 +110,8 @@ def main() -> None:
     site_seeds = [SITE_SEED] + [s for s in range(args.site_seeds + 1) if s != SITE_SEED][:args.site_seeds - 1]
     print("| prop | K | method | pass rate, usdfrac's tessellation | mean over", len(site_seeds), "tessellations |")
     print("|---|---:|---|---:|---:|")
-    for prop, (_, k, _) in CHECKS.items():
+    for prop in args.props.split(","):
+        k = CHECKS[prop][1]
         for method in args.methods.split(","):
             rates = [pass_rate(prop, method, site_seed=s, model=model) for s in site_seeds]
             print(f"| {prop} | {k} | {method} | {rates[0]:.1f} | {np.mean(rates):.2f} |", flush=True)

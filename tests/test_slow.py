@@ -84,3 +84,22 @@ def test_the_weak_spot_checks_tell_a_cut_at_the_weak_spot_from_one_elsewhere():
     assert not W.legs_off_the_top(table, legs)  # each leg glued to a corner of the top
     one_leg_on = np.where((legs == 1) & (centroid[:, 1] < 20), 0, apart)  # a leg's foot in the top's group
     assert not W.legs_off_the_top(table, one_leg_on)
+
+
+def test_the_bottle_and_cup_checks_tell_the_weak_spot_from_elsewhere():
+    """samples/weak_spots.py: a bottle cut across its neck passes, across its body fails; a cup whose handle is a
+    group of its own passes, one whose handle stays with the wall fails."""
+    sys.path.insert(0, str(ROOT / "samples"))
+    import weak_spots as W
+
+    bottle = W.cut_fracture(W.bottle, 0)
+    y = np.array([p.centroid[1] for p in bottle.pieces])
+    assert W.cut_at_bottle_neck(bottle, (y > 27).astype(int))
+    assert not W.cut_at_bottle_neck(bottle, (y > 10).astype(int))
+
+    cup = W.cut_fracture(W.mug, 0)
+    outside = np.array([np.hypot(p.positions[:, 0], p.positions[:, 2]).min() >= W.MUG_RADIUS - 1e-3
+                        for p in cup.pieces])
+    height = np.array([p.centroid[1] for p in cup.pieces])
+    assert W.handle_off_the_cup(cup, np.where(outside, 2, (height > 6).astype(int)))
+    assert not W.handle_off_the_cup(cup, (height > 6).astype(int))  # each half of the handle stays with the wall
