@@ -148,15 +148,22 @@ def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int =
     return group_probabilities(fracture, group_count, threads=threads, model=model)
 
 
-def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOTHING_PASSES) -> np.ndarray:
-    """Each pass, every piece takes the label it shares most contact area with, its own label
-    counting half its total contact area (a majority vote on the contact graph, weighted by area)."""
-    n = len(labels)
+def smoothing_weights(contacts: Contacts, n: int) -> sp.csr_matrix:
+    """(n, n) the votes of `smooth_labels`: contact areas, and half its total contact area on each piece's own."""
     pairs, area = contacts.pairs.reshape(-1, 2), contacts.area
     rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
     cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
     own = 0.5 * np.bincount(pairs.ravel(), weights=np.tile(area, 2), minlength=n)
-    weights = coo_matrix((np.concatenate([area, area, own]), (rows, cols)), shape=(n, n)).tocsr()
+    return coo_matrix((np.concatenate([area, area, own]), (rows, cols)), shape=(n, n)).tocsr()
+
+
+def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOTHING_PASSES,
+                  weights: sp.csr_matrix | None = None) -> np.ndarray:
+    """Each pass, every piece takes the label it shares most contact area with, its own label
+    counting half its total contact area (a majority vote on the contact graph, weighted by area).
+    `weights`: smoothing_weights(contacts, n), when already made."""
+    n = len(labels)
+    weights = smoothing_weights(contacts, n) if weights is None else weights
     for _ in range(passes):
         one_hot = coo_matrix((np.ones(n), (np.arange(n), labels)), shape=(n, labels.max() + 1)).tocsr()
         votes = (weights @ one_hot).toarray()
@@ -184,10 +191,10 @@ def sample_labels(probabilities: np.ndarray, *, seed: int | np.random.Generator)
     return np.minimum((cumulative < u * cumulative[:, -1:]).sum(axis=1), probabilities.shape[1] - 1)
 
 
-def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *,
-                       seed: int | np.random.Generator) -> np.ndarray:
+def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int | np.random.Generator,
+                       weights: sp.csr_matrix | None = None) -> np.ndarray:
     """One draw's labels (n,) from the model's probabilities: the coupled draws, then the smoothing passes."""
-    return smooth_labels(sample_labels(probabilities, seed=seed), contacts)
+    return smooth_labels(sample_labels(probabilities, seed=seed), contacts, weights=weights)
 
 
 # A draw that leaves the object whole (one group when K >= 2 was asked for) is no fracture at all: with one shared
@@ -198,11 +205,14 @@ def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *,
 DRAWS_PER_SEED = 16
 
 
-def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int) -> np.ndarray:
-    """One seed's post-processed labels (n,): draws from `seed`'s stream until one breaks the object."""
+def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int,
+                       weights: sp.csr_matrix | None = None) -> np.ndarray:
+    """One seed's labels (n,): draws from `seed`'s stream until one breaks the object, split into connected groups."""
     stream = np.random.default_rng(seed)
+    weights = smoothing_weights(contacts, len(probabilities)) if weights is None else weights
     for _ in range(DRAWS_PER_SEED):
-        labels = split_disconnected(draw_neural_labels(probabilities, contacts, seed=stream), contacts)
+        labels = split_disconnected(draw_neural_labels(probabilities, contacts, seed=stream, weights=weights),
+                                    contacts)
         if labels.max() > 0 or probabilities.shape[1] < 2:
             break
     return labels
@@ -210,7 +220,8 @@ def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: i
 
 def neural_seeds(probabilities: np.ndarray, contacts: Contacts, seeds: Sequence[int]) -> dict[int, np.ndarray]:
     """Labels per seed from the model's probabilities (draws, smoothing, split), before `hold_group_count`."""
-    return {seed: neural_seed_labels(probabilities, contacts, seed=seed) for seed in seeds}
+    weights = smoothing_weights(contacts, len(probabilities))
+    return {seed: neural_seed_labels(probabilities, contacts, seed=seed, weights=weights) for seed in seeds}
 
 
 # How much an edge between pieces the network gives disjoint distributions still weighs, against one between pieces
@@ -288,13 +299,15 @@ class Grouping:
 
 
 def hold_group_count(labels: np.ndarray, contacts: Contacts, volumes: np.ndarray, group_count: int, *,
-                     min_volume: float = 0.0, affinity: np.ndarray | None = None) -> Grouping:
+                     min_volume: float = 0.0, weight: np.ndarray | None = None,
+                     probabilities: np.ndarray | None = None) -> Grouping:
     """Connected groups, none under `min_volume` where a neighbour can take it, exactly `group_count` of them
-    where the contact graph allows it. Merges go to the neighbour sharing the most contact area (times `affinity`
-    (e,) when given), cuts follow the weakest cut of the largest group that can be cut with both sides at least
-    `min_volume`."""
+    where the contact graph allows it. Merges go to the neighbour sharing the most contact `weight` (e,) (default:
+    the contact areas); cuts follow the weakest cut of the largest group that can be cut with both sides at least
+    `min_volume`, along the network's own group slots where its `probabilities` (n, K) tell the group's pieces
+    apart (`weakest_cut`)."""
     pairs = contacts.pairs.reshape(-1, 2)
-    weight = np.asarray(contacts.area, dtype=np.float64) * (1.0 if affinity is None else affinity)
+    weight = np.asarray(contacts.area, dtype=np.float64) if weight is None else weight
     labels, merged = merge_small_groups(split_disconnected(labels, contacts), pairs, weight, volumes, min_volume)
     uncuttable: set[bytes] = set()
     while True:
@@ -302,7 +315,7 @@ def hold_group_count(labels: np.ndarray, contacts: Contacts, volumes: np.ndarray
         count = labels.max() + 1
         if count >= group_count:
             break
-        cut = cut_largest_group(labels, pairs, weight, volumes, min_volume, uncuttable)
+        cut = cut_largest_group(labels, pairs, weight, volumes, min_volume, uncuttable, probabilities)
         if cut is None:
             break
         # A side of the cut may fall apart into pieces that do not touch; those under the size join a neighbour.
@@ -376,7 +389,8 @@ def merge_to_count(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, vo
 
 
 def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
-                      min_volume: float, uncuttable: set[bytes]) -> np.ndarray | None:
+                      min_volume: float, uncuttable: set[bytes],
+                      probabilities: np.ndarray | None = None) -> np.ndarray | None:
     """Labels with the largest group that has a cut (both sides at least `min_volume`) cut along its weakest one,
     the cut side as a new group; None when no group can be cut. Groups whose members are in `uncuttable` (their
     index bytes) are skipped, and the group cut is added to it, so a cut that the clean-up undoes is not retried."""
@@ -389,7 +403,8 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
         if len(members) < 2 or key in uncuttable:
             continue
         uncuttable.add(key)
-        side = weakest_cut(members, pairs, weight, volumes, min_volume)
+        side = weakest_cut(members, pairs, weight, volumes, min_volume,
+                           probabilities=None if probabilities is None else probabilities[members])
         if side is not None:
             out = labels.copy()
             out[members[side]] = labels.max() + 1
@@ -400,31 +415,40 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
 # Sweep cuts along this many of the group's smallest Laplacian eigenvectors are compared: the first alone often
 # runs along the longest axis of a table (two legs and half the top) where the third frees one leg.
 CUT_VECTORS = 3
+# A slot of the network's distribution tells a group's pieces apart when its probability spans at least this much
+# across the group; the sweep cuts then run along those slots instead of the eigenvectors.
+SLOT_SPREAD = 0.5
 
 
 def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
-                min_volume: float) -> np.ndarray | None:
+                min_volume: float, *, probabilities: np.ndarray | None = None) -> np.ndarray | None:
     """(len(members),) bool, the side of the weakest cut of the group `members` (a connected set of pieces), or
     None when no sweep cut leaves both sides at least `min_volume`.
 
-    Candidates are the sweep cuts of the group's smallest generalised eigenvectors of L u = lambda V u (L the
-    contact-weight Laplacian, V the piece volumes): pieces ordered by the vector, every prefix a side. The weakest
-    is the one with the least contact weight across it per (smaller side's volume)^(2/3), a cross-section against
-    the size of what it frees: a leg's thin joint beats halving the top, and halving a cube beats chipping a corner.
-    """
+    Candidates are sweep cuts: pieces ordered by a vector, every prefix a side. The vectors are the network's slots
+    that tell the group's pieces apart (`probabilities` (len(members), K) of its pieces, a slot spanning at least
+    SLOT_SPREAD), else the group's smallest generalised eigenvectors of L u = lambda V u (L the contact-weight
+    Laplacian, V the piece volumes). The weakest is the one with the least contact weight across it per (smaller
+    side's volume)^(2/3), a cross-section against the size of what it frees: a leg's thin joint beats halving the
+    top, and halving a cube beats chipping a corner."""
     n = len(members)
     local = np.full(len(volumes), -1)
     local[members] = np.arange(n)
     inside = (local[pairs[:, 0]] >= 0) & (local[pairs[:, 1]] >= 0)
     i, j, w = local[pairs[inside, 0]], local[pairs[inside, 1]], weight[inside]
     volume = volumes[members]
-    if n == 2:
+    vectors = None
+    if probabilities is not None:
+        telling = np.ptp(probabilities, axis=0) >= SLOT_SPREAD
+        vectors = probabilities[:, telling] if telling.any() else None
+    if vectors is None and n == 2:
         vectors = np.array([[0.0], [1.0]])
-    else:
+    elif vectors is None:
         lap = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
         lap = lap + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))
         mass = np.maximum(volume / volume.mean(), 1e-9)
-        vectors = smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n))[:, 1:]
+        # a sweep order needs no more than 1e-4 (ARPACK's residual tolerance): 2-3x fewer iterations
+        vectors = smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n), tol=1e-4)[:, 1:]
     best, best_score = None, np.inf
     for vector in vectors.T:
         order = np.argsort(vector, kind="stable")
@@ -487,11 +511,11 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
 def neural_groupings(probabilities: np.ndarray, contacts: Contacts, volumes: np.ndarray, seeds: Sequence[int], *,
                      min_fragment_size: float = MIN_FRAGMENT_SIZE) -> dict[int, Grouping]:
     """`neural`'s groups per seed from the model's (n, K) probabilities: the draws (`neural_seeds`), then the
-    group-count contract with contacts weighted by the network's affinity (usdfrac_training scores models so)."""
-    affinity = probability_affinity(probabilities, contacts)
+    group-count contract along the network's probabilities (usdfrac_training scores models so)."""
     min_volume = min_fragment_size * float(np.sum(volumes))
+    weight = contacts.area * probability_affinity(probabilities, contacts)  # merges and cuts follow the network
     return {seed: hold_group_count(labels, contacts, volumes, probabilities.shape[1], min_volume=min_volume,
-                                   affinity=affinity)
+                                   weight=weight, probabilities=probabilities)
             for seed, labels in neural_seeds(probabilities, contacts, seeds).items()}
 
 

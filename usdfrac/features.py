@@ -80,8 +80,9 @@ def spectral_features(volumes: np.ndarray, centroids: np.ndarray, pairs: np.ndar
     return out
 
 
-def smallest_eigenvectors(lap: sp.csr_matrix, mass: np.ndarray, count: int) -> np.ndarray:
-    """(n, count) generalised eigenvectors of L u = lambda M u with the smallest eigenvalues, in increasing order."""
+def smallest_eigenvectors(lap: sp.csr_matrix, mass: np.ndarray, count: int, *, tol: float = 0.0) -> np.ndarray:
+    """(n, count) generalised eigenvectors of L u = lambda M u with the smallest eigenvalues, in increasing order;
+    `tol` is ARPACK's relative residual tolerance above 300 pieces (0: machine precision)."""
     n = lap.shape[0]
     if n <= _DENSE_UP_TO:
         return scipy.linalg.eigh(lap.toarray(), np.diag(mass), subset_by_index=[0, count - 1])[1]
@@ -92,7 +93,7 @@ def smallest_eigenvectors(lap: sp.csr_matrix, mass: np.ndarray, count: int) -> n
     factor = splu((lap - shift * sp.diags(mass)).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                   options={"SymmetricMode": True})
     v0 = np.random.default_rng(0).standard_normal(n)  # ARPACK is otherwise seeded randomly
-    vals, vecs = eigsh(lap, k=count, M=sp.diags(mass), sigma=shift, which="LM", v0=v0,
+    vals, vecs = eigsh(lap, k=count, M=sp.diags(mass), sigma=shift, which="LM", v0=v0, tol=tol,
                        OPinv=LinearOperator((n, n), matvec=factor.solve, dtype=np.float64))
     return vecs[:, np.argsort(vals)]
 
