@@ -415,6 +415,9 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
 # Sweep cuts along this many of the group's smallest Laplacian eigenvectors are compared: the first alone often
 # runs along the longest axis of a table (two legs and half the top) where the third frees one leg.
 CUT_VECTORS = 3
+# The weakest cut minimises (contact weight across it) / (smaller side's volume)^CUT_SIZE_EXPONENT: 2/3 makes the
+# score scale-free (an area against an area).
+CUT_SIZE_EXPONENT = 2 / 3
 # A slot of the network's distribution tells a group's pieces apart when its probability spans at least this much
 # across the group; the sweep cuts then run along those slots instead of the eigenvectors.
 SLOT_SPREAD = 0.5
@@ -459,7 +462,7 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
         crossing = np.cumsum(np.bincount(lo + 1, w, n + 1) - np.bincount(hi + 1, w, n + 1))[1:n]
         first = np.cumsum(volume[order])[:-1]
         smaller = np.minimum(first, volume.sum() - first)
-        score = np.where(smaller >= min_volume, crossing / np.maximum(smaller, 1e-300) ** (2 / 3), np.inf)
+        score = np.where(smaller >= min_volume, crossing / np.maximum(smaller, 1e-300) ** CUT_SIZE_EXPONENT, np.inf)
         p = int(np.argmin(score))
         if score[p] < best_score:
             best, best_score = order[:p + 1], score[p]
