@@ -115,7 +115,7 @@ def process(scene, output, seeds, dry_run, report_path, jobs, time_code, force, 
 @click.option("--cells", type=int, help="usdfrac:cellCount")
 @click.option("--groups", type=int, help="usdfrac:groupCount")
 @click.option("--seeds", callback=_seed_list, help="usdfrac:seeds, comma-separated")
-@click.option("--clustering", type=click.Choice(["neural", "kmeans", "voronoi"]), help="usdfrac:clustering")
+@click.option("--clustering", type=click.Choice(["neural", "modes", "kmeans", "voronoi"]), help="usdfrac:clustering")
 @click.option("--density", type=float, help="usdfrac:density in kg/m^3")
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="Write the tag to a new layer that sublayers SCENE (default: edit SCENE in place).")
