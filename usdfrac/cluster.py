@@ -370,8 +370,6 @@ def merge_small_groups(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray
         labels, merged, stuck = joined, merged + 1, set()
 
 
-
-
 def merge_to_count(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
                    group_count: int) -> np.ndarray:
     """While more than `group_count` groups remain, the smallest one that touches another joins the neighbour it
@@ -415,9 +413,13 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
 # Sweep cuts along this many of the group's smallest Laplacian eigenvectors are compared: the first alone often
 # runs along the longest axis of a table (two legs and half the top) where the third frees one leg.
 CUT_VECTORS = 3
-# The weakest cut minimises (contact weight across it) / (smaller side's volume)^CUT_SIZE_EXPONENT: 2/3 makes the
-# score scale-free (an area against an area).
-CUT_SIZE_EXPONENT = 2 / 3
+# The weakest cut minimises (contact weight across it) / (smaller side's volume)^CUT_SIZE_EXPONENT. 2/3 (an area
+# against an area) prefers halving a compact group to chipping it; the physics' labellings with K groups are mostly
+# a few large fragments and chips, and chips cost a grouping far less ARI. Neural with the contract on 120
+# validation cells (10 shapes x 4 tessellations), plausibility / coverage: 0 -> 0.645 / 0.559, 0.2 -> 0.651 / 0.561,
+# 1/3 -> 0.654 / 0.562, 0.5 -> 0.635 / 0.545, 2/3 -> 0.548 / 0.466 (without the contract: 0.647 / 0.572). A table's
+# leg (a thin joint freeing a long part) still beats a chip of its top.
+CUT_SIZE_EXPONENT = 1 / 3
 # A slot of the network's distribution tells a group's pieces apart when its probability spans at least this much
 # across the group; the sweep cuts then run along those slots instead of the eigenvectors.
 SLOT_SPREAD = 0.5
@@ -432,8 +434,7 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
     that tell the group's pieces apart (`probabilities` (len(members), K) of its pieces, a slot spanning at least
     SLOT_SPREAD), else the group's smallest generalised eigenvectors of L u = lambda V u (L the contact-weight
     Laplacian, V the piece volumes). The weakest is the one with the least contact weight across it per (smaller
-    side's volume)^(2/3), a cross-section against the size of what it frees: a leg's thin joint beats halving the
-    top, and halving a cube beats chipping a corner."""
+    side's volume)^CUT_SIZE_EXPONENT: a thin joint freeing a large part (a leg) first, else a chip."""
     n = len(members)
     local = np.full(len(volumes), -1)
     local[members] = np.arange(n)
