@@ -9,7 +9,9 @@ torch held to one thread, median of several runs:
 - sample + post:   one seed's draws, smoothing and group-count contract at K = 8 (usdfrac.cluster.neural_groupings)
                    on the shipped model's probabilities for that cloud
 - total:           all of it, for the shipped configuration and for the paper's reference default (random weights,
-                   the same features and post-processing), and the ratio reference / shipped.
+                   the same features and post-processing), and the ratio reference / shipped
+- before:          the same step as it was before the group-count contract (the previous eigensolver, the draws
+                   without the contract: usdfrac.cluster.neural_seeds), and the ratio before / now.
 
 Peak memory (max RSS) is measured in a fresh subprocess per configuration, so one configuration's peak does not hide
 the other's.
@@ -39,7 +41,7 @@ from scipy.sparse.linalg import eigsh  # noqa: E402
 
 from usdfrac import features as F  # noqa: E402
 from usdfrac import model as M  # noqa: E402
-from usdfrac.cluster import neural_groupings  # noqa: E402
+from usdfrac.cluster import neural_groupings, neural_seeds  # noqa: E402
 
 SIZES = (100, 500, 1000, 2000)
 GROUPS = 8
@@ -116,6 +118,7 @@ def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repe
     with torch.no_grad():
         out["forward"] = median_seconds(lambda: net(feats, torch.tensor([GROUPS]), levels), repeats)
     out["sample"] = median_seconds(lambda: neural_groupings(probabilities.numpy(), contacts, volume, [0]), repeats)
+    out["sample before"] = median_seconds(lambda: neural_seeds(probabilities.numpy(), contacts, [0]), repeats)
     return out
 
 
@@ -145,15 +148,20 @@ def main() -> None:
           f"{params['shipped'] / 1e6:.2f}M params, reference {cfgs['reference'][0].widths} "
           f"{params['reference'] / 1e6:.2f}M params")
     print(f"{'N':>5} | {'features ms (previous solver)':>29} | {'nbhd ms':>7} | {'forward ms':>10} | "
-          f"{'sample+post ms':>14} | {'total ms':>8} | {'reference total ms':>18} | ref/shipped")
+          f"{'sample+post ms':>14} | {'total ms':>8} | {'reference total ms':>18} | ref/shipped | "
+          "before ms (before/now)")
     for n in [int(s) for s in args.sizes.split(",")]:
         features, previous = time_features(n, args.repeats, cfgs["shipped"][0].features)
         s, r = (time_config(*cfgs[k], n, args.repeats) for k in ("shipped", "reference"))
-        total = {k: features + sum(t.values()) for k, t in (("shipped", s), ("reference", r))}
+        total = {k: features + t["neighbourhoods"] + t["forward"] + t["sample"]
+                 for k, t in (("shipped", s), ("reference", r))}
+        before = previous + s["neighbourhoods"] + s["forward"] + s["sample before"]
         cell = f"{features * 1e3:6.1f} ({previous * 1e3:6.1f}, {previous / features:4.1f}x)"
         print(f"{n:>5} | {cell:>29} | {s['neighbourhoods'] * 1e3:7.1f} | {s['forward'] * 1e3:10.1f} | "
               f"{s['sample'] * 1e3:14.1f} | {total['shipped'] * 1e3:8.1f} | {total['reference'] * 1e3:18.1f} | "
-              f"{total['reference'] / total['shipped']:6.2f}x", flush=True)
+              f"{total['reference'] / total['shipped']:10.2f}x | "
+              f"{before * 1e3:7.1f} ({before / total['shipped']:4.2f}x)",
+              flush=True)
     mem = {k: peak_memory_mib(k) for k in cfgs}
     print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']['peak_mib']:.0f} MiB "
           f"(+{mem['shipped']['above_imports_mib']:.0f} over the imports), reference {mem['reference']['peak_mib']:.0f} "

@@ -427,8 +427,8 @@ SLOT_SPREAD = 0.5
 
 def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
                 min_volume: float, *, probabilities: np.ndarray | None = None) -> np.ndarray | None:
-    """(len(members),) bool, the side of the weakest cut of the group `members` (a connected set of pieces), or
-    None when no sweep cut leaves both sides at least `min_volume`.
+    """(len(members),) bool, the smaller side of the weakest cut of the group `members` (a connected set of
+    pieces), connected, or None when no sweep cut leaves both sides at least `min_volume`.
 
     Candidates are sweep cuts: pieces ordered by a vector, every prefix a side. The vectors are the network's slots
     that tell the group's pieces apart (`probabilities` (len(members), K) of its pieces, a slot spanning at least
@@ -453,7 +453,7 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
         mass = np.maximum(volume / volume.mean(), 1e-9)
         # a sweep order needs no more than 1e-4 (ARPACK's residual tolerance): 2-3x fewer iterations
         vectors = smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n), tol=1e-4)[:, 1:]
-    best, best_score = None, np.inf
+    candidates = []  # (score, side) of each vector's best sweep cut
     for vector in vectors.T:
         order = np.argsort(vector, kind="stable")
         position = np.empty(n, dtype=np.int64)
@@ -465,13 +465,23 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
         smaller = np.minimum(first, volume.sum() - first)
         score = np.where(smaller >= min_volume, crossing / np.maximum(smaller, 1e-300) ** CUT_SIZE_EXPONENT, np.inf)
         p = int(np.argmin(score))
-        if score[p] < best_score:
-            best, best_score = order[:p + 1], score[p]
-    if best is None:
-        return None
-    side = np.zeros(n, dtype=bool)
-    side[best] = True
-    return side
+        if np.isfinite(score[p]):
+            side = np.zeros(n, dtype=bool)
+            side[order[:p + 1]] = True
+            candidates.append((float(score[p]), len(candidates), side if first[p] <= smaller[p] else ~side))
+    # The smaller side may fall apart (a vector's extremes can lie in several places): keep its largest connected
+    # part, if that is still at least the minimum size, so that the cut makes one more group rather than crumbs
+    # that merge back. Failing that, the whole side: the caller's clean-up sorts its parts out.
+    candidates.sort(key=lambda c: c[:2])
+    for _, _, side in candidates:
+        same = side[i] & side[j]
+        _, part = connected_components(sp.coo_matrix((np.ones(same.sum()), (i[same], j[same])), shape=(n, n)),
+                                       directed=False)
+        part_volume = np.bincount(part[side], weights=volume[side])
+        largest = int(np.argmax(part_volume))
+        if part_volume[largest] >= min_volume:
+            return side & (part == largest)
+    return candidates[0][2] if candidates else None
 
 
 # ------------------------------------------------------------------------------------------------ entry points
