@@ -200,8 +200,8 @@ def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: i
 # A draw that leaves the object whole (one group when K >= 2 was asked for) is no fracture at all: with one shared
 # uniform, the u at which every piece leans the same way give that. Such draws are repeated from the seed's own
 # stream (at most this many times): on 40 validation clouds that raised plausibility from 0.594 to 0.619 ARI at the
-# same coverage. Asking for exactly K groups instead was worse: coverage fell from 0.57 to 0.49 and diversity from
-# 0.43 to 0.31, at 8x the cost.
+# same coverage. Drawing again until exactly K groups came out was worse (coverage fell from 0.57 to 0.49,
+# diversity from 0.43 to 0.31, at 8x the cost); `hold_group_count` reaches K by merges and cuts instead.
 DRAWS_PER_SEED = 16
 
 
