@@ -370,20 +370,45 @@ def merge_small_groups(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray
         labels, merged, stuck = joined, merged + 1, set()
 
 
+# How merges bring the count down to K: "strongest" joins the two touching groups with the strongest joint (the most
+# contact weight per (smaller group's volume)^CUT_SIZE_EXPONENT: the opposite of the weakest cut), "smallest" the
+# smallest group into the neighbour it shares the most contact with.
+MERGE_RULE = "smallest"
+
+
 def merge_to_count(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
                    group_count: int) -> np.ndarray:
-    """While more than `group_count` groups remain, the smallest one that touches another joins the neighbour it
-    shares the most weight with."""
+    """While more than `group_count` groups remain and two of them touch, merge (MERGE_RULE)."""
     while labels.max() + 1 > group_count:
-        volume = np.bincount(labels, weights=volumes)
-        for group in np.argsort(volume, kind="stable"):
-            joined = _merge_into_neighbour(int(group), labels, pairs, weight)
-            if joined is not None:
-                labels = joined
-                break
-        else:  # no group touches another: separate parts
+        if MERGE_RULE == "strongest":
+            joined = _merge_strongest_joint(labels, pairs, weight, volumes)
+        else:
+            volume = np.bincount(labels, weights=volumes)
+            joined = next((j for g in np.argsort(volume, kind="stable")
+                           if (j := _merge_into_neighbour(int(g), labels, pairs, weight)) is not None), None)
+        if joined is None:  # no group touches another: separate parts
             return labels
+        labels = joined
     return labels
+
+
+def _merge_strongest_joint(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
+                           volumes: np.ndarray) -> np.ndarray | None:
+    a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    cross = a != b
+    if not cross.any():
+        return None
+    count = labels.max() + 1
+    key, inverse = np.unique(np.minimum(a[cross], b[cross]) * count + np.maximum(a[cross], b[cross]),
+                             return_inverse=True)
+    shared = np.bincount(inverse.ravel(), weights=weight[cross])
+    volume = np.bincount(labels, weights=volumes)
+    first, second = np.divmod(key, count)
+    strength = shared / np.maximum(np.minimum(volume[first], volume[second]), 1e-300) ** CUT_SIZE_EXPONENT
+    best = int(np.argmax(strength))
+    keep, gone = (first[best], second[best]) if volume[first[best]] >= volume[second[best]] else \
+        (second[best], first[best])
+    return renumber(np.where(labels == gone, keep, labels))
 
 
 def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,

@@ -72,3 +72,11 @@ def test_splits_are_by_shape():
 def test_two_jobs_give_the_same_files_as_one(tmp_path, tiny_config, tiny_dataset):
     D.generate(tmp_path / "two", 2, config=tiny_config, jobs=2)
     assert _tree(tmp_path / "two") == _tree(tiny_dataset)
+
+
+def test_a_split_alone_gives_the_same_files_as_a_full_run(tmp_path, tiny_config, tiny_dataset):
+    out = tmp_path / "held-out"
+    assert D.generate(out, 2, config=tiny_config, split="test") == 0  # the two tiny shapes are members 0: train
+    assert not list((out / "examples").iterdir())
+    assert D.generate(out, 2, config=tiny_config, split="train") == 2
+    assert _tree(out) == _tree(tiny_dataset)

@@ -52,8 +52,10 @@ def main(verbose: int) -> None:
               help="Comma-separated shape families.")
 @click.option("--mesh", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all 'test').")
+@click.option("--split", "only_split", type=click.Choice(["train", "val", "test"]), default=None,
+              help="Make only the shapes of this split (the same files a full run makes for them).")
 def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str,
-             meshes: tuple[str, ...]) -> None:
+             meshes: tuple[str, ...], only_split: str | None) -> None:
     """Generate (or resume) a dataset: shapes -> fracture modes -> impacts -> labelled Voronoi pieces.
 
     A killed run continues where it stopped when started again with the same options.
@@ -69,7 +71,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
                    err=True)
 
     try:
-        made = generate(out, shapes, config=config, jobs=jobs, progress=progress)
+        made = generate(out, shapes, config=config, jobs=jobs, progress=progress, split=only_split)
     except (DatasetError, KeyError, ValueError) as error:
         click.echo(f"error: {error}", err=True)
         sys.exit(1)

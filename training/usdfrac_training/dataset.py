@@ -297,9 +297,10 @@ def _done(out: Path, index: int, config: GeneratorConfig) -> bool:
 
 
 def generate(out: str | Path, shapes: int, *, config: GeneratorConfig = GeneratorConfig(), jobs: int = 1,
-             progress: Callable[[int, int, dict], None] | None = None) -> int:
+             progress: Callable[[int, int, dict], None] | None = None, split: str | None = None) -> int:
     """Generate (or resume) `shapes` shapes (every mesh of `config.meshes` when given) into `out`; returns how
-    many shapes were made in this call.
+    many shapes were made in this call. With `split`, only the shapes of that split (their files are the same as
+    in a full run: a held-out set without the training shapes).
 
     progress(done, total, summary) is called after each shape.
     """
@@ -321,7 +322,9 @@ def generate(out: str | Path, shapes: int, *, config: GeneratorConfig = Generato
                                f"use a new folder (found {found}, wanted {wanted})")
     else:
         _write_json(manifest, wanted)
-    pending = [i for i in range(shapes) if not _done(out, i, config)]
+    wanted_shapes = [i for i in range(shapes) if split is None or plan(i, config).split == split]
+    pending = [i for i in wanted_shapes if not _done(out, i, config)]
+    shapes = len(wanted_shapes)
     done = shapes - len(pending)
     log.info("%d of %d shapes already done, %d to make", done, shapes, len(pending))
     if jobs <= 1:
