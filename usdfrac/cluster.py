@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -31,7 +31,9 @@ from scipy.spatial import cKDTree
 
 from .features import smallest_eigenvectors
 from .fracture import Contacts, Fracture
-from .modes import PieceGraphModes
+
+if TYPE_CHECKING:
+    from .modes import PieceGraphModes
 
 log = logging.getLogger(__name__)
 
@@ -255,6 +257,8 @@ def modes_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
 
 def piece_graph_modes(fracture: Fracture) -> PieceGraphModes:
     """The (lazily computed) fracture modes of a fracture's piece contact graph."""
+    from .modes import PieceGraphModes  # scipy.optimize only when `modes` is used
+
     centroids, volumes = _piece_arrays(fracture)
     return PieceGraphModes(volumes, fracture.contacts.pairs.reshape(-1, 2), np.asarray(fracture.contacts.area),
                            centroids)
