@@ -562,9 +562,3 @@ def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: S
     groupings = cluster_groupings(fracture, group_count, method=method, seeds=seeds,
                                   min_fragment_size=min_fragment_size, threads=threads, model=model)
     return {seed: grouping.labels for seed, grouping in groupings.items()}
-
-
-def cluster_labels(fracture: Fracture, group_count: int, *, method: str, seed: int,
-                   min_fragment_size: float = MIN_FRAGMENT_SIZE) -> np.ndarray:
-    """Post-processed labels (n,) for one seed."""
-    return cluster_seeds(fracture, group_count, method=method, seeds=[seed], min_fragment_size=min_fragment_size)[seed]
