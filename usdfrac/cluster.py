@@ -1,24 +1,39 @@
-"""Cluster: fine pieces -> per-seed group labels, post-processed as in the paper.
+"""Cluster: fine pieces -> per-seed group labels, post-processed as in the paper, then held to the group count.
 
-Methods are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend:
-- `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i].
+Methods give raw labels per seed:
+- `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i] (see below).
+- `modes`:   fracture modes on the piece contact graph (usdfrac.modes, not learned): the atoms of the shortest
+             prefix of modes giving at least 2K of them, merged at random, an adjacent pair drawn by contact area.
 - `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
-Every method's labels then go through `split_disconnected` (a group's pieces that do not touch
-through the contact graph become separate groups), so every group is one connected fragment.
-Labels are renumbered by first piece, so equal partitions give equal arrays.
+The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
+
+Every method's labels then go through `hold_group_count`, the group-count contract: groups are split into connected
+ones (`split_disconnected`); groups under the minimum fragment size join the neighbour they share the most contact
+with; while more than K groups remain, the two with the strongest joint are joined; while fewer remain, the
+largest group that can be cut is cut along its weakest cut on the contact graph. So every seed gets exactly K
+connected groups unless the contact graph does not allow it (fewer pieces, more separate parts than K, or no cut
+leaving both sides above the minimum size); `Grouping.shortfall` then says why. For `neural` the contact areas are
+weighted by how alike the network's distributions of the two pieces are, so merges and cuts follow its
+probabilities. Labels are renumbered by first piece, so equal partitions give equal arrays.
 """
 from __future__ import annotations
 
 import logging
-from typing import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .features import smallest_eigenvectors
 from .fracture import Contacts, Fracture
+
+if TYPE_CHECKING:
+    from .modes import PieceGraphModes
 
 log = logging.getLogger(__name__)
 
@@ -135,15 +150,22 @@ def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int =
     return group_probabilities(fracture, group_count, threads=threads, model=model)
 
 
-def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOTHING_PASSES) -> np.ndarray:
-    """Each pass, every piece takes the label it shares most contact area with, its own label
-    counting half its total contact area (a majority vote on the contact graph, weighted by area)."""
-    n = len(labels)
+def smoothing_weights(contacts: Contacts, n: int) -> sp.csr_matrix:
+    """(n, n) the votes of `smooth_labels`: contact areas, and half its total contact area on each piece's own."""
     pairs, area = contacts.pairs.reshape(-1, 2), contacts.area
     rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
     cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
     own = 0.5 * np.bincount(pairs.ravel(), weights=np.tile(area, 2), minlength=n)
-    weights = coo_matrix((np.concatenate([area, area, own]), (rows, cols)), shape=(n, n)).tocsr()
+    return coo_matrix((np.concatenate([area, area, own]), (rows, cols)), shape=(n, n)).tocsr()
+
+
+def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOTHING_PASSES,
+                  weights: sp.csr_matrix | None = None) -> np.ndarray:
+    """Each pass, every piece takes the label it shares most contact area with, its own label
+    counting half its total contact area (a majority vote on the contact graph, weighted by area).
+    `weights`: smoothing_weights(contacts, n), when already made."""
+    n = len(labels)
+    weights = smoothing_weights(contacts, n) if weights is None else weights
     for _ in range(passes):
         one_hot = coo_matrix((np.ones(n), (np.arange(n), labels)), shape=(n, labels.max() + 1)).tocsr()
         votes = (weights @ one_hot).toarray()
@@ -171,54 +193,372 @@ def sample_labels(probabilities: np.ndarray, *, seed: int | np.random.Generator)
     return np.minimum((cumulative < u * cumulative[:, -1:]).sum(axis=1), probabilities.shape[1] - 1)
 
 
-def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *,
-                       seed: int | np.random.Generator) -> np.ndarray:
+def draw_neural_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int | np.random.Generator,
+                       weights: sp.csr_matrix | None = None) -> np.ndarray:
     """One draw's labels (n,) from the model's probabilities: the coupled draws, then the smoothing passes."""
-    return smooth_labels(sample_labels(probabilities, seed=seed), contacts)
+    return smooth_labels(sample_labels(probabilities, seed=seed), contacts, weights=weights)
 
 
 # A draw that leaves the object whole (one group when K >= 2 was asked for) is no fracture at all: with one shared
 # uniform, the u at which every piece leans the same way give that. Such draws are repeated from the seed's own
 # stream (at most this many times): on 40 validation clouds that raised plausibility from 0.594 to 0.619 ARI at the
-# same coverage. Asking for exactly K groups instead was worse: coverage fell from 0.57 to 0.49 and diversity from
-# 0.43 to 0.31, at 8x the cost.
+# same coverage. Drawing again until exactly K groups came out was worse (coverage fell from 0.57 to 0.49,
+# diversity from 0.43 to 0.31, at 8x the cost); `hold_group_count` reaches K by merges and cuts instead.
 DRAWS_PER_SEED = 16
 
 
-def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int) -> np.ndarray:
-    """One seed's post-processed labels (n,): draws from `seed`'s stream until one breaks the object."""
+def neural_seed_labels(probabilities: np.ndarray, contacts: Contacts, *, seed: int,
+                       weights: sp.csr_matrix | None = None) -> np.ndarray:
+    """One seed's labels (n,): draws from `seed`'s stream until one breaks the object, split into connected groups."""
     stream = np.random.default_rng(seed)
+    weights = smoothing_weights(contacts, len(probabilities)) if weights is None else weights
     for _ in range(DRAWS_PER_SEED):
-        labels = split_disconnected(draw_neural_labels(probabilities, contacts, seed=stream), contacts)
+        labels = split_disconnected(draw_neural_labels(probabilities, contacts, seed=stream, weights=weights),
+                                    contacts)
         if labels.max() > 0 or probabilities.shape[1] < 2:
             break
     return labels
 
 
 def neural_seeds(probabilities: np.ndarray, contacts: Contacts, seeds: Sequence[int]) -> dict[int, np.ndarray]:
-    """Post-processed labels per seed from the model's probabilities: draws, smoothing, split."""
-    return {seed: neural_seed_labels(probabilities, contacts, seed=seed) for seed in seeds}
+    """Labels per seed from the model's probabilities (draws, smoothing, split), before `hold_group_count`."""
+    weights = smoothing_weights(contacts, len(probabilities))
+    return {seed: neural_seed_labels(probabilities, contacts, seed=seed, weights=weights) for seed in seeds}
 
 
-METHODS: dict[str, Callable[..., np.ndarray]] = {
-    "voronoi": voronoi_labels,
-    "kmeans": kmeans_labels,
+# How much an edge between pieces the network gives disjoint distributions still weighs, against one between pieces
+# with the same distribution: merges and cuts prefer the boundaries the network draws, yet a large contact the
+# network is sure about still outweighs a thin one.
+AFFINITY_FLOOR = 0.05
+
+
+def probability_affinity(probabilities: np.ndarray, contacts: Contacts) -> np.ndarray:
+    """(e,) in [FLOOR, 1] per contact: the Bhattacharyya coefficient sum_k sqrt(P[i, k] P[j, k]) of its two pieces'
+    distributions (1 when alike, 0 when disjoint), lifted to the floor."""
+    pairs = contacts.pairs.reshape(-1, 2)
+    root = np.sqrt(np.clip(probabilities, 0.0, None))
+    overlap = np.clip(np.einsum("ek,ek->e", root[pairs[:, 0]], root[pairs[:, 1]]), 0.0, 1.0)
+    return AFFINITY_FLOOR + (1.0 - AFFINITY_FLOOR) * overlap
+
+
+# ------------------------------------------------------------------------------------------------ modes
+
+
+def modes_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
+                graph: PieceGraphModes | None = None) -> dict[int, np.ndarray]:
+    """Per seed: the atoms of the shortest prefix of fracture modes with at least 2K atoms, merged at random down to
+    K (`random_merges`). `graph` reuses modes already computed for this fracture (they do not depend on K)."""
+    if graph is None:
+        graph = piece_graph_modes(fracture)
+    atoms = graph.prefix_atoms(2 * group_count)
+    return {seed: random_merges(atoms, fracture.contacts, group_count, rng=np.random.default_rng(seed))
+            for seed in seeds}
+
+
+def piece_graph_modes(fracture: Fracture) -> PieceGraphModes:
+    """The (lazily computed) fracture modes of a fracture's piece contact graph."""
+    from .modes import PieceGraphModes  # scipy.optimize only when `modes` is used
+
+    centroids, volumes = _piece_arrays(fracture)
+    return PieceGraphModes(volumes, fracture.contacts.pairs.reshape(-1, 2), np.asarray(fracture.contacts.area),
+                           centroids)
+
+
+def random_merges(labels: np.ndarray, contacts: Contacts, group_count: int, *,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Merge adjacent groups, a pair drawn with probability proportional to the contact area between them, until
+    `group_count` remain or no two groups touch."""
+    labels = renumber(labels)
+    pairs, area = contacts.pairs.reshape(-1, 2), contacts.area
+    while labels.max() + 1 > group_count:
+        a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+        cross = a != b
+        if not cross.any():
+            break
+        count = labels.max() + 1
+        key, inverse = np.unique(np.minimum(a[cross], b[cross]) * count + np.maximum(a[cross], b[cross]),
+                                 return_inverse=True)
+        shared = np.bincount(inverse.ravel(), weights=area[cross])
+        keep, gone = divmod(int(key[rng.choice(len(key), p=shared / shared.sum() if shared.sum() > 0 else None)]),
+                            count)
+        labels = renumber(np.where(labels == gone, keep, labels))
+    return labels
+
+
+# ------------------------------------------------------------------------------------------------ the contract
+
+
+@dataclass(frozen=True)
+class Grouping:
+    """One seed's result: labels (n,) int, groups numbered by first piece; merged_groups: groups under the minimum
+    fragment size merged into a neighbour; shortfall: why the group count differs from the one asked ("" if not)."""
+
+    labels: np.ndarray
+    merged_groups: int = 0
+    shortfall: str = ""
+
+    @property
+    def groups(self) -> int:
+        return int(self.labels.max()) + 1 if len(self.labels) else 0
+
+
+def hold_group_count(labels: np.ndarray, contacts: Contacts, volumes: np.ndarray, group_count: int, *,
+                     min_volume: float = 0.0, weight: np.ndarray | None = None,
+                     probabilities: np.ndarray | None = None) -> Grouping:
+    """Connected groups, none under `min_volume` where a neighbour can take it, exactly `group_count` of them
+    where the contact graph allows it. Merges go to the neighbour sharing the most contact `weight` (e,) (default:
+    the contact areas); cuts follow the weakest cut of the largest group that can be cut with both sides at least
+    `min_volume`, along the network's own group slots where its `probabilities` (n, K) tell the group's pieces
+    apart (`weakest_cut`)."""
+    pairs = contacts.pairs.reshape(-1, 2)
+    weight = np.asarray(contacts.area, dtype=np.float64) if weight is None else weight
+    labels, merged = merge_small_groups(split_disconnected(labels, contacts), pairs, weight, volumes, min_volume)
+    uncuttable: set[bytes] = set()
+    while True:
+        labels = merge_to_count(labels, pairs, weight, volumes, group_count)
+        count = labels.max() + 1
+        if count >= group_count:
+            break
+        cut = cut_largest_group(labels, pairs, weight, volumes, min_volume, uncuttable, probabilities)
+        if cut is None:
+            break
+        # A side of the cut may fall apart into pieces that do not touch; those under the size join a neighbour.
+        labels, _ = merge_small_groups(split_disconnected(cut, contacts), pairs, weight, volumes, min_volume)
+    return Grouping(labels, merged, _shortfall(labels, contacts, group_count))
+
+
+def _shortfall(labels: np.ndarray, contacts: Contacts, group_count: int) -> str:
+    return group_count_shortfall(group_count, int(labels.max()) + 1, len(labels))
+
+
+def group_count_shortfall(asked: int, given: int, pieces: int) -> str:
+    """Why the contract gave `given` groups of `pieces` pieces where `asked` were asked for ("" when equal). More
+    groups remain only when no two touch (each is a separate part); fewer, when no group had a cut left."""
+    if given == asked:
+        return ""
+    if given > asked:
+        return f"the pieces form {given} separate parts that share no contact"
+    if pieces < asked:
+        return f"there are only {pieces} pieces"
+    return "no group can be cut into connected parts that are each at least the minimum fragment size"
+
+
+def _merge_into_neighbour(group: int, labels: np.ndarray, pairs: np.ndarray,
+                          weight: np.ndarray) -> np.ndarray | None:
+    """Labels with `group` joined to the group it shares the most contact weight with; None if it touches none."""
+    a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    inside_a = a == group
+    touching = inside_a != (b == group)
+    if not touching.any():
+        return None
+    other = np.where(inside_a[touching], b[touching], a[touching])
+    shared = np.bincount(other, weights=weight[touching], minlength=labels.max() + 1)
+    shared[group] = -np.inf
+    return renumber(np.where(labels == group, int(np.argmax(shared)), labels))
+
+
+def merge_small_groups(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                       min_volume: float) -> tuple[np.ndarray, int]:
+    """Groups under `min_volume`, smallest first, join the neighbour they share the most weight with (a group that
+    touches none stays). Returns (labels, how many groups were merged)."""
+    merged, stuck = 0, set()
+    while True:
+        volume = np.bincount(labels, weights=volumes)
+        small = [g for g in np.argsort(volume, kind="stable") if volume[g] < min_volume and g not in stuck]
+        if not small or len(volume) == 1:
+            return labels, merged
+        joined = _merge_into_neighbour(int(small[0]), labels, pairs, weight)
+        if joined is None:
+            stuck.add(int(small[0]))  # group numbers stay valid: nothing was renumbered
+            continue
+        labels, merged, stuck = joined, merged + 1, set()
+
+
+def merge_to_count(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                   group_count: int) -> np.ndarray:
+    """While more than `group_count` groups remain and two of them touch, join the two with the strongest joint:
+    the most contact weight per (smaller group's volume)^CUT_SIZE_EXPONENT, the opposite of the weakest cut.
+    Joining the smallest group to its most-touching neighbour instead glued a table's legs back to its top (the
+    sample table at K = 5 passed for 0.23 of seeds over 3 tessellations, against 0.33) and scored 0.645 / 0.555
+    against 0.649 / 0.563 (plausibility / coverage, neural, 120 validation cells)."""
+    while labels.max() + 1 > group_count:
+        joined = _merge_strongest_joint(labels, pairs, weight, volumes)
+        if joined is None:  # no group touches another: separate parts
+            return labels
+        labels = joined
+    return labels
+
+
+def _merge_strongest_joint(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
+                           volumes: np.ndarray) -> np.ndarray | None:
+    """Labels with the two touching groups of the strongest joint joined (into the larger); None if none touch."""
+    a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    cross = a != b
+    if not cross.any():
+        return None
+    count = labels.max() + 1
+    key, inverse = np.unique(np.minimum(a[cross], b[cross]) * count + np.maximum(a[cross], b[cross]),
+                             return_inverse=True)
+    shared = np.bincount(inverse.ravel(), weights=weight[cross])
+    volume = np.bincount(labels, weights=volumes)
+    first, second = np.divmod(key, count)
+    strength = shared / np.maximum(np.minimum(volume[first], volume[second]), 1e-300) ** CUT_SIZE_EXPONENT
+    best = int(np.argmax(strength))
+    keep, gone = (first[best], second[best]) if volume[first[best]] >= volume[second[best]] else \
+        (second[best], first[best])
+    return renumber(np.where(labels == gone, keep, labels))
+
+
+def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                      min_volume: float, uncuttable: set[bytes],
+                      probabilities: np.ndarray | None = None) -> np.ndarray | None:
+    """Labels with the largest group that has a cut (both sides at least `min_volume`) cut along its weakest one,
+    the cut side as a new group; None when no group can be cut. Groups whose members are in `uncuttable` (their
+    index bytes) are skipped, and the group cut is added to it, so a cut that the clean-up undoes is not retried."""
+    volume = np.bincount(labels, weights=volumes)
+    for group in np.argsort(-volume, kind="stable"):
+        if volume[group] < 2 * min_volume:
+            return None
+        members = np.flatnonzero(labels == group)
+        key = members.tobytes()
+        if len(members) < 2 or key in uncuttable:
+            continue
+        uncuttable.add(key)
+        side = weakest_cut(members, pairs, weight, volumes, min_volume,
+                           probabilities=None if probabilities is None else probabilities[members])
+        if side is not None:
+            out = labels.copy()
+            out[members[side]] = labels.max() + 1
+            return renumber(out)
+    return None
+
+
+# Sweep cuts along this many of the group's smallest Laplacian eigenvectors are compared: the first alone often
+# runs along the longest axis of a table (two legs and half the top) where the third frees one leg.
+CUT_VECTORS = 3
+# The weakest cut minimises (contact weight across it) / (smaller side's volume)^CUT_SIZE_EXPONENT. 2/3 (an area
+# against an area) prefers halving a compact group to chipping it; the physics' labellings with K groups are mostly
+# a few large fragments and chips, and chips cost a grouping far less ARI. Neural with the contract on 120
+# validation cells (10 shapes x 4 tessellations), plausibility / coverage: 0 -> 0.645 / 0.559, 0.2 -> 0.651 / 0.561,
+# 1/3 -> 0.654 / 0.562, 0.5 -> 0.635 / 0.545, 2/3 -> 0.548 / 0.466 (without the contract: 0.647 / 0.572). A table's
+# leg (a thin joint freeing a long part) still beats a chip of its top.
+CUT_SIZE_EXPONENT = 1 / 3
+# A slot of the network's distribution tells a group's pieces apart when its probability spans at least this much
+# across the group; the sweep cuts then run along those slots instead of the eigenvectors.
+SLOT_SPREAD = 0.5
+
+
+def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
+                min_volume: float, *, probabilities: np.ndarray | None = None) -> np.ndarray | None:
+    """(len(members),) bool, the smaller side of the weakest cut of the group `members` (a connected set of
+    pieces), connected, or None when no sweep cut leaves both sides at least `min_volume`.
+
+    Candidates are sweep cuts: pieces ordered by a vector, every prefix a side. The vectors are the network's slots
+    that tell the group's pieces apart (`probabilities` (len(members), K) of its pieces, a slot spanning at least
+    SLOT_SPREAD), else the group's smallest generalised eigenvectors of L u = lambda V u (L the contact-weight
+    Laplacian, V the piece volumes). The weakest is the one with the least contact weight across it per (smaller
+    side's volume)^CUT_SIZE_EXPONENT: a thin joint freeing a large part (a leg) first, else a chip."""
+    n = len(members)
+    local = np.full(len(volumes), -1)
+    local[members] = np.arange(n)
+    inside = (local[pairs[:, 0]] >= 0) & (local[pairs[:, 1]] >= 0)
+    i, j, w = local[pairs[inside, 0]], local[pairs[inside, 1]], weight[inside]
+    volume = volumes[members]
+    vectors = None
+    if probabilities is not None:
+        telling = np.ptp(probabilities, axis=0) >= SLOT_SPREAD
+        vectors = probabilities[:, telling] if telling.any() else None
+    if vectors is None and n == 2:
+        vectors = np.array([[0.0], [1.0]])
+    elif vectors is None:
+        lap = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+        lap = lap + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))
+        mass = np.maximum(volume / volume.mean(), 1e-9)
+        # a sweep order needs no more than 1e-4 (ARPACK's residual tolerance): 2-3x fewer iterations
+        vectors = smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n), tol=1e-4)[:, 1:]
+    candidates = []  # (score, side) of each vector's best sweep cut
+    for vector in vectors.T:
+        order = np.argsort(vector, kind="stable")
+        position = np.empty(n, dtype=np.int64)
+        position[order] = np.arange(n)
+        lo, hi = np.minimum(position[i], position[j]), np.maximum(position[i], position[j])
+        # the prefix of the first p pieces (p = 1 .. n-1) is crossed by every edge with lo < p <= hi
+        crossing = np.cumsum(np.bincount(lo + 1, w, n + 1) - np.bincount(hi + 1, w, n + 1))[1:n]
+        first = np.cumsum(volume[order])[:-1]
+        smaller = np.minimum(first, volume.sum() - first)
+        score = np.where(smaller >= min_volume, crossing / np.maximum(smaller, 1e-300) ** CUT_SIZE_EXPONENT, np.inf)
+        p = int(np.argmin(score))
+        if np.isfinite(score[p]):
+            side = np.zeros(n, dtype=bool)
+            side[order[:p + 1]] = True
+            candidates.append((float(score[p]), len(candidates), side if first[p] <= smaller[p] else ~side))
+    # The smaller side may fall apart (a vector's extremes can lie in several places): keep its largest connected
+    # part, if that is still at least the minimum size, so that the cut makes one more group rather than crumbs
+    # that merge back. Failing that, the whole side: the caller's clean-up sorts its parts out.
+    candidates.sort(key=lambda c: c[:2])
+    for _, _, side in candidates:
+        same = side[i] & side[j]
+        _, part = connected_components(sp.coo_matrix((np.ones(same.sum()), (i[same], j[same])), shape=(n, n)),
+                                       directed=False)
+        part_volume = np.bincount(part[side], weights=volume[side])
+        largest = int(np.argmax(part_volume))
+        if part_volume[largest] >= min_volume:
+            return side & (part == largest)
+    return candidates[0][2] if candidates else None
+
+
+# ------------------------------------------------------------------------------------------------ entry points
+
+
+def _each_seed(labels_of: Callable[..., np.ndarray]) -> Callable[..., dict[int, np.ndarray]]:
+    """A method drawing one seed at a time -> one taking all seeds."""
+    return lambda fracture, group_count, seeds: {seed: labels_of(fracture, group_count, seed=seed) for seed in seeds}
+
+
+# name -> (fracture, K, seeds) -> raw labels per seed; `neural` is handled by cluster_groupings (it needs a model)
+METHODS: dict[str, Callable[..., dict[int, np.ndarray]]] = {
+    "voronoi": _each_seed(voronoi_labels),
+    "kmeans": _each_seed(kmeans_labels),
+    "modes": modes_seeds,
 }
+MIN_FRAGMENT_SIZE = 0.005  # the fallback of usdfrac:minFragmentSize: a fraction of the object's volume
+
+
+def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
+                      min_fragment_size: float = MIN_FRAGMENT_SIZE, threads: int = 1, model=None,
+                      mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
+    """Every seed's groups under the group-count contract (`hold_group_count`); the neural model (`model`, default
+    the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
+    modes across calls for `modes`."""
+    _, volumes = _piece_arrays(fracture)
+    if method == "neural":
+        probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
+        return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
+    if method == "modes":
+        raw = modes_seeds(fracture, group_count, seeds, graph=mode_graph)
+    elif method in METHODS:
+        raw = METHODS[method](fracture, group_count, seeds)
+    else:
+        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
+    min_volume = min_fragment_size * float(volumes.sum())
+    return {seed: hold_group_count(labels, fracture.contacts, volumes, group_count, min_volume=min_volume)
+            for seed, labels in raw.items()}
+
+
+def neural_groupings(probabilities: np.ndarray, contacts: Contacts, volumes: np.ndarray, seeds: Sequence[int], *,
+                     min_fragment_size: float = MIN_FRAGMENT_SIZE) -> dict[int, Grouping]:
+    """`neural`'s groups per seed from the model's (n, K) probabilities: the draws (`neural_seeds`), then the
+    group-count contract along the network's probabilities (usdfrac_training scores models so)."""
+    min_volume = min_fragment_size * float(np.sum(volumes))
+    weight = contacts.area * probability_affinity(probabilities, contacts)  # merges and cuts follow the network
+    return {seed: hold_group_count(labels, contacts, volumes, probabilities.shape[1], min_volume=min_volume,
+                                   weight=weight, probabilities=probabilities)
+            for seed, labels in neural_seeds(probabilities, contacts, seeds).items()}
 
 
 def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
-                  threads: int = 1, model=None) -> dict[int, np.ndarray]:
-    """Post-processed labels for every seed; the neural model (`model`, default the shipped one) runs once for
-    all seeds."""
-    if method == "neural":
-        probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
-        return neural_seeds(probabilities, fracture.contacts, seeds)
-    if method not in METHODS:
-        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
-    raw = {seed: METHODS[method](fracture, group_count, seed=seed) for seed in seeds}
-    return {seed: split_disconnected(labels, fracture.contacts) for seed, labels in raw.items()}
-
-
-def cluster_labels(fracture: Fracture, group_count: int, *, method: str, seed: int) -> np.ndarray:
-    """Post-processed labels (n,) for one seed."""
-    return cluster_seeds(fracture, group_count, method=method, seeds=[seed])[seed]
+                  min_fragment_size: float = MIN_FRAGMENT_SIZE, threads: int = 1, model=None) -> dict[int, np.ndarray]:
+    """Post-processed labels (n,) for every seed (see `cluster_groupings`)."""
+    groupings = cluster_groupings(fracture, group_count, method=method, seeds=seeds,
+                                  min_fragment_size=min_fragment_size, threads=threads, model=model)
+    return {seed: grouping.labels for seed, grouping in groupings.items()}

@@ -622,13 +622,14 @@ class Computed:
     fracture: object = None  # fracture.Fracture
     collections: dict = field(default_factory=dict)  # seed -> collection.GeometryCollection
     intact: object = None  # collection.IntactBody: the whole object's mass and compound collider
+    merged_groups: dict = field(default_factory=dict)  # seed -> groups the clustering merged for being too small
 
 
 def compute_prim(prim, info, dry_run: bool) -> Computed:
     """Extract, fracture, cluster and build the collections of one tagged prim (the worker entry:
     plain arrays in, plain arrays out, no USD). A dry run stops after extract. Never raises but
     InputError (unusable model weights: the whole run stops with exit code 2)."""
-    from .cluster import cluster_seeds
+    from .cluster import cluster_groupings, group_count_shortfall
     from .collection import build_collection, intact_body, piece_colliders
     from .extract import extract
     from .fracture import fracture, sample_sites
@@ -649,7 +650,9 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
         timings["fracture"] = clock.perf_counter() - started
         started = clock.perf_counter()
-        labels = cluster_seeds(pieces, params.group_count, method=params.clustering, seeds=params.seeds)
+        groupings = cluster_groupings(pieces, params.group_count, method=params.clustering, seeds=params.seeds,
+                                      min_fragment_size=params.min_fragment_size)
+        labels = {seed: grouping.labels for seed, grouping in groupings.items()}
         timings["cluster"] = clock.perf_counter() - started
         started = clock.perf_counter()
         colliders = piece_colliders(pieces)  # shared by every seed and the intact body
@@ -661,10 +664,17 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
                        for seed in params.seeds}
         for seed, collection in collections.items():
             check_fragments(collection, pieces, prim=prim.path, seed=seed)
+        short = {seed: len(c.groups) for seed, c in collections.items() if len(c.groups) != params.group_count}
+        if short:  # the contact graph did not allow exactly K (usdfrac.cluster.hold_group_count)
+            reason = group_count_shortfall(params.group_count, next(iter(short.values())), len(pieces.pieces))
+            got = ", ".join(f"seed_{seed} has {count}" for seed, count in short.items())
+            result.issues.append(Issue(WARNING, "group-count", prim.path,
+                                       f"asked for {params.group_count} groups, {got}: {reason}"))
         timings["collection"] = clock.perf_counter() - started
         result.pieces = len(pieces.pieces)
         result.status = "done"
-        return Computed(result, pieces, collections, intact_body(pieces, colliders, density=params.density, **units))
+        return Computed(result, pieces, collections, intact_body(pieces, colliders, density=params.density, **units),
+                        {seed: grouping.merged_groups for seed, grouping in groupings.items()})
     except PrimError as error:
         result.status = "failed"
         result.issues.append(error.issue)
@@ -709,7 +719,7 @@ def _author(plan: ScenePlan, prim, computed: Computed, settings: Settings) -> No
             for seed in params.seeds:
                 collection = computed.collections[seed]
                 variant = author.variant_name(seed)
-                result.dust[variant] = {"mergedGroups": collection.merged_groups,
+                result.dust[variant] = {"mergedGroups": computed.merged_groups[seed] + collection.merged_groups,
                                         "droppedBonds": collection.dropped_bonds}
                 author.write_payload(collection, computed.fracture, payloads[seed], params=params, info=plan.info,
                                      payload=author.PayloadInfo(keys[seed], seed, params.clustering, checksum,

@@ -52,8 +52,10 @@ def main(verbose: int) -> None:
               help="Comma-separated shape families.")
 @click.option("--mesh", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all 'test').")
+@click.option("--split", "only_split", type=click.Choice(["train", "val", "test"]), default=None,
+              help="Make only the shapes of this split (the same files a full run makes for them).")
 def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str,
-             meshes: tuple[str, ...]) -> None:
+             meshes: tuple[str, ...], only_split: str | None) -> None:
     """Generate (or resume) a dataset: shapes -> fracture modes -> impacts -> labelled Voronoi pieces.
 
     A killed run continues where it stopped when started again with the same options.
@@ -69,7 +71,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
                    err=True)
 
     try:
-        made = generate(out, shapes, config=config, jobs=jobs, progress=progress)
+        made = generate(out, shapes, config=config, jobs=jobs, progress=progress, split=only_split)
     except (DatasetError, KeyError, ValueError) as error:
         click.echo(f"error: {error}", err=True)
         sys.exit(1)
@@ -81,7 +83,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
               help="Dataset folder (from gen-data).")
 @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test", "all"]),
               help="Held-out split to score (by shape).")
-@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes-graph-random,oracle",
+@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes,oracle",
               show_default=True, help="Comma-separated methods (add 'neural' to score the shipped model).")
 @click.option("--samples", default=10, show_default=True, type=click.IntRange(min=2), help="Seeds per cell.")
 @click.option("--ks-per-example", default=3, show_default=True, type=click.IntRange(min=1),
@@ -104,7 +106,7 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
     from pathlib import Path
 
     from .dataset import iter_dataset
-    from .evaluate import ORACLE, evaluate, markdown_table, methods, summarise, summarise_weak_spots
+    from .evaluate import ORACLE, ci_table, evaluate, markdown_table, methods, summarise, summarise_weak_spots
 
     wanted = [n.strip() for n in names.split(",") if n.strip()]
     model = None
@@ -135,6 +137,8 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
     summary = summarise(cells)
     text = [f"Scored {len({c.shape_id for c in cells})} shapes, {summary['overall'][wanted[0]]['cells']} cells "
             f"(example x K), {samples} samples each, split '{split}', in {time.perf_counter() - start:.0f} s.", ""]
+    text += ["### overall, 95 % confidence intervals (bootstrap over shapes)", "",
+             ci_table(cells, baseline="modes" if "modes" in wanted else None), ""]
     for group in summary:
         text += [f"### {group}", "", markdown_table(summary, group), ""]
     if result.weak_spots:
