@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1  # bump when the layout or the record changes
 SITE_SEED = 0  # the fine tessellation is fixed per prim content; seeds vary the grouping
-DEPENDENCIES = ("usd-core", "manifold3d", "numpy", "scipy", "torch")
+DEPENDENCIES = ("usd-core", "manifold3d", "libigl", "numpy", "scipy", "torch")
 
 
 def default_cache_dir() -> Path:
