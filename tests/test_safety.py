@@ -268,6 +268,23 @@ def test_workers_die_with_their_parent(tmp_path, slow_scene):
     assert ({p: p.stat().st_mtime for p in payloads.iterdir()} if payloads.exists() else {}) == written
 
 
+def test_an_idle_worker_that_died_does_not_fail_the_next_task():
+    """A worker killed between tasks costs nothing: the next task goes to a new worker, and each finished task
+    is handed out once."""
+    pool = workers.WorkerPool(math.factorial, jobs=1, on_death=lambda task, how: ("died", how))
+    try:
+        first = pool.submit(3)
+        assert pool.next_done() is first and first.result() == 6
+        (idle,) = pool.idle
+        idle.process.kill()
+        idle.process.join(5)
+        second = pool.submit(4)
+        assert pool.next_done() is second and second.result() == 24
+        assert not pool.done and not pool.busy
+    finally:
+        pool.shutdown()
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_dead_worker_is_a_prim_error_in_a_written_report(tmp_path):
     scene = props_scene(tmp_path / "scene.usda", names=("A", "B"))

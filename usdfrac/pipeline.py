@@ -488,8 +488,9 @@ class Scheduler:
                 self.settings.say(f"fracturing {prim.path}")
                 _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run), self.settings)
             finish_scene(plan, self.settings)
-        for future in [future for future in self.futures if future.done()]:
-            self._collect(future)
+        if not self.own_pool:  # ours hands finished prims out through next_done only, each once
+            for future in [future for future in self.futures if future.done()]:
+                self._collect(future)
 
     def _submit(self, plan: ScenePlan, prim) -> None:
         if not self.own_pool:

@@ -202,16 +202,20 @@ class WorkerPool:
 
     def _dispatch(self) -> None:
         while self.pending and (self.idle or len(self.busy) < self.jobs):
-            if self.idle:
-                worker = self.idle.pop()
-            else:
+            fresh = not self.idle
+            if fresh:
                 with self.starting():
                     worker = _Worker(self.context, self.function, self.started)
+            else:
+                worker = self.idle.pop()
             future, task = self.pending.popleft()
             if worker.give(0, task):
                 self.busy[worker.connection] = (worker, future, task)
-            else:
+            elif fresh:  # a new worker that cannot even take its task: that death is the task's
                 self._died(worker, future, task)
+            else:  # an idle worker died between tasks: this task never ran, so a new worker takes it
+                worker.exit_status()
+                self.pending.appendleft((future, task))
 
     def _died(self, worker: _Worker, future: Future, task: tuple) -> None:
         how = worker.exit_status()
