@@ -13,7 +13,7 @@ import errno
 import hashlib
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
@@ -118,20 +118,11 @@ def snapshot_text(layer: Sdf.Layer, folder: Path) -> str:
 
 def write_snapshot(text: str, path: Path) -> Sdf.Layer:
     """Save a snapshot atomically and return it as a layer, freshly read from the file."""
-    atomic_write_text(text, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    files.write_atomically(path, text.encode())
     layer = Sdf.Layer.FindOrOpen(str(path))
     layer.Reload(force=True)  # a layer of that name loaded earlier in this process is replaced
     return layer
-
-
-def atomic_write_text(text: str, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
-        temporary.write_text(text)
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True)

@@ -24,14 +24,14 @@ import hashlib
 import json
 import logging
 import os
-import shutil
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import __version__, files
+from .report import sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -155,17 +155,9 @@ def verify(payload: Path, record: dict) -> bool:
     try:
         if payload.stat().st_size != record.get("size"):
             return False
-        return file_sha256(payload) == record.get("sha256")
+        return sha256_file(payload) == record.get("sha256")
     except OSError:
         return False
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def store(cache_dir: Path, key: str, payload: Path, *, pieces: int, groups: int, prim: str,
@@ -173,12 +165,12 @@ def store(cache_dir: Path, key: str, payload: Path, *, pieces: int, groups: int,
     """Copy a freshly written payload into the cache with its record. A cache that cannot be
     written (read-only, full) only costs the next run its hit: warn and go on."""
     target, record_path = _paths(cache_dir, key)
-    record = {"key": key, "sha256": file_sha256(payload), "size": payload.stat().st_size, "pieces": pieces,
+    record = {"key": key, "sha256": sha256_file(payload), "size": payload.stat().st_size, "pieces": pieces,
               "groups": groups, "prim": prim, "issues": issues, "dust": dust}
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_copy(payload, target)
-        _atomic_write(record_path, json.dumps(record, sort_keys=True, default=_plain))
+        files.copy_atomically(payload, target)
+        files.write_atomically(record_path, json.dumps(record, sort_keys=True, default=_plain).encode())
     except OSError as error:
         log.warning("could not store %s in the cache %s: %s", payload.name, cache_dir, error)
 
@@ -195,27 +187,4 @@ def restore(entry: Entry, target: Path) -> None:
     if target.exists() and verify(target, entry.record):
         return
     target.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_copy(entry.payload, target)
-
-
-def _temporary(path: Path) -> Path:
-    # The pattern pipeline.sweep_temporaries removes when a killed run left one behind.
-    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-
-
-def _atomic_copy(source: Path, target: Path) -> None:
-    temporary = _temporary(target)
-    try:
-        shutil.copyfile(source, temporary)
-        os.replace(temporary, target)
-    finally:
-        temporary.unlink(missing_ok=True)
-
-
-def _atomic_write(target: Path, text: str) -> None:
-    temporary = _temporary(target)
-    try:
-        temporary.write_text(text)
-        os.replace(temporary, target)
-    finally:
-        temporary.unlink(missing_ok=True)
+    files.copy_atomically(entry.payload, target)

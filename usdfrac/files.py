@@ -98,6 +98,18 @@ def write_atomically(path: Path, data: bytes, *, mode: int | None = None) -> Non
         temporary.unlink(missing_ok=True)
 
 
+def copy_atomically(source: Path, path: Path) -> None:
+    """Copy `source` to a temporary beside `path`, flush it to disk, then rename (as write_atomically)."""
+    temporary = temporary_path(path)
+    try:
+        shutil.copyfile(source, temporary)
+        with open(temporary, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # Locks
 

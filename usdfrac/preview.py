@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import colorsys
 import importlib.util
+import io
 import logging
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -355,11 +355,10 @@ def _save(image: np.ndarray, path: Path) -> Path:
     """Write a PNG atomically (temporary name, then rename), as every usdfrac output."""
     from PIL import Image
 
+    from .files import write_atomically
+
+    png = io.BytesIO()
+    Image.fromarray(image).save(png, format="PNG", optimize=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    try:
-        Image.fromarray(image).save(temporary, format="PNG", optimize=False)
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
+    write_atomically(path, png.getvalue())
     return path

@@ -5,11 +5,11 @@ from __future__ import annotations
 import base64
 import html
 import logging
-import os
 import tempfile
 from pathlib import Path
 from typing import Sequence
 
+from .files import write_atomically
 from .report import InputError, Report
 
 log = logging.getLogger(__name__)
@@ -95,10 +95,5 @@ def write_html_report(report: Report, path: str | Path, *, previews: bool = True
             except InputError as error:  # Pillow missing: the table and issues are still worth a page
                 note = f"previews left out: {error}"
         text = render_html(report, rendered, note=note)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        temporary.write_text(text, encoding="utf-8")
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
+    write_atomically(path, text.encode("utf-8"))
     return path
