@@ -233,31 +233,15 @@ def break_limits(area: np.ndarray, *, strength: float, meters_per_unit: float = 
 
 def merge_small_groups(fracture: Fracture, labels: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int]:
     """Merge every group under `min_fraction` of the object's volume into the neighbour it shares the
-    most contact area with, smallest first, until none is left (a group without neighbours stays).
+    most contact area with, smallest first, until none is left (a group without neighbours stays):
+    the clustering's own rule (usdfrac.cluster.merge_small_groups), for labels from anywhere.
     Returns the labels, renumbered by lowest piece, and how many groups were merged."""
-    from .cluster import renumber
+    from .cluster import merge_small_groups as merge_by_weight, renumber
 
     volumes = np.array([piece.volume for piece in fracture.pieces])
-    labels = np.asarray(labels, dtype=np.int64)
-    pairs, area = fracture.contacts.pairs.reshape(-1, 2), fracture.contacts.area
-    limit = min_fraction * volumes.sum()
-    merged = 0
-    while True:
-        group_volume = np.bincount(labels, weights=volumes)
-        for g in np.argsort(group_volume, kind="stable"):
-            if group_volume[g] >= limit:
-                return renumber(labels), merged
-            members = labels == g
-            touching = members[pairs[:, 0]] != members[pairs[:, 1]]
-            if touching.any():
-                other = np.where(members[pairs[touching, 0]], pairs[touching, 1], pairs[touching, 0])
-                shared = np.bincount(labels[other], weights=area[touching])
-                labels = np.where(members, int(np.argmax(shared)), labels)
-                labels = renumber(labels)
-                merged += 1
-                break
-        else:
-            return renumber(labels), merged
+    merged, count = merge_by_weight(renumber(np.asarray(labels)), fracture.contacts.pairs.reshape(-1, 2),
+                                    fracture.contacts.area, volumes, min_fraction * volumes.sum())
+    return renumber(merged), count
 
 
 # --------------------------------------------------------------------------------------------------------------------
