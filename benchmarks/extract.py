@@ -23,14 +23,13 @@ import pstats
 import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
 
 from chess_defects import cage_with_quads, rook_shells  # noqa: E402
+from timing import timed  # noqa: E402
 
 from usdfrac.discover import SourceMesh  # noqa: E402
 from usdfrac.extract import extract  # noqa: E402
@@ -54,16 +53,6 @@ def props(quick: bool) -> dict:
         "shells": [SourceMesh(f"/Rook/Shell_{k}", *shell, False, "none")
                    for k, shell in enumerate(rook_shells(segments=segments, rings=rings))],
     }
-
-
-def timed(run, repeats: int) -> tuple[float, float]:
-    walls, cpus = [], []
-    for _ in range(repeats):
-        wall, cpu = time.perf_counter(), time.process_time()
-        run()
-        walls.append(time.perf_counter() - wall)
-        cpus.append(time.process_time() - cpu)
-    return float(np.median(walls)), float(np.median(cpus))
 
 
 def measure(name: str, repeats: int, quick: bool) -> dict:

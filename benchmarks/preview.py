@@ -19,9 +19,12 @@ import json
 import resource
 import subprocess
 import sys
-import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import timed  # noqa: E402
 
 CELLS = (64, 512)
 RENDERERS = ("numpy", "matplotlib")
@@ -74,13 +77,8 @@ def measure(renderer: str, cells: int, repeats: int) -> dict:
     view = shape(cells)
     draw = (lambda: preview.render(view)) if renderer == "numpy" else (lambda: render_matplotlib(view, (512, 384)))
     draw()  # warm-up: imports, caches
-    walls, cpus = [], []
-    for _ in range(repeats):
-        wall, cpu = time.perf_counter(), time.process_time()
-        draw()
-        walls.append(time.perf_counter() - wall)
-        cpus.append(time.process_time() - cpu)
-    return {"triangles": len(view.corners), "wall": float(np.median(walls)), "cpu": float(np.median(cpus)),
+    wall, cpu = timed(draw, repeats)
+    return {"triangles": len(view.corners), "wall": wall, "cpu": cpu,
             "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 

@@ -1,0 +1,17 @@
+"""Timing shared by the benchmark scripts: medians, so one hiccup of a noisy machine does not decide."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def timed(run, repeats: int) -> tuple[float, float]:
+    """(median wall seconds, median CPU seconds of this process) of `repeats` calls of `run`."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        run()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return float(np.median(walls)), float(np.median(cpus))
