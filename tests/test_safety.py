@@ -25,7 +25,7 @@ from pxr import Sdf, Usd, UsdGeom, Vt
 import usdfrac
 from usdfrac import author, files, pipeline, workers
 from usdfrac.cli import main
-from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK, EXIT_PRIM_FAILED, InputError, sha256_file
+from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK, EXIT_PRIM_FAILED, InputError
 
 from usd_helpers import ROOT, add_mesh, manifold_arrays, new_stage, tag_prim
 
@@ -307,11 +307,23 @@ def test_a_dead_worker_is_a_prim_error_in_a_written_report(tmp_path):
     assert report["exit_code"] == EXIT_PRIM_FAILED
 
 
+def _pool_results(tasks):
+    """Each task's result through a WorkerPool, in task order; an exception a task raised is raised here."""
+    pool = workers.WorkerPool(math.factorial, jobs=2, on_death=None)
+    try:
+        futures = [pool.submit(*task) for task in tasks]
+        for _ in futures:
+            pool.next_done()
+        return [future.result() for future in futures]
+    finally:
+        pool.shutdown()
+
+
 def test_workers_give_results_in_task_order_and_stop_on_an_exception():
-    results = workers.run_in_workers(math.factorial, [(n,) for n in range(5)], jobs=2, on_death=None)
+    results = _pool_results([(n,) for n in range(5)])
     assert results == [math.factorial(n) for n in range(5)]
     with pytest.raises(ValueError):
-        workers.run_in_workers(math.factorial, [(3,), (-1,)], jobs=2, on_death=None)
+        _pool_results([(3,), (-1,)])
 
 
 # --------------------------------------------------------------------------------------------------------------------

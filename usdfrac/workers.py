@@ -20,7 +20,7 @@ import time
 from collections import deque
 from concurrent.futures import Future
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 log = logging.getLogger(__name__)
 
@@ -159,26 +159,8 @@ class _Worker:
         self.connection.close()
 
 
-def run_in_workers(function: Callable, tasks: Sequence[tuple], *, jobs: int,
-                   on_death: Callable[[tuple, str], Any]) -> list:
-    """[function(*task) for task in tasks], computed by up to `jobs` spawned worker processes, in task order.
-
-    A task whose worker dies gives `on_death(task, how)` instead (how: "was killed by SIGKILL", ...) and the
-    others go on in a new worker. An exception raised by `function` is raised here. An exception in the
-    parent (Interrupted by a signal included) stops every worker within STOP_GRACE seconds before it
-    propagates. `function` must be importable by name."""
-    pool = WorkerPool(function, jobs=jobs, on_death=on_death)
-    try:
-        futures = [pool.submit(*task) for task in tasks]
-        for _ in futures:
-            pool.next_done()
-        return [future.result() for future in futures]
-    finally:
-        pool.shutdown()
-
-
 class WorkerPool:
-    """The same workers as run_in_workers, fed one task at a time, for a scheduler that streams prims:
+    """Spawned worker processes fed one task at a time, for a scheduler that streams prims:
     `submit(*task)` returns a Future, `next_done()` blocks (in the calling thread, so a signal's handler
     runs there) until one is done. A task whose worker dies gets `on_death(task, how)` as its result and
     the others go on in a new worker; `shutdown()` stops them all within STOP_GRACE seconds. `starting`
