@@ -8,7 +8,6 @@ every time; USDFRAC_FUZZ_EXAMPLES=5000 USDFRAC_FUZZ_RANDOM=1 explores further.
 """
 import os
 from datetime import timedelta
-from pathlib import Path
 
 import manifold3d
 import numpy as np
