@@ -13,6 +13,7 @@ import time
 import click
 
 from .dataset import DatasetError, GeneratorConfig, generate
+from .shapes import FAMILIES
 
 
 class _Commands(click.Group):
@@ -49,7 +50,8 @@ def main(verbose: int) -> None:
               type=click.IntRange(min=1), help="Voronoi tessellations (examples) per shape.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed of the whole dataset.")
 @click.option("--families", default=",".join(GeneratorConfig.families), show_default=True,
-              help="Comma-separated shape families.")
+              help="Comma-separated shape families (default: dataset v1's ten); also available: "
+                   + ", ".join(f for f in FAMILIES if f not in GeneratorConfig.families) + ".")
 @click.option("--mesh", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all 'test').")
 @click.option("--split", "only_split", type=click.Choice(["train", "val", "test"]), default=None,

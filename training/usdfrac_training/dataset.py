@@ -36,7 +36,7 @@ from . import GENERATOR_VERSION
 from .impacts import Fractures, ImpactConfig, simulate
 from .labelling import Labellings, PieceCloud, label_pieces, tessellate
 from usdfrac.modes import fracture_modes, segment
-from .shapes import FAMILIES, Shape, load_mesh, make_shape
+from .shapes import FAMILIES, V1_FAMILIES, Shape, load_mesh, make_shape
 from .tetmesh import TetMesh, from_tets, tetrahedralise
 
 log = logging.getLogger(__name__)
@@ -51,7 +51,7 @@ class GeneratorConfig:
     """Everything that determines the generated data (stored in manifest.json)."""
 
     seed: int = 0
-    families: tuple[str, ...] = tuple(FAMILIES)
+    families: tuple[str, ...] = V1_FAMILIES  # dataset v1's ten; the later ones (shapes.FAMILIES) on request
     target_tets: int = 1200
     mode_count: int = 20
     mode_iterations: int = 2

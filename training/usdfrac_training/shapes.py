@@ -254,6 +254,194 @@ def tree(rng: np.random.Generator):
     return _union(parts), params, {"fork": [0.0, 0.0, trunk_l]}
 
 
+# ----------------------------------------------------------------------- families of issue 11 (not in dataset v1)
+
+
+def _vessel(heights: list[float], radii: list[float], wall: float, *, samples: int = 40) -> m3d.Manifold:
+    """An open-topped hollow solid of revolution: the outer profile r(z) (PCHIP through the control points, as in
+    `_revolve`) with a cavity `wall` thick everywhere (the silhouette offset inwards), floor included, and open at
+    the top (the cavity continues straight up through the rim)."""
+    z = np.linspace(heights[0], heights[-1], samples)
+    r = np.maximum(PchipInterpolator(heights, radii)(z), 1e-3)
+    top, up = heights[-1], heights[-1] + 1.0
+    right = list(zip(r.tolist(), z.tolist())) + [(float(r[-1]), up)]
+    silhouette = m3d.CrossSection([[(-x, y) for x, y in reversed(right)] + right])  # mirrored: offset at the axis
+    outer = silhouette - m3d.CrossSection.square((4.0, 1.0)).translate((-2.0, top))
+    cavity = silhouette.offset(-wall, m3d.JoinType.Round, circular_segments=SEGMENTS)
+    # simplify: the offset's round joins can leave vertices ~1e-8 apart, which would make sliver triangles
+    return m3d.Manifold.revolve((outer - cavity).simplify(1e-6), SEGMENTS)  # revolve keeps the x >= 0 half
+
+
+def shelf(rng: np.random.Generator):
+    """A bookcase: two side panels joined by 2-4 thin shelves, with a top or a back rail: the shelves snap at their
+    joints with the sides."""
+    w, d, h = _u(rng, 0.45, 0.8), _u(rng, 0.2, 0.32), _u(rng, 0.85, 1.1)
+    # Boards along the voxel grid need > 1 voxel; shelves thinner and shallower than the sides, so that cutting a
+    # shelf out at its two joints is cheaper than cutting through both sides.
+    side, board = _u(rng, 0.1, 0.13), _u(rng, 0.085, 0.1)
+    count = int(rng.integers(2, 5))
+    extra = ["top", "rail", "none"][int(rng.integers(0, 3))]
+    x_in = w / 2 - side
+    parts = [_box((-w / 2, -d / 2, 0), (-x_in, d / 2, h)), _box((x_in, -d / 2, 0), (w / 2, d / 2, h))]
+    plinth = _u(rng, 0.05, 0.12)
+    flush = extra == "none"  # without a top or rail the last shelf closes the top of the sides
+    span = (h - board - plinth) / (count - 1) if flush else (h - plinth) / count
+    heights = [plinth + i * span + (0 if i == 0 or flush and i == count - 1 else _u(rng, -0.1, 0.1) * span)
+               for i in range(count)]
+    for z in heights:  # into the sides by half their thickness (one solid after union), set back from the front
+        parts.append(_box((-x_in - side / 2, d / 2 - d * _u(rng, 0.65, 0.85), z), (x_in + side / 2, d / 2, z + board)))
+    if extra == "top":
+        parts.append(_box((-w / 2, -d / 2, h - 1e-3), (w / 2, d / 2, h + board)))
+    elif extra == "rail":
+        z = h - _u(rng, 0.05, 0.15)
+        parts.append(_box((-x_in - side / 2, d / 2 - board, z - board), (x_in + side / 2, d / 2, z)))
+    params = dict(width=w, depth=d, height=h, side=side, board=board, shelves=count, extra=extra,
+                  shelf_heights=heights)
+    return _union(parts), params, {"shelf_joint": [x_in, 0.0, heights[-1] + board / 2]}
+
+
+def frame(rng: np.random.Generator):
+    """A standing frame: a rectangular loop of bars (picture frame, window with mullions, or door frame) on a foot
+    or base: a loop breaks at its thin bars."""
+    style = ["picture", "window", "door"][int(rng.integers(0, 3))]
+    w = _u(rng, 0.5, 0.8) if style != "door" else _u(rng, 0.45, 0.6)
+    h = _u(rng, 0.7, 0.95) if style != "door" else _u(rng, 0.85, 1.0)
+    bar, depth = _u(rng, 0.075, 0.1), _u(rng, 0.075, 0.12)
+    base_h, base_d = _u(rng, 0.06, 0.1), _u(rng, 0.2, 0.35)
+    if style == "door":  # a threshold slab the width of the frame
+        parts = [_box((-w / 2 - 0.03, -base_d / 2, 0), (w / 2 + 0.03, base_d / 2, base_h))]
+    else:  # a small foot under the middle of the bottom bar
+        foot = _u(rng, 0.25, 0.5) * w
+        parts = [_box((-foot / 2, -base_d / 2, 0), (foot / 2, base_d / 2, base_h))]
+    z0, z1 = base_h - 1e-3, base_h + h
+    parts += [_box((-w / 2, -depth / 2, z0), (-w / 2 + bar, depth / 2, z1)),  # the two uprights
+              _box((w / 2 - bar, -depth / 2, z0), (w / 2, depth / 2, z1)),
+              _box((-w / 2, -depth / 2, z1 - bar), (w / 2, depth / 2, z1))]  # the top bar
+    if style != "door":
+        parts.append(_box((-w / 2, -depth / 2, z0), (w / 2, depth / 2, z0 + bar)))  # the bottom bar
+    mullions = 0
+    if style == "window":
+        thin = bar * _u(rng, 0.8, 1.0)
+        parts.append(_box((-thin / 2, -depth / 2 * 0.8, z0 + bar / 2), (thin / 2, depth / 2 * 0.8, z1 - bar / 2)))
+        mullions = 1
+        if rng.random() < 0.5:
+            zm = (z0 + z1) / 2
+            parts.append(_box((-w / 2 + bar / 2, -depth / 2 * 0.8, zm - thin / 2),
+                              (w / 2 - bar / 2, depth / 2 * 0.8, zm + thin / 2)))
+            mullions = 2
+    elif style == "door" and rng.random() < 0.5:
+        zt = z1 - bar - _u(rng, 0.15, 0.25) * h  # a transom bar under the header
+        parts.append(_box((-w / 2 + bar / 2, -depth / 2, zt - bar), (w / 2 - bar / 2, depth / 2, zt)))
+        mullions = 1
+    params = dict(style=style, width=w, height=h, bar=bar, depth=depth, base_height=base_h, base_depth=base_d,
+                  mullions=mullions)
+    return _union(parts), params, {"top_bar": [0.0, 0.0, z1 - bar / 2], "corner": [w / 2 - bar / 2, 0.0, z1 - bar / 2]}
+
+
+def bowl(rng: np.random.Generator):
+    """A hollow open bowl on a foot ring or on a stem and foot; with a stem, the stem is the weak spot."""
+    style = "stem" if rng.random() < 0.4 else "ring"
+    rim, bottom = _u(rng, 0.38, 0.5), _u(rng, 0.12, 0.2)
+    hb, wall = _u(rng, 0.25, 0.4), _u(rng, 0.075, 0.095)
+    flare = _u(rng, 0.55, 0.85)  # how soon the wall reaches the rim's radius
+    if style == "ring":
+        z0 = _u(rng, 0.04, 0.07)
+        ring_r = bottom * _u(rng, 0.9, 1.2)
+        band = _u(rng, 0.07, 0.09)
+        foot = m3d.Manifold.revolve(m3d.CrossSection.square((band, z0 + 0.02)).translate((ring_r - band, 0.0)),
+                                    SEGMENTS)
+        parts, landmarks = [foot], {"foot": [ring_r - band / 2, 0.0, z0]}
+        params = dict(foot_radius=ring_r, foot_height=z0, foot_band=band)
+    else:
+        tf, rf = _u(rng, 0.05, 0.07), _u(rng, 0.2, 0.3)
+        rs, ls = _u(rng, 0.065, 0.085), _u(rng, 0.15, 0.3)
+        z0 = tf + ls
+        parts = [_revolve([0.0, tf, tf + 0.03, z0 * 0.6, z0 + 0.03], [rf, rf * 0.9, rs * 1.4, rs, rs * 1.6])]
+        landmarks = {"neck": [0.0, 0.0, tf + ls * 0.6]}
+        params = dict(foot_radius=rf, foot=tf, stem_radius=rs, stem_length=ls)
+    heights = [z0, z0 + hb * 0.35, z0 + hb * flare, z0 + hb]
+    radii = [bottom, bottom + (rim - bottom) * 0.6, rim * 0.97, rim]
+    parts.append(_vessel(heights, radii, wall))
+    params.update(style=style, rim_radius=rim, bottom_radius=bottom, bowl_height=hb, wall=wall, flare=flare)
+    landmarks["rim"] = [rim - wall / 2, 0.0, z0 + hb]
+    return _union(parts), params, landmarks
+
+
+def vase(rng: np.random.Generator):
+    """A hollow, open-topped vase: a wide body, a shoulder, a narrow neck and a flaring lip; the neck (the thinnest
+    ring of wall) is the weak spot."""
+    rb, wall = _u(rng, 0.22, 0.32), _u(rng, 0.075, 0.09)
+    rn = wall + _u(rng, 0.045, 0.07)  # outer neck radius: the cavity stays open through it
+    zb, zn = _u(rng, 0.25, 0.45), _u(rng, 0.68, 0.8)
+    lip = rn + _u(rng, 0.04, 0.1)
+    foot = rb * _u(rng, 0.55, 0.8)
+    heights = [0.0, zb, zb + (zn - zb) * 0.6, zn, 1.0]
+    radii = [foot, rb, (rb + rn) / 2, rn, lip]
+    params = dict(body_radius=rb, body_height=zb, neck_radius=rn, neck_height=zn, lip_radius=lip, foot_radius=foot,
+                  wall=wall)
+    return _vessel(heights, radii, wall, samples=60), params, {"neck": [0.0, 0.0, zn]}
+
+
+def bucket(rng: np.random.Generator):
+    """A hollow open pail with a loop handle (bail) over the top, held at two lugs: the bail snaps off at a lug or
+    breaks along its arc."""
+    h, r_top = _u(rng, 0.5, 0.65), _u(rng, 0.28, 0.36)
+    r_bottom, wall = r_top * _u(rng, 0.7, 0.95), _u(rng, 0.075, 0.09)
+    body = _vessel([0.0, h], [r_bottom, r_top], wall, samples=4)
+    zl = h * _u(rng, 0.8, 0.9)  # lug height
+    r_lug = r_bottom + (r_top - r_bottom) * zl / h  # outer wall radius there
+    gap, minor = _u(rng, 0.04, 0.07), _u(rng, 0.058, 0.072)  # a squashed or thinner arc falls apart in the tet mesh
+    major = r_lug + gap
+    arc = m3d.Manifold.revolve(m3d.CrossSection.circle(minor, SEGMENTS).translate((major, 0.0)), SEGMENTS, 180.0)
+    bail = arc.rotate((90.0, 0.0, 0.0)).translate((0.0, 0.0, zl))
+    parts = [body, bail]
+    lug_w, lug_h = _u(rng, 0.08, 0.11), _u(rng, 0.09, 0.13)
+    for sx in (-1, 1):
+        x0, x1 = sorted((sx * (r_lug - wall / 2), sx * (major + minor * 1.3)))
+        parts.append(_box((x0, -lug_w / 2, zl - lug_h * 0.6), (x1, lug_w / 2, zl + lug_h * 0.4)))
+    params = dict(height=h, top_radius=r_top, bottom_radius=r_bottom, wall=wall, lug_height=zl, bail_major=major,
+                  bail_minor=minor, lug_width=lug_w, lug_height_size=lug_h)
+    return _union(parts), params, {"handle": [0.0, 0.0, zl + major], "lug": [major, 0.0, zl]}
+
+
+def lamp(rng: np.random.Generator):
+    """A desk or floor lamp of separate overlapping parts: a weighted base, a thin pole (straight or with an
+    elbow) and a shade or head: the pole snaps at the base, at the elbow or under the head."""
+    rb, tb = _u(rng, 0.16, 0.25), _u(rng, 0.06, 0.1)
+    base = _revolve([0.0, tb * 0.6, tb], [rb, rb * 0.95, rb * _u(rng, 0.5, 0.8)], samples=8)
+    rp = _u(rng, 0.052, 0.065)
+    lp = _u(rng, 0.45, 0.7)
+    elbow = bool(rng.random() < 0.5)
+    bottom = np.array([0.0, 0.0, tb * 0.5])
+    top = np.array([0.0, 0.0, tb + lp])
+    parts = [base, _rod(bottom, top, rp)]
+    landmarks = {"pole_base": [0.0, 0.0, tb]}
+    if elbow:
+        angle = np.deg2rad(_u(rng, 30, 70))
+        arm = _u(rng, 0.25, 0.4)
+        end = top + arm * np.array([np.sin(angle), 0.0, np.cos(angle)])
+        parts += [_ball(top, rp * 1.5), _rod(top, end, rp * _u(rng, 0.85, 1.0))]
+        landmarks["elbow"] = top.tolist()
+        top, direction = end, np.array([np.sin(angle), 0.0, np.cos(angle)]) * 0.3 + np.array([0.0, 0.0, -1.0])
+    else:
+        direction = np.array([0.0, 0.0, 1.0])
+    direction /= np.linalg.norm(direction)
+    head = ["shade", "dome", "ball"][int(rng.integers(0, 3))]
+    size = _u(rng, 0.14, 0.22)
+    if head == "shade":  # a solid frustum over the end of the pole, wide end away from it
+        hs = _u(rng, 0.18, 0.28)
+        start = top - direction * hs * 0.3
+        parts.append(_rod(start, start + direction * hs, size * _u(rng, 0.45, 0.7), size))
+    elif head == "dome":
+        parts.append(_ball(top + direction * size * 0.4, size, (1.0, 1.0, _u(rng, 0.5, 0.8))))
+    else:
+        parts.append(_ball(top + direction * size * 0.6, size * 0.8))
+    landmarks["head"] = top.tolist()
+    params = dict(base_radius=rb, base_height=tb, pole_radius=rp, pole_length=lp, elbow=elbow, head=head,
+                  head_size=size)
+    return _union(parts), params, landmarks
+
+
 FAMILIES: dict[str, Callable] = {
     "hourglass": hourglass,
     "dumbbell": dumbbell,
@@ -265,7 +453,18 @@ FAMILIES: dict[str, Callable] = {
     "ring": ring,
     "creature": creature,
     "tree": tree,
+    # issue 11: appended after the ten of dataset v1 (seeds follow this order, so it is append-only)
+    "shelf": shelf,
+    "frame": frame,
+    "bowl": bowl,
+    "vase": vase,
+    "bucket": bucket,
+    "lamp": lamp,
 }
+
+# The families of dataset v1 (generator version 1): GeneratorConfig's default, so it stays byte-identical.
+V1_FAMILIES: tuple[str, ...] = ("hourglass", "dumbbell", "table", "chair", "mug", "wineglass", "bottle", "ring",
+                                "creature", "tree")
 
 
 # ---------------------------------------------------------------------------------------------- normalisation
