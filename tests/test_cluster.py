@@ -241,3 +241,17 @@ def test_random_merges_follow_contact_area():
     draws = [random_merges(np.arange(6), contacts, 3, rng=np.random.default_rng(s)) for s in range(200)]
     assert all(d.max() + 1 == 3 and (np.diff(d) >= 0).all() for d in draws)
     assert np.mean([d[2] == d[3] for d in draws]) > 0.8
+
+
+def test_hybrid_takes_even_seeds_from_the_network_and_odd_ones_from_the_mode_atoms(bar):
+    seeds = [0, 1, 2, 3, 5]
+    hybrid = cluster_groupings(bar, 4, method="hybrid", seeds=seeds)
+    neural = cluster_groupings(bar, 4, method="neural", seeds=[0, 2])
+    modes = cluster_groupings(bar, 4, method="modes", seeds=[1, 3, 5])
+    assert list(hybrid) == seeds
+    for seed in seeds:
+        expected = (neural if seed % 2 == 0 else modes)[seed]
+        assert np.array_equal(hybrid[seed].labels, expected.labels)
+        assert hybrid[seed].groups == 4 and groups_connected(hybrid[seed].labels, bar.contacts)
+    alone = cluster_groupings(bar, 4, method="hybrid", seeds=[3])  # a seed's variant does not depend on the others
+    assert np.array_equal(alone[3].labels, hybrid[3].labels)

@@ -32,6 +32,7 @@ import numpy as np
 
 from . import __version__, files
 from .report import sha256_file
+from .schema import uses_model
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,7 @@ def _card_checksum() -> str:
 def model_checksum(clustering: str) -> str:
     """The shipped weights' SHA-256 as their card records it when `clustering` uses them, else "".
     The weights themselves are checked against the card when they are loaded (on a miss)."""
-    if clustering != "neural":
+    if not uses_model(clustering):
         return ""
     try:
         return _card_checksum()

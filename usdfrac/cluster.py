@@ -6,6 +6,7 @@ Methods give raw labels per seed:
              prefix of modes giving at least 2K of them, merged at random, an adjacent pair drawn by contact area.
 - `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
+- `hybrid`:  even seeds are `neural`'s, odd seeds `modes`' (see `hybrid_groupings`).
 The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
 
 Every method's labels then go through `hold_group_count`, the group-count contract: groups are split into connected
@@ -171,15 +172,6 @@ def smooth_labels(labels: np.ndarray, contacts: Contacts, *, passes: int = SMOOT
         votes = (weights @ one_hot).toarray()
         labels = np.argmax(votes, axis=1)  # ties go to the lower label: deterministic
     return labels
-
-
-def model_checksum(method: str) -> str:
-    """SHA-256 of the shipped weights when `method` uses them, else "" (part of the cache key)."""
-    if method != "neural":
-        return ""
-    from .model import shipped_checksum
-
-    return shipped_checksum()
 
 
 def sample_labels(probabilities: np.ndarray, *, seed: int | np.random.Generator) -> np.ndarray:
@@ -531,6 +523,9 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
     the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
     modes across calls for `modes`."""
     _, volumes = _piece_arrays(fracture)
+    if method == "hybrid":
+        return hybrid_groupings(fracture, group_count, seeds, min_fragment_size=min_fragment_size, threads=threads,
+                                model=model, mode_graph=mode_graph)
     if method == "neural":
         probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
         return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
@@ -539,10 +534,28 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
     elif method in METHODS:
         raw = METHODS[method](fracture, group_count, seeds)
     else:
-        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, {', '.join(METHODS)}")
+        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, hybrid, {', '.join(METHODS)}")
     min_volume = min_fragment_size * float(volumes.sum())
     return {seed: hold_group_count(labels, fracture.contacts, volumes, group_count, min_volume=min_volume)
             for seed, labels in raw.items()}
+
+
+# `hybrid` draws half its seeds from the network and half from the mode atoms. The network's samples are the more
+# plausible, the mode atoms' the more varied, and they find different fractures of the physics: on the validation
+# shapes the two together covered more of the ground truth than either alone (training/EVAL.md). The seed's parity
+# decides, so a seed's variant does not depend on which other seeds are asked for.
+def hybrid_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], *, min_fragment_size: float,
+                     threads: int = 1, model=None, mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
+    """`hybrid`'s groups per seed: `neural`'s for even seeds, `modes`' for odd ones."""
+    network, atoms = [s for s in seeds if s % 2 == 0], [s for s in seeds if s % 2 == 1]
+    made: dict[int, Grouping] = {}
+    if network:
+        made.update(cluster_groupings(fracture, group_count, method="neural", seeds=network,
+                                      min_fragment_size=min_fragment_size, threads=threads, model=model))
+    if atoms:
+        made.update(cluster_groupings(fracture, group_count, method="modes", seeds=atoms,
+                                      min_fragment_size=min_fragment_size, mode_graph=mode_graph))
+    return {seed: made[seed] for seed in seeds}
 
 
 def neural_groupings(probabilities: np.ndarray, contacts: Contacts, volumes: np.ndarray, seeds: Sequence[int], *,

@@ -24,7 +24,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils
 
 from . import files
 from .report import ERROR, WARNING, InputError, Issue, PrimError
-from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME
+from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME, uses_model
 
 log = logging.getLogger(__name__)
 
@@ -394,7 +394,7 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
                                "a fraction of the object's volume in 0..1")
     levels = integer("usdfrac:levels", 1, 2)
     clustering = token("usdfrac:clustering")
-    limit = neural_group_limit() if clustering == "neural" else None
+    limit = neural_group_limit() if uses_model(clustering) else None
     if limit is not None and group_count > limit:
         problems.append(f"{attr_path('usdfrac:groupCount')} = {group_count} is above the {limit} groups the "
                         "neural model handles; lower it or set usdfrac:clustering to kmeans or voronoi")

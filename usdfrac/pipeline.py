@@ -32,6 +32,7 @@ import numpy as np
 
 from . import __version__, cache, files, workers
 from .cache import SITE_SEED
+from .schema import uses_model
 from .report import (ERROR, WARNING, BatchReport, InputError, Issue, PrimError, PrimResult, Report,
                      sha256_file)
 
@@ -73,7 +74,7 @@ BYTES_PER_CELL = 40 * 2**10
 def estimate_memory(prim) -> int:
     """Estimated peak bytes of fracturing one tagged prim, from its triangle count and parameters."""
     params = prim.params
-    base = NEURAL_BASE_BYTES if params.clustering == "neural" else BASE_BYTES
+    base = NEURAL_BASE_BYTES if uses_model(params.clustering) else BASE_BYTES
     return int(base + BYTES_PER_TRIANGLE * _triangle_count(prim) + BYTES_PER_CELL * params.cell_count * params.levels)
 
 

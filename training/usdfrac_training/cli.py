@@ -86,7 +86,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
 @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test", "all"]),
               help="Held-out split to score (by shape).")
 @click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes,oracle",
-              show_default=True, help="Comma-separated methods (add 'neural' to score the shipped model).")
+              show_default=True, help="Comma-separated methods (add 'neural' or 'hybrid' to score the shipped model).")
 @click.option("--samples", default=10, show_default=True, type=click.IntRange(min=2), help="Seeds per cell.")
 @click.option("--ks-per-example", default=3, show_default=True, type=click.IntRange(min=1),
               help="Group counts K scored per example.")
@@ -116,7 +116,7 @@ def eval_command(data_dir: str, split: str, names: str, samples: int, ks_per_exa
         from usdfrac.model import load_model
 
         model = load_model(model_path)
-    table = methods(neural="neural" in wanted, model=model)
+    table = methods(neural=bool({"neural", "hybrid"} & set(wanted)), model=model)
     unknown = [n for n in wanted if n not in table and n != ORACLE]
     if unknown:
         raise click.UsageError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(table)}, {ORACLE}")

@@ -18,7 +18,8 @@ ground-truth labellings; each example contributes up to `ks_per_example` values 
 Methods are callables `(fracture, k, seed) -> (n,) labels` on a usdfrac Fracture, picked from `methods()`, a plain
 dict: usdfrac's runtime methods exactly as the pipeline calls them, group-count contract and default minimum
 fragment size included (`voronoi`, `kmeans`, `modes`: the fracture modes of the piece contact graph, atoms of the
-shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; and `neural`),
+shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; `neural`; and
+`hybrid`: `neural` for even seeds, `modes` for odd ones),
 random labels, and `modes-graph`: the shortest prefix of modes whose atoms number at least K, the smallest atom
 merged into its most-touching neighbour until K remain (deterministic). Every cell also records `exact_k`, the share
 of samples with exactly K groups.
@@ -139,7 +140,7 @@ def runtime_method(name: str, *, model=None) -> Method:
     def run(fr: Fracture, k: int, seed: int) -> np.ndarray:
         if last.get("fracture") is not fr:
             last.clear()
-            last.update(fracture=fr, graph=piece_graph_modes(fr) if name == "modes" else None, labels={})
+            last.update(fracture=fr, graph=piece_graph_modes(fr) if name in ("modes", "hybrid") else None, labels={})
         if (k, seed) not in last["labels"]:
             made = cluster_groupings(fr, k, method=name, seeds=range(seed, seed + SEED_BATCH), model=model,
                                      mode_graph=last["graph"])
@@ -181,6 +182,7 @@ def methods(*, neural: bool = False, model=None) -> dict[str, Method]:
     }
     if neural:
         table["neural"] = runtime_method("neural", model=model)
+        table["hybrid"] = runtime_method("hybrid", model=model)
     return table
 
 

@@ -33,8 +33,15 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:repair": "repair",
     "usdfrac:subdivision": "refined",
 }
+
+
+def uses_model(clustering: str) -> bool:
+    """Whether a usdfrac:clustering method runs the neural network (needs torch and the shipped weights)."""
+    return clustering in ("neural", "hybrid")
+
+
 ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
-    "usdfrac:clustering": ("neural", "modes", "kmeans", "voronoi"),
+    "usdfrac:clustering": ("neural", "hybrid", "modes", "kmeans", "voronoi"),
     "usdfrac:siteDistribution": ("uniform",),
     "usdfrac:collisionApproximation": (
         "convexHull",
