@@ -129,3 +129,38 @@ def test_export_traces_a_fine_tuned_run_back_and_checks_every_run_for_leaks(tmp_
     torch.save(leaky, first)
     with pytest.raises(ValueError, match="held-out shapes were trained on: shape4"):
         export.export_run(tuned, out_dir=tmp_path / "model2", data_dir=tmp_path)
+
+
+def test_clouds_load_from_several_folders_with_each_manifest(tmp_path, tiny_dataset, tiny_config):
+    import dataclasses
+
+    from usdfrac_training.dataset import generate
+
+    other = tmp_path / "other"
+    generate(other, 1, config=dataclasses.replace(tiny_config, families=("hourglass",), seed=3))
+    one, _ = T.load_clouds(tiny_dataset)
+    both, info = T.load_clouds([tiny_dataset, other])
+    assert len(both) == len(one) + 2  # the second folder's one shape, two tessellations
+    assert set(info["config"]) == {str(tiny_dataset), str(other)}
+    assert info["clouds"] == len(both) and info["folder"] == f"{tiny_dataset}, {other}"
+
+
+def test_fine_tuning_from_exported_weights_keeps_their_lineage(tmp_path, monkeypatch):
+    from usdfrac import model as M
+    from usdfrac_training import export
+
+    clouds = toy_clouds()
+    monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
+    export.export_run(T.train(clouds, tmp_path / "a", ARGS), out_dir=tmp_path / "shipped", data_dir=tmp_path)
+    shipped = tmp_path / "shipped" / M.WEIGHTS_NAME
+    frozen = T.TrainArgs(**{**ARGS.__dict__, "init": str(shipped), "lr": 0.0, "warmup": 1})
+    tuned = T.train(clouds, tmp_path / "b", frozen)
+    start = M.load_model(shipped).state_dict()
+    for key, value in torch.load(tuned, weights_only=False)["model"].items():  # lr 0: the exported weights
+        assert torch.equal(value, start[key]), key
+    card = export.export_run(tuned, out_dir=tmp_path / "next", data_dir=tmp_path)
+    assert [run["args"]["init"] for run in card["training"]["lineage"]] == ["", str(shipped)]
+    card_path = shipped.parent / M.CARD_NAME  # weights that no longer match their card are refused
+    card_path.write_text(card_path.read_text().replace(M.sha256_file(shipped), "0" * 64))
+    with pytest.raises(M.ModelLoadError):
+        T.train(clouds, tmp_path / "c", T.TrainArgs(**{**frozen.__dict__, "seed": 1}))

@@ -12,6 +12,7 @@ import datetime
 import json
 import logging
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -135,16 +136,21 @@ Bad; 1 to {cfg['k_max']} groups accepted, group counts outside the training data
 def lineage(ckpt: dict) -> list[dict]:
     """The runs a checkpoint was trained through, first to last: each one's arguments, steps, data and training
     shapes (a run started with --init continues the checkpoint it names, which must still be there)."""
-    runs = [ckpt]
+    runs, earlier = [ckpt], []
     while runs[0]["args"].get("init"):
         start = Path(runs[0]["args"]["init"])
         try:
-            runs.insert(0, load_checkpoint(start))
-        except OSError as error:
+            previous = load_checkpoint(start)
+            if "state_dict" in previous:  # exported weights: their model card holds the runs that made them
+                earlier = json.loads((start.parent / M.CARD_NAME).read_text())["training"]["lineage"]
+                break
+        except (OSError, ValueError, KeyError) as error:
             raise ValueError(f"cannot trace the training back through {start}: {error}") from error
-    return [{"args": r["args"], "steps": r["step"], "train_shapes": r["train_shapes"],
-             "data": {k: r["data"].get(k) for k in ("folder", "generator_version", "clouds", "shapes", "labellings")}}
-            for r in runs]
+        runs.insert(0, previous)
+    return earlier + [{"args": r["args"], "steps": r["step"], "train_shapes": r["train_shapes"],
+                       "data": {k: r["data"].get(k) for k in ("folder", "generator_version", "clouds", "shapes",
+                                                              "labellings")}}
+                      for r in runs]
 
 
 def _lineage_lines(runs: list[dict]) -> str:
@@ -153,7 +159,7 @@ def _lineage_lines(runs: list[dict]) -> str:
                      for i, r in enumerate(runs))
 
 
-def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path | None = None,
+def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path | Sequence[Path] | None = None,
                comparison: Path | None = None) -> dict:
     """Write model.pt, model.json and MODEL_CARD.md for the run's checkpoint; returns the card.
 
@@ -167,7 +173,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
     if data_dir is not None:
         from usdfrac_training.train import load_clouds
 
-        clouds, _ = load_clouds(Path(data_dir))
+        clouds, _ = load_clouds(data_dir)
         trained_on = {shape for run in runs for shape in run["train_shapes"]}
         leaked = sorted({c.shape_id for c in clouds if c.split != "train"} & trained_on)
         if leaked:

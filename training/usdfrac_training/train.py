@@ -23,6 +23,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import click
 import numpy as np
@@ -246,8 +247,11 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         start = load_checkpoint(args.init)
         if M.ModelConfig.from_dict(start["config"]) != config:
             raise click.UsageError(f"{args.init} has another model configuration: {start['config']}")
-        model.load_state_dict(start["model"])
-        log.info("starting from the weights of %s (step %d)", args.init, start["step"])
+        if "state_dict" in start:  # exported weights (model.pt from `export`): checked against their card
+            model.load_state_dict(M.load_model(args.init).state_dict())
+        else:
+            model.load_state_dict(start["model"])
+        log.info("starting from the weights of %s (step %s)", args.init, start.get("step", "exported"))
     provenance = {"args": dataclasses.asdict(args), "config": config.to_dict(), "data": data_info or {},
                   "monitor_split": monitor, "train_shapes": sorted({c.shape_id for c in train_set}),
                   "monitor_shapes": sorted({c.shape_id for c in held_out})}
@@ -283,22 +287,28 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     return last
 
 
-def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
-    """The examples of a usdfrac_training.dataset folder as Clouds (features by usdfrac.features, exactly as at
-    runtime), plus the dataset's provenance for the model card (its manifest and counts)."""
+def load_clouds(data_dirs: Path | Sequence[Path]) -> tuple[list[Cloud], dict]:
+    """The examples of one or more usdfrac_training.dataset folders as Clouds (features by usdfrac.features, exactly
+    as at runtime), plus their provenance for the model card (manifests and counts)."""
     from usdfrac_training.dataset import iter_dataset
 
+    folders = [Path(data_dirs)] if isinstance(data_dirs, (str, Path)) else [Path(d) for d in data_dirs]
     clouds = []
-    for example in iter_dataset(data_dir, min_labellings=1):
-        c = example.cloud
-        clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
-                            piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area, c.centroid),
-                            c.pairs, c.contact_area, example.labels.labels.astype(np.int64),
-                            example.labels.weight.astype(np.float64)))
+    for folder in folders:
+        for example in iter_dataset(folder, min_labellings=1):
+            c = example.cloud
+            clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
+                                piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area,
+                                               c.centroid),
+                                c.pairs, c.contact_area, example.labels.labels.astype(np.int64),
+                                example.labels.weight.astype(np.float64)))
     if not clouds:
-        raise click.UsageError(f"{data_dir} holds no examples with labellings")
-    info = json.loads((Path(data_dir) / "manifest.json").read_text())
-    info.update(folder=str(data_dir), clouds=len(clouds), shapes=len({c.shape_id for c in clouds}),
+        raise click.UsageError(f"{', '.join(map(str, folders))} hold no examples with labellings")
+    manifests = [json.loads((folder / "manifest.json").read_text()) for folder in folders]
+    info = dict(manifests[0]) if len(folders) == 1 else {
+        "generator_version": ", ".join(sorted({m["generator_version"] for m in manifests})),
+        "config": {str(folder): m["config"] for folder, m in zip(folders, manifests)}}
+    info.update(folder=", ".join(map(str, folders)), clouds=len(clouds), shapes=len({c.shape_id for c in clouds}),
                 labellings=int(sum(len(c.labellings) for c in clouds)),
                 splits={s: len({c.shape_id for c in clouds if c.split == s}) for s in ("train", "val", "test")})
     return clouds, info
@@ -309,7 +319,8 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
 
 
 @click.command("train")
-@click.option("--data", "data_dir", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
+@click.option("--data", "data_dirs", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
+              multiple=True, help="Dataset folder (repeatable: the examples of every folder are used).")
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Checkpoint folder; an existing run with the same arguments is resumed.")
 @click.option("--config", type=click.Choice(sorted(CONFIGS)), default=TrainArgs.config, show_default=True)
@@ -330,10 +341,10 @@ def load_clouds(data_dir: Path) -> tuple[list[Cloud], dict]:
                    "0 every distinct labelling alike.")
 @click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Start from this checkpoint's weights (fine-tuning; same model configuration).")
-def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
+def train_command(data_dirs, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
                   group_count_encoding, balance_k, label_power, init):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
-    clouds, info = load_clouds(data_dir)
+    clouds, info = load_clouds(data_dirs)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
                      balance_k=balance_k, label_power=label_power, init=init or "")
@@ -344,18 +355,20 @@ def train_command(data_dir, run_dir, config, steps, batch, lr, seed, eval_every,
 
 @click.command("export")
 @click.option("--run", "run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
-@click.option("--data", "data_dir", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
-              help="Dataset to score the held-out shapes on for the model card (default: the run's last eval).")
+@click.option("--data", "data_dirs", type=click.Path(exists=True, file_okay=False, path_type=Path), multiple=True,
+              help="Dataset to score the held-out shapes on for the model card (repeatable; default: the run's last "
+                   "eval).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Default: the usdfrac package's model/ folder.")
 @click.option("--comparison", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Markdown report of `usdfrac-train eval` (neural beside the baselines) to quote in the card.")
-def export_command(run_dir, data_dir, out_dir, comparison):
+def export_command(run_dir, data_dirs, out_dir, comparison):
     """Write the run's weights with a model card (checksum, metrics) where usdfrac loads them."""
     from usdfrac_training.export import export_run
 
     try:
-        card = export_run(run_dir / "last.pt", out_dir=out_dir, data_dir=data_dir, comparison=comparison)
+        card = export_run(run_dir / "last.pt", out_dir=out_dir, data_dir=list(data_dirs) or None,
+                          comparison=comparison)
     except (OSError, ValueError) as error:
         raise click.ClickException(str(error)) from error
     click.echo(f"wrote {card['weights']} ({card['size_bytes']} bytes, sha256 {card['sha256']})")
