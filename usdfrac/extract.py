@@ -18,8 +18,8 @@ from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
-from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface, shell_labels,
-                     signed_volumes, unique_rows, unite)
+from .repair import (EdgeCensus, Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface,
+                     shell_labels, signed_volumes, unique_rows, unite)
 from .report import PrimError
 from .solid import Solid
 
@@ -220,12 +220,14 @@ def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True, sub
     if repair:
         if len(surface.triangles) == 0:
             raise PrimError("zero-volume", prim, f"every face of {names} is degenerate")
-        surface, more = repair_surface(surface, prim=prim, mesh_paths=paths, size=extent, limits=limits)
+        surface, more, census = repair_surface(surface, prim=prim, mesh_paths=paths, size=extent, limits=limits)
         repairs += more
-    _check_edges(surface, paths, prim)
+    else:
+        census = edge_census(surface.triangles)
+    _check_edges(surface, census, paths, prim)
     used, triangles = np.unique(surface.triangles, return_inverse=True)
     solid = Solid(surface.positions[used], triangles.reshape(-1, 3).astype(np.int64), surface.uvs, surface.normals)
-    _check_volume_and_overlaps(solid, prim, names)
+    _check_volume_and_overlaps(solid, census, prim, names)
     return solid, repairs
 
 
@@ -236,9 +238,8 @@ def _join_corner_attribute(values, sizes, width):
     return np.concatenate([v if v is not None else np.zeros((n, 3, width)) for v, n in zip(values, sizes)])
 
 
-def _check_edges(surface: Surface, mesh_paths: Sequence[str], prim: str) -> None:
+def _check_edges(surface: Surface, census: EdgeCensus, mesh_paths: Sequence[str], prim: str) -> None:
     """Closed and manifold: every edge has exactly two faces, traversed in opposite directions."""
-    census = edge_census(surface.triangles)
     edge_owner = np.repeat(surface.owner, 3)
 
     def where(mask_per_edge, what, code, hint):
@@ -272,9 +273,10 @@ def _count_loops(edges: np.ndarray) -> int:
     return connected_components(graph, directed=False)[0]
 
 
-def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
+def _check_volume_and_overlaps(solid: Solid, census: EdgeCensus, prim: str, names: str) -> None:
+    """`census`: the surface's, whose faces the solid keeps in order (only the vertices are renumbered)."""
     # Volumes about the mean point: far from the origin the plain divergence sum loses digits.
-    count, label = shell_labels(solid.triangles, edge_census(solid.triangles))
+    count, label = shell_labels(solid.triangles, census)
     shells = signed_volumes(solid.positions, solid.triangles, label, count)
     volume = float(shells.sum())
     scale = solid.size ** 3

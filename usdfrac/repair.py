@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Sequence
 
 import igl
@@ -121,32 +122,44 @@ class EdgeCensus:
     uses: np.ndarray
     forward: np.ndarray
 
+    @cached_property
+    def rows(self) -> np.ndarray:
+        """(3t,) the directed face edges grouped by edge, in face order within each group (what
+        np.argsort(inverse, kind="stable") gives; one unstable sort of unique keys is faster)."""
+        n = len(self.inverse)
+        return np.argsort(self.inverse * n + np.arange(n))
+
+    @cached_property
+    def starts(self) -> np.ndarray:
+        """(e,) where each edge's group begins in `rows`."""
+        return np.concatenate([[0], np.cumsum(self.uses)[:-1]])
+
 
 def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """np.unique(rows, axis=0, return_inverse=True, return_counts=True) for (n, k) int rows, by a
-    lexsort: several times faster than numpy's row unique on large meshes."""
+    sort of one int64 key per row: several times faster than numpy's row unique on large meshes."""
     if len(rows) == 0:
         return rows.copy(), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     base = int(rows.max()) + 1
-    if base ** rows.shape[1] < 2 ** 63:  # one int64 key per row sorts fastest
+    if base ** rows.shape[1] < 2 ** 63:  # one int64 key per row; the result needs no stable sort
         key = np.zeros(len(rows), dtype=np.int64)
         for column in rows.T:
             key = key * base + column
-        order = np.argsort(key, kind="stable")
+        order = np.argsort(key)
+        starts = np.concatenate([[True], key[order[1:]] != key[order[:-1]]])
     else:
         order = np.lexsort(rows.T[::-1])
-    ordered = rows[order]
-    starts = np.concatenate([[True], (np.diff(ordered, axis=0) != 0).any(axis=1)])
+        starts = np.concatenate([[True], (np.diff(rows[order], axis=0) != 0).any(axis=1)])
     inverse = np.empty(len(rows), dtype=np.int64)
     inverse[order] = np.cumsum(starts) - 1
-    return ordered[starts], inverse, np.bincount(inverse)
+    return rows[order[starts]], inverse, np.diff(np.append(np.flatnonzero(starts), len(rows)))
 
 
 def edge_census(triangles: np.ndarray) -> EdgeCensus:
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    keys, inverse, uses = unique_rows(np.sort(directed, axis=1))
-    forward = np.bincount(inverse, weights=directed[:, 0] < directed[:, 1], minlength=len(keys)).astype(np.int64)
-    return EdgeCensus(keys.reshape(-1, 2), inverse, uses, forward)
+    start, end = triangles.ravel(), triangles[:, [1, 2, 0]].ravel()
+    keys, inverse, uses = unique_rows(np.stack([np.minimum(start, end), np.maximum(start, end)], axis=1))
+    forward = np.bincount(inverse, weights=start < end, minlength=len(keys)).astype(np.int64)
+    return EdgeCensus(keys, inverse, uses, forward)
 
 
 def drop_collapsed(surface: Surface) -> tuple[Surface, int]:
@@ -156,12 +169,11 @@ def drop_collapsed(surface: Surface) -> tuple[Surface, int]:
     return surface.take(keep), int((~keep).sum())
 
 
-def weld_boundary(surface: Surface, tolerance: float) -> tuple[Surface, int]:
+def weld_boundary(surface: Surface, tolerance: float, census: EdgeCensus) -> tuple[Surface, int]:
     """Merge open-boundary vertices closer than `tolerance` (cracks between split vertices).
 
     Returns the surface (positions unchanged; faces re-indexed, collapsed ones dropped) and the
-    number of vertices merged away."""
-    census = edge_census(surface.triangles)
+    number of vertices merged away (0: the surface as given)."""
     boundary = np.unique(census.keys[census.uses == 1])
     if len(boundary) < 2:
         return surface, 0
@@ -218,8 +230,7 @@ def pair_edges(surface: Surface, census: EdgeCensus) -> tuple[np.ndarray, np.nda
 
     Returns ((p, 2) pairs of directed face edges (3 * face + k: corner k to k + 1), (e,) bool edges that cannot be
     paired that way: an odd number of faces, or as many running one way along the edge as the other)."""
-    rows = np.argsort(census.inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    rows, starts = census.rows, census.starts
     two = np.flatnonzero(census.uses == 2)
     pairs = [np.stack([rows[starts[two]], rows[starts[two] + 1]], axis=1)]
     unpaired = np.zeros(len(census.uses), dtype=bool)
@@ -286,12 +297,13 @@ def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, 
     shell. Returns (surface, faces flipped, edges that no orientation satisfies (non-orientable))."""
     t = len(surface.triangles)
     twice = np.flatnonzero(census.uses == 2)
-    rows = np.argsort(census.inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    rows, starts = census.rows, census.starts
     first, second = rows[starts[twice]], rows[starts[twice] + 1]
     f, g = first // 3, second // 3
     directed = surface.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     same = (directed[first] == directed[second]).all(axis=1)  # same direction: one of the two must flip
+    if not same.any():  # already consistent (the common case): the searches below would flip nothing
+        return surface, 0, 0
     graph = coo_matrix((same.astype(np.int8) + 1, (f, g)), shape=(t, t)).tocsr()
     graph = (graph + graph.T).tocsr()
     count, label = connected_components(graph, directed=False)
@@ -430,8 +442,7 @@ def fill_holes(surface: Surface, loops: list[np.ndarray], *, size: float,
 def shell_labels(triangles: np.ndarray, census: EdgeCensus) -> tuple[int, np.ndarray]:
     """(count, (t,) label): faces connected through shared edges form one shell."""
     t = len(triangles)
-    rows = np.argsort(census.inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    rows, starts = census.rows, census.starts
     shared = np.flatnonzero(census.uses >= 2)
     f, g = rows[starts[shared]] // 3, rows[starts[shared] + 1] // 3
     graph = coo_matrix((np.ones(len(f)), (f, g)), shape=(t, t))
@@ -723,14 +734,17 @@ def _culprits(surface: Surface, faces: np.ndarray, mesh_paths) -> str:
 
 
 def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
-                   limits: RepairLimits = RepairLimits()) -> tuple[Surface, list[Repair]]:
+                   limits: RepairLimits = RepairLimits()) -> tuple[Surface, list[Repair], EdgeCensus]:
     """Make a welded surface (no collapsed faces) closed, consistently wound, outward and free of
     overlapping shells, or raise PrimError saying why that is not safe. Returns the repaired
-    surface and what was done, in order."""
+    surface, what was done, in order, and the surface's edge census.
+
+    A census sorts every face edge, so it is taken again only when a step changed the faces."""
     repairs = []
     names = ", ".join(mesh_paths)
     tolerance = limits.near_weld * size
-    surface, merged = weld_boundary(surface, tolerance)
+    census = edge_census(surface.triangles)
+    surface, merged = weld_boundary(surface, tolerance, census)
     if merged:
         welded = _n(merged, "open-boundary vertex", "open-boundary vertices")
         repairs.append(Repair("welded-vertices", merged, f"welded {welded} lying within {tolerance:.3g} "
@@ -743,7 +757,8 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
                               "back-to-back faces (internal walls between shells)"))
     if len(surface.triangles) == 0:
         raise PrimError("empty-mesh", prim, f"nothing of {names} is left after dropping degenerate faces")
-    census = edge_census(surface.triangles)
+    if merged or repeats or cancelled:
+        census = edge_census(surface.triangles)
     pairs, unpaired = pair_edges(surface, census)
     if unpaired.any():
         bad = np.flatnonzero(unpaired)
@@ -771,7 +786,7 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
     if flipped:
         repairs.append(Repair("reoriented-faces", flipped, f"flipped {flipped} of {len(surface.triangles)} faces "
                               "so that neighbouring faces agree on the winding"))
-    census = edge_census(surface.triangles)
+        census = edge_census(surface.triangles)
     loops = boundary_loops(surface.triangles, census)
     if loops:
         surface, closed, refused = fill_holes(surface, loops, size=size, limits=limits)
@@ -800,9 +815,10 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             repairs.append(Repair("unioned-shells", n, f"united {n} closed shells that overlap or nest into one "
                                   "solid with manifold3d"))
         surface = united_surface(surface, plan.united)
+        census = edge_census(surface.triangles)
         if len(plan.touching):
             fused = len(np.unique(plan.touching))
-            after, _ = shell_labels(surface.triangles, edge_census(surface.triangles))
+            after, _ = shell_labels(surface.triangles, census)
             repairs.append(Repair("fused-shells", fused, f"fused {fused} closed shells that touch or nearly touch "
                                   f"({_n(len(plan.touching), 'contact')}, gaps up to {plan.gap:.3g}, within "
                                   f"{limits.max_gap:g} of the object's size) by slabs across the gaps: {n} shells "
@@ -815,9 +831,11 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             n = int(plan.flip.sum())
             repairs.append(Repair("flipped-shells", n, f"turned {n} inside-out shell{'s' if n > 1 else ''} "
                                   "outward (its faces pointed inward)"))
+        if plan.drop.any() or plan.flip.any():
+            census = edge_census(surface.triangles)
     for repair in repairs:
         log.info("%s: %s", prim, repair.message)
-    return surface, repairs
+    return surface, repairs, census
 
 
 def _refusal(surface: Surface, loops, refused, mesh_paths, limits: RepairLimits) -> str:
