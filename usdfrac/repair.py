@@ -520,8 +520,17 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
         probes.append(points)
         owner.append(np.full(len(points), s))
     probes, owner = np.concatenate(probes), np.concatenate(owner)
-    # Inside its own outward shell a probe has winding 1; anything above that comes from the others.
-    others = winding_numbers(probes, outward.positions, outward.triangles) - 1
+    boxes = _face_boxes(outward)
+    lo, hi = _shell_boxes(boxes, kept_label, count)
+    # Inside its own outward shell a probe has winding 1; anything above that comes from the others, and only a probe
+    # within another shell's bounding box can be inside it: the winding numbers (a tree over every face) are taken
+    # at those alone, none for shells stacked apart.
+    near = np.zeros(len(probes), dtype=bool)
+    for s in np.flatnonzero(~drop):
+        near |= (owner != s) & (probes >= lo[s]).all(axis=1) & (probes <= hi[s]).all(axis=1)
+    others = np.zeros(len(probes))
+    if near.any():
+        others[near] = winding_numbers(probes[near], outward.positions, outward.triangles) - 1
     inside = np.bincount(owner, weights=others > 0.5, minlength=count)
     probed = np.bincount(owner, minlength=count)
     contained = inside >= np.maximum(probed, 1)
@@ -532,13 +541,12 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
     # Shells whose bounding boxes are apart cannot overlap: then the union need not be computed to know.
-    corners = [outward.positions[outward.triangles[kept_label == s]] for s in np.flatnonzero(sign)]
-    lo, hi = np.array([c.min(axis=(0, 1)) for c in corners]), np.array([c.max(axis=(0, 1)) for c in corners])
+    lo, hi = lo[sign != 0], hi[sign != 0]
     boxes_meet = ((lo[:, None] < hi[None]) & (lo[None] < hi[:, None])).all(axis=2)
     np.fill_diagonal(boxes_meet, False)
     overlap = bool(boxes_meet.any()) and abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
     solids = np.flatnonzero(sign > 0)
-    touching, gaps, slabs = touching_shells(outward, kept_label, solids, size=size, limits=limits)
+    touching, gaps, slabs = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
     if len(touching):
         bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim, bridges=slabs, built=built)
         apart = len(united.decompose()) if overlap else len(solids)  # without overlap the union is the shells
@@ -551,26 +559,41 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     return ShellPlan(flip, drop, cavity, united, overlap, touching, float(gaps.max()) if len(gaps) else 0.0)
 
 
-def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, size: float,
-                    limits: RepairLimits) -> tuple[np.ndarray, np.ndarray, list[manifold3d.Manifold]]:
+def _face_boxes(surface: Surface) -> tuple[np.ndarray, np.ndarray]:
+    """(t, 3) lower and (t, 3) upper corners of every face's bounding box."""
+    corners = surface.positions[surface.triangles]
+    return corners.min(axis=1), corners.max(axis=1)
+
+
+def _shell_boxes(boxes: tuple[np.ndarray, np.ndarray], label: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(count, 3) lower and upper corners of each shell's bounding box, from its faces' (`_face_boxes`)."""
+    lo, hi = np.full((count, 3), np.inf), np.full((count, 3), -np.inf)
+    order = np.argsort(label, kind="stable")
+    ordered = label[order]
+    starts = np.flatnonzero(np.concatenate([[True], ordered[1:] != ordered[:-1]]))
+    lo[ordered[starts]] = np.minimum.reduceat(boxes[0][order], starts)
+    hi[ordered[starts]] = np.maximum.reduceat(boxes[1][order], starts)
+    return lo, hi
+
+
+def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
+                    *, size: float, limits: RepairLimits) -> tuple[np.ndarray, np.ndarray, list[manifold3d.Manifold]]:
     """Pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts that
     touch without overlapping: a rook's rings), the widest gap of each, and the slabs that bridge them.
 
     A slab is the patch of one shell's faces that face the other across the gap, extruded outward to just past the
     other's surface (and by as much into its own shell): the union then holds both shells as one solid, changed by
-    no more than the gap. One slab per pair, from the side with more facing area."""
+    no more than the gap. One slab per pair, from the side with more facing area. `boxes`: `_face_boxes(outward)`."""
     tolerance = limits.max_gap * size
     faces = [np.flatnonzero(label == s) for s in shells]
-    corners = [outward.positions[outward.triangles[f]] for f in faces]
-    lo = np.array([c.min(axis=(0, 1)) for c in corners])
-    hi = np.array([c.max(axis=(0, 1)) for c in corners])
+    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
     pairs, gaps, slabs = [], [], []
     for i, j in zip(*np.triu_indices(len(shells), 1)):
         if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
             continue
         # Faces of either shell that face the other; the slab comes from the side whose faces cover more of the
         # contact (a cap fanned from its rim has no corner inside the contact, the other side's faces do).
-        sides = [_facing_faces(outward, (faces[a], corners[a]), (faces[b], corners[b]), tolerance)
+        sides = [_facing_faces(outward, boxes, faces[a], (lo[a], hi[a]), faces[b], tolerance)
                  for a, b in ((i, j), (j, i))]
         area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum() for f, _ in sides]
         facing, gap = sides[int(np.argmax(area))]
@@ -586,22 +609,24 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
     return np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(gaps), slabs
 
 
-def _facing_faces(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
+def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.ndarray,
+                  own_box: tuple[np.ndarray, np.ndarray], other: np.ndarray,
                   tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Faces of mine whose corners all lie within `tolerance` of the faces of theirs and whose normal opposes
-    theirs at the nearest points, and (v,) each vertex's distance to theirs (where measured)."""
+    """Faces `own` whose corners all lie within `tolerance` of the faces `other` and whose normal opposes theirs at
+    the nearest points, and (v,) each vertex's distance to theirs (where measured). `boxes`: (t, 3) lower and upper
+    corners of every face's bounding box; `own_box`: that of all of `own`."""
     positions = outward.positions
-    (own, mine_corners), (other, corners) = mine, theirs
+    face_lo, face_hi = boxes
     gap = np.zeros(len(positions))
     # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
     # a thin layer, so this keeps the distance queries to the contact.
-    mine_lo, mine_hi = mine_corners.min(axis=(0, 1)) - tolerance, mine_corners.max(axis=(0, 1)) + tolerance
-    close = ((corners.max(axis=1) >= mine_lo) & (corners.min(axis=1) <= mine_hi)).all(axis=1)
-    other, corners = outward.triangles[other[close]], corners[close]
+    mine_lo, mine_hi = own_box[0] - tolerance, own_box[1] + tolerance
+    other = other[(face_hi[other] >= mine_lo).all(axis=1) & (face_lo[other] <= mine_hi).all(axis=1)]
     if len(other) == 0:
         return own[:0], gap
-    their_lo, their_hi = corners.min(axis=(0, 1)) - tolerance, corners.max(axis=(0, 1)) + tolerance
-    own = own[((mine_corners >= their_lo) & (mine_corners <= their_hi)).all(axis=(1, 2))]
+    their_lo, their_hi = face_lo[other].min(axis=0) - tolerance, face_hi[other].max(axis=0) + tolerance
+    own = own[(face_lo[own] >= their_lo).all(axis=1) & (face_hi[own] <= their_hi).all(axis=1)]
+    other = outward.triangles[other]
     if len(own) == 0:
         return own, gap
     used = np.unique(outward.triangles[own])
@@ -624,9 +649,9 @@ def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.n
     their attributes."""
     vertices, local = np.unique(patch, return_inverse=True)
     local = local.reshape(-1, 3)
-    vertex_normal = np.zeros((len(vertices), 3))
+    vertex_normal, normal = np.zeros((len(vertices), 3)), _face_normals(positions, patch)
     for k in range(3):
-        np.add.at(vertex_normal, local[:, k], _face_normals(positions, patch))
+        np.add.at(vertex_normal, local[:, k], normal)
     vertex_normal = _unit(vertex_normal)
     inner = positions[vertices] - vertex_normal * overlap
     outer = positions[vertices] + vertex_normal * (gap[vertices] + overlap)[:, None]
