@@ -286,7 +286,7 @@ def split_non_manifold(surface: Surface, pairs: np.ndarray, census: EdgeCensus) 
     crowded = census.uses > 2
     pinched = np.bincount(vertex, minlength=len(surface.positions)) > 1
     pinched[census.keys[crowded].ravel()] = False
-    if len(vertex) == len(np.unique(surface.triangles)):
+    if len(vertex) == np.count_nonzero(np.bincount(surface.triangles.ravel())):  # as many fans as vertices used
         return surface, 0, 0
     split = replace(surface, positions=surface.positions[vertex], triangles=fan.reshape(-1, 3))
     return split, int(crowded.sum()), int(pinched.sum())
@@ -561,8 +561,24 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
 
 def _face_boxes(surface: Surface) -> tuple[np.ndarray, np.ndarray]:
     """(t, 3) lower and (t, 3) upper corners of every face's bounding box."""
-    corners = surface.positions[surface.triangles]
-    return corners.min(axis=1), corners.max(axis=1)
+    a, b, c = (surface.positions[surface.triangles[:, k]] for k in range(3))
+    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+
+
+def _boxes_meet(lo: np.ndarray, hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
+    """(n,) bool: the boxes [lo, hi] ((n, 3) each) that meet the box [box_lo, box_hi]."""
+    meet = np.ones(len(lo), dtype=bool)
+    for k in range(3):  # axis by axis: several times faster than .all(axis=1) over (n, 3) comparisons
+        meet &= (hi[:, k] >= box_lo[k]) & (lo[:, k] <= box_hi[k])
+    return meet
+
+
+def _boxes_within(lo: np.ndarray, hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
+    """(n,) bool: the boxes [lo, hi] ((n, 3) each) that lie within the box [box_lo, box_hi]."""
+    within = np.ones(len(lo), dtype=bool)
+    for k in range(3):
+        within &= (lo[:, k] >= box_lo[k]) & (hi[:, k] <= box_hi[k])
+    return within
 
 
 def _shell_boxes(boxes: tuple[np.ndarray, np.ndarray], label: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -621,11 +637,11 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
     # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
     # a thin layer, so this keeps the distance queries to the contact.
     mine_lo, mine_hi = own_box[0] - tolerance, own_box[1] + tolerance
-    other = other[(face_hi[other] >= mine_lo).all(axis=1) & (face_lo[other] <= mine_hi).all(axis=1)]
+    other = other[_boxes_meet(face_lo[other], face_hi[other], mine_lo, mine_hi)]
     if len(other) == 0:
         return own[:0], gap
     their_lo, their_hi = face_lo[other].min(axis=0) - tolerance, face_hi[other].max(axis=0) + tolerance
-    own = own[(face_lo[own] >= their_lo).all(axis=1) & (face_hi[own] <= their_hi).all(axis=1)]
+    own = own[_boxes_within(face_lo[own], face_hi[own], their_lo, their_hi)]
     other = outward.triangles[other]
     if len(own) == 0:
         return own, gap
