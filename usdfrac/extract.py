@@ -225,8 +225,10 @@ def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True, sub
     else:
         census = edge_census(surface.triangles)
     _check_edges(surface, census, paths, prim)
-    used, triangles = np.unique(surface.triangles, return_inverse=True)
-    solid = Solid(surface.positions[used], triangles.reshape(-1, 3).astype(np.int64), surface.uvs, surface.normals)
+    used = np.zeros(len(surface.positions), dtype=bool)  # the vertices faces use, renumbered in order (no sort)
+    used[surface.triangles.ravel()] = True
+    triangles = (np.cumsum(used) - 1)[surface.triangles]
+    solid = Solid(surface.positions[used], triangles.astype(np.int64), surface.uvs, surface.normals)
     _check_volume_and_overlaps(solid, census, prim, names)
     return solid, repairs
 

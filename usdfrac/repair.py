@@ -513,20 +513,23 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     keep = ~drop[label]
     kept_label = label[keep]
     outward = surface.take(keep).flip((volume < 0)[kept_label])
+    boxes = _face_boxes(outward)
+    lo, hi = _shell_boxes(boxes, kept_label, count)
+    kept = np.flatnonzero(~drop)
+    # Only a probe within another shell's bounding box can be inside that shell: a shell whose box meets no other's is
+    # not probed, and the winding numbers (a tree over every face) are taken at the probes in another's box alone.
+    meet = ((lo[kept, None] <= hi[None, kept]) & (lo[None, kept] <= hi[kept, None])).all(axis=2)
+    np.fill_diagonal(meet, False)
     per_shell = max(2, min(8, 4096 // count))
-    probes, owner = [], []
-    for s in np.flatnonzero(~drop):
+    probes, owner = [np.zeros((0, 3))], [np.zeros(0, dtype=np.int64)]
+    for s in kept[meet.any(axis=1)]:
         points = probes_inside(outward.positions, outward.triangles[kept_label == s], per_shell, 1e-5 * size)
         probes.append(points)
         owner.append(np.full(len(points), s))
     probes, owner = np.concatenate(probes), np.concatenate(owner)
-    boxes = _face_boxes(outward)
-    lo, hi = _shell_boxes(boxes, kept_label, count)
-    # Inside its own outward shell a probe has winding 1; anything above that comes from the others, and only a probe
-    # within another shell's bounding box can be inside it: the winding numbers (a tree over every face) are taken
-    # at those alone, none for shells stacked apart.
+    # Inside its own outward shell a probe has winding 1; anything above that comes from the others.
     near = np.zeros(len(probes), dtype=bool)
-    for s in np.flatnonzero(~drop):
+    for s in kept:
         near |= (owner != s) & (probes >= lo[s]).all(axis=1) & (probes <= hi[s]).all(axis=1)
     others = np.zeros(len(probes))
     if near.any():
@@ -710,11 +713,11 @@ def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign:
             continue
         faces = np.flatnonzero(label == s)
         used, local = np.unique(triangles[faces], return_inverse=True)
-        local = local.reshape(-1, 3)
-        a, b, c = (positions[used][local[:, k]] for k in range(3))
+        local, points = local.reshape(-1, 3), np.ascontiguousarray(positions[used])
+        a, b, c = (points[local[:, k]] for k in range(3))
         if np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0:
             local = local[:, ::-1]
-        manifold = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(positions[used]),
+        manifold = manifold3d.Manifold(manifold3d.Mesh64(points,
                                                          np.ascontiguousarray(local, dtype=np.uint64),
                                                          face_id=faces.astype(np.uint64)))
         if manifold.status() != manifold3d.Error.NoError:
