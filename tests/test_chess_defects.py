@@ -9,7 +9,7 @@ import usdfrac
 from usdfrac.discover import SourceMesh
 from usdfrac.extract import extract
 from usdfrac.fracture import fracture, sample_sites
-from usdfrac.repair import edge_census, shell_labels
+from usdfrac.repair import edge_census
 from usdfrac.report import EXIT_OK
 from usdfrac.solid import mesh_defects
 
@@ -20,7 +20,7 @@ ROOK_SEAMS = [0.5, 0.7, 4.0, 4.2]
 
 def one_solid(meshes, prim):
     solid, repairs = extract(meshes, prim=prim)
-    assert shell_labels(solid.triangles, edge_census(solid.triangles))[0] == 1
+    assert edge_census(solid.triangles).shells[0] == 1
     return solid, {r.code: r for r in repairs}
 
 

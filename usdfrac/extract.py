@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
 from .repair import (EdgeCensus, Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface,
-                     shell_labels, signed_volumes, unique_rows, unite)
+                     signed_volumes, unique_rows, unite)
 from .report import PrimError
 from .solid import Solid
 
@@ -158,7 +158,7 @@ def catmull_clark(mesh: SourceMesh) -> SourceMesh:
 
 def weld(positions: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """Merge vertices closer than `tolerance`; returns (unique positions, old -> new index)."""
-    pairs = cKDTree(positions).query_pairs(tolerance, output_type="ndarray")
+    pairs = cKDTree(positions, balanced_tree=False).query_pairs(tolerance, output_type="ndarray")  # faster build
     n = len(positions)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, label = connected_components(graph, directed=False)
@@ -278,7 +278,7 @@ def _count_loops(edges: np.ndarray) -> int:
 def _check_volume_and_overlaps(solid: Solid, census: EdgeCensus, prim: str, names: str) -> None:
     """`census`: the surface's, whose faces the solid keeps in order (only the vertices are renumbered)."""
     # Volumes about the mean point: far from the origin the plain divergence sum loses digits.
-    count, label = shell_labels(solid.triangles, census)
+    count, label = census.shells  # shared with repair's count of shells after a union
     shells = signed_volumes(solid.positions, solid.triangles, label, count)
     volume = float(shells.sum())
     scale = solid.size ** 3

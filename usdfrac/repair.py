@@ -134,6 +134,14 @@ class EdgeCensus:
         """(e,) where each edge's group begins in `rows`."""
         return np.concatenate([[0], np.cumsum(self.uses)[:-1]])
 
+    @cached_property
+    def shells(self) -> tuple[int, np.ndarray]:
+        """(count, (t,) label): faces connected through shared edges form one shell."""
+        t = len(self.inverse) // 3
+        shared = np.flatnonzero(self.uses >= 2)
+        f, g = self.rows[self.starts[shared]] // 3, self.rows[self.starts[shared] + 1] // 3
+        return connected_components(coo_matrix((np.ones(len(f)), (f, g)), shape=(t, t)), directed=False)
+
 
 def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """np.unique(rows, axis=0, return_inverse=True, return_counts=True) for (n, k) int rows, by a
@@ -439,16 +447,6 @@ def fill_holes(surface: Surface, loops: list[np.ndarray], *, size: float,
     return surface.extend(fill, owner, uvs, normal), closed, refused
 
 
-def shell_labels(triangles: np.ndarray, census: EdgeCensus) -> tuple[int, np.ndarray]:
-    """(count, (t,) label): faces connected through shared edges form one shell."""
-    t = len(triangles)
-    rows, starts = census.rows, census.starts
-    shared = np.flatnonzero(census.uses >= 2)
-    f, g = rows[starts[shared]] // 3, rows[starts[shared] + 1] // 3
-    graph = coo_matrix((np.ones(len(f)), (f, g)), shape=(t, t))
-    return connected_components(graph, directed=False)
-
-
 def signed_volumes(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, count: int) -> np.ndarray:
     a, b, c = (positions[triangles[:, k]] - positions.mean(axis=0) for k in range(3))
     return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=count)
@@ -648,7 +646,9 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
     other = outward.triangles[other]
     if len(own) == 0:
         return own, gap
-    used = np.unique(outward.triangles[own])
+    used = np.zeros(len(positions), dtype=bool)  # the vertices of own, in order (np.unique without a sort)
+    used[outward.triangles[own].ravel()] = True
+    used = np.flatnonzero(used)
     squared, nearest, _ = igl.point_mesh_squared_distance(positions[used], positions, other)
     gap[used] = np.sqrt(squared)
     near = np.zeros(len(positions), dtype=bool)
@@ -847,7 +847,7 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
         if (census.uses != 2).any() or (census.forward != 1).any():
             raise PrimError("open-boundary", prim, f"closing the holes of {names} did not give a closed surface "
                             "(a hole's outline touches itself); close them in the DCC")
-    count, label = shell_labels(surface.triangles, census)
+    count, label = census.shells
     plan = plan_shells(surface, label, count, prim=prim, size=size, limits=limits)
     if plan.drop.any():
         flat = _n(int(plan.drop.sum()), "closed shell")
@@ -862,7 +862,7 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
         census = edge_census(surface.triangles)
         if len(plan.touching):
             fused = len(np.unique(plan.touching))
-            after, _ = shell_labels(surface.triangles, census)
+            after, _ = census.shells
             repairs.append(Repair("fused-shells", fused, f"fused {fused} closed shells that touch or nearly touch "
                                   f"({_n(len(plan.touching), 'contact')}, gaps up to {plan.gap:.3g}, within "
                                   f"{limits.max_gap:g} of the object's size) by slabs across the gaps: {n} shells "
