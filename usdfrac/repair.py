@@ -305,13 +305,13 @@ def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, 
     shell. Returns (surface, faces flipped, edges that no orientation satisfies (non-orientable))."""
     t = len(surface.triangles)
     twice = np.flatnonzero(census.uses == 2)
+    if (census.forward[twice] == 1).all():  # already consistent (the common case): the searches would flip nothing
+        return surface, 0, 0
     rows, starts = census.rows, census.starts
     first, second = rows[starts[twice]], rows[starts[twice] + 1]
     f, g = first // 3, second // 3
     directed = surface.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     same = (directed[first] == directed[second]).all(axis=1)  # same direction: one of the two must flip
-    if not same.any():  # already consistent (the common case): the searches below would flip nothing
-        return surface, 0, 0
     graph = coo_matrix((same.astype(np.int8) + 1, (f, g)), shape=(t, t)).tocsr()
     graph = (graph + graph.T).tocsr()
     count, label = connected_components(graph, directed=False)
