@@ -40,8 +40,9 @@ STAGES = [("extract", "_subdivide"), ("extract", "weld"), ("repair", "weld_bound
           ("repair", "drop_duplicate_faces"), ("repair", "pair_edges"), ("repair", "split_non_manifold"),
           ("repair", "orient_consistently"), ("repair", "fill_holes"), ("repair", "plan_shells"),
           ("repair", "winding_numbers"), ("repair", "unite"), ("repair", "touching_shells"),
-          ("repair", "united_surface"), ("repair", "repair_surface"), ("extract", "_check_edges"),
-          ("extract", "_check_volume_and_overlaps")]
+          ("repair", "_facing_faces"), ("repair", "_slab"), ("repair", "united_surface"),
+          ("repair", "repair_surface"), ("extract", "_check_edges"), ("extract", "_check_volume_and_overlaps"),
+          ("solid", "manifold")]
 
 
 def props(quick: bool) -> dict:
