@@ -18,7 +18,7 @@ from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from .discover import SourceMesh
-from .repair import (Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface, shell_labels,
+from .repair import (EdgeCensus, Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface,
                      signed_volumes, unique_rows, unite)
 from .report import PrimError
 from .solid import Solid
@@ -158,7 +158,7 @@ def catmull_clark(mesh: SourceMesh) -> SourceMesh:
 
 def weld(positions: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """Merge vertices closer than `tolerance`; returns (unique positions, old -> new index)."""
-    pairs = cKDTree(positions).query_pairs(tolerance, output_type="ndarray")
+    pairs = cKDTree(positions, balanced_tree=False).query_pairs(tolerance, output_type="ndarray")  # faster build
     n = len(positions)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, label = connected_components(graph, directed=False)
@@ -220,12 +220,16 @@ def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True, sub
     if repair:
         if len(surface.triangles) == 0:
             raise PrimError("zero-volume", prim, f"every face of {names} is degenerate")
-        surface, more = repair_surface(surface, prim=prim, mesh_paths=paths, size=extent, limits=limits)
+        surface, more, census = repair_surface(surface, prim=prim, mesh_paths=paths, size=extent, limits=limits)
         repairs += more
-    _check_edges(surface, paths, prim)
-    used, triangles = np.unique(surface.triangles, return_inverse=True)
-    solid = Solid(surface.positions[used], triangles.reshape(-1, 3).astype(np.int64), surface.uvs, surface.normals)
-    _check_volume_and_overlaps(solid, prim, names)
+    else:
+        census = edge_census(surface.triangles)
+    _check_edges(surface, census, paths, prim)
+    used = np.zeros(len(surface.positions), dtype=bool)  # the vertices faces use, renumbered in order (no sort)
+    used[surface.triangles.ravel()] = True
+    triangles = (np.cumsum(used) - 1)[surface.triangles]
+    solid = Solid(surface.positions[used], triangles.astype(np.int64), surface.uvs, surface.normals)
+    _check_volume_and_overlaps(solid, census, prim, names)
     return solid, repairs
 
 
@@ -236,9 +240,8 @@ def _join_corner_attribute(values, sizes, width):
     return np.concatenate([v if v is not None else np.zeros((n, 3, width)) for v, n in zip(values, sizes)])
 
 
-def _check_edges(surface: Surface, mesh_paths: Sequence[str], prim: str) -> None:
+def _check_edges(surface: Surface, census: EdgeCensus, mesh_paths: Sequence[str], prim: str) -> None:
     """Closed and manifold: every edge has exactly two faces, traversed in opposite directions."""
-    census = edge_census(surface.triangles)
     edge_owner = np.repeat(surface.owner, 3)
 
     def where(mask_per_edge, what, code, hint):
@@ -272,9 +275,10 @@ def _count_loops(edges: np.ndarray) -> int:
     return connected_components(graph, directed=False)[0]
 
 
-def _check_volume_and_overlaps(solid: Solid, prim: str, names: str) -> None:
+def _check_volume_and_overlaps(solid: Solid, census: EdgeCensus, prim: str, names: str) -> None:
+    """`census`: the surface's, whose faces the solid keeps in order (only the vertices are renumbered)."""
     # Volumes about the mean point: far from the origin the plain divergence sum loses digits.
-    count, label = shell_labels(solid.triangles, edge_census(solid.triangles))
+    count, label = census.shells  # shared with repair's count of shells after a union
     shells = signed_volumes(solid.positions, solid.triangles, label, count)
     volume = float(shells.sum())
     scale = solid.size ** 3

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Sequence
 
 import igl
@@ -121,32 +122,52 @@ class EdgeCensus:
     uses: np.ndarray
     forward: np.ndarray
 
+    @cached_property
+    def rows(self) -> np.ndarray:
+        """(3t,) the directed face edges grouped by edge, in face order within each group (what
+        np.argsort(inverse, kind="stable") gives; one unstable sort of unique keys is faster)."""
+        n = len(self.inverse)
+        return np.argsort(self.inverse * n + np.arange(n))
+
+    @cached_property
+    def starts(self) -> np.ndarray:
+        """(e,) where each edge's group begins in `rows`."""
+        return np.concatenate([[0], np.cumsum(self.uses)[:-1]])
+
+    @cached_property
+    def shells(self) -> tuple[int, np.ndarray]:
+        """(count, (t,) label): faces connected through shared edges form one shell."""
+        t = len(self.inverse) // 3
+        shared = np.flatnonzero(self.uses >= 2)
+        f, g = self.rows[self.starts[shared]] // 3, self.rows[self.starts[shared] + 1] // 3
+        return connected_components(coo_matrix((np.ones(len(f)), (f, g)), shape=(t, t)), directed=False)
+
 
 def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """np.unique(rows, axis=0, return_inverse=True, return_counts=True) for (n, k) int rows, by a
-    lexsort: several times faster than numpy's row unique on large meshes."""
+    sort of one int64 key per row: several times faster than numpy's row unique on large meshes."""
     if len(rows) == 0:
         return rows.copy(), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     base = int(rows.max()) + 1
-    if base ** rows.shape[1] < 2 ** 63:  # one int64 key per row sorts fastest
+    if base ** rows.shape[1] < 2 ** 63:  # one int64 key per row; the result needs no stable sort
         key = np.zeros(len(rows), dtype=np.int64)
         for column in rows.T:
             key = key * base + column
-        order = np.argsort(key, kind="stable")
+        order = np.argsort(key)
+        starts = np.concatenate([[True], key[order[1:]] != key[order[:-1]]])
     else:
         order = np.lexsort(rows.T[::-1])
-    ordered = rows[order]
-    starts = np.concatenate([[True], (np.diff(ordered, axis=0) != 0).any(axis=1)])
+        starts = np.concatenate([[True], (np.diff(rows[order], axis=0) != 0).any(axis=1)])
     inverse = np.empty(len(rows), dtype=np.int64)
     inverse[order] = np.cumsum(starts) - 1
-    return ordered[starts], inverse, np.bincount(inverse)
+    return rows[order[starts]], inverse, np.diff(np.append(np.flatnonzero(starts), len(rows)))
 
 
 def edge_census(triangles: np.ndarray) -> EdgeCensus:
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    keys, inverse, uses = unique_rows(np.sort(directed, axis=1))
-    forward = np.bincount(inverse, weights=directed[:, 0] < directed[:, 1], minlength=len(keys)).astype(np.int64)
-    return EdgeCensus(keys.reshape(-1, 2), inverse, uses, forward)
+    start, end = triangles.ravel(), triangles[:, [1, 2, 0]].ravel()
+    keys, inverse, uses = unique_rows(np.stack([np.minimum(start, end), np.maximum(start, end)], axis=1))
+    forward = np.bincount(inverse, weights=start < end, minlength=len(keys)).astype(np.int64)
+    return EdgeCensus(keys, inverse, uses, forward)
 
 
 def drop_collapsed(surface: Surface) -> tuple[Surface, int]:
@@ -156,12 +177,11 @@ def drop_collapsed(surface: Surface) -> tuple[Surface, int]:
     return surface.take(keep), int((~keep).sum())
 
 
-def weld_boundary(surface: Surface, tolerance: float) -> tuple[Surface, int]:
+def weld_boundary(surface: Surface, tolerance: float, census: EdgeCensus) -> tuple[Surface, int]:
     """Merge open-boundary vertices closer than `tolerance` (cracks between split vertices).
 
     Returns the surface (positions unchanged; faces re-indexed, collapsed ones dropped) and the
-    number of vertices merged away."""
-    census = edge_census(surface.triangles)
+    number of vertices merged away (0: the surface as given)."""
     boundary = np.unique(census.keys[census.uses == 1])
     if len(boundary) < 2:
         return surface, 0
@@ -218,8 +238,7 @@ def pair_edges(surface: Surface, census: EdgeCensus) -> tuple[np.ndarray, np.nda
 
     Returns ((p, 2) pairs of directed face edges (3 * face + k: corner k to k + 1), (e,) bool edges that cannot be
     paired that way: an odd number of faces, or as many running one way along the edge as the other)."""
-    rows = np.argsort(census.inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    rows, starts = census.rows, census.starts
     two = np.flatnonzero(census.uses == 2)
     pairs = [np.stack([rows[starts[two]], rows[starts[two] + 1]], axis=1)]
     unpaired = np.zeros(len(census.uses), dtype=bool)
@@ -275,7 +294,7 @@ def split_non_manifold(surface: Surface, pairs: np.ndarray, census: EdgeCensus) 
     crowded = census.uses > 2
     pinched = np.bincount(vertex, minlength=len(surface.positions)) > 1
     pinched[census.keys[crowded].ravel()] = False
-    if len(vertex) == len(np.unique(surface.triangles)):
+    if len(vertex) == np.count_nonzero(np.bincount(surface.triangles.ravel())):  # as many fans as vertices used
         return surface, 0, 0
     split = replace(surface, positions=surface.positions[vertex], triangles=fan.reshape(-1, 3))
     return split, int(crowded.sum()), int(pinched.sum())
@@ -286,8 +305,9 @@ def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, 
     shell. Returns (surface, faces flipped, edges that no orientation satisfies (non-orientable))."""
     t = len(surface.triangles)
     twice = np.flatnonzero(census.uses == 2)
-    rows = np.argsort(census.inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
+    if (census.forward[twice] == 1).all():  # already consistent (the common case): the searches would flip nothing
+        return surface, 0, 0
+    rows, starts = census.rows, census.starts
     first, second = rows[starts[twice]], rows[starts[twice] + 1]
     f, g = first // 3, second // 3
     directed = surface.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
@@ -427,17 +447,6 @@ def fill_holes(surface: Surface, loops: list[np.ndarray], *, size: float,
     return surface.extend(fill, owner, uvs, normal), closed, refused
 
 
-def shell_labels(triangles: np.ndarray, census: EdgeCensus) -> tuple[int, np.ndarray]:
-    """(count, (t,) label): faces connected through shared edges form one shell."""
-    t = len(triangles)
-    rows = np.argsort(census.inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(census.uses)[:-1]])
-    shared = np.flatnonzero(census.uses >= 2)
-    f, g = rows[starts[shared]] // 3, rows[starts[shared] + 1] // 3
-    graph = coo_matrix((np.ones(len(f)), (f, g)), shape=(t, t))
-    return connected_components(graph, directed=False)
-
-
 def signed_volumes(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, count: int) -> np.ndarray:
     a, b, c = (positions[triangles[:, k]] - positions.mean(axis=0) for k in range(3))
     return np.bincount(label, weights=np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=count)
@@ -502,15 +511,27 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     keep = ~drop[label]
     kept_label = label[keep]
     outward = surface.take(keep).flip((volume < 0)[kept_label])
+    boxes = _face_boxes(outward)
+    lo, hi = _shell_boxes(boxes, kept_label, count)
+    kept = np.flatnonzero(~drop)
+    # Only a probe within another shell's bounding box can be inside that shell: a shell whose box meets no other's is
+    # not probed, and the winding numbers (a tree over every face) are taken at the probes in another's box alone.
+    meet = ((lo[kept, None] <= hi[None, kept]) & (lo[None, kept] <= hi[kept, None])).all(axis=2)
+    np.fill_diagonal(meet, False)
     per_shell = max(2, min(8, 4096 // count))
-    probes, owner = [], []
-    for s in np.flatnonzero(~drop):
+    probes, owner = [np.zeros((0, 3))], [np.zeros(0, dtype=np.int64)]
+    for s in kept[meet.any(axis=1)]:
         points = probes_inside(outward.positions, outward.triangles[kept_label == s], per_shell, 1e-5 * size)
         probes.append(points)
         owner.append(np.full(len(points), s))
     probes, owner = np.concatenate(probes), np.concatenate(owner)
     # Inside its own outward shell a probe has winding 1; anything above that comes from the others.
-    others = winding_numbers(probes, outward.positions, outward.triangles) - 1
+    near = np.zeros(len(probes), dtype=bool)
+    for s in kept:
+        near |= (owner != s) & (probes >= lo[s]).all(axis=1) & (probes <= hi[s]).all(axis=1)
+    others = np.zeros(len(probes))
+    if near.any():
+        others[near] = winding_numbers(probes[near], outward.positions, outward.triangles) - 1
     inside = np.bincount(owner, weights=others > 0.5, minlength=count)
     probed = np.bincount(owner, minlength=count)
     contained = inside >= np.maximum(probed, 1)
@@ -521,13 +542,12 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
     # Shells whose bounding boxes are apart cannot overlap: then the union need not be computed to know.
-    corners = [outward.positions[outward.triangles[kept_label == s]] for s in np.flatnonzero(sign)]
-    lo, hi = np.array([c.min(axis=(0, 1)) for c in corners]), np.array([c.max(axis=(0, 1)) for c in corners])
+    lo, hi = lo[sign != 0], hi[sign != 0]
     boxes_meet = ((lo[:, None] < hi[None]) & (lo[None] < hi[:, None])).all(axis=2)
     np.fill_diagonal(boxes_meet, False)
     overlap = bool(boxes_meet.any()) and abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
     solids = np.flatnonzero(sign > 0)
-    touching, gaps, slabs = touching_shells(outward, kept_label, solids, size=size, limits=limits)
+    touching, gaps, slabs = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
     if len(touching):
         bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim, bridges=slabs, built=built)
         apart = len(united.decompose()) if overlap else len(solids)  # without overlap the union is the shells
@@ -540,26 +560,57 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     return ShellPlan(flip, drop, cavity, united, overlap, touching, float(gaps.max()) if len(gaps) else 0.0)
 
 
-def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, size: float,
-                    limits: RepairLimits) -> tuple[np.ndarray, np.ndarray, list[manifold3d.Manifold]]:
+def _face_boxes(surface: Surface) -> tuple[np.ndarray, np.ndarray]:
+    """(t, 3) lower and (t, 3) upper corners of every face's bounding box."""
+    a, b, c = (surface.positions[surface.triangles[:, k]] for k in range(3))
+    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+
+
+def _boxes_meet(lo: np.ndarray, hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
+    """(n,) bool: the boxes [lo, hi] ((n, 3) each) that meet the box [box_lo, box_hi]."""
+    meet = np.ones(len(lo), dtype=bool)
+    for k in range(3):  # axis by axis: several times faster than .all(axis=1) over (n, 3) comparisons
+        meet &= (hi[:, k] >= box_lo[k]) & (lo[:, k] <= box_hi[k])
+    return meet
+
+
+def _boxes_within(lo: np.ndarray, hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
+    """(n,) bool: the boxes [lo, hi] ((n, 3) each) that lie within the box [box_lo, box_hi]."""
+    within = np.ones(len(lo), dtype=bool)
+    for k in range(3):
+        within &= (lo[:, k] >= box_lo[k]) & (hi[:, k] <= box_hi[k])
+    return within
+
+
+def _shell_boxes(boxes: tuple[np.ndarray, np.ndarray], label: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(count, 3) lower and upper corners of each shell's bounding box, from its faces' (`_face_boxes`)."""
+    lo, hi = np.full((count, 3), np.inf), np.full((count, 3), -np.inf)
+    order = np.argsort(label, kind="stable")
+    ordered = label[order]
+    starts = np.flatnonzero(np.concatenate([[True], ordered[1:] != ordered[:-1]]))
+    lo[ordered[starts]] = np.minimum.reduceat(boxes[0][order], starts)
+    hi[ordered[starts]] = np.maximum.reduceat(boxes[1][order], starts)
+    return lo, hi
+
+
+def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
+                    *, size: float, limits: RepairLimits) -> tuple[np.ndarray, np.ndarray, list[manifold3d.Manifold]]:
     """Pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts that
     touch without overlapping: a rook's rings), the widest gap of each, and the slabs that bridge them.
 
     A slab is the patch of one shell's faces that face the other across the gap, extruded outward to just past the
     other's surface (and by as much into its own shell): the union then holds both shells as one solid, changed by
-    no more than the gap. One slab per pair, from the side with more facing area."""
+    no more than the gap. One slab per pair, from the side with more facing area. `boxes`: `_face_boxes(outward)`."""
     tolerance = limits.max_gap * size
     faces = [np.flatnonzero(label == s) for s in shells]
-    corners = [outward.positions[outward.triangles[f]] for f in faces]
-    lo = np.array([c.min(axis=(0, 1)) for c in corners])
-    hi = np.array([c.max(axis=(0, 1)) for c in corners])
+    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
     pairs, gaps, slabs = [], [], []
     for i, j in zip(*np.triu_indices(len(shells), 1)):
         if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
             continue
         # Faces of either shell that face the other; the slab comes from the side whose faces cover more of the
         # contact (a cap fanned from its rim has no corner inside the contact, the other side's faces do).
-        sides = [_facing_faces(outward, (faces[a], corners[a]), (faces[b], corners[b]), tolerance)
+        sides = [_facing_faces(outward, boxes, faces[a], (lo[a], hi[a]), faces[b], tolerance)
                  for a, b in ((i, j), (j, i))]
         area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum() for f, _ in sides]
         facing, gap = sides[int(np.argmax(area))]
@@ -575,25 +626,29 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, *, 
     return np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(gaps), slabs
 
 
-def _facing_faces(outward: Surface, mine: tuple[np.ndarray, np.ndarray], theirs: tuple[np.ndarray, np.ndarray],
+def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.ndarray,
+                  own_box: tuple[np.ndarray, np.ndarray], other: np.ndarray,
                   tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Faces of mine whose corners all lie within `tolerance` of the faces of theirs and whose normal opposes
-    theirs at the nearest points, and (v,) each vertex's distance to theirs (where measured)."""
+    """Faces `own` whose corners all lie within `tolerance` of the faces `other` and whose normal opposes theirs at
+    the nearest points, and (v,) each vertex's distance to theirs (where measured). `boxes`: (t, 3) lower and upper
+    corners of every face's bounding box; `own_box`: that of all of `own`."""
     positions = outward.positions
-    (own, mine_corners), (other, corners) = mine, theirs
+    face_lo, face_hi = boxes
     gap = np.zeros(len(positions))
     # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
     # a thin layer, so this keeps the distance queries to the contact.
-    mine_lo, mine_hi = mine_corners.min(axis=(0, 1)) - tolerance, mine_corners.max(axis=(0, 1)) + tolerance
-    close = ((corners.max(axis=1) >= mine_lo) & (corners.min(axis=1) <= mine_hi)).all(axis=1)
-    other, corners = outward.triangles[other[close]], corners[close]
+    mine_lo, mine_hi = own_box[0] - tolerance, own_box[1] + tolerance
+    other = other[_boxes_meet(face_lo[other], face_hi[other], mine_lo, mine_hi)]
     if len(other) == 0:
         return own[:0], gap
-    their_lo, their_hi = corners.min(axis=(0, 1)) - tolerance, corners.max(axis=(0, 1)) + tolerance
-    own = own[((mine_corners >= their_lo) & (mine_corners <= their_hi)).all(axis=(1, 2))]
+    their_lo, their_hi = face_lo[other].min(axis=0) - tolerance, face_hi[other].max(axis=0) + tolerance
+    own = own[_boxes_within(face_lo[own], face_hi[own], their_lo, their_hi)]
+    other = outward.triangles[other]
     if len(own) == 0:
         return own, gap
-    used = np.unique(outward.triangles[own])
+    used = np.zeros(len(positions), dtype=bool)  # the vertices of own, in order (np.unique without a sort)
+    used[outward.triangles[own].ravel()] = True
+    used = np.flatnonzero(used)
     squared, nearest, _ = igl.point_mesh_squared_distance(positions[used], positions, other)
     gap[used] = np.sqrt(squared)
     near = np.zeros(len(positions), dtype=bool)
@@ -613,9 +668,9 @@ def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.n
     their attributes."""
     vertices, local = np.unique(patch, return_inverse=True)
     local = local.reshape(-1, 3)
-    vertex_normal = np.zeros((len(vertices), 3))
+    vertex_normal, normal = np.zeros((len(vertices), 3)), _face_normals(positions, patch)
     for k in range(3):
-        np.add.at(vertex_normal, local[:, k], _face_normals(positions, patch))
+        np.add.at(vertex_normal, local[:, k], normal)
     vertex_normal = _unit(vertex_normal)
     inner = positions[vertices] - vertex_normal * overlap
     outer = positions[vertices] + vertex_normal * (gap[vertices] + overlap)[:, None]
@@ -658,11 +713,11 @@ def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign:
             continue
         faces = np.flatnonzero(label == s)
         used, local = np.unique(triangles[faces], return_inverse=True)
-        local = local.reshape(-1, 3)
-        a, b, c = (positions[used][local[:, k]] for k in range(3))
+        local, points = local.reshape(-1, 3), np.ascontiguousarray(positions[used])
+        a, b, c = (points[local[:, k]] for k in range(3))
         if np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0:
             local = local[:, ::-1]
-        manifold = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(positions[used]),
+        manifold = manifold3d.Manifold(manifold3d.Mesh64(points,
                                                          np.ascontiguousarray(local, dtype=np.uint64),
                                                          face_id=faces.astype(np.uint64)))
         if manifold.status() != manifold3d.Error.NoError:
@@ -723,14 +778,17 @@ def _culprits(surface: Surface, faces: np.ndarray, mesh_paths) -> str:
 
 
 def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
-                   limits: RepairLimits = RepairLimits()) -> tuple[Surface, list[Repair]]:
+                   limits: RepairLimits = RepairLimits()) -> tuple[Surface, list[Repair], EdgeCensus]:
     """Make a welded surface (no collapsed faces) closed, consistently wound, outward and free of
     overlapping shells, or raise PrimError saying why that is not safe. Returns the repaired
-    surface and what was done, in order."""
+    surface, what was done, in order, and the surface's edge census.
+
+    A census sorts every face edge, so it is taken again only when a step changed the faces."""
     repairs = []
     names = ", ".join(mesh_paths)
     tolerance = limits.near_weld * size
-    surface, merged = weld_boundary(surface, tolerance)
+    census = edge_census(surface.triangles)
+    surface, merged = weld_boundary(surface, tolerance, census)
     if merged:
         welded = _n(merged, "open-boundary vertex", "open-boundary vertices")
         repairs.append(Repair("welded-vertices", merged, f"welded {welded} lying within {tolerance:.3g} "
@@ -743,7 +801,8 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
                               "back-to-back faces (internal walls between shells)"))
     if len(surface.triangles) == 0:
         raise PrimError("empty-mesh", prim, f"nothing of {names} is left after dropping degenerate faces")
-    census = edge_census(surface.triangles)
+    if merged or repeats or cancelled:
+        census = edge_census(surface.triangles)
     pairs, unpaired = pair_edges(surface, census)
     if unpaired.any():
         bad = np.flatnonzero(unpaired)
@@ -771,7 +830,7 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
     if flipped:
         repairs.append(Repair("reoriented-faces", flipped, f"flipped {flipped} of {len(surface.triangles)} faces "
                               "so that neighbouring faces agree on the winding"))
-    census = edge_census(surface.triangles)
+        census = edge_census(surface.triangles)
     loops = boundary_loops(surface.triangles, census)
     if loops:
         surface, closed, refused = fill_holes(surface, loops, size=size, limits=limits)
@@ -788,7 +847,7 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
         if (census.uses != 2).any() or (census.forward != 1).any():
             raise PrimError("open-boundary", prim, f"closing the holes of {names} did not give a closed surface "
                             "(a hole's outline touches itself); close them in the DCC")
-    count, label = shell_labels(surface.triangles, census)
+    count, label = census.shells
     plan = plan_shells(surface, label, count, prim=prim, size=size, limits=limits)
     if plan.drop.any():
         flat = _n(int(plan.drop.sum()), "closed shell")
@@ -800,9 +859,10 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             repairs.append(Repair("unioned-shells", n, f"united {n} closed shells that overlap or nest into one "
                                   "solid with manifold3d"))
         surface = united_surface(surface, plan.united)
+        census = edge_census(surface.triangles)
         if len(plan.touching):
             fused = len(np.unique(plan.touching))
-            after, _ = shell_labels(surface.triangles, edge_census(surface.triangles))
+            after, _ = census.shells
             repairs.append(Repair("fused-shells", fused, f"fused {fused} closed shells that touch or nearly touch "
                                   f"({_n(len(plan.touching), 'contact')}, gaps up to {plan.gap:.3g}, within "
                                   f"{limits.max_gap:g} of the object's size) by slabs across the gaps: {n} shells "
@@ -815,9 +875,11 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
             n = int(plan.flip.sum())
             repairs.append(Repair("flipped-shells", n, f"turned {n} inside-out shell{'s' if n > 1 else ''} "
                                   "outward (its faces pointed inward)"))
+        if plan.drop.any() or plan.flip.any():
+            census = edge_census(surface.triangles)
     for repair in repairs:
         log.info("%s: %s", prim, repair.message)
-    return surface, repairs
+    return surface, repairs, census
 
 
 def _refusal(surface: Surface, loops, refused, mesh_paths, limits: RepairLimits) -> str:
