@@ -188,14 +188,37 @@ def import_bb(root: str, out: str, tessellations: int, seed: int) -> None:
 
 
 @main.command("calibrate")
-@click.option("--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False),
+              help="Dataset folder (only read).")
 @click.option("--shapes", default=10, show_default=True, type=click.IntRange(min=1),
               help="Shapes to re-simulate (families in turn).")
-def calibrate_command(data_dir: str, shapes: int) -> None:
-    """Re-simulate stored shapes with variants of the impact thresholds and compare fragment counts."""
-    from .calibration import calibrate, markdown
+@click.option("--split", "only_split", type=click.Choice(["train", "val", "test"]), default=None,
+              help="Re-simulate only shapes of this split (e.g. val: members 5 and 13 of each family).")
+@click.option("--variants", default="", help="Semicolon-separated variant names (default: all; see calibration.VARIANTS).")
+@click.option("--no-diversity", is_flag=True, help="Skip the tessellation and the ground-truth diversity columns.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the rows as JSON here.")
+def calibrate_command(data_dir: str, shapes: int, only_split: str | None, variants: str, no_diversity: bool,
+                      json_path: str | None) -> None:
+    """Re-simulate stored shapes with variants of the impact thresholds and compare fragment counts, breaks at
+    the weakest cut and the ground truth's diversity (one tessellation per shape)."""
+    import json
+    from pathlib import Path
 
-    rows = calibrate(data_dir, shapes=shapes)
+    from .calibration import VARIANTS, calibrate, markdown
+
+    names = [v.strip() for v in variants.split(";") if v.strip()] or None
+    unknown = [n for n in names or [] if n not in VARIANTS]
+    if unknown:
+        raise click.UsageError(f"unknown variant(s) {', '.join(unknown)}; known: {'; '.join(VARIANTS)}")
+
+    def progress(row: dict) -> None:
+        click.echo(f"{row['variant']}: {row['fractures_per_shape']:.0f} fractures/shape, diversity "
+                   f"{row['diversity']:.3f}, {row['seconds']:.0f} s", err=True)
+
+    rows = calibrate(data_dir, shapes=shapes, split=only_split, variants=names, diversity=not no_diversity,
+                     progress=progress)
     click.echo(markdown(rows))
     for r in rows:
         click.echo(f"{r['variant']}: fragments 2..20 {r['histogram']}")
+    if json_path:
+        Path(json_path).write_text(json.dumps(rows, indent=1))

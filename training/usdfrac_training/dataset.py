@@ -28,7 +28,7 @@ import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -344,19 +344,53 @@ def generate(out: str | Path, shapes: int, *, config: GeneratorConfig = Generato
     return len(pending)
 
 
+def ground_truth_diversity(examples: Iterable[Example], *, cap: int | None = None) -> dict[str, dict]:
+    """The ground truth's own diversity, per family and "overall": the mean over (example, K) cells with at least
+    two distinct labellings of `evaluate.cell_diversity` (1 - mean pairwise ARI, plain and weighted by the
+    labellings' impact counts; at most `cap` labellings per cell, default evaluate.DIVERSITY_CAP, drawn
+    deterministically from the example's site seed). {group: dict(cells, diversity, weighted, weights)} where
+    `weights` says whether any labelling of the group weighs other than 1 (else the weighted mean is the plain
+    one's twin and not worth printing)."""
+    from .evaluate import DIVERSITY_CAP, diversity_by_k  # evaluate imports this module
+
+    cap = DIVERSITY_CAP if cap is None else cap
+    cells: dict[str, list[tuple[float, float]]] = {}
+    weighted: dict[str, bool] = {}
+    for ex in examples:
+        weights = ex.labels.weight
+        found = diversity_by_k(ex.labels.labels.astype(np.int64), weights, cap=cap,
+                               seed=int(ex.meta.get("site_seed", 0)))
+        for group in (ex.family, "overall"):
+            cells.setdefault(group, []).extend(found.values())
+            weighted[group] = weighted.get(group, False) or bool(len(weights) and np.any(weights != 1))
+    out = {}
+    for group, values in cells.items():
+        v = np.asarray(values, np.float64).reshape(-1, 2)
+        out[group] = dict(cells=len(v), diversity=float(v[:, 0].mean()) if len(v) else float("nan"),
+                          weighted=float(np.nanmean(v[:, 1])) if len(v) and np.isfinite(v[:, 1]).any()
+                          else float("nan"), weights=weighted[group])
+    return out
+
+
 def dataset_stats(folder: str | Path) -> str:
     """A plain-text summary: examples per family and split, the histogram of simulated fragment counts (per
-    distinct physical fracture) and of groups per ground-truth labelling (as the pieces carry them)."""
+    distinct physical fracture) and of groups per ground-truth labelling (as the pieces carry them), and the
+    ground truth's own diversity per family (`ground_truth_diversity`)."""
+    from .evaluate import DIVERSITY_CAP
+
     folder = Path(folder)
     families: dict[str, dict[str, int]] = {}
     groups = np.zeros(0, np.int64)
     labellings = 0
+    examples = []
     for path in sorted((folder / "examples").glob("*.npz")):
         ex = load_example(path)
+        examples.append(ex)
         row = families.setdefault(ex.family, {"train": 0, "val": 0, "test": 0})
         row[ex.split] += 1
         groups = np.r_[groups, ex.labels.group_counts]
         labellings += len(ex.labels.labels)
+    diversity = ground_truth_diversity(examples)
     fragments = np.zeros(0, np.int64)
     for path in sorted((folder / "shapes").glob("*.npz")):
         a, _ = read_npz(path)
@@ -373,4 +407,13 @@ def dataset_stats(folder: str | Path) -> str:
 
     lines += histogram("fragments per simulated fracture:", fragments)
     lines += histogram("groups per ground-truth labelling (pieces):", groups)
+    weights = diversity.get("overall", {}).get("weights", False)
+    title = (f"ground-truth diversity (1 - mean pairwise ARI among the distinct labellings of one example and K; "
+             f"mean over cells with >= 2 labellings; at most {DIVERSITY_CAP} labellings per cell: a seeded uniform "
+             f"draw" + (f", the {DIVERSITY_CAP} heaviest for the impact-weighted one)" if weights else ")") + ":")
+    lines += [title, "family        cells  diversity" + ("  weighted by impacts" if weights else "")]
+    for name in [*sorted(n for n in diversity if n != "overall"), *(["overall"] if diversity else [])]:
+        d = diversity[name]
+        lines.append(f"{name:12s} {d['cells']:6d} {d['diversity']:10.3f}"
+                     + (f" {d['weighted']:20.3f}" if weights else ""))
     return "\n".join(lines)

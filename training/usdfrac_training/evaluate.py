@@ -124,6 +124,72 @@ def set_diversity(labellings: np.ndarray, *, similarity: str = "ari") -> float:
     return 1.0 - float(np.mean(among)) if among else 0.0
 
 
+def pairwise_ari(labellings: np.ndarray) -> np.ndarray:
+    """(L, L) adjusted Rand index of every pair of (L, n) labellings, vectorised (equal to `ari` pair by pair):
+    all contingency tables at once as one product of one-hot matrices."""
+    labellings = np.asarray(labellings)
+    count, n = labellings.shape
+    canon = np.array([canonical(lab) for lab in labellings]).reshape(count, n)
+    k = int(canon.max()) + 1 if canon.size else 1
+    onehot = np.zeros((n, count * k))
+    onehot[np.repeat(np.arange(n)[None], count, 0), canon + k * np.arange(count)[:, None]] = 1.0
+    table = (onehot.T @ onehot).reshape(count, k, count, k)  # [i, a, j, b]: pieces in group a of i and b of j
+    same = ((table ** 2).sum(axis=(1, 3)) - n) / 2
+    sizes = onehot.sum(0).reshape(count, k)
+    own = _pairs(sizes).sum(1)  # (L,) same-group pairs of each labelling
+    sa, sb = own[:, None], own[None, :]
+    expected = sa * sb / _pairs(float(n)) if n > 1 else np.zeros((count, count))
+    top = (sa + sb) / 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(top == expected, 1.0, (same - expected) / (top - expected))
+    return out
+
+
+DIVERSITY_CAP = 50  # labellings per (example, K) cell in `cell_diversity`
+
+
+def cell_diversity(labellings: np.ndarray, weights: np.ndarray | None = None, *, cap: int = DIVERSITY_CAP,
+                   seed: int = 0) -> tuple[float, float]:
+    """(plain, weighted) ARI diversity of one cell's (L, n) distinct labellings, L >= 2: `set_diversity` (1 - the
+    mean ARI over distinct pairs) and 1 - the mean ARI over distinct pairs weighted by w_i w_j, with (L,)
+    `weights` the impacts giving each labelling (NaN without weights). At most `cap` labellings: the plain mean
+    on a uniform draw without replacement (numpy's default_rng(seed)), the weighted one on the `cap` heaviest
+    (ties by index), which hold most of the impacts."""
+    labellings = np.asarray(labellings)
+    count = len(labellings)
+    if count < 2:
+        return 0.0, float("nan")
+    upper = np.triu(np.ones((min(count, cap),) * 2, bool), 1)
+    plain_rows = np.sort(np.random.default_rng(seed).choice(count, cap, replace=False)) if count > cap \
+        else np.arange(count)
+    plain = 1.0 - float(pairwise_ari(labellings[plain_rows])[upper].mean())
+    if weights is None:
+        return plain, float("nan")
+    w = np.asarray(weights, np.float64)
+    heavy = np.sort(np.argsort(-w, kind="stable")[:cap])
+    pair_weight = np.outer(w[heavy], w[heavy])[upper]
+    similarity = pairwise_ari(labellings[heavy])[upper]
+    weighted = 1.0 - float(pair_weight @ similarity / pair_weight.sum()) if pair_weight.sum() else float("nan")
+    return plain, weighted
+
+
+def diversity_by_k(labellings: np.ndarray, weights: np.ndarray | None = None, *, cap: int = DIVERSITY_CAP,
+                   seed: int = 0) -> dict[int, tuple[float, float]]:
+    """{K: cell_diversity of the labellings with K groups} for every K with at least two distinct labellings
+    (as `score_example` picks a cell's truths: `counts == k`)."""
+    labellings = np.asarray(labellings)
+    if not len(labellings):
+        return {}
+    counts = labellings.max(axis=1).astype(np.int64) + 1
+    out = {}
+    for k in np.unique(counts):
+        rows = np.flatnonzero(counts == k)
+        if len(rows) >= 2:
+            out[int(k)] = cell_diversity(labellings[rows], None if weights is None else np.asarray(weights)[rows],
+                                         cap=cap, seed=seed + int(k))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------- methods
 
 
