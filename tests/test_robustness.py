@@ -203,7 +203,7 @@ def two_props(tmp_path, cube_arrays):
 
 
 def test_large_requests_are_refused_before_any_work(two_props):
-    report = usdfrac.process(two_props, memory_limit=300 * 2**20)
+    report = usdfrac.process(two_props, memory_limit=512 * 2**20)  # the default clustering loads the network
     assert report.exit_code == EXIT_PRIM_FAILED
     results = {r.prim: r for r in report.prims}
     assert results["/World/Small"].status == "done"
@@ -211,8 +211,8 @@ def test_large_requests_are_refused_before_any_work(two_props):
     assert huge.status == "failed" and huge.timings == {}  # refused before extraction
     (issue,) = huge.issues
     assert issue.code == "too-large" and "GiB" in issue.message and "usdfrac:cellCount = 4096" in issue.message
-    assert "more than the memory limit (0.3 GiB)" in issue.message
-    result = CliRunner().invoke(main, ["process", str(two_props), "--dry-run", "--max-memory", "0.3"])
+    assert "more than the memory limit (0.5 GiB)" in issue.message
+    result = CliRunner().invoke(main, ["process", str(two_props), "--dry-run", "--max-memory", "0.5"])
     assert result.exit_code == EXIT_PRIM_FAILED and "[too-large]" in result.output
     assert usdfrac.process(two_props, dry_run=True).exit_code == EXIT_OK  # 3/4 of this machine's memory
 

@@ -23,7 +23,7 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:cellCount": 64,
     "usdfrac:groupCount": 8,
     "usdfrac:seeds": [0],
-    "usdfrac:clustering": "modes",
+    "usdfrac:clustering": "hybrid",
     "usdfrac:siteDistribution": "uniform",
     "usdfrac:density": 1000.0,
     "usdfrac:strength": 1.0e6,
