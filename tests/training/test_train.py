@@ -52,7 +52,9 @@ def test_export_writes_weights_that_load_with_their_card(tmp_path, monkeypatch):
     clouds = toy_clouds()
     last = T.train(clouds, tmp_path / "run", ARGS)
     monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
-    card = export.export_run(last, out_dir=tmp_path / "model", data_dir=tmp_path)
+    (tmp_path / "notes.md").write_text("## Verdict\n\nThese weights lose to modes.\n")
+    card = export.export_run(last, out_dir=tmp_path / "model", data_dir=tmp_path, notes=tmp_path / "notes.md")
+    assert "## Verdict\n\nThese weights lose to modes." in (tmp_path / "model" / "MODEL_CARD.md").read_text()
     loaded = M.load_model(tmp_path / "model" / M.WEIGHTS_NAME)
     assert loaded.temperature == card["sampling_temperature"] in export.TEMPERATURES
     assert card["sha256"] == M.sha256_file(tmp_path / "model" / M.WEIGHTS_NAME)

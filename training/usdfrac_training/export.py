@@ -73,11 +73,21 @@ def _data_summary(data: dict) -> str:
             f"split {data.get('splits')}\n- generator configuration: `{json.dumps(data.get('config'), sort_keys=True)}`")
 
 
+def _clouds(metrics: dict) -> str:
+    clouds = metrics.get("clouds")
+    return f"{clouds} clouds" if isinstance(clouds, int) else "the clouds of the run's last evaluation"
+
+
 def render_card(card: dict) -> str:
     cfg, metrics = card["config"], card["held_out_metrics"]
     rows = [("overall", metrics.get("overall", {}))] + sorted(metrics.get("per_family", {}).items())
     table = "\n".join(f"| {name} | {m.get('plausibility', float('nan')):.3f} | {m.get('coverage', float('nan')):.3f} "
                       f"| {m.get('diversity', float('nan')):.3f} |" for name, m in rows)
+    if "temperature_calibration" in metrics:
+        temperature = (f"chosen on\n  the validation shapes as the one with the best coverage among those with plausibility >= "
+                       f"{PLAUSIBILITY_FLOOR},\n  see model.json")
+    else:
+        temperature = "not calibrated at this export (no --data):\n  the default"
     curve = "\n".join(f"| {h['step']} | {h['loss']:.4f} | {h.get('plausibility', float('nan')):.3f} | "
                       f"{h.get('coverage', float('nan')):.3f} | {h.get('diversity', float('nan')):.3f} |"
                       for h in card["training"]["history"])
@@ -96,17 +106,15 @@ which refuses the weights unless their SHA-256 matches `model.json`.
 - inputs per piece: centroid in the unit-cube frame of the centroids, {', '.join(card['features'])}
   (usdfrac/features.py defines them; the spectral ones are the contact graph's smallest Laplacian eigenvectors);
   the requested K (encoding "{cfg.get('group_count_encoding', 'fraction')}", see usdfrac.model.ModelConfig)
-- sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); chosen on
-  the validation shapes as the one with the best coverage among those with plausibility >= {PLAUSIBILITY_FLOOR},
-  see model.json)
+- sampling temperature T = {card['sampling_temperature']} (group_probabilities returns softmax(logits / T); {temperature})
 - loss: Σ_ij −A log S − (1−A) log(1−S) + 0.1 S with S = P Pᵀ (divided by n²)
-
+{chr(10) + card["notes"].strip() + chr(10) if card.get("notes") else ""}
 ## Training data
 
 {_data_summary(card['training']['data'])}
 
-Scored on the "{metrics.get('split')}" split of the dataset ({metrics.get('shapes')} shapes, {metrics.get('clouds')}
-clouds, never trained on): {', '.join(metrics.get('shape_ids', []))}
+Scored on the "{metrics.get('split')}" split of the dataset ({metrics.get('shapes')} shapes, {_clouds(metrics)}, never
+trained on): {', '.join(metrics.get('shape_ids', []))}
 
 Training runs, first to last (a run started with `--init` continues the one before it):
 
@@ -160,10 +168,11 @@ def _lineage_lines(runs: list[dict]) -> str:
 
 
 def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path | Sequence[Path] | None = None,
-               comparison: Path | None = None) -> dict:
+               comparison: Path | None = None, notes: Path | None = None) -> dict:
     """Write model.pt, model.json and MODEL_CARD.md for the run's checkpoint; returns the card.
 
-    comparison: a markdown report of the evaluation harness (`usdfrac-train eval --report`), quoted in the card."""
+    comparison: a markdown report of the evaluation harness (`usdfrac-train eval --report`), quoted in the card;
+    notes: markdown put near the card's top (the verdict: how the weights compare, which method is the default)."""
     ckpt = load_checkpoint(checkpoint)
     config = M.ModelConfig.from_dict(ckpt["config"])
     model = M.PointTransformerUNet(config)
@@ -203,6 +212,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
                      "train_shapes": ckpt["train_shapes"], "lineage": runs},
         "held_out_metrics": metrics,
         "comparison": Path(comparison).read_text() if comparison is not None else None,
+        "notes": Path(notes).read_text() if notes is not None else None,
     }
     (out_dir / M.CARD_NAME).write_text(json.dumps(card, indent=2, sort_keys=True, default=_plain) + "\n")
     (out_dir / "MODEL_CARD.md").write_text(render_card(card))

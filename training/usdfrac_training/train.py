@@ -362,13 +362,15 @@ def train_command(data_dirs, run_dir, config, steps, batch, lr, seed, eval_every
               help="Default: the usdfrac package's model/ folder.")
 @click.option("--comparison", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Markdown report of `usdfrac-train eval` (neural beside the baselines) to quote in the card.")
-def export_command(run_dir, data_dirs, out_dir, comparison):
+@click.option("--notes", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Markdown put near the card's top: the verdict (how the weights compare, the default method).")
+def export_command(run_dir, data_dirs, out_dir, comparison, notes):
     """Write the run's weights with a model card (checksum, metrics) where usdfrac loads them."""
     from usdfrac_training.export import export_run
 
     try:
         card = export_run(run_dir / "last.pt", out_dir=out_dir, data_dir=list(data_dirs) or None,
-                          comparison=comparison)
+                          comparison=comparison, notes=notes)
     except (OSError, ValueError) as error:
         raise click.ClickException(str(error)) from error
     click.echo(f"wrote {card['weights']} ({card['size_bytes']} bytes, sha256 {card['sha256']})")
