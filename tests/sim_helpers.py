@@ -3,9 +3,12 @@
 What Newton's USD importer (`ModelBuilder.add_usd`) does with the output, and what these helpers do about it:
 
 - It reads the rigid bodies with their authored mass, centre of mass and inertia, the hull colliders and the
-  PhysicsScene's gravity. It converts no units: it warns on `metersPerUnit != 1` and simulates in stage units
-  (centimetres for the samples). That is consistent because usdfrac authors gravity, masses and break limits in
-  stage units too; thresholds given in metres are converted here with the stage's metersPerUnit.
+  PhysicsScene's gravity. It converts no units: it warns on `metersPerUnit != 1` ("not supported. Set
+  metersPerUnit to 1.0 before import") and would simulate in stage units (centimetres for the samples), but its
+  collision tolerances are absolute lengths meant in metres. So `load_prop` first converts the composed stage to
+  SI in memory (`si_stage`: lengths, masses, inertias, gravity, joint frames and break limits rescaled), and the
+  model is in metres, kilograms and seconds. In centimetres the contact manifold of a flat hull face on the ground
+  plane degrades to a single point (see `si_stage`): the creature's feet rocked and it crept 1.04 mm in 1 s.
 - It imports `PhysicsFixedJoint` but has no breakForce or breakTorque: its joints never break. `simulate` breaks
   a bond itself (turns its joint off) once the constraint wrench the solver applied to it passes the authored limit.
 - Joint graphs: under a `PhysicsArticulationRootAPI` it refuses a bond graph with a cycle ("Joint graph contains
@@ -88,30 +91,87 @@ def read_bonds(stage, prim_path: str) -> list[Bond]:
 class Prop:
     """One prop's Newton model and what the tests read from it."""
 
-    model: object  # newton.Model, in stage units
+    model: object  # newton.Model, in metres, kilograms and seconds (`si_stage`)
     bodies: np.ndarray  # the prop's rigid bodies: its fragments, or the intact object
     corners: np.ndarray  # (len(bodies), 8, 3) each body's collider bounding-box corners, in its body frame
     bonds: list[Bond]
     bond_joints: np.ndarray  # (len(bonds),) the Newton joint of each bond
     ball: int | None  # the ball's body, if any
-    meters_per_unit: float
-    gravity: np.ndarray  # as Newton read it from the PhysicsScene, stage units / s^2
+    meters_per_unit: float  # of the model: 1
+    gravity: np.ndarray  # as Newton read it from the PhysicsScene, model units / s^2
+
+
+def si_stage(stage):
+    """An in-memory copy of the composed `stage` (variant selections and deactivations applied) converted to SI:
+    metersPerUnit = kilogramsPerUnit = 1, every length, mass, inertia, gravity, joint frame and break limit
+    rescaled. Newton asks for this ("USD stages with non-unit linear units are not supported. Set metersPerUnit to
+    1.0 before import") and converts nothing itself, and its collision tolerances are absolute lengths in metres:
+    the contact-manifold code (newton/_src/geometry/multicontact.py) certifies a contact face flat to EPS = 1e-5
+    and merges clipped vertices within 3.2e-3. Fed centimetres, the first is 1e-7 m, finer than float32 resolves
+    at a prop 2.4 m from the origin (1.5e-5 cm), and a flat foot's hull on the ground plane often gets one contact
+    point instead of four. The file itself is untouched."""
+    from pxr import Gf, Usd, UsdGeom, UsdPhysics, Vt
+
+    length, mass = UsdGeom.GetStageMetersPerUnit(stage), UsdPhysics.GetStageKilogramsPerUnit(stage)
+    si = Usd.Stage.Open(stage.Flatten())
+    UsdGeom.SetStageMetersPerUnit(si, 1.0)
+    UsdPhysics.SetStageKilogramsPerUnit(si, 1.0)
+
+    def scale(attribute, factor):
+        value = attribute.Get() if attribute and attribute.HasAuthoredValue() else None
+        if value is None:
+            return
+        if isinstance(value, Vt.Vec3fArray):
+            attribute.Set(Vt.Vec3fArray.FromNumpy((np.asarray(value, dtype=np.float64) * factor).astype(np.float32)))
+        else:
+            attribute.Set(type(value)(value * factor))
+
+    for prim in si.TraverseAll():
+        if prim.IsA(UsdGeom.Xformable) and UsdGeom.Xformable(prim).GetOrderedXformOps():
+            xformable = UsdGeom.Xformable(prim)
+            matrix = Gf.Matrix4d(xformable.GetLocalTransformation())
+            matrix.SetTranslateOnly(matrix.ExtractTranslation() * length)
+            resets = xformable.GetResetXformStack()
+            xformable.ClearXformOpOrder()
+            xformable.MakeMatrixXform().Set(matrix)
+            xformable.SetResetXformStack(resets)
+        if prim.IsA(UsdGeom.PointBased):
+            scale(UsdGeom.PointBased(prim).GetPointsAttr(), length)
+        if prim.IsA(UsdGeom.Boundable):
+            scale(UsdGeom.Boundable(prim).GetExtentAttr(), length)
+        if prim.HasAPI(UsdPhysics.MassAPI):
+            api = UsdPhysics.MassAPI(prim)
+            scale(api.GetMassAttr(), mass)
+            scale(api.GetCenterOfMassAttr(), length)
+            scale(api.GetDiagonalInertiaAttr(), mass * length**2)
+        if prim.IsA(UsdPhysics.Scene):
+            scale(UsdPhysics.Scene(prim).GetGravityMagnitudeAttr(), length)
+        if prim.IsA(UsdPhysics.Joint):
+            joint = UsdPhysics.Joint(prim)
+            scale(joint.GetLocalPos0Attr(), length)
+            scale(joint.GetLocalPos1Attr(), length)
+            scale(joint.GetBreakForceAttr(), mass * length)
+            scale(joint.GetBreakTorqueAttr(), mass * length**2)
+    return si
 
 
 def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_density: float = 7800.0,
               ball_speed: float = 5.0) -> tuple[Prop, object]:
-    """Import the prop at `prim_path` (its variant already selected) with Newton's USD importer, build its bonds
-    with Newton's API, stand it on a ground plane at its lowest collider point and, with `ball_radius` (stage
-    units), start a ball of `ball_density` (kg/m^3) just above its top centre moving down at `ball_speed` (m/s).
-    Returns the prop and its initial state."""
+    """Import the prop at `prim_path` (its variant already selected), converted to SI (`si_stage`), with Newton's
+    USD importer, build its bonds with Newton's API, stand it on a ground plane at its lowest collider point and,
+    with `ball_radius` (in `stage`'s units), start a ball of `ball_density` (kg/m^3) just above its top centre
+    moving down at `ball_speed` (m/s). Returns the prop (in metres, kilograms and seconds) and its initial state."""
     import newton
     from pxr import UsdGeom, UsdPhysics
 
+    if ball_radius is not None:
+        ball_radius *= UsdGeom.GetStageMetersPerUnit(stage)
+    stage = si_stage(stage)
     meters = UsdGeom.GetStageMetersPerUnit(stage)
     kilograms = UsdPhysics.GetStageKilogramsPerUnit(stage)
     up = "XYZ".index(UsdGeom.GetStageUpAxis(stage))
     builder = newton.ModelBuilder()
-    builder.rigid_gap = 0.01 / meters  # contact detection distance: 1 cm (Newton's default 0.1 is meant in metres)
+    builder.rigid_gap = 0.01 / meters  # contact detection distance: 1 cm (Newton's default is 0.1 m)
     bonds = read_bonds(stage, prim_path)
     builder.add_usd(stage, apply_up_axis_from_stage=True, ignore_paths=[bond.path for bond in bonds])
     label_body = {label: b for b, label in enumerate(builder.body_label)}

@@ -28,15 +28,12 @@ BALL_MAX_RADIUS = 0.06  # m
 @pytest.fixture(scope="module")
 def fractured(tmp_path_factory):
     """The sample props as `make demo` builds them, fractured with seeds 0 and 1 and a PhysicsScene, grouped by
-    `neural`. With the default `modes` grouping the creature's seed_0 creeps 2.7 mm in its 1 s at rest (all its
-    bodies together, bonds at 8 % of their limits; 1.3 mm at 2,400 Hz: XPBD's error, proportional to the step),
-    past the 1 mm bar; see the README's physics section."""
+    the default clustering (`hybrid`: seed_0 by `neural`, seed_1 by `modes`)."""
     import usdfrac
     from build_samples import build_scene
 
     folder = tmp_path_factory.mktemp("sim")
     scene = build_scene(folder / "props.usda", seeds=SEEDS)
-    usdfrac.tag(str(scene), "/World/*", clustering="neural")
     output = folder / "props.fractured.usda"
     report = usdfrac.process(str(scene), output=str(output), physics_scene=True)
     assert report.exit_code == 0, [(p.prim, p.issues) for p in report.prims]
@@ -46,7 +43,7 @@ def fractured(tmp_path_factory):
 def load(fractured, name, variant, **ball):
     stage = sim_helpers.open_variant(fractured, f"/World/{name}", variant)
     prop, state = sim_helpers.load_prop(stage, f"/World/{name}", **ball)
-    # The PhysicsScene's Earth gravity, in the stage's centimetres, reached Newton (without it: 9.81 cm/s^2).
+    # The PhysicsScene's Earth gravity (981 in the stage's centimetres) reached Newton, converted to metres.
     np.testing.assert_allclose(prop.gravity, [0, -9.81 / prop.meters_per_unit, 0], rtol=1e-6)
     return prop, state
 
@@ -82,6 +79,83 @@ def test_intact_variant_rests(fractured, name, record_property):
     prop, state = load(fractured, name, "intact")
     assert len(prop.bodies) == 1 and not prop.bonds  # the tagged prim itself is the one rigid body
     assert_rests(sim_helpers.simulate(prop, state, REST_SECONDS), f"{name} intact", record_property)
+
+
+def test_the_simulated_copy_is_the_prop_in_si_units(fractured):
+    """`si_stage` (Newton takes metres: see tests/sim_helpers.py) rescales every length, inertia, joint frame
+    and break limit of the centimetre stage, and leaves masses (kilogramsPerUnit = 1) and rotations alone."""
+    from pxr import Usd, UsdGeom, UsdPhysics
+
+    stage = sim_helpers.open_variant(fractured, "/World/Creature", "seed_1")
+    si = sim_helpers.si_stage(stage)
+    s = UsdGeom.GetStageMetersPerUnit(stage)
+    assert s == 0.01 and UsdGeom.GetStageMetersPerUnit(si) == 1 and UsdPhysics.GetStageKilogramsPerUnit(si) == 1
+    for bounds, si_bounds in zip(sim_helpers.collider_bounds(stage, "/World/Creature"),
+                                 sim_helpers.collider_bounds(si, "/World/Creature")):
+        np.testing.assert_allclose(si_bounds, bounds * s, rtol=1e-6, atol=1e-7)
+    bodies = [p for p in Usd.PrimRange(stage.GetPrimAtPath("/World/Creature")) if p.HasAPI(UsdPhysics.MassAPI)]
+    assert len(bodies) == 8
+    for prim in bodies:
+        cm, m = UsdPhysics.MassAPI(prim), UsdPhysics.MassAPI(si.GetPrimAtPath(prim.GetPath()))
+        assert m.GetMassAttr().Get() == cm.GetMassAttr().Get()
+        np.testing.assert_allclose(m.GetCenterOfMassAttr().Get(), np.array(cm.GetCenterOfMassAttr().Get()) * s,
+                                   rtol=1e-6)
+        np.testing.assert_allclose(m.GetDiagonalInertiaAttr().Get(),
+                                   np.array(cm.GetDiagonalInertiaAttr().Get()) * s**2, rtol=1e-6)
+        assert m.GetPrincipalAxesAttr().Get() == cm.GetPrincipalAxesAttr().Get()
+    bonds, si_bonds = sim_helpers.read_bonds(stage, "/World/Creature"), sim_helpers.read_bonds(si, "/World/Creature")
+    assert [(b.path, b.body0, b.body1) for b in bonds] == [(b.path, b.body0, b.body1) for b in si_bonds]
+    for bond, si_bond in zip(bonds, si_bonds):
+        np.testing.assert_allclose(si_bond.pose0[0], np.array(bond.pose0[0]) * s, rtol=1e-6)
+        assert si_bond.pose1[1] == bond.pose1[1]
+        np.testing.assert_allclose([si_bond.break_force, si_bond.break_torque],
+                                   [bond.break_force * s, bond.break_torque * s**2], rtol=1e-6)
+    gravity = UsdPhysics.Scene(si.GetPrimAtPath("/PhysicsScene")).GetGravityMagnitudeAttr().Get()
+    assert gravity == pytest.approx(9.81, rel=1e-6)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("name", PROPS)
+def test_every_hull_resting_on_the_ground_gets_a_contact_patch(fractured, name, seed):
+    """At the start, every hull with a face of 1 cm^2 or more on the ground plane touches it at 3 or more contact
+    points, not at one (a foot balanced on one point rocks and walks; Newton merges the contacts of a face a few
+    mm wide, like the mug's 0.004 cm^2 slivers, into one by design). Fed the centimetre stage unconverted, Newton 1.8
+    gave the creature's seed_1 feet one point each at the prop's place in the scene, and it crept 1.04 mm."""
+    import newton
+    from scipy.spatial import ConvexHull
+
+    prop, state = load(fractured, name, f"seed_{seed}")
+    model = prop.model
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    pipeline.collide(state, contacts)
+    count = int(contacts.rigid_contact_count.numpy()[0])
+    pairs = np.stack([contacts.rigid_contact_shape0.numpy()[:count], contacts.rigid_contact_shape1.numpy()[:count]])
+    ground = int(np.flatnonzero(model.shape_body.numpy() == -1)[0])
+    on_ground = pairs[:, (pairs == ground).any(axis=0)]
+    hulls = np.where(on_ground[0] == ground, on_ground[1], on_ground[0])  # the other shape of each ground contact
+    assert len(hulls)
+    lowest = {}
+    body_q = state.body_q.numpy()
+    for shape in np.flatnonzero(model.shape_type.numpy() == newton.GeoType.CONVEX_MESH):
+        body = model.shape_body.numpy()[shape]
+        if body not in prop.bodies:
+            continue
+        points = model.shape_source[shape].vertices * model.shape_scale.numpy()[shape]
+        local = sim_helpers._rotate(model.shape_transform.numpy()[shape:shape + 1, 3:], points[None])[0]
+        local = local + model.shape_transform.numpy()[shape, :3]
+        world = sim_helpers._rotate(body_q[body:body + 1, 3:], local[None])[0] + body_q[body, :3]
+        lowest[shape] = world
+    up = int(model.up_axis)
+    floor = min(world[:, up].min() for world in lowest.values())
+    resting = []
+    for shape, world in lowest.items():  # hulls with a face of 1 cm^2 or more on the floor (model units: metres)
+        face = np.delete(world[world[:, up] - floor < 1e-6], up, axis=1)
+        if len(face) >= 3 and ConvexHull(face).volume >= 1e-4:
+            resting.append(shape)
+    assert resting
+    for shape in resting:
+        assert np.count_nonzero(hulls == shape) >= 3, (name, seed, model.shape_label[shape])
 
 
 def ball_radius(fractured, name):
