@@ -7,7 +7,9 @@ torch held to one thread, median of several runs:
                    they used before (ARPACK shift-invert with SuperLU's default COLAMD ordering, dense below 800)
 - neighbourhoods:  FPS + k-d trees (numpy/scipy), forward: the shipped network
 - sample + post:   one seed's draws, smoothing and group-count contract at K = 8 (usdfrac.cluster.neural_groupings)
-                   on the shipped model's probabilities for that cloud
+                   on the shipped model's probabilities for that cloud, the median over seeds 0-9 (one seed's cost
+                   varies tenfold: a draw with fewer than K groups needs cuts, each an eigensolve, one with more only
+                   merges); seed 0 alone in brackets
 - total:           all of it, for the shipped configuration and for the paper's reference default (random weights,
                    the same features and post-processing), and the ratio reference / shipped
 - before:          the same step as it was before the group-count contract (the previous eigensolver, the draws
@@ -31,6 +33,7 @@ import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -44,6 +47,7 @@ from usdfrac import model as M  # noqa: E402
 from usdfrac.cluster import neural_groupings, neural_seeds  # noqa: E402
 
 SIZES = (100, 500, 1000, 2000)
+SEEDS = range(10)
 GROUPS = 8
 
 
@@ -117,9 +121,36 @@ def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repe
     out = {"neighbourhoods": median_seconds(lambda: M.pack([M.neighbourhoods(xyz, config)]), repeats)}
     with torch.no_grad():
         out["forward"] = median_seconds(lambda: net(feats, torch.tensor([GROUPS]), levels), repeats)
-    out["sample"] = median_seconds(lambda: neural_groupings(probabilities.numpy(), contacts, volume, [0]), repeats)
-    out["sample before"] = median_seconds(lambda: neural_seeds(probabilities.numpy(), contacts, [0]), repeats)
+    per_seed = [median_seconds(lambda: neural_groupings(probabilities.numpy(), contacts, volume, [seed]), repeats)
+                for seed in SEEDS]
+    out["sample"], out["sample seed 0"] = float(np.median(per_seed)), per_seed[0]
+    out["sample before"] = float(np.median([median_seconds(lambda: neural_seeds(probabilities.numpy(), contacts,
+                                                                                   [seed]), repeats)
+                                            for seed in SEEDS]))
     return out
+
+
+def real_prop_line(net: M.PointTransformerUNet, repeats: int) -> str:
+    """The whole step on a real fracture: the sample creature cut into 1,000 cells, K = 8, median over seeds 0-9."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
+    from build_samples import creature
+
+    from usdfrac.fracture import fracture, sample_sites
+    from usdfrac.model import group_probabilities
+    from usdfrac.solid import Solid
+
+    mesh = creature().to_mesh64()
+    solid = Solid(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts, dtype=np.int64))
+    fr = fracture(solid, sample_sites(solid, 1000, seed=0))
+    volume = np.array([p.volume for p in fr.pieces])
+
+    def step(seed):
+        neural_groupings(group_probabilities(fr, GROUPS, model=net), fr.contacts, volume, [seed])
+
+    per_seed = [median_seconds(lambda: step(seed), max(1, repeats // 2)) for seed in SEEDS]
+    return (f"sample creature, {len(fr.pieces)} pieces, K = {GROUPS}: the whole step (features, network, sampling, "
+            f"post-processing) {np.median(per_seed) * 1e3:.1f} ms, median over seeds 0-9 (slowest seed "
+            f"{max(per_seed) * 1e3:.1f} ms)")
 
 
 def peak_memory_mib(name: str) -> dict[str, float]:
@@ -148,7 +179,7 @@ def main() -> None:
           f"{params['shipped'] / 1e6:.2f}M params, reference {cfgs['reference'][0].widths} "
           f"{params['reference'] / 1e6:.2f}M params")
     print(f"{'N':>5} | {'features ms (previous solver)':>29} | {'nbhd ms':>7} | {'forward ms':>10} | "
-          f"{'sample+post ms':>14} | {'total ms':>8} | {'reference total ms':>18} | ref/shipped | "
+          f"{'sample+post ms (seed 0)':>23} | {'total ms':>8} | {'reference total ms':>18} | ref/shipped | "
           "before ms (before/now)")
     for n in [int(s) for s in args.sizes.split(",")]:
         features, previous = time_features(n, args.repeats, cfgs["shipped"][0].features)
@@ -158,10 +189,11 @@ def main() -> None:
         before = previous + s["neighbourhoods"] + s["forward"] + s["sample before"]
         cell = f"{features * 1e3:6.1f} ({previous * 1e3:6.1f}, {previous / features:4.1f}x)"
         print(f"{n:>5} | {cell:>29} | {s['neighbourhoods'] * 1e3:7.1f} | {s['forward'] * 1e3:10.1f} | "
-              f"{s['sample'] * 1e3:14.1f} | {total['shipped'] * 1e3:8.1f} | {total['reference'] * 1e3:18.1f} | "
+              f"{s['sample'] * 1e3:9.1f} ({s['sample seed 0'] * 1e3:7.1f})      | {total['shipped'] * 1e3:8.1f} | {total['reference'] * 1e3:18.1f} | "
               f"{total['reference'] / total['shipped']:10.2f}x | "
               f"{before * 1e3:7.1f} ({before / total['shipped']:4.2f}x)",
               flush=True)
+    print(real_prop_line(cfgs["shipped"][1], args.repeats), flush=True)
     mem = {k: peak_memory_mib(k) for k in cfgs}
     print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']['peak_mib']:.0f} MiB "
           f"(+{mem['shipped']['above_imports_mib']:.0f} over the imports), reference {mem['reference']['peak_mib']:.0f} "

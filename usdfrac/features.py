@@ -141,9 +141,15 @@ def triangle_areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 def features_from_fracture(fracture, names: Sequence[str] = FEATURE_NAMES) -> tuple[np.ndarray, np.ndarray]:
     """(xyz (n, 3) float64 in the unit-cube frame, features (n, len(names)) float32) for a usdfrac.fracture.Fracture."""
     pieces = fracture.pieces
-    areas = [triangle_areas(p.positions, p.triangles) for p in pieces]
-    surface = np.array([a.sum() for a in areas])
-    cut = np.array([a[np.asarray(p.interior, dtype=bool)].sum() for a, p in zip(areas, pieces)])
+    # All pieces' triangles at once: a loop over a thousand small pieces cost more than the network.
+    offsets = np.cumsum([0] + [len(p.positions) for p in pieces[:-1]])
+    positions = np.concatenate([p.positions for p in pieces]).reshape(-1, 3)
+    triangles = np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)]).reshape(-1, 3)
+    owner = np.repeat(np.arange(len(pieces)), [len(p.triangles) for p in pieces])
+    interior = np.concatenate([np.asarray(p.interior, dtype=bool) for p in pieces]).reshape(-1)
+    areas = triangle_areas(positions, triangles.astype(np.int64))
+    surface = np.bincount(owner, weights=areas, minlength=len(pieces))
+    cut = np.bincount(owner[interior], weights=areas[interior], minlength=len(pieces))
     centroids = np.array([p.centroid for p in pieces], dtype=np.float64).reshape(-1, 3)
     volumes = np.array([p.volume for p in pieces], dtype=np.float64)
     contacts = fracture.contacts
