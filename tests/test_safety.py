@@ -13,6 +13,7 @@ import stat
 import subprocess
 import sys
 import threading
+import textwrap
 import time
 from pathlib import Path
 
@@ -266,6 +267,33 @@ def test_workers_die_with_their_parent(tmp_path, slow_scene):
     assert all(mtime <= killed + 0.5 for mtime in written.values()), written
     time.sleep(1.0)
     assert ({p: p.stat().st_mtime for p in payloads.iterdir()} if payloads.exists() else {}) == written
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+def test_the_first_worker_starts_with_ctrl_c_blocked():
+    """Python's resource tracker, started with the first spawned child, unblocks SIGINT and SIGTERM when it is up:
+    the first worker used to start with them unblocked, so a Ctrl-C while it imported killed it. In a fresh
+    process (no tracker yet) every worker must be exec'd with both blocked."""
+    probe = textwrap.dedent("""
+        import math, signal
+        from multiprocessing import util
+        from usdfrac import workers
+        masks, spawn = [], util.spawnv_passfds
+        def recording(path, args, passfds):
+            masks.append(signal.pthread_sigmask(signal.SIG_BLOCK, []))
+            return spawn(path, args, passfds)
+        util.spawnv_passfds = recording
+        pool = workers.WorkerPool(math.factorial, jobs=2, on_death=lambda task, how: how)
+        try:
+            assert [pool.submit(n) for n in (3, 4)] and pool.next_done().result() in (6, 24)
+        finally:
+            pool.shutdown()
+        print(all({signal.SIGINT, signal.SIGTERM} <= set(m) for m in masks[-2:]), len(masks))  # the two workers
+    """)
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    blocked, spawned = run.stdout.split()
+    assert blocked == "True" and int(spawned) >= 3  # the tracker and two workers
 
 
 def test_an_idle_worker_that_died_does_not_fail_the_next_task():

@@ -19,6 +19,7 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import Future
+from multiprocessing import resource_tracker
 from pathlib import Path
 from typing import Any, Callable
 
@@ -119,7 +120,12 @@ class _Worker:
         self.connection = ours
         self.process = context.Process(target=_worker_main, args=(theirs, os.getpid(), function), daemon=True)
         self.index: int | None = None  # the task it is working on
-        # The child inherits this signal mask: a Ctrl-C during its start-up waits until it ignores SIGINT.
+        # The child inherits this signal mask: a Ctrl-C during its start-up waits until it ignores SIGINT. Python's
+        # resource tracker, started with the first spawned child, unblocks SIGINT and SIGTERM once it is up
+        # (SIG_UNBLOCK, not the mask it found), so it is started first: else the first worker started unblocked and a
+        # Ctrl-C while it imported killed it, and the run reported a dead worker.
+        if context.get_start_method() != "fork":
+            resource_tracker.ensure_running()
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS) if _MASKABLE else None
         try:
             with _signals_deferred():  # an interrupted start would leave the child reading half its set-up
