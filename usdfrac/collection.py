@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import manifold3d
 import numpy as np
 
-from .fracture import Contacts, Fracture, Piece, piece_to_manifold
+from .fracture import Contacts, Fracture, Piece, concatenate_pieces, piece_to_manifold
 
 # A group bond smaller than this times the object's volume^(2/3) (its size squared) is dust, not a
 # bond: 1e-4 is a 1 % x 1 % patch of a cube's face. Such slivers come from cells that graze each other
@@ -170,7 +170,7 @@ def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, densi
             positions, triangles = mesh.positions, mesh.triangles
         else:  # the pieces are authored themselves; their closed meshes together give the mass
             mesh = None
-            positions, triangles = _concatenate([fracture.pieces[i] for i in members])
+            positions, triangles = concatenate_pieces([fracture.pieces[i] for i in members])
         groups.append(Group(members, mesh, mass_properties(positions, triangles, density=stage_density),
                             [hull for i in members for hull in colliders[i]]))
     bonds = group_bonds(fracture.contacts, labels)
@@ -185,17 +185,10 @@ def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, densi
 def intact_body(fracture: Fracture, colliders: list[list[Hull]], *, density: float,
                 meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0) -> IntactBody:
     """The whole object as one body: the mass of all pieces together (the solid) and all their hulls."""
-    positions, triangles = _concatenate(fracture.pieces)
+    positions, triangles = concatenate_pieces(fracture.pieces)
     stage_density = density * meters_per_unit ** 3 / kilograms_per_unit
     return IntactBody(mass_properties(positions, triangles, density=stage_density),
                       [hull for hulls in colliders for hull in hulls])
-
-
-def _concatenate(pieces) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and triangles of several closed pieces as one (closed, possibly disconnected) mesh."""
-    offsets = np.cumsum([0] + [len(p.positions) for p in pieces])
-    return (np.concatenate([p.positions for p in pieces]),
-            np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)]))
 
 
 # --------------------------------------------------------------------------------------------------------------------

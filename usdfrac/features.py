@@ -29,6 +29,8 @@ import scipy.linalg
 import scipy.sparse as sp
 from scipy.sparse.linalg import LinearOperator, eigsh, splu
 
+from .fracture import concatenate_pieces
+
 BASE_FEATURES = ("log_volume", "exterior_fraction", "log_degree", "log_contact_area")
 SPECTRAL_COUNT = 8
 SPECTRAL_FEATURES = tuple(f"spectral_{i + 1}" for i in range(SPECTRAL_COUNT))
@@ -142,12 +144,10 @@ def features_from_fracture(fracture, names: Sequence[str] = FEATURE_NAMES) -> tu
     """(xyz (n, 3) float64 in the unit-cube frame, features (n, len(names)) float32) for a usdfrac.fracture.Fracture."""
     pieces = fracture.pieces
     # All pieces' triangles at once: a loop over a thousand small pieces cost more than the network.
-    offsets = np.cumsum([0] + [len(p.positions) for p in pieces[:-1]])
-    positions = np.concatenate([p.positions for p in pieces]).reshape(-1, 3)
-    triangles = np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)]).reshape(-1, 3)
+    positions, triangles = concatenate_pieces(pieces)
     owner = np.repeat(np.arange(len(pieces)), [len(p.triangles) for p in pieces])
     interior = np.concatenate([np.asarray(p.interior, dtype=bool) for p in pieces]).reshape(-1)
-    areas = triangle_areas(positions, triangles.astype(np.int64))
+    areas = triangle_areas(positions, triangles)
     surface = np.bincount(owner, weights=areas, minlength=len(pieces))
     cut = np.bincount(owner[interior], weights=areas[interior], minlength=len(pieces))
     centroids = np.array([p.centroid for p in pieces], dtype=np.float64).reshape(-1, 3)

@@ -149,6 +149,13 @@ class Fracture:
         return _merge([self._cut[i] for i in indices], [self._partners[i] for i in indices], indices)
 
 
+def concatenate_pieces(pieces) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and triangles of several closed pieces as one (closed, possibly disconnected) mesh."""
+    offsets = np.cumsum([0] + [len(p.positions) for p in pieces])
+    return (np.concatenate([p.positions for p in pieces]).reshape(-1, 3),
+            np.concatenate([p.triangles + o for p, o in zip(pieces, offsets)]).reshape(-1, 3))
+
+
 def piece_to_manifold(piece: Piece | Solid) -> manifold3d.Manifold:
     """A manifold3d view of a piece's (or a solid's) positions and triangles, without attributes.
 
