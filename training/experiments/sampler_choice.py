@@ -1,6 +1,7 @@
 """Which sampler: the choices measured for issue 11 on the validation shapes (training/EVAL.md, "Choosing the
-sampler"). For every (example, K) cell of the split, 10 seeds of each candidate, held to the group-count contract
-as the pipeline holds them, scored set-wise (ARI) against the physics labellings with that K:
+sampler"). Every candidate is scored by the evaluation harness (usdfrac_training.evaluate) exactly as `eval`
+scores the runtime's methods: 10 seeds per (example, K) cell, held to the group-count contract as the pipeline
+holds them, set-wise against the physics labellings with that K:
 
     neural-T<t>       the network's draws at sampling temperature t (the shipped weights' T is 1)
     modes             the runtime's `modes`: mode atoms of the shortest prefix with >= 2K, random area merges
@@ -10,13 +11,14 @@ as the pipeline holds them, scored set-wise (ARI) against the physics labellings
                       mix5 by seed parity)
 
     python training/experiments/sampler_choice.py --data training/data/v1 --split val --tessellations 2 \
-        --out choice.json
-    python training/experiments/sampler_choice.py --summary choice.json     # the table, paired against modes
+        --json choice.json      # prints the harness's table with intervals, paired against modes
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -24,8 +26,7 @@ from usdfrac.cluster import (MIN_FRAGMENT_SIZE, cluster_groupings, hold_group_co
                              piece_graph_modes, probability_affinity, renumber)
 from usdfrac.model import group_probabilities, shipped_model
 from usdfrac_training.dataset import iter_dataset
-from usdfrac_training.evaluate import _cell_ks, dedup, rebuild_fracture, set_diversity, set_scores
-from usdfrac_training.impacts import canonical
+from usdfrac_training.evaluate import ci_table, evaluate, summarise
 
 SAMPLES = 10
 TEMPERATURES = (1.0, 1.5, 2.0, 3.0)
@@ -77,53 +78,26 @@ def candidates(fr, graph, k, volumes, model) -> dict[str, list[np.ndarray]]:
     return out
 
 
-def measure(data: str, split: str, tessellations: int) -> list[dict]:
-    model, rows = shipped_model(), []
-    for example in iter_dataset(data, split=split):
-        if int(example.path.stem.rsplit("_t", 1)[1]) >= tessellations:
-            continue
-        fr = rebuild_fracture(example)
-        volumes = np.array([p.volume for p in fr.pieces])
-        graph = piece_graph_modes(fr)
-        labels, counts = example.labels.labels.astype(np.int64), example.labels.group_counts
-        for k in _cell_ks(example, 3):
-            truths, weights = dedup(labels[counts == k]), example.labels.weight[counts == k]
-            for name, samples in candidates(fr, graph, k, volumes, model).items():
-                sampled = np.array([canonical(s) for s in samples])
-                scores = set_scores(sampled, truths, similarity="ari", weights=weights)
-                rows.append(dict(method=name, shape=example.shape_id, k=int(k), **scores,
-                                 exact_k=float(np.mean(sampled.max(axis=1) + 1 == k))))
-            rows.append(dict(method="ground truth", shape=example.shape_id, k=int(k),
-                             diversity=set_diversity(truths)))
-        print(example.path.name, flush=True)
-    return rows
+def candidate_methods(names: list[str]) -> dict:
+    """The candidates as harness methods `(fracture, k, seed) -> labels`: all of them are made together once per
+    (fracture, K), so the network runs once per K and the fracture modes once per fracture."""
+    model, last = shipped_model(), {}
+
+    def samples(fr, k):
+        if last.get("fracture") is not fr:
+            last.clear()
+            last.update(fracture=fr, graph=piece_graph_modes(fr), made={})
+        if k not in last["made"]:
+            volumes = np.array([p.volume for p in fr.pieces])
+            last["made"][k] = candidates(fr, last["graph"], k, volumes, model)
+        return last["made"][k]
+
+    return {name: (lambda fr, k, seed, name=name: samples(fr, k)[name][seed]) for name in names}
 
 
-def summary(rows: list[dict], baseline: str = "modes") -> str:
-    """Means per candidate and its paired difference to `baseline`, 95 % bootstrap intervals over shapes."""
-    shapes = sorted({r["shape"] for r in rows})
-    truth = np.mean([r["diversity"] for r in rows if r["method"] == "ground truth"])
-    base = [r for r in rows if r["method"] == baseline]
-    lines = [f"{len(base)} cells, {len(shapes)} shapes; the ground truth's diversity {truth:.3f}", "",
-             f"| sampler | plausibility | coverage | diversity | exactly K | plausibility − {baseline} | "
-             f"coverage − {baseline} |", "|---|---:|---:|---:|---:|---:|---:|"]
-    rng = np.random.default_rng(0)
-    for name in sorted({r["method"] for r in rows} - {"ground truth"}):
-        mine = [r for r in rows if r["method"] == name]
-        column = {c: np.array([r[c] for r in mine]) for c in ("plausibility", "coverage", "diversity", "exact_k")}
-        delta = {c: column[c] - np.array([r[c] for r in base]) for c in ("plausibility", "coverage")}
-        shape_of = np.array([shapes.index(r["shape"]) for r in mine])
-        cells = [np.flatnonzero(shape_of == s) for s in range(len(shapes))]
-        boots = []
-        for _ in range(2000):
-            picked = np.concatenate([cells[s] for s in rng.integers(len(shapes), size=len(shapes))])
-            boots.append([delta[c][picked].mean() for c in ("plausibility", "coverage")])
-        lo, hi = np.percentile(np.array(boots), [2.5, 97.5], axis=0)
-        shown = [f"{delta[c].mean():+.3f} [{lo[i]:+.3f}, {hi[i]:+.3f}]" for i, c in enumerate(("plausibility",
-                                                                                              "coverage"))]
-        lines.append(f"| {name} | {column['plausibility'].mean():.3f} | {column['coverage'].mean():.3f} | "
-                     f"{column['diversity'].mean():.3f} | {column['exact_k'].mean():.3f} | {shown[0]} | {shown[1]} |")
-    return "\n".join(lines)
+CANDIDATES = ([f"neural-T{t}" for t in TEMPERATURES] + ["modes"]
+              + [f"atoms{m}k-b{b}" for m in (2, 3) for b in (1.0, 2.0, 4.0)]
+              + [f"mix{m}{t}" for m in (5, 7) for t in ("", "-T1.5")])
 
 
 def main() -> None:
@@ -131,16 +105,15 @@ def main() -> None:
     parser.add_argument("--data", default="training/data/v1")
     parser.add_argument("--split", default="val")
     parser.add_argument("--tessellations", type=int, default=2)
-    parser.add_argument("--out", default="sampler_choice.json")
-    parser.add_argument("--summary", metavar="JSON", help="Print the table of a finished run instead.")
+    parser.add_argument("--json", help="Write the per-cell scores here.")
     args = parser.parse_args()
-    if args.summary:
-        print(summary(json.load(open(args.summary))))
-        return
-    rows = measure(args.data, args.split, args.tessellations)
-    with open(args.out, "w") as f:
-        json.dump(rows, f)
-    print(summary(rows))
+    examples = (e for e in iter_dataset(args.data, split=args.split) if e.meta["tessellation"] < args.tessellations)
+    cells = evaluate(examples, candidate_methods(CANDIDATES), samples=SAMPLES, oracle=False).cells
+    if args.json:
+        Path(args.json).write_text(json.dumps([dataclasses.asdict(c) for c in cells], indent=1))
+    overall = summarise(cells)["overall"]
+    print(f"{overall['modes']['cells']} cells; the ground truth's diversity {overall['ground truth']['ari_diversity']:.3f}")
+    print(ci_table(cells, baseline="modes"))
 
 
 if __name__ == "__main__":
