@@ -26,7 +26,7 @@ from pxr import Sdf, Usd, UsdGeom, Vt
 import usdfrac
 from usdfrac import author, files, pipeline, workers
 from usdfrac.cli import main
-from usdfrac.report import EXIT_INPUT_ERROR, EXIT_OK, EXIT_PRIM_FAILED, InputError
+from usdfrac.report import EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_OK, EXIT_PRIM_FAILED, InputError
 
 from usd_helpers import ROOT, add_mesh, manifold_arrays, new_stage, tag_prim
 
@@ -294,6 +294,42 @@ def test_the_first_worker_starts_with_ctrl_c_blocked():
     assert run.returncode == 0, run.stderr
     blocked, spawned = run.stdout.split()
     assert blocked == "True" and int(spawned) >= 3  # the tracker and two workers
+
+
+def _interrupt_swallowed(*args, **kwargs):
+    """What numpy's structured comparison did to a Ctrl-C in CI: the Interrupted raised in its code came out as a
+    TypeError."""
+    try:
+        workers.raise_interrupted(signal.SIGINT, None)
+    except workers.Interrupted:
+        raise TypeError("Cannot compare structured arrays unless they have a common dtype") from None
+
+
+def test_an_interrupt_a_library_turned_into_another_error_is_still_an_interrupt(tmp_path, monkeypatch):
+    scene = props_scene(tmp_path / "scene.usda", names=("A", "B"))
+    monkeypatch.setattr(pipeline, "process", _interrupt_swallowed)
+    result = run("process", scene)
+    assert result.exit_code == 128 + signal.SIGINT and "interrupted" in result.output, result.output
+    assert "internal error" not in result.output
+    monkeypatch.setattr(pipeline, "process", lambda *a, **k: 1 / 0)  # the record is per run: a bug is a bug
+    result = CliRunner().invoke(main, ["process", str(scene)])
+    assert result.exit_code == EXIT_INTERNAL_ERROR and "internal error" in result.output
+    workers.STOPS_RECEIVED.clear()
+
+
+def test_a_prim_does_not_turn_an_interrupt_into_its_own_internal_error(tmp_path, monkeypatch):
+    """The per-prim `except Exception` keeps one prim's bug from stopping the others; an interrupt that a library
+    disguised must still stop the run."""
+    from usdfrac import discover, extract
+
+    scene = props_scene(tmp_path / "scene.usda", names=("A",))
+    (prim,) = discover.discover(Usd.Stage.Open(str(scene)))[0]
+    monkeypatch.setattr(extract, "extract", _interrupt_swallowed)
+    try:
+        with pytest.raises(workers.Interrupted):
+            pipeline.compute_prim(prim, {}, False)
+    finally:
+        workers.STOPS_RECEIVED.clear()
 
 
 def test_an_idle_worker_that_died_does_not_fail_the_next_task():

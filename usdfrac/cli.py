@@ -20,7 +20,9 @@ import click
 from . import author, discover, pipeline
 from .report import ERROR, EXIT_INPUT_ERROR, EXIT_INTERNAL_ERROR, EXIT_PRIM_FAILED, InputError, Issue
 from .schema import ALLOWED_TOKENS
-from .workers import Interrupted, raise_interrupted
+from .workers import STOPS_RECEIVED, Interrupted, raise_interrupted
+
+INTERRUPTED = "the input is untouched and no file is half-written; run again to finish"
 
 
 def _seed_list(ctx, param, value):
@@ -141,6 +143,7 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
                    memory_limit=None if max_memory is None else int(max_memory * 2**30), cache=not no_cache,
                    cache_dir=cache_dir, physics_scene=physics_scene, report_path=report_path, progress=progress,
                    on_prim=finished)
+    STOPS_RECEIVED.clear()  # a signal handled by an earlier call in this process is not this run's
     previous = {number: signal.signal(number, raise_interrupted) for number in (signal.SIGTERM, signal.SIGINT)
                 if signal.getsignal(number) in (signal.SIG_DFL, signal.default_int_handler)}
     try:
@@ -153,9 +156,10 @@ def process(scenes, output, include, exclude, shard, seeds, dry_run, report_path
     except InputError as error:
         _fail(str(error))
     except Interrupted as stop:
-        _fail("interrupted: the input is untouched and no file is half-written; run again to finish",
-              128 + stop.args[0])
+        _fail(f"interrupted: {INTERRUPTED}", 128 + stop.args[0])
     except Exception:  # a bug: say so with the traceback, and use the internal-error code
+        if STOPS_RECEIVED:  # unless a library turned the interrupt into an error of its own
+            _fail(f"interrupted: {INTERRUPTED}", 128 + STOPS_RECEIVED[0])
         _fail(f"internal error, please report it:\n{traceback.format_exc()}", EXIT_INTERNAL_ERROR)
     finally:
         for number, handler in previous.items():

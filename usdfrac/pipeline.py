@@ -687,6 +687,7 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         result.issues.append(Issue(ERROR, "out-of-memory", prim.path, "ran out of memory while fracturing it; "
                                    "lower usdfrac:cellCount, decimate the mesh or run fewer jobs"))
     except Exception as error:  # a bug: keep going with the other prims, report it as internal
+        workers.raise_if_interrupted(error)
         log.debug("internal error on %s", prim.path, exc_info=True)
         result.status = "failed"
         result.issues.append(Issue(ERROR, "internal-error", prim.path,

@@ -35,10 +35,22 @@ class Interrupted(BaseException):
     that keeps one prim's bug from stopping the others. args[0] is the signal number."""
 
 
+STOPS_RECEIVED: list[int] = []  # the stop signals raise_interrupted has handled in this process
+
+
 def raise_interrupted(number, frame):
     # Not KeyboardInterrupt: Python re-kills itself with SIGINT at exit when one passed through
     # code run by exec (as pxr and torch imports do), which would hide the exit code.
+    STOPS_RECEIVED.append(number)
     raise Interrupted(number)
+
+
+def raise_if_interrupted(error: BaseException) -> None:
+    """Raise Interrupted, from `error`, if a stop signal has arrived: a library may replace the Interrupted raised
+    inside its code by an error of its own (numpy's structured-array comparison turns it into a TypeError), which
+    would otherwise pass for a bug and let the run go on or end as an internal error."""
+    if STOPS_RECEIVED:
+        raise Interrupted(STOPS_RECEIVED[0]) from error
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -86,6 +98,7 @@ def _worker_main(connection, parent_pid: int, function: Callable) -> None:
             try:
                 result, error = function(*task), None
             except Exception as raised:  # the parent raises it (an InputError stops the whole run)
+                raise_if_interrupted(raised)
                 result, error = None, raised
             connection.send((index, result, error))
     except Interrupted as stop:  # `finally` blocks have removed the temporaries on the way here
