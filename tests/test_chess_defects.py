@@ -105,3 +105,36 @@ def test_chess_scene_processes_with_valid_fragments(tmp_path):
                 points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
                 triangles = np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
                 assert mesh_defects(points, triangles) == [], prim.GetPath()
+
+
+def _shell(manifold):
+    mesh = manifold.to_mesh64()
+    triangles = np.asarray(mesh.tri_verts, dtype=np.int64).reshape(-1, 3)
+    return np.asarray(mesh.vert_properties)[:, :3].copy(), np.full(len(triangles), 3), triangles.ravel()
+
+
+@pytest.mark.parametrize("contact", ["curved", "annular"])
+def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
+    """A rod through a sleeve (their curved walls 1e-3 apart: the slab follows the faces; the rod's sides are
+    refined so that faces lie wholly within the contact) and a tube stacked on a tube (a flat ring of contact with a
+    hole: the flat slab's prism has an inner rim)."""
+    from manifold3d import Manifold
+
+    def tube(outer, inner, height, lift=0.0):
+        return (Manifold.cylinder(height, outer, outer, 96) -
+                Manifold.cylinder(height + 2, inner, inner, 96).translate([0, 0, -1])).translate([0, 0, lift])
+
+    if contact == "curved":
+        parts, seams = [Manifold.cylinder(4, 1, 1, 96).refine(4), tube(1.6, 1.001, 3, lift=0.5)], []
+    else:
+        parts, seams = [tube(1.5, 0.8, 2), tube(1.5, 0.8, 2, lift=2.001)], [2.0]
+    meshes = [SourceMesh(f"/Prop/Part_{k}", *_shell(p.rotate([-90, 0, 0])), False, "none")
+              for k, p in enumerate(parts)]
+    solid, repairs = one_solid(meshes, "/Prop")
+    assert repairs["fused-shells"].count == 2 and "1 contact" in repairs["fused-shells"].message
+    census = edge_census(solid.triangles)
+    assert (census.uses == 2).all() and (census.forward == 1).all()  # closed, manifold, consistently wound
+    separate = sum(abs(extract([m], prim="/Prop")[0].volume) for m in meshes)
+    assert solid.volume == pytest.approx(separate, rel=2e-3)
+    if seams:
+        assert_cut_across(solid, seams)

@@ -665,26 +665,78 @@ def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.n
           overlap: float) -> manifold3d.Manifold:
     """The patch of faces (k, 3) extruded along its vertex normals from `overlap` inside to `overlap` past the gap
     at each vertex, closed by walls along its rim; face IDs are the patch faces it comes from, so the union carries
-    their attributes."""
+    their attributes. A flat patch (stacked parts: caps on caps) becomes a prism on its outline instead, with a few
+    triangles per cap rather than a copy of its tessellation: the union's cost grows with its input."""
     vertices, local = np.unique(patch, return_inverse=True)
     local = local.reshape(-1, 3)
-    vertex_normal, normal = np.zeros((len(vertices), 3)), _face_normals(positions, patch)
-    for k in range(3):
-        np.add.at(vertex_normal, local[:, k], normal)
-    vertex_normal = _unit(vertex_normal)
-    inner = positions[vertices] - vertex_normal * overlap
-    outer = positions[vertices] + vertex_normal * (gap[vertices] + overlap)[:, None]
-    n = len(vertices)
+    normal = _face_normals(positions, patch)
     directed = local[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     _, inverse, uses = unique_rows(np.sort(directed, axis=1))
     on_rim = uses[inverse] == 1
     rim, rim_face = directed[on_rim], faces[np.flatnonzero(on_rim) // 3]  # the rim runs as its faces do
-    triangles = np.concatenate([local + n, local[:, ::-1],  # the outer copy as the faces run, the inner reversed
+    gap = gap[vertices]
+    prism = _flat_patch_prism(positions[vertices], local, normal, rim, rim_face, faces, float(gap.max()), overlap)
+    if prism is not None:
+        return prism
+    vertex_normal = np.zeros((len(vertices), 3))
+    for k in range(3):
+        np.add.at(vertex_normal, local[:, k], normal)
+    vertex_normal = _unit(vertex_normal)
+    inner = positions[vertices] - vertex_normal * overlap
+    outer = positions[vertices] + vertex_normal * (gap + overlap)[:, None]
+    return _extrusion(inner, outer, local, rim, np.tile(faces, 2), rim_face)
+
+
+def _flat_patch_prism(points: np.ndarray, local: np.ndarray, normal: np.ndarray, rim: np.ndarray,
+                      rim_face: np.ndarray, faces: np.ndarray, gap: float,
+                      overlap: float) -> manifold3d.Manifold | None:
+    """The slab of a flat patch (faces `local` on `points`, all within overlap / 4 of one plane) as a prism on its
+    outline: the rim loops triangulated in the plane (manifold3d.triangulate), from `overlap` below the plane to
+    `gap` + `overlap` above it. None when the patch is not flat or its rim does not run in simple loops. A cap
+    triangle takes the face ID of the patch face nearest its centre."""
+    axis = _unit(normal.sum(axis=0, keepdims=True))[0]
+    height = points @ axis
+    if not axis.any() or np.ptp(height) > overlap / 4:
+        return None
+    on_rim, rim = np.unique(rim, return_inverse=True)  # the rim's own vertices, numbered 0..
+    rim = rim.reshape(-1, 2)
+    following = np.full(len(on_rim), -1)
+    following[rim[:, 0]] = rim[:, 1]
+    if len(rim) != len(on_rim) or (following < 0).any():
+        return None  # a rim vertex with two outgoing rim edges (loops that touch): the general slab handles it
+    loops, seen = [], np.zeros(len(on_rim), dtype=bool)
+    for start in range(len(on_rim)):
+        loop = []
+        while not seen[start]:
+            seen[start] = True
+            loop.append(start)
+            start = following[start]
+        if loop:
+            loops.append(np.array(loop))
+    u = _unit(np.cross(axis, np.eye(3)[np.argmin(np.abs(axis))])[None])[0]
+    flat = np.stack([points[on_rim] @ u, points[on_rim] @ np.cross(axis, u)], axis=1)  # right-handed about axis
+    caps = np.asarray(manifold3d.triangulate([np.ascontiguousarray(flat[loop]) for loop in loops]), dtype=np.int64)
+    if len(caps) == 0:
+        return None
+    caps = np.concatenate(loops)[caps]
+    base = points[on_rim] - np.outer(height[on_rim] - height.mean(), axis)  # on the plane
+    nearest = cKDTree(points[local].mean(axis=1)).query(base[caps].mean(axis=1))[1]
+    return _extrusion(base - overlap * axis, base + (gap + overlap) * axis, caps, rim, np.tile(faces[nearest], 2),
+                      rim_face)
+
+
+def _extrusion(inner: np.ndarray, outer: np.ndarray, caps: np.ndarray, rim: np.ndarray, cap_face: np.ndarray,
+               rim_face: np.ndarray) -> manifold3d.Manifold:
+    """A closed solid between the same triangles `caps` on vertices `inner` and `outer` (outer as they run, inner
+    reversed), walled along the `rim` edges; face IDs `cap_face` (outer caps, then inner), then `rim_face` (each
+    wall's two triangles)."""
+    n = len(inner)
+    triangles = np.concatenate([caps + n, caps[:, ::-1],
                                 np.stack([rim[:, 0], rim[:, 1], rim[:, 1] + n], 1),
                                 np.stack([rim[:, 0], rim[:, 1] + n, rim[:, 0] + n], 1)])
     return manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(np.vstack([inner, outer])),
                                                  np.ascontiguousarray(triangles, dtype=np.uint64),
-                                                 face_id=np.concatenate([faces, faces, rim_face, rim_face])
+                                                 face_id=np.concatenate([cap_face, rim_face, rim_face])
                                                  .astype(np.uint64)))
 
 
