@@ -49,7 +49,9 @@ def test_stacked_shells_that_touch_are_fused():
     solid, repairs = one_solid(meshes, "/Rook")
     fused = repairs["fused-shells"]
     assert fused.count == 5 and "5 shells became 1" in fused.message and "4 contacts" in fused.message
+    assert "welded at their flat contacts" in fused.message  # caps on caps: no boolean needed
     assert set(repairs) == {"fused-shells"}
+    assert not mesh_defects(solid.positions, solid.triangles)  # no slivers at the seams, even in float32
     separate = sum(abs(extract([m], prim="/Rook")[0].volume) for m in meshes)
     assert solid.volume == pytest.approx(separate, rel=1e-3)  # the slabs add no more than the gaps
     assert_cut_across(solid, ROOK_SEAMS)
@@ -138,3 +140,46 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
     assert solid.volume == pytest.approx(separate, rel=2e-3)
     if seams:
         assert_cut_across(solid, seams)
+
+
+def _box(lo, hi, uv_from_xz=False):
+    """A box as a SourceMesh input (points, counts, indices[, corner uvs = (x, z)])."""
+    from manifold3d import Manifold
+
+    points, counts, indices = _shell(Manifold.cube(np.subtract(hi, lo)).translate(lo))
+    return (points, counts, indices) + ((points[indices][:, [0, 2]],) if uv_from_xz else ())
+
+
+def test_a_cap_welded_onto_a_larger_one_keeps_its_attributes():
+    """A small box on a large one, 1e-3 apart: the large top keeps its faces away from the small box, the band
+    between is new, and its corner UVs (a planar x, z projection here) are interpolated on the top they replace."""
+    parts = [_box((0, 0, 0), (4, 1, 4), True), _box((1, 1.001, 1.5), (3, 2, 2.5), True)]
+    meshes = [SourceMesh(f"/Prop/Part_{k}", *part[:3], False, "none", uvs=part[3]) for k, part in enumerate(parts)]
+    solid, repairs = one_solid(meshes, "/Prop")
+    assert "welded at their flat contacts" in repairs["fused-shells"].message
+    assert not mesh_defects(solid.positions, solid.triangles)
+    corners = solid.positions[solid.triangles]
+    assert np.abs(solid.corner_uvs - corners[:, :, [0, 2]]).max() < 1e-9
+    assert solid.volume == pytest.approx(16 + 2 * 0.999 + 2 * 1e-3, rel=1e-9)  # the gap is filled, nothing else
+    assert_cut_across(solid, [1.0], cells=16)
+
+
+def test_equal_caps_stacked_flush_are_merged_rim_to_rim():
+    """Two equal boxes, one on the other 1e-3 apart (a stack of crates): their caps' outlines match vertex for
+    vertex; both caps go and the rims become one."""
+    meshes = [SourceMesh(f"/Prop/Part_{k}", *part, False, "none")
+              for k, part in enumerate([_box((0, 0, 0), (2, 1, 2)), _box((0, 1.001, 0), (2, 2, 2))])]
+    solid, repairs = one_solid(meshes, "/Prop")
+    assert "welded at their flat contacts" in repairs["fused-shells"].message
+    assert not mesh_defects(solid.positions, solid.triangles)
+    assert len(solid.positions) == 12 and solid.volume == pytest.approx(8.0, rel=1e-12)
+    assert_cut_across(solid, [1.0], cells=16)
+
+
+def test_one_cap_in_two_contacts_fuses_by_slabs():
+    """Two boxes on one top: the top is in two contacts, which the weld does not take; the slab union fuses them."""
+    parts = [_box((0, 0, 0), (4, 1, 2)), _box((0.5, 1.001, 0.5), (1.5, 2, 1.5)), _box((2.5, 1.001, 0.5), (3.5, 2, 1.5))]
+    meshes = [SourceMesh(f"/Prop/Part_{k}", *part, False, "none") for k, part in enumerate(parts)]
+    solid, repairs = one_solid(meshes, "/Prop")
+    assert "by slabs across the gaps" in repairs["fused-shells"].message and "3 shells became 1" in \
+        repairs["fused-shells"].message

@@ -488,6 +488,8 @@ class ShellPlan:
     touching: (k, 2) int64 pairs of shells whose surfaces come within `RepairLimits.max_gap` without overlapping
               much, fused by a slab across the gap
     gap:      the widest gap fused, in the object's units
+    fused:    (surface, its edge census): the outward shells with every touching pair welded at its flat contact
+              (`weld_flat_contacts`), in place of `united`, or None
     """
 
     flip: np.ndarray
@@ -497,6 +499,7 @@ class ShellPlan:
     overlap: bool = False
     touching: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
     gap: float = 0.0
+    fused: tuple[Surface, EdgeCensus] | None = None
 
 
 def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, size: float,
@@ -539,25 +542,38 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     flip = (volume < 0) & ~cavity & ~drop
     sign = np.where(cavity, -1, 1) * ~drop
     built: dict[int, manifold3d.Manifold] = {}
-    united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
-    # Shells whose bounding boxes are apart cannot overlap: then the union need not be computed to know.
+    # Shells whose bounding boxes are apart cannot overlap: then the union (and the shells' manifolds, which cost
+    # about as much) need not be built to know.
     lo, hi = lo[sign != 0], hi[sign != 0]
     boxes_meet = ((lo[:, None] < hi[None]) & (lo[None] < hi[:, None])).all(axis=2)
     np.fill_diagonal(boxes_meet, False)
-    overlap = bool(boxes_meet.any()) and abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
+    united, overlap = None, False
+    if boxes_meet.any():
+        united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
+        overlap = abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
     solids = np.flatnonzero(sign > 0)
-    touching, gaps, slabs = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
-    if len(touching):
-        bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim, bridges=slabs, built=built)
+    contacts = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
+    fused = None
+    if contacts and not overlap and not cavity.any():
+        fused = weld_flat_contacts(outward, kept_label, contacts, size=size, limits=limits)
+    if contacts and fused is None:
+        slabs = [_slab(outward.positions, outward.triangles[c.facing], c.facing, c.distance[0],
+                       limits.overlap * size) for c in contacts]
+        valid = [slab.status() == manifold3d.Error.NoError and slab.volume() > 0 for slab in slabs]
+        contacts = [c for c, ok in zip(contacts, valid) if ok]
+        bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim,
+                        bridges=[slab for slab, ok in zip(slabs, valid) if ok], built=built)
         apart = len(united.decompose()) if overlap else len(solids)  # without overlap the union is the shells
-        if len(bridged.decompose()) < apart:  # the slabs joined what the union alone leaves apart
+        if contacts and len(bridged.decompose()) < apart:  # the slabs joined what the union alone leaves apart
             united = bridged
         else:
-            touching, gaps = touching[:0], gaps[:0]
-    if not overlap and not len(touching):
+            contacts = []
+    if fused is not None or (not overlap and not contacts):
         united = None
-    return ShellPlan(flip, drop, cavity, united, overlap, touching, float(gaps.max()) if len(gaps) else 0.0)
+    touching = np.array([c.shells for c in contacts], dtype=np.int64).reshape(-1, 2)
+    return ShellPlan(flip, drop, cavity, united, overlap, touching, max((c.widest for c in contacts), default=0.0),
+                     fused)
 
 
 def _face_boxes(surface: Surface) -> tuple[np.ndarray, np.ndarray]:
@@ -593,48 +609,60 @@ def _shell_boxes(boxes: tuple[np.ndarray, np.ndarray], label: np.ndarray, count:
     return lo, hi
 
 
-def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
-                    *, size: float, limits: RepairLimits) -> tuple[np.ndarray, np.ndarray, list[manifold3d.Manifold]]:
-    """Pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts that
-    touch without overlapping: a rook's rings), the widest gap of each, and the slabs that bridge them.
+@dataclass(frozen=True)
+class Contact:
+    """Two outward shells whose surfaces come within the fusing tolerance of each other.
 
-    A slab is the patch of one shell's faces that face the other across the gap, extruded outward to just past the
-    other's surface (and by as much into its own shell): the union then holds both shells as one solid, changed by
-    no more than the gap. One slab per pair, from the side with more facing area. `boxes`: `_face_boxes(outward)`."""
+    shells:   (own, other)
+    facing:   the faces of `own` that face `other` across the gap (the side with more facing area)
+    distance: (v,) for each side, own's vertices near the contact, then other's: their distance to the other
+              shell's faces (NaN where not measured)
+    widest:   the widest gap across the facing faces
+    """
+
+    shells: tuple[int, int]
+    facing: np.ndarray
+    distance: tuple[np.ndarray, np.ndarray]
+    widest: float
+
+
+def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
+                    *, size: float, limits: RepairLimits) -> list[Contact]:
+    """The pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts
+    that touch without overlapping: a rook's rings), each with the faces of one side that face the other: from the
+    side whose faces cover more of the contact (a cap fanned from its rim has no corner inside the contact, the
+    other side's faces do). `boxes`: `_face_boxes(outward)`."""
     tolerance = limits.max_gap * size
     faces = [np.flatnonzero(label == s) for s in shells]
     lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
-    pairs, gaps, slabs = [], [], []
+    contacts = []
     for i, j in zip(*np.triu_indices(len(shells), 1)):
         if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
             continue
-        # Faces of either shell that face the other; the slab comes from the side whose faces cover more of the
-        # contact (a cap fanned from its rim has no corner inside the contact, the other side's faces do).
         sides = [_facing_faces(outward, boxes, faces[a], (lo[a], hi[a]), faces[b], tolerance)
                  for a, b in ((i, j), (j, i))]
-        area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum() for f, _ in sides]
-        facing, gap = sides[int(np.argmax(area))]
+        area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum()
+                for f, _ in sides]
+        side = int(np.argmax(area))
+        facing = sides[side][0]
         if len(facing) == 0:
             continue
-        slab = _slab(outward.positions, outward.triangles[facing], facing, gap, limits.overlap * size)
-        if slab.status() != manifold3d.Error.NoError or slab.volume() <= 0:
-            log.debug("a contact slab of %d faces is not a valid manifold (%s): not used", len(facing), slab.status())
-            continue
-        slabs.append(slab)
-        pairs.append((shells[i], shells[j]))
-        gaps.append(float(gap[np.unique(outward.triangles[facing])].max()))
-    return np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(gaps), slabs
+        own, other = (shells[i], shells[j]) if side == 0 else (shells[j], shells[i])
+        distance = (sides[side][1], sides[1 - side][1])
+        widest = float(distance[0][np.unique(outward.triangles[facing])].max())
+        contacts.append(Contact((int(own), int(other)), facing, distance, widest))
+    return contacts
 
 
 def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.ndarray,
                   own_box: tuple[np.ndarray, np.ndarray], other: np.ndarray,
                   tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """Faces `own` whose corners all lie within `tolerance` of the faces `other` and whose normal opposes theirs at
-    the nearest points, and (v,) each vertex's distance to theirs (where measured). `boxes`: (t, 3) lower and upper
-    corners of every face's bounding box; `own_box`: that of all of `own`."""
+    the nearest points, and (v,) each vertex's distance to theirs (NaN where not measured). `boxes`: (t, 3) lower
+    and upper corners of every face's bounding box; `own_box`: that of all of `own`."""
     positions = outward.positions
     face_lo, face_hi = boxes
-    gap = np.zeros(len(positions))
+    gap = np.full(len(positions), np.nan)
     # Only what lies within the other's bounding box (grown by the tolerance) can be near: a stack's shells meet in
     # a thin layer, so this keeps the distance queries to the contact.
     mine_lo, mine_hi = own_box[0] - tolerance, own_box[1] + tolerance
@@ -657,8 +685,191 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
     nearest_face = np.zeros(len(positions), dtype=np.int64)
     nearest_face[used] = nearest
     normal = _unit(_face_normals(positions, outward.triangles[faces]))
-    their_normal = _unit(_face_normals(positions, other))[nearest_face[outward.triangles[faces]]]  # (k, 3, 3)
-    return faces[np.einsum("kj,kcj->kc", normal, their_normal).max(axis=1) < -0.5], gap
+    their_normal = _unit(_face_normals(positions, other[nearest_face[outward.triangles[faces]].ravel()]))
+    opposed = np.einsum("kj,kcj->kc", normal, their_normal.reshape(-1, 3, 3)).max(axis=1) < -0.5
+    # A corner on the rim of a flush contact (equal caps) is as near the other's wall as its cap, and may name the
+    # wall: such a face is judged by its centre instead.
+    doubtful = np.flatnonzero(~opposed)
+    if len(doubtful):
+        centres = positions[outward.triangles[faces[doubtful]]].mean(axis=1)
+        _, nearest, _ = igl.point_mesh_squared_distance(centres, positions, other)
+        their = _unit(_face_normals(positions, other[nearest]))
+        opposed[doubtful] = np.einsum("kj,kj->k", normal[doubtful], their) < -0.5
+    return faces[opposed], gap
+
+
+def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[Contact], *, size: float,
+                       limits: RepairLimits) -> tuple[Surface, EdgeCensus] | None:
+    """Touching outward shells fused without a boolean, where every contact is flat and one cap lies inside the
+    other (stacked parts: a rook's rings on its tower) or both outlines match vertex for vertex (stacked equal
+    crates). At each contact the larger cap keeps the faces that stay clear of the smaller cap's outline; the band
+    between them and that outline is triangulated from their edges (manifold3d.triangulate), the smaller cap is
+    dropped and its rim moved onto the larger cap's plane (by the gap). Matching outlines are merged: both caps go,
+    the rims become one. The band's corner attributes are interpolated on the larger cap's faces. Returns the fused surface and its edge
+    census, or None when a contact is not like that or the result is not closed and manifold: the slab union fuses
+    those. `label`: each outward face's shell."""
+    flat = limits.overlap * size / 4
+    moved, keep = outward.positions.copy(), np.ones(len(outward.triangles), dtype=bool)
+    remap = np.arange(len(moved))
+    bands, sources = [], []
+    for contact in contacts:  # each weld reads the faces as authored; caps of different contacts are disjoint
+        welded = _weld_flat_contact(outward, label, contact, flat, limits.max_gap * size, moved, keep, remap)
+        if welded is None:
+            return None
+        bands.append(welded[0])
+        sources.append(welded[1])
+    band, source = np.concatenate(bands), np.concatenate(sources)
+    points = moved[band].reshape(-1, 1, 3)
+    uvs = _interpolate(outward, outward.uvs, source.ravel(), points)
+    normals = _interpolate(outward, outward.normals, source.ravel(), points)
+    fused = replace(outward, positions=moved, triangles=remap[outward.triangles]).take(keep).extend(
+        band, outward.owner[source[:, 0]], None if uvs is None else uvs.reshape(-1, 3, 2),
+        None if normals is None else _unit(normals.reshape(-1, 3)).reshape(-1, 3, 3))
+    census = edge_census(fused.triangles)
+    if (census.uses != 2).any() or (census.forward != 1).any():
+        log.debug("welding %d flat contacts left open or non-manifold edges: the slab union fuses them", len(contacts))
+        return None
+    return fused, census
+
+
+def _weld_flat_contact(outward: Surface, label: np.ndarray, contact: Contact, flat: float, tolerance: float,
+                       moved: np.ndarray, keep: np.ndarray, remap: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """One contact of `weld_flat_contacts`: clears the faces it drops in `keep`, moves the smaller cap's rim onto
+    the larger cap's plane in `moved` (or merges it into the larger cap's matching rim in `remap`), and returns the
+    band (b, 3) and, per corner, the big-cap face to interpolate its attributes on (b, 3); None when the contact is
+    not flat with nested or matching caps."""
+    positions, triangles = outward.positions, outward.triangles
+    patch = triangles[contact.facing]
+    axis = _unit(_face_normals(positions, patch).sum(axis=0, keepdims=True))[0]  # from the shells[0] side, outward
+    height = positions[np.unique(patch)] @ axis
+    if not axis.any() or np.ptp(height) > flat:
+        return None
+    level = float(height.mean())
+    caps, areas = [], []
+    vertex_height = positions @ axis - level  # per vertex: cheaper than per corner
+    for shell, toward, reach in ((contact.shells[0], 1.0, flat), (contact.shells[1], -1.0, tolerance + flat)):
+        faces = np.flatnonzero(label == shell)
+        height = vertex_height[triangles[faces]]
+        near = (height >= -flat).all(axis=1) & (height <= reach).all(axis=1)
+        faces, height = faces[near], height[near]
+        normal = _face_normals(positions, triangles[faces])
+        length = np.linalg.norm(normal, axis=1)
+        on_cap = toward * (normal @ axis) > 0.5 * length
+        if not on_cap.any() or np.ptp(height[on_cap]) > flat:
+            return None
+        caps.append(faces[on_cap])
+        areas.append(length[on_cap].sum())
+    big = int(np.argmax(areas))  # nested caps: the one holding the other has more area
+    return _weld_nested_caps(outward, caps[big], caps[1 - big], axis if big == 0 else -axis, contact.distance[big],
+                             contact.distance[1 - big], flat, tolerance, moved, keep, remap)
+
+
+def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, normal: np.ndarray,
+                      distance: np.ndarray, rim_distance: np.ndarray, flat: float, tolerance: float,
+                      moved: np.ndarray, keep: np.ndarray, remap: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Weld the cap `small` (faces) onto the cap `big` (faces, facing along `normal`) when its outline lies inside
+    it or matches big's vertex for vertex, as `_weld_flat_contact` says. `distance`, `rim_distance`: (v,) each of
+    big's vertices' distance to the small cap's shell, and each of small's to big's (NaN where not measured)."""
+    positions, triangles = outward.positions, outward.triangles
+    big_level = float(np.mean(positions[triangles[big]] @ normal))
+    small_edges = _open_edges(triangles[small])
+    small_loops = _simple_loops(small_edges)
+    if small_loops is None or not keep[big].all() or not keep[small].all():
+        return None  # loops that touch, or a cap another contact already welded
+    rim = np.concatenate(small_loops)
+    gap = float(np.mean(positions[rim] @ normal) - big_level)
+    if _merge_equal_outlines(positions, triangles, big, small, small_edges, rim, normal, tolerance, keep, remap):
+        return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64)
+    # The small outline must lie over the big cap: its vertices are then the gap away from the big shell.
+    if not (np.abs(rim_distance[rim] - abs(gap)) <= 4 * flat).all():
+        return None
+    # A big-cap face is kept when it cannot reach the small outline: its box misses the outline's, or each of its
+    # corners lies farther from it (in the plane; measured by the contact query) than the face's longest edge.
+    corners = positions[triangles[big]]
+    grow = abs(gap) + 4 * flat  # across the gap too: the outline lies the gap off the big cap's plane
+    lo, hi = positions[rim].min(axis=0) - grow, positions[rim].max(axis=0) + grow
+    apart = (corners.min(axis=1) > hi).any(axis=1) | (corners.max(axis=1) < lo).any(axis=1)
+    across = np.sqrt(np.maximum(distance[triangles[big]] ** 2 - gap ** 2, 0.0))  # NaN stays NaN: not kept
+    longest = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2).max(axis=1)
+    removed = big[~(apart | (across >= (longest + 4 * flat)[:, None]).all(axis=1))]
+    outer_loops = _simple_loops(_open_edges(triangles[removed])) if len(removed) else None
+    if outer_loops is None:
+        return None
+    u = _unit(np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])[None])[0]
+    frame = np.stack([u, np.cross(normal, u)], axis=1)  # right-handed about normal
+    loops = outer_loops + small_loops  # the outer loops run counter-clockwise about normal, the small rim clockwise
+    order = np.concatenate(loops)
+    band = np.asarray(manifold3d.triangulate([np.ascontiguousarray(positions[loop] @ frame) for loop in loops]),
+                      dtype=np.int64)
+    flat_points = positions[order] @ frame
+    a, b, c = (flat_points[band[:, k]] for k in range(3)) if len(band) else (np.zeros((0, 2)),) * 3
+    area = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    outline = 2 * sum(_polygon_area(positions[loop] @ frame) for loop in loops)
+    if len(band) == 0 or (area <= 0).any() or abs(area.sum() - outline) > 1e-9 * abs(outline):
+        return None  # the outlines cross or touch: the triangulation overlaps itself
+    band = order[band]
+    moved[rim] -= np.outer(positions[rim] @ normal - big_level, normal)
+    keep[removed] = keep[small] = False
+    # Corner attributes from the big cap: a removed face at each of its vertices, the nearest one at the rim's.
+    source = np.zeros(len(positions), dtype=np.int64)
+    source[triangles[removed].ravel()] = np.repeat(removed, 3)
+    source[rim] = removed[cKDTree(positions[triangles[removed]].mean(axis=1)).query(positions[rim])[1]]
+    return band, source[band]
+
+
+def _merge_equal_outlines(positions: np.ndarray, triangles: np.ndarray, big: np.ndarray, small: np.ndarray,
+                          small_edges: np.ndarray, rim: np.ndarray, normal: np.ndarray, tolerance: float,
+                          keep: np.ndarray, remap: np.ndarray) -> bool:
+    """When the two caps' outlines match (each small-rim vertex within `tolerance` of its own big-rim vertex in the
+    plane, edge for edge), drop both caps and send the small rim's vertices to the big rim's in `remap`: the two
+    shells' walls then share the rim's edges. False (nothing done) otherwise."""
+    big_edges = _open_edges(triangles[big])
+    big_rim = np.unique(big_edges)
+    if len(big_rim) != len(rim):
+        return False
+    flat_big = positions[big_rim] - np.outer(positions[big_rim] @ normal, normal)
+    flat_small = positions[rim] - np.outer(positions[rim] @ normal, normal)
+    apart, match = cKDTree(flat_big).query(flat_small)
+    if (apart > tolerance).any() or len(np.unique(match)) != len(rim):
+        return False
+    to_big = dict(zip(rim.tolist(), big_rim[match].tolist()))
+    merged = {(to_big[b], to_big[a]) for a, b in small_edges.tolist()}  # the caps face each other: edges reverse
+    if merged != set(map(tuple, big_edges.tolist())):
+        return False
+    remap[rim] = big_rim[match]
+    keep[big] = keep[small] = False
+    return True
+
+
+def _open_edges(triangles: np.ndarray) -> np.ndarray:
+    """(e, 2) the directed edges of a patch of faces that no other face of the patch shares, as its faces run."""
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    _, inverse, uses = unique_rows(np.sort(directed, axis=1))
+    return directed[uses[inverse] == 1]
+
+
+def _simple_loops(edges: np.ndarray) -> list[np.ndarray] | None:
+    """The directed edges (e, 2) chained into closed loops of vertices, or None when a vertex starts two edges
+    (loops that touch) or an edge leads nowhere."""
+    following = dict(zip(edges[:, 0].tolist(), edges[:, 1].tolist()))
+    if len(following) != len(edges) or not set(following.values()) <= following.keys():
+        return None
+    loops, seen = [], set()
+    for start in edges[:, 0].tolist():
+        loop = []
+        while start not in seen:
+            seen.add(start)
+            loop.append(start)
+            start = following[start]
+        if loop:
+            loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+def _polygon_area(points: np.ndarray) -> float:
+    """Signed area of a closed 2D polygon (positive counter-clockwise)."""
+    x, y = points[:, 0], points[:, 1]
+    return float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) / 2
 
 
 def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.ndarray,
@@ -905,20 +1116,27 @@ def repair_surface(surface: Surface, *, prim: str, mesh_paths, size: float,
         flat = _n(int(plan.drop.sum()), "closed shell")
         repairs.append(Repair("dropped-flat-shells", int(plan.drop.sum()), f"dropped {flat} enclosing no volume "
                               "(double-sided sheets)"))
-    if plan.united is not None:  # overlapping, nested or touching shells: the union settles winding and cavities too
+    if plan.united is not None or plan.fused is not None:
+        # Overlapping, nested or touching shells: the union settles winding and cavities too; flat contacts alone
+        # are welded without it.
         n = int((~plan.drop).sum())
         if plan.overlap:
             repairs.append(Repair("unioned-shells", n, f"united {n} closed shells that overlap or nest into one "
                                   "solid with manifold3d"))
-        surface = united_surface(surface, plan.united)
-        census = edge_census(surface.triangles)
+        if plan.fused is not None:
+            surface, census = plan.fused
+        else:
+            surface = united_surface(surface, plan.united)
+            census = edge_census(surface.triangles)
         if len(plan.touching):
             fused = len(np.unique(plan.touching))
             after, _ = census.shells
+            how = ("welded at their flat contacts (the caps removed, the larger one's rest joined to the smaller "
+                   "one's rim)" if plan.fused is not None else "by slabs across the gaps")
             repairs.append(Repair("fused-shells", fused, f"fused {fused} closed shells that touch or nearly touch "
                                   f"({_n(len(plan.touching), 'contact')}, gaps up to {plan.gap:.3g}, within "
-                                  f"{limits.max_gap:g} of the object's size) by slabs across the gaps: {n} shells "
-                                  f"became {after}, so the fracture cuts across the seams"))
+                                  f"{limits.max_gap:g} of the object's size) {how}: {n} shells became {after}, so "
+                                  "the fracture cuts across the seams"))
     else:
         keep = ~plan.drop[label]
         surface, label = surface.take(keep), label[keep]
