@@ -5,7 +5,7 @@ is its own:
 
     king    one 20k-quad catmullClark cage, refined by one level to about 160k triangles
     shells  five stacked polygonal shells that touch (a rook, 384 segments, 14 rings per cap and side, about
-            155k triangles): fused into one solid
+            155k triangles): fused into one solid (welded at their flat contacts)
 
 Per prop: extract's time per stage (from cProfile's cumulative times of the stage functions, in a separate profiled
 run, so they add up to more than the plain total), the plain extract total, the fracture at 64 cells (sites
@@ -39,8 +39,9 @@ from usdfrac.fracture import fracture, sample_sites  # noqa: E402
 STAGES = [("extract", "_subdivide"), ("extract", "weld"), ("repair", "weld_boundary"),
           ("repair", "drop_duplicate_faces"), ("repair", "pair_edges"), ("repair", "split_non_manifold"),
           ("repair", "orient_consistently"), ("repair", "fill_holes"), ("repair", "plan_shells"),
-          ("repair", "winding_numbers"), ("repair", "unite"), ("repair", "touching_shells"),
-          ("repair", "_facing_faces"), ("repair", "_slab"), ("repair", "united_surface"),
+          ("repair", "winding_numbers"), ("repair", "flat_contacts"), ("repair", "weld_flat_contacts"),
+          ("repair", "touching_shells"), ("repair", "_facing_faces"), ("repair", "_slab"), ("repair", "unite"),
+          ("repair", "united_surface"),
           ("repair", "repair_surface"), ("extract", "_check_edges"), ("extract", "_check_volume_and_overlaps"),
           ("solid", "manifold")]
 

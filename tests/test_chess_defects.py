@@ -115,11 +115,11 @@ def _shell(manifold):
     return np.asarray(mesh.vert_properties)[:, :3].copy(), np.full(len(triangles), 3), triangles.ravel()
 
 
-@pytest.mark.parametrize("contact", ["curved", "annular"])
+@pytest.mark.parametrize("contact", ["curved", "hexagonal", "annular"])
 def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
     """A rod through a sleeve (their curved walls 1e-3 apart: the slab follows the faces; the rod's sides are
-    refined so that faces lie wholly within the contact) and a tube stacked on a tube (a flat ring of contact with a
-    hole: the flat slab's prism has an inner rim)."""
+    refined so that faces lie wholly within the contact), a hexagonal peg in a hexagonal sleeve (six flat contacts
+    in one: not welded at one face of them) and a tube stacked on a tube (a flat ring of contact with a hole)."""
     from manifold3d import Manifold
 
     def tube(outer, inner, height, lift=0.0):
@@ -128,6 +128,11 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
 
     if contact == "curved":
         parts, seams = [Manifold.cylinder(4, 1, 1, 96).refine(4), tube(1.6, 1.001, 3, lift=0.5)], []
+    elif contact == "hexagonal":
+        sleeve = (Manifold.cylinder(3, 1.6, 1.6, 6) - Manifold.cylinder(5, 1 + 1e-3 / np.cos(np.pi / 6),
+                                                                          1 + 1e-3 / np.cos(np.pi / 6), 6)
+                  .translate([0, 0, -1])).translate([0, 0, 0.5])
+        parts, seams = [Manifold.cylinder(4, 1, 1, 6).refine(4), sleeve], []
     else:
         parts, seams = [tube(1.5, 0.8, 2), tube(1.5, 0.8, 2, lift=2.001)], [2.0]
     meshes = [SourceMesh(f"/Prop/Part_{k}", *_shell(p.rotate([-90, 0, 0])), False, "none")
@@ -138,6 +143,8 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
     assert (census.uses == 2).all() and (census.forward == 1).all()  # closed, manifold, consistently wound
     separate = sum(abs(extract([m], prim="/Prop")[0].volume) for m in meshes)
     assert solid.volume == pytest.approx(separate, rel=2e-3)
+    if contact != "annular":
+        assert "by slabs across the gaps" in repairs["fused-shells"].message
     if seams:
         assert_cut_across(solid, seams)
 

@@ -18,12 +18,15 @@ a warning); a problem beyond safe repair raises PrimError with the numbers and a
     union shells that overlap or nest (found by comparing      unioned-shells
       their exact manifold3d union with the sum of volumes)
     fuse shells that touch or come within `max_gap` x size     fused-shells
-      (a slab across the gap, then the union)
+      (flat contacts, a cap inside or matching the other:
+      welded, the larger cap triangulated anew around the
+      smaller one's rim; any other: a slab across the gap,
+      then the union)
     otherwise turn inside-out top-level shells outward         flipped-shells
 
 Sizes are relative to the object: `size` is its bounding-box diagonal. Corner attributes (UVs,
 normals) follow the faces; filled faces take the UVs of the boundary corners and the flat normal
-of the fill; faces out of a union are interpolated from the face they came from.
+of the fill; faces out of a union, and the band of a weld, are interpolated from the face they came from.
 """
 from __future__ import annotations
 
@@ -486,7 +489,7 @@ class ShellPlan:
               that differs from the shells as they are, else None
     overlap:  whether shells overlap or nest (their union holds less than the sum of their volumes)
     touching: (k, 2) int64 pairs of shells whose surfaces come within `RepairLimits.max_gap` without overlapping
-              much, fused by a slab across the gap
+              much, fused by a weld (`fused`) or a slab across the gap (`united`)
     gap:      the widest gap fused, in the object's units
     fused:    (surface, its edge census): the outward shells with every touching pair welded at its flat contact
               (`weld_flat_contacts`), in place of `united`, or None
@@ -553,10 +556,20 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
         united = unite(surface.positions, surface.triangles, label, sign, prim=prim, built=built)
         overlap = abs(united.volume() - expected) > 1e-9 * max(abs(expected), size ** 3)
     solids = np.flatnonzero(sign > 0)
-    contacts = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
-    fused = None
-    if contacts and not overlap and not cavity.any():
-        fused = weld_flat_contacts(outward, kept_label, contacts, size=size, limits=limits)
+    # Flat contacts found without distance queries are welded without a boolean; anything else is measured
+    # (touching_shells), welded when flat after all, else bridged by slabs and united.
+    fused, contacts, touching = None, [], np.zeros((0, 2), dtype=np.int64)
+    weldable = not overlap and not cavity.any()
+    flat = flat_contacts(outward, kept_label, solids, boxes, size=size, limits=limits) if weldable else None
+    if flat:
+        fused = weld_flat_contacts(outward, kept_label, flat, size=size, limits=limits)
+        touching = np.array([c.shells for c in flat], dtype=np.int64).reshape(-1, 2)
+    if fused is None and flat != []:
+        contacts = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
+        planes = [plane_of(outward, c, limits.overlap * size / 4) for c in contacts]
+        if contacts and weldable and all(p is not None for p in planes):
+            fused = weld_flat_contacts(outward, kept_label, planes, size=size, limits=limits)
+        touching = np.array([c.shells for c in contacts], dtype=np.int64).reshape(-1, 2)
     if contacts and fused is None:
         slabs = [_slab(outward.positions, outward.triangles[c.facing], c.facing, c.distance[0],
                        limits.overlap * size) for c in contacts]
@@ -565,15 +578,15 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
         bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim,
                         bridges=[slab for slab, ok in zip(slabs, valid) if ok], built=built)
         apart = len(united.decompose()) if overlap else len(solids)  # without overlap the union is the shells
-        if contacts and len(bridged.decompose()) < apart:  # the slabs joined what the union alone leaves apart
-            united = bridged
-        else:
+        if not (contacts and len(bridged.decompose()) < apart):  # the slabs joined nothing the union leaves apart
             contacts = []
-    if fused is not None or (not overlap and not contacts):
+        united = bridged if contacts else united
+        touching = np.array([c.shells for c in contacts], dtype=np.int64).reshape(-1, 2)
+    if fused is not None:
+        return ShellPlan(flip, drop, cavity, None, overlap, touching, fused[2], fused[:2])
+    if not overlap and not contacts:
         united = None
-    touching = np.array([c.shells for c in contacts], dtype=np.int64).reshape(-1, 2)
-    return ShellPlan(flip, drop, cavity, united, overlap, touching, max((c.widest for c in contacts), default=0.0),
-                     fused)
+    return ShellPlan(flip, drop, cavity, united, overlap, touching, max((c.widest for c in contacts), default=0.0))
 
 
 def _face_boxes(surface: Surface) -> tuple[np.ndarray, np.ndarray]:
@@ -698,26 +711,119 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
     return faces[opposed], gap
 
 
-def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[Contact], *, size: float,
-                       limits: RepairLimits) -> tuple[Surface, EdgeCensus] | None:
+@dataclass(frozen=True)
+class FlatContact:
+    """Two touching shells whose contact is flat: `shells[0]`'s cap lies on the plane {p: p @ axis = level}, its
+    outward normal `axis` pointing at `shells[1]`, whose cap faces it across the gap."""
+
+    shells: tuple[int, int]
+    axis: np.ndarray
+    level: float
+
+
+def flat_contacts(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
+                  *, size: float, limits: RepairLimits) -> list[FlatContact] | None:
+    """The contacts between outward shells whose boxes come within `limits.max_gap` x size, when every one of them
+    is a clean flat contact (caps on caps, as stacked parts meet) found from the faces near it without measuring
+    distances over the caps; None when any pair is anything else (curved, interlocking, or near in more than one
+    place): `touching_shells` measures those. `boxes`: `_face_boxes(outward)`."""
+    tolerance, flat = limits.max_gap * size, limits.overlap * size / 4
+    faces = [np.flatnonzero(label == s) for s in shells]
+    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
+    contacts = []
+    for i, j in zip(*np.triu_indices(len(shells), 1)):
+        if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
+            continue
+        near = [f[_boxes_meet(boxes[0][f], boxes[1][f], lo[k] - tolerance, hi[k] + tolerance)]
+                for f, k in ((faces[i], j), (faces[j], i))]
+        plane = _flat_contact_plane(outward, near[0], near[1], tolerance, flat)
+        if plane is None:
+            return None
+        contacts.append(FlatContact((int(shells[i]), int(shells[j])), *plane))
+    return contacts
+
+
+def _flat_contact_plane(outward: Surface, near_i: np.ndarray, near_j: np.ndarray, tolerance: float,
+                        flat: float) -> tuple[np.ndarray, float] | None:
+    """(axis, level) of the flat contact between the faces `near_i` of one shell and `near_j` of the other (each
+    shell's faces whose boxes meet the other's), or None unless: i's largest flat patch of one direction faces a
+    flat patch of j within the tolerance, both shells lie on their own side of it, and nothing else of either comes
+    within the tolerance of the plane or of the other shell."""
+    positions, triangles = outward.positions, outward.triangles
+    if len(near_i) == 0 or len(near_j) == 0:
+        return None
+    normal = _face_normals(positions, triangles[near_i])
+    length = np.linalg.norm(normal, axis=1)
+    # Faces grouped by direction (to 1e-6; one sorted int64 key per face), the largest group by area.
+    direction = np.round(normal / np.maximum(length, 1e-300)[:, None] * 1e6).astype(np.int64) + 1_000_000
+    _, group, _ = unique_rows(direction)
+    largest = group == np.argmax(np.bincount(group, weights=length))
+    axis = _unit(normal[largest].sum(axis=0, keepdims=True))[0]
+    height_i = positions[triangles[near_i]] @ axis
+    level = float(np.median(height_i[largest]))
+    height_i, height_j = height_i - level, positions[triangles[near_j]] @ axis - level
+    cap_i = largest & (np.abs(height_i) <= flat).all(axis=1)
+    normal_j = _face_normals(positions, triangles[near_j])
+    cap_j = ((normal_j @ axis < -0.5 * np.linalg.norm(normal_j, axis=1)) & (height_j >= -flat).all(axis=1)
+             & (height_j <= tolerance + flat).all(axis=1))
+    if not cap_i.any() or not cap_j.any() or np.ptp(height_j[cap_j]) > flat:
+        return None
+    gap = float(height_j[cap_j].mean())
+    if height_i.max() > flat or height_j.min() < gap - flat:
+        return None  # one pokes past the other's cap
+    # Off the caps, each shell keeps clear of the contact layer and of the other shell.
+    off_i, off_j = _off_cap(triangles, near_i, cap_i, len(positions)), _off_cap(triangles, near_j, cap_j, len(positions))
+    if (positions[off_i] @ axis - level > -tolerance).any() or (positions[off_j] @ axis - level < gap + tolerance).any():
+        return None
+    for points, others in ((off_i, near_j[~cap_j]), (off_j, near_i[~cap_i])):
+        if len(points) and len(others):
+            squared, _, _ = igl.point_mesh_squared_distance(positions[points], positions,
+                                                            np.ascontiguousarray(triangles[others]))
+            if squared.min() <= tolerance ** 2:
+                return None
+    return axis, level
+
+
+def _off_cap(triangles: np.ndarray, faces: np.ndarray, cap: np.ndarray, count: int) -> np.ndarray:
+    """The vertices of `faces` that no face of the cap (a bool mask over them) uses."""
+    used, on_cap = np.zeros(count, dtype=bool), np.zeros(count, dtype=bool)
+    used[triangles[faces].ravel()] = True
+    on_cap[triangles[faces[cap]].ravel()] = True
+    return np.flatnonzero(used & ~on_cap)
+
+
+def plane_of(outward: Surface, contact: Contact, flat: float) -> FlatContact | None:
+    """The flat contact a measured contact is, when its facing faces lie on one plane."""
+    patch = outward.triangles[contact.facing]
+    axis = _unit(_face_normals(outward.positions, patch).sum(axis=0, keepdims=True))[0]
+    height = outward.positions[np.unique(patch)] @ axis
+    if not axis.any() or np.ptp(height) > flat:
+        return None
+    return FlatContact(contact.shells, axis, float(height.mean()))
+
+
+def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[FlatContact], *, size: float,
+                       limits: RepairLimits) -> tuple[Surface, EdgeCensus, float] | None:
     """Touching outward shells fused without a boolean, where every contact is flat and one cap lies inside the
     other (stacked parts: a rook's rings on its tower) or both outlines match vertex for vertex (stacked equal
     crates). At each contact the larger cap keeps the faces that stay clear of the smaller cap's outline; the band
     between them and that outline is triangulated from their edges (manifold3d.triangulate), the smaller cap is
     dropped and its rim moved onto the larger cap's plane (by the gap). Matching outlines are merged: both caps go,
-    the rims become one. The band's corner attributes are interpolated on the larger cap's faces. Returns the fused surface and its edge
-    census, or None when a contact is not like that or the result is not closed and manifold: the slab union fuses
-    those. `label`: each outward face's shell."""
+    the rims become one. The band's corner attributes are interpolated on the larger cap's faces.
+
+    Returns the fused surface, its edge census and the widest gap, or None when a contact is not like that or the
+    result is not closed and manifold: the slab union fuses those. `label`: each outward face's shell."""
     flat = limits.overlap * size / 4
     moved, keep = outward.positions.copy(), np.ones(len(outward.triangles), dtype=bool)
     remap = np.arange(len(moved))
-    bands, sources = [], []
+    bands, sources, gaps = [], [], []
     for contact in contacts:  # each weld reads the faces as authored; caps of different contacts are disjoint
         welded = _weld_flat_contact(outward, label, contact, flat, limits.max_gap * size, moved, keep, remap)
         if welded is None:
             return None
         bands.append(welded[0])
         sources.append(welded[1])
+        gaps.append(welded[2])
     band, source = np.concatenate(bands), np.concatenate(sources)
     points = moved[band].reshape(-1, 1, 3)
     uvs = _interpolate(outward, outward.uvs, source.ravel(), points)
@@ -729,22 +835,18 @@ def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[Conta
     if (census.uses != 2).any() or (census.forward != 1).any():
         log.debug("welding %d flat contacts left open or non-manifold edges: the slab union fuses them", len(contacts))
         return None
-    return fused, census
+    return fused, census, max(gaps)
 
 
-def _weld_flat_contact(outward: Surface, label: np.ndarray, contact: Contact, flat: float, tolerance: float,
-                       moved: np.ndarray, keep: np.ndarray, remap: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _weld_flat_contact(outward: Surface, label: np.ndarray, contact: FlatContact, flat: float, tolerance: float,
+                       moved: np.ndarray, keep: np.ndarray,
+                       remap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
     """One contact of `weld_flat_contacts`: clears the faces it drops in `keep`, moves the smaller cap's rim onto
     the larger cap's plane in `moved` (or merges it into the larger cap's matching rim in `remap`), and returns the
-    band (b, 3) and, per corner, the big-cap face to interpolate its attributes on (b, 3); None when the contact is
-    not flat with nested or matching caps."""
+    band (b, 3), per corner the big-cap face to interpolate its attributes on (b, 3), and the gap; None when the
+    contact is not flat with nested or matching caps."""
     positions, triangles = outward.positions, outward.triangles
-    patch = triangles[contact.facing]
-    axis = _unit(_face_normals(positions, patch).sum(axis=0, keepdims=True))[0]  # from the shells[0] side, outward
-    height = positions[np.unique(patch)] @ axis
-    if not axis.any() or np.ptp(height) > flat:
-        return None
-    level = float(height.mean())
+    axis, level = contact.axis, contact.level
     caps, areas = [], []
     vertex_height = positions @ axis - level  # per vertex: cheaper than per corner
     for shell, toward, reach in ((contact.shells[0], 1.0, flat), (contact.shells[1], -1.0, tolerance + flat)):
@@ -760,16 +862,15 @@ def _weld_flat_contact(outward: Surface, label: np.ndarray, contact: Contact, fl
         caps.append(faces[on_cap])
         areas.append(length[on_cap].sum())
     big = int(np.argmax(areas))  # nested caps: the one holding the other has more area
-    return _weld_nested_caps(outward, caps[big], caps[1 - big], axis if big == 0 else -axis, contact.distance[big],
-                             contact.distance[1 - big], flat, tolerance, moved, keep, remap)
+    return _weld_nested_caps(outward, caps[big], caps[1 - big], axis if big == 0 else -axis, flat, tolerance,
+                             moved, keep, remap)
 
 
-def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, normal: np.ndarray,
-                      distance: np.ndarray, rim_distance: np.ndarray, flat: float, tolerance: float,
-                      moved: np.ndarray, keep: np.ndarray, remap: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, normal: np.ndarray, flat: float,
+                      tolerance: float, moved: np.ndarray, keep: np.ndarray,
+                      remap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
     """Weld the cap `small` (faces) onto the cap `big` (faces, facing along `normal`) when its outline lies inside
-    it or matches big's vertex for vertex, as `_weld_flat_contact` says. `distance`, `rim_distance`: (v,) each of
-    big's vertices' distance to the small cap's shell, and each of small's to big's (NaN where not measured)."""
+    it or matches big's vertex for vertex, as `_weld_flat_contact` says. All tests are in the plane."""
     positions, triangles = outward.positions, outward.triangles
     big_level = float(np.mean(positions[triangles[big]] @ normal))
     small_edges = _open_edges(triangles[small])
@@ -778,25 +879,40 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
         return None  # loops that touch, or a cap another contact already welded
     rim = np.concatenate(small_loops)
     gap = float(np.mean(positions[rim] @ normal) - big_level)
-    if _merge_equal_outlines(positions, triangles, big, small, small_edges, rim, normal, tolerance, keep, remap):
-        return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64)
-    # The small outline must lie over the big cap: its vertices are then the gap away from the big shell.
-    if not (np.abs(rim_distance[rim] - abs(gap)) <= 4 * flat).all():
+    big_edges = _open_edges(triangles[big])
+    if _merge_equal_outlines(positions, big, small, big_edges, small_edges, rim, normal, tolerance, keep, remap):
+        return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64), abs(gap)
+    u = _unit(np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])[None])[0]
+    frame = np.stack([u, np.cross(normal, u)], axis=1)  # right-handed about normal
+    margin = 4 * flat
+    big_loops = _simple_loops(big_edges)
+    # The small outline lies inside the big cap, clear of its outline.
+    if big_loops is None or not _inside(positions[rim] @ frame, positions, big_loops, frame).all() or \
+            (_outline_distance(positions[rim] @ frame, positions, big_loops, frame, exact=margin) <= margin).any():
         return None
-    # A big-cap face is kept when it cannot reach the small outline: its box misses the outline's, or each of its
-    # corners lies farther from it (in the plane; measured by the contact query) than the face's longest edge.
+    # A big-cap face is kept when it cannot reach the small outline and lies outside it: its box misses the
+    # outline's, or each corner lies farther from the outline than the face's longest edge and the faces so far
+    # from it that it meets (a region the outline does not cross) lie outside.
     corners = positions[triangles[big]]
-    grow = abs(gap) + 4 * flat  # across the gap too: the outline lies the gap off the big cap's plane
+    grow = abs(gap) + margin  # across the gap too: the outline lies the gap off the big cap's plane
     lo, hi = positions[rim].min(axis=0) - grow, positions[rim].max(axis=0) + grow
     apart = (corners.min(axis=1) > hi).any(axis=1) | (corners.max(axis=1) < lo).any(axis=1)
-    across = np.sqrt(np.maximum(distance[triangles[big]] ** 2 - gap ** 2, 0.0))  # NaN stays NaN: not kept
+    vertices = np.unique(triangles[big[~apart]])
+    reach = np.full(len(positions), -np.inf)
+    reach[vertices] = _outline_distance(positions[vertices] @ frame, positions, small_loops, frame)
     longest = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2).max(axis=1)
-    removed = big[~(apart | (across >= (longest + 4 * flat)[:, None]).all(axis=1))]
+    far = ~apart & (reach[triangles[big]] >= (longest + margin)[:, None]).all(axis=1)
+    removed = ~apart & ~far
+    near_outline = big[removed]
+    if far.any():
+        region = _face_regions(triangles[big[far]])
+        first = np.unique(region, return_index=True)[1]
+        inside = _inside(positions[triangles[big[far]][first, 0]] @ frame, positions, small_loops, frame)
+        removed[np.flatnonzero(far)[inside[region]]] = True
+    removed = big[removed]
     outer_loops = _simple_loops(_open_edges(triangles[removed])) if len(removed) else None
     if outer_loops is None:
         return None
-    u = _unit(np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])[None])[0]
-    frame = np.stack([u, np.cross(normal, u)], axis=1)  # right-handed about normal
     loops = outer_loops + small_loops  # the outer loops run counter-clockwise about normal, the small rim clockwise
     order = np.concatenate(loops)
     band = np.asarray(manifold3d.triangulate([np.ascontiguousarray(positions[loop] @ frame) for loop in loops]),
@@ -810,20 +926,63 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
     band = order[band]
     moved[rim] -= np.outer(positions[rim] @ normal - big_level, normal)
     keep[removed] = keep[small] = False
-    # Corner attributes from the big cap: a removed face at each of its vertices, the nearest one at the rim's.
+    # Corner attributes from the big cap: a removed face at each of its vertices, at the rim's the nearest of those
+    # near the outline.
     source = np.zeros(len(positions), dtype=np.int64)
     source[triangles[removed].ravel()] = np.repeat(removed, 3)
-    source[rim] = removed[cKDTree(positions[triangles[removed]].mean(axis=1)).query(positions[rim])[1]]
-    return band, source[band]
+    nearest = cKDTree(positions[triangles[near_outline]].mean(axis=1)).query(positions[rim])[1]
+    source[rim] = near_outline[nearest]
+    return band, source[band], abs(gap)
 
 
-def _merge_equal_outlines(positions: np.ndarray, triangles: np.ndarray, big: np.ndarray, small: np.ndarray,
+def _inside(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], frame: np.ndarray) -> np.ndarray:
+    """(p,) bool: 2D points inside the region the closed loops bound (even-odd rule), in the plane `frame`."""
+    start = np.concatenate([positions[loop] @ frame for loop in loops])
+    end = np.concatenate([positions[np.roll(loop, -1)] @ frame for loop in loops])
+    inside = np.zeros(len(points), dtype=bool)
+    step = max(1, 2 ** 22 // len(start))  # points per block: a few million point-edge pairs at a time
+    for first in range(0, len(points), step):
+        x, y = points[first:first + step, :1], points[first:first + step, 1:]
+        spans = (start[None, :, 1] > y) != (end[None, :, 1] > y)
+        rise = np.where(spans, end[None, :, 1] - start[None, :, 1], 1.0)
+        crossing = start[None, :, 0] + (y - start[None, :, 1]) * (end[None, :, 0] - start[None, :, 0]) / rise
+        inside[first:first + step] = (spans & (x < crossing)).sum(axis=1) % 2 == 1
+    return inside
+
+
+def _outline_distance(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], frame: np.ndarray,
+                      exact: float | None = None) -> np.ndarray:
+    """(p,) a lower bound on each 2D point's distance to the loops' edges: to their nearest vertex less half the
+    longest edge (a k-d tree query, where exact distances would pair every point with every edge). With `exact`,
+    the points whose bound is not above it get their exact distance (when there are not too many of them)."""
+    start = np.concatenate([positions[loop] @ frame for loop in loops])
+    edge = np.concatenate([positions[np.roll(loop, -1)] @ frame for loop in loops]) - start
+    bound = cKDTree(start).query(points)[0] - float(np.linalg.norm(edge, axis=1).max()) / 2
+    doubtful = np.flatnonzero(bound <= exact) if exact is not None else np.zeros(0, dtype=np.int64)
+    for k in doubtful if len(doubtful) * len(edge) <= 2 ** 22 else ():
+        along = np.clip(np.einsum("ej,ej->e", points[k] - start, edge) / np.maximum((edge ** 2).sum(axis=1), 1e-300),
+                        0.0, 1.0)
+        bound[k] = np.linalg.norm(start + along[:, None] * edge - points[k], axis=1).min()
+    return bound
+
+
+def _face_regions(triangles: np.ndarray) -> np.ndarray:
+    """(t,) the connected region (through shared edges) of each face of a patch, numbered 0.."""
+    census = edge_census(triangles)
+    shared = np.flatnonzero(census.uses == 2)
+    f, g = census.rows[census.starts[shared]] // 3, census.rows[census.starts[shared] + 1] // 3
+    return connected_components(coo_matrix((np.ones(len(f)), (f, g)), shape=(len(triangles),) * 2),
+                                directed=False)[1]
+
+
+def _merge_equal_outlines(positions: np.ndarray, big: np.ndarray, small: np.ndarray, big_edges: np.ndarray,
                           small_edges: np.ndarray, rim: np.ndarray, normal: np.ndarray, tolerance: float,
                           keep: np.ndarray, remap: np.ndarray) -> bool:
     """When the two caps' outlines match (each small-rim vertex within `tolerance` of its own big-rim vertex in the
     plane, edge for edge), drop both caps and send the small rim's vertices to the big rim's in `remap`: the two
     shells' walls then share the rim's edges. False (nothing done) otherwise."""
-    big_edges = _open_edges(triangles[big])
+    if len(big_edges) != len(small_edges):
+        return False
     big_rim = np.unique(big_edges)
     if len(big_rim) != len(rim):
         return False
