@@ -115,11 +115,12 @@ def _shell(manifold):
     return np.asarray(mesh.vert_properties)[:, :3].copy(), np.full(len(triangles), 3), triangles.ravel()
 
 
-@pytest.mark.parametrize("contact", ["curved", "hexagonal", "annular"])
+@pytest.mark.parametrize("contact", ["curved", "hexagonal", "annular", "nested rings"])
 def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
     """A rod through a sleeve (their curved walls 1e-3 apart: the slab follows the faces; the rod's sides are
     refined so that faces lie wholly within the contact), a hexagonal peg in a hexagonal sleeve (six flat contacts
-    in one: not welded at one face of them) and a tube stacked on a tube (a flat ring of contact with a hole)."""
+    in one: not welded at one face of them), a tube stacked on an equal tube (rings of contact matching vertex for
+    vertex: merged) and on a wider one (a ring inside a ring: the band between has four outlines)."""
     from manifold3d import Manifold
 
     def tube(outer, inner, height, lift=0.0):
@@ -133,8 +134,10 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
                                                                           1 + 1e-3 / np.cos(np.pi / 6), 6)
                   .translate([0, 0, -1])).translate([0, 0, 0.5])
         parts, seams = [Manifold.cylinder(4, 1, 1, 6).refine(4), sleeve], []
-    else:
+    elif contact == "annular":
         parts, seams = [tube(1.5, 0.8, 2), tube(1.5, 0.8, 2, lift=2.001)], [2.0]
+    else:
+        parts, seams = [tube(1.5, 0.8, 2), tube(1.3, 1.0, 2, lift=2.001)], [2.0]
     meshes = [SourceMesh(f"/Prop/Part_{k}", *_shell(p.rotate([-90, 0, 0])), False, "none")
               for k, p in enumerate(parts)]
     solid, repairs = one_solid(meshes, "/Prop")
@@ -143,8 +146,8 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
     assert (census.uses == 2).all() and (census.forward == 1).all()  # closed, manifold, consistently wound
     separate = sum(abs(extract([m], prim="/Prop")[0].volume) for m in meshes)
     assert solid.volume == pytest.approx(separate, rel=2e-3)
-    if contact != "annular":
-        assert "by slabs across the gaps" in repairs["fused-shells"].message
+    how = "by slabs across the gaps" if contact in ("curved", "hexagonal") else "welded at their flat contacts"
+    assert how in repairs["fused-shells"].message
     if seams:
         assert_cut_across(solid, seams)
 
@@ -190,3 +193,34 @@ def test_one_cap_in_two_contacts_fuses_by_slabs():
     solid, repairs = one_solid(meshes, "/Prop")
     assert "by slabs across the gaps" in repairs["fused-shells"].message and "3 shells became 1" in \
         repairs["fused-shells"].message
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_random_stacks_weld_into_one_closed_solid(seed):
+    """Random stacks of 2-4 prisms (3 to 64 sides, random radii and twist, 1e-3 apart, each cap inside the one it
+    meets): welded into one closed, consistently wound solid with no float32 slivers, holding the parts' volume and
+    the gaps'. (Outlines that cross, a triangle on a disc it overhangs, are beyond the weld and the slabs alike.)"""
+    from manifold3d import Manifold
+
+    rng = np.random.default_rng(seed)
+    parts, y, top, sides = [], 0.0, None, None
+    for _ in range(rng.integers(2, 5)):
+        height, n = rng.uniform(0.3, 2.0), int(rng.integers(3, 65))
+        bottom = rng.uniform(0.5, 2.0)
+        if top is not None:  # nest this bottom in the top below it, or the top below in this bottom
+            if rng.random() < 0.5:
+                bottom = top * np.cos(np.pi / sides) * rng.uniform(0.5, 0.9)
+            else:
+                bottom = top / np.cos(np.pi / n) * rng.uniform(1.1, 1.5)
+        top, sides = rng.uniform(0.5, 2.0), n
+        part = Manifold.cylinder(height, bottom, top, n).rotate([0, 0, rng.uniform(0, 360)])
+        parts.append(part.rotate([-90, 0, 0]).translate([0, y, 0]))
+        y += height + 1e-3
+    meshes = [SourceMesh(f"/Stack/Part_{k}", *_shell(p), False, "none") for k, p in enumerate(parts)]
+    solid, repairs = one_solid(meshes, "/Stack")
+    assert "welded at their flat contacts" in repairs["fused-shells"].message
+    census = edge_census(solid.triangles)
+    assert (census.uses == 2).all() and (census.forward == 1).all()
+    assert not mesh_defects(solid.positions, solid.triangles)
+    separate = sum(abs(extract([m], prim="/Stack")[0].volume) for m in meshes)
+    assert solid.volume == pytest.approx(separate, rel=2e-3)

@@ -293,6 +293,8 @@ def split_non_manifold(surface: Surface, pairs: np.ndarray, census: EdgeCensus) 
     """Give every fan of faces at a vertex, as glued by `pairs` (pair_edges), a vertex of its own: shells that
     shared edges, or met at a point, become separate shells. Returns (surface, edges split, pinched vertices split
     that lie on none of those edges)."""
+    if not (census.uses > 2).any() and _no_pinch_possible(surface.triangles, census):
+        return surface, 0, 0
     fan, vertex = corner_fans(surface.triangles, pairs)
     crowded = census.uses > 2
     pinched = np.bincount(vertex, minlength=len(surface.positions)) > 1
@@ -301,6 +303,21 @@ def split_non_manifold(surface: Surface, pairs: np.ndarray, census: EdgeCensus) 
         return surface, 0, 0
     split = replace(surface, positions=surface.positions[vertex], triangles=fan.reshape(-1, 3))
     return split, int(crowded.sum()), int(pinched.sum())
+
+
+def _no_pinch_possible(triangles: np.ndarray, census: EdgeCensus) -> bool:
+    """True when counting alone shows that no vertex is pinched: every shell is a closed sphere (Euler
+    characteristic V - E + F = 2, which each pinched vertex lowers by one more than its fans) and no vertex is
+    shared by two shells. Much cheaper than following the fans around every vertex."""
+    count, label = census.shells
+    corners, corner_label = triangles.ravel(), np.repeat(label, 3)
+    vertex_label = np.full(int(corners.max()) + 1, -1)
+    vertex_label[corners] = corner_label
+    if (vertex_label[corners] != corner_label).any():
+        return False
+    vertices = np.bincount(vertex_label[vertex_label >= 0], minlength=count)
+    edges = np.bincount(label[census.rows[census.starts] // 3], minlength=count)
+    return bool((vertices - edges + np.bincount(label, minlength=count) == 2).all())
 
 
 def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, int, int]:
@@ -343,10 +360,10 @@ def orient_consistently(surface: Surface, census: EdgeCensus) -> tuple[Surface, 
 def boundary_loops(triangles: np.ndarray, census: EdgeCensus) -> list[np.ndarray]:
     """Closed loops of open-boundary edges, each an (n,) vertex sequence in the direction the faces
     traverse them (a fill must traverse them the other way)."""
+    if not (census.uses == 1).any():  # closed: nothing to gather
+        return []
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     edges = directed[census.uses[census.inverse] == 1]
-    if len(edges) == 0:
-        return []
     order = np.lexsort((edges[:, 1], edges[:, 0]))
     edges = edges[order]
     starts = {}
@@ -562,13 +579,13 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     weldable = not overlap and not cavity.any()
     flat = flat_contacts(outward, kept_label, solids, boxes, size=size, limits=limits) if weldable else None
     if flat:
-        fused = weld_flat_contacts(outward, kept_label, flat, size=size, limits=limits)
+        fused = weld_flat_contacts(outward, flat, size=size, limits=limits)
         touching = np.array([c.shells for c in flat], dtype=np.int64).reshape(-1, 2)
     if fused is None and flat != []:
         contacts = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
-        planes = [plane_of(outward, c, limits.overlap * size / 4) for c in contacts]
-        if contacts and weldable and all(p is not None for p in planes):
-            fused = weld_flat_contacts(outward, kept_label, planes, size=size, limits=limits)
+        planes = [plane_of(outward, kept_label, c, size=size, limits=limits) for c in contacts] if weldable else []
+        if contacts and planes and all(p is not None for p in planes):
+            fused = weld_flat_contacts(outward, planes, size=size, limits=limits)
         touching = np.array([c.shells for c in contacts], dtype=np.int64).reshape(-1, 2)
     if contacts and fused is None:
         slabs = [_slab(outward.positions, outward.triangles[c.facing], c.facing, c.distance[0],
@@ -714,11 +731,13 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
 @dataclass(frozen=True)
 class FlatContact:
     """Two touching shells whose contact is flat: `shells[0]`'s cap lies on the plane {p: p @ axis = level}, its
-    outward normal `axis` pointing at `shells[1]`, whose cap faces it across the gap."""
+    outward normal `axis` pointing at `shells[1]`, whose cap faces it across the gap. `caps`: the faces of each
+    shell's cap that can reach the other (its faces near the other on the plane, or the gap above it)."""
 
     shells: tuple[int, int]
     axis: np.ndarray
     level: float
+    caps: tuple[np.ndarray, np.ndarray]
 
 
 def flat_contacts(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
@@ -736,17 +755,17 @@ def flat_contacts(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes
             continue
         near = [f[_boxes_meet(boxes[0][f], boxes[1][f], lo[k] - tolerance, hi[k] + tolerance)]
                 for f, k in ((faces[i], j), (faces[j], i))]
-        plane = _flat_contact_plane(outward, near[0], near[1], tolerance, flat)
-        if plane is None:
+        found = _flat_contact_plane(outward, near[0], near[1], tolerance, flat)
+        if found is None:
             return None
-        contacts.append(FlatContact((int(shells[i]), int(shells[j])), *plane))
+        contacts.append(FlatContact((int(shells[i]), int(shells[j])), *found))
     return contacts
 
 
 def _flat_contact_plane(outward: Surface, near_i: np.ndarray, near_j: np.ndarray, tolerance: float,
-                        flat: float) -> tuple[np.ndarray, float] | None:
-    """(axis, level) of the flat contact between the faces `near_i` of one shell and `near_j` of the other (each
-    shell's faces whose boxes meet the other's), or None unless: i's largest flat patch of one direction faces a
+                        flat: float) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]] | None:
+    """(axis, level, caps) of the flat contact between the faces `near_i` of one shell and `near_j` of the other
+    (each shell's faces whose boxes meet the other's), or None unless: i's largest flat patch of one direction faces a
     flat patch of j within the tolerance, both shells lie on their own side of it, and nothing else of either comes
     within the tolerance of the plane or of the other shell."""
     positions, triangles = outward.positions, outward.triangles
@@ -781,7 +800,7 @@ def _flat_contact_plane(outward: Surface, near_i: np.ndarray, near_j: np.ndarray
                                                             np.ascontiguousarray(triangles[others]))
             if squared.min() <= tolerance ** 2:
                 return None
-    return axis, level
+    return axis, level, (near_i[cap_i], near_j[cap_j])
 
 
 def _off_cap(triangles: np.ndarray, faces: np.ndarray, cap: np.ndarray, count: int) -> np.ndarray:
@@ -792,18 +811,34 @@ def _off_cap(triangles: np.ndarray, faces: np.ndarray, cap: np.ndarray, count: i
     return np.flatnonzero(used & ~on_cap)
 
 
-def plane_of(outward: Surface, contact: Contact, flat: float) -> FlatContact | None:
-    """The flat contact a measured contact is, when its facing faces lie on one plane."""
-    patch = outward.triangles[contact.facing]
-    axis = _unit(_face_normals(outward.positions, patch).sum(axis=0, keepdims=True))[0]
-    height = outward.positions[np.unique(patch)] @ axis
+def plane_of(outward: Surface, label: np.ndarray, contact: Contact, *, size: float,
+             limits: RepairLimits) -> FlatContact | None:
+    """The flat contact a measured contact is, when its facing faces lie on one plane: the caps are each shell's
+    faces that face the other on that plane (the other's within the gap of it)."""
+    positions, triangles = outward.positions, outward.triangles
+    flat = limits.overlap * size / 4
+    patch = triangles[contact.facing]
+    axis = _unit(_face_normals(positions, patch).sum(axis=0, keepdims=True))[0]
+    height = positions[np.unique(patch)] @ axis
     if not axis.any() or np.ptp(height) > flat:
         return None
-    return FlatContact(contact.shells, axis, float(height.mean()))
+    level = float(height.mean())
+    vertex_height = positions @ axis - level  # per vertex: cheaper than per corner
+    caps = []
+    for shell, toward, reach in ((contact.shells[0], 1.0, flat), (contact.shells[1], -1.0, limits.max_gap * size
+                                                                  + flat)):
+        faces = np.flatnonzero(label == shell)
+        height = vertex_height[triangles[faces]]
+        faces = faces[(height >= -flat).all(axis=1) & (height <= reach).all(axis=1)]
+        normal = _face_normals(positions, triangles[faces])
+        cap = faces[toward * (normal @ axis) > 0.5 * np.linalg.norm(normal, axis=1)]
+        if len(cap) == 0 or np.ptp(vertex_height[triangles[cap]]) > flat:
+            return None
+        caps.append(cap)
+    return FlatContact(contact.shells, axis, level, (caps[0], caps[1]))
 
 
-def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[FlatContact], *, size: float,
-                       limits: RepairLimits) -> tuple[Surface, EdgeCensus, float] | None:
+def weld_flat_contacts(outward: Surface, contacts: list[FlatContact], *, size: float, limits: RepairLimits) -> tuple[Surface, EdgeCensus, float] | None:
     """Touching outward shells fused without a boolean, where every contact is flat and one cap lies inside the
     other (stacked parts: a rook's rings on its tower) or both outlines match vertex for vertex (stacked equal
     crates). At each contact the larger cap keeps the faces that stay clear of the smaller cap's outline; the band
@@ -812,13 +847,13 @@ def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[FlatC
     the rims become one. The band's corner attributes are interpolated on the larger cap's faces.
 
     Returns the fused surface, its edge census and the widest gap, or None when a contact is not like that or the
-    result is not closed and manifold: the slab union fuses those. `label`: each outward face's shell."""
+    result is not closed and manifold: the slab union fuses those."""
     flat = limits.overlap * size / 4
     moved, keep = outward.positions.copy(), np.ones(len(outward.triangles), dtype=bool)
     remap = np.arange(len(moved))
     bands, sources, gaps = [], [], []
     for contact in contacts:  # each weld reads the faces as authored; caps of different contacts are disjoint
-        welded = _weld_flat_contact(outward, label, contact, flat, limits.max_gap * size, moved, keep, remap)
+        welded = _weld_flat_contact(outward, contact, flat, limits.max_gap * size, moved, keep, remap)
         if welded is None:
             return None
         bands.append(welded[0])
@@ -838,32 +873,17 @@ def weld_flat_contacts(outward: Surface, label: np.ndarray, contacts: list[FlatC
     return fused, census, max(gaps)
 
 
-def _weld_flat_contact(outward: Surface, label: np.ndarray, contact: FlatContact, flat: float, tolerance: float,
-                       moved: np.ndarray, keep: np.ndarray,
-                       remap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+def _weld_flat_contact(outward: Surface, contact: FlatContact, flat: float, tolerance: float, moved: np.ndarray,
+                       keep: np.ndarray, remap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
     """One contact of `weld_flat_contacts`: clears the faces it drops in `keep`, moves the smaller cap's rim onto
     the larger cap's plane in `moved` (or merges it into the larger cap's matching rim in `remap`), and returns the
     band (b, 3), per corner the big-cap face to interpolate its attributes on (b, 3), and the gap; None when the
-    contact is not flat with nested or matching caps."""
+    caps are not nested or matching."""
     positions, triangles = outward.positions, outward.triangles
-    axis, level = contact.axis, contact.level
-    caps, areas = [], []
-    vertex_height = positions @ axis - level  # per vertex: cheaper than per corner
-    for shell, toward, reach in ((contact.shells[0], 1.0, flat), (contact.shells[1], -1.0, tolerance + flat)):
-        faces = np.flatnonzero(label == shell)
-        height = vertex_height[triangles[faces]]
-        near = (height >= -flat).all(axis=1) & (height <= reach).all(axis=1)
-        faces, height = faces[near], height[near]
-        normal = _face_normals(positions, triangles[faces])
-        length = np.linalg.norm(normal, axis=1)
-        on_cap = toward * (normal @ axis) > 0.5 * length
-        if not on_cap.any() or np.ptp(height[on_cap]) > flat:
-            return None
-        caps.append(faces[on_cap])
-        areas.append(length[on_cap].sum())
+    areas = [np.linalg.norm(_face_normals(positions, triangles[cap]), axis=1).sum() for cap in contact.caps]
     big = int(np.argmax(areas))  # nested caps: the one holding the other has more area
-    return _weld_nested_caps(outward, caps[big], caps[1 - big], axis if big == 0 else -axis, flat, tolerance,
-                             moved, keep, remap)
+    return _weld_nested_caps(outward, contact.caps[big], contact.caps[1 - big],
+                             contact.axis if big == 0 else -contact.axis, flat, tolerance, moved, keep, remap)
 
 
 def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, normal: np.ndarray, flat: float,
@@ -879,7 +899,9 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
         return None  # loops that touch, or a cap another contact already welded
     rim = np.concatenate(small_loops)
     gap = float(np.mean(positions[rim] @ normal) - big_level)
-    big_edges = _open_edges(triangles[big])
+    big_census = edge_census(triangles[big])  # the cap's own edges: its outline, and its regions below
+    directed = triangles[big][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    big_edges = directed[big_census.uses[big_census.inverse] == 1]
     if _merge_equal_outlines(positions, big, small, big_edges, small_edges, rim, normal, tolerance, keep, remap):
         return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64), abs(gap)
     u = _unit(np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])[None])[0]
@@ -905,12 +927,14 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
     removed = ~apart & ~far
     near_outline = big[removed]
     if far.any():
-        region = _face_regions(triangles[big[far]])
-        first = np.unique(region, return_index=True)[1]
+        _, first, region = np.unique(_face_regions(big_census, far)[far], return_index=True, return_inverse=True)
         inside = _inside(positions[triangles[big[far]][first, 0]] @ frame, positions, small_loops, frame)
-        removed[np.flatnonzero(far)[inside[region]]] = True
+        removed[far] = inside[region.ravel()]
+    # The removed faces' outline: their edges that no other removed face shares.
+    removed_uses = np.bincount(big_census.inverse, weights=np.repeat(removed, 3), minlength=len(big_census.uses))
+    outer_edges = directed[np.repeat(removed, 3) & (removed_uses[big_census.inverse] == 1)]
     removed = big[removed]
-    outer_loops = _simple_loops(_open_edges(triangles[removed])) if len(removed) else None
+    outer_loops = _simple_loops(outer_edges) if len(removed) else None
     if outer_loops is None:
         return None
     loops = outer_loops + small_loops  # the outer loops run counter-clockwise about normal, the small rim clockwise
@@ -966,12 +990,13 @@ def _outline_distance(points: np.ndarray, positions: np.ndarray, loops: list[np.
     return bound
 
 
-def _face_regions(triangles: np.ndarray) -> np.ndarray:
-    """(t,) the connected region (through shared edges) of each face of a patch, numbered 0.."""
-    census = edge_census(triangles)
+def _face_regions(census: EdgeCensus, faces: np.ndarray) -> np.ndarray:
+    """(t,) the connected region of each face of a patch (its `census`) through edges shared by two of the faces
+    in the bool mask `faces`, numbered 0.."""
     shared = np.flatnonzero(census.uses == 2)
     f, g = census.rows[census.starts[shared]] // 3, census.rows[census.starts[shared] + 1] // 3
-    return connected_components(coo_matrix((np.ones(len(f)), (f, g)), shape=(len(triangles),) * 2),
+    both = faces[f] & faces[g]
+    return connected_components(coo_matrix((np.ones(both.sum()), (f[both], g[both])), shape=(len(faces),) * 2),
                                 directed=False)[1]
 
 
