@@ -920,9 +920,10 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
     lo, hi = positions[rim].min(axis=0) - grow, positions[rim].max(axis=0) + grow
     apart = (corners.min(axis=1) > hi).any(axis=1) | (corners.max(axis=1) < lo).any(axis=1)
     vertices = np.unique(triangles[big[~apart]])
-    reach = np.full(len(positions), -np.inf)
-    reach[vertices] = _outline_distance(positions[vertices] @ frame, positions, small_loops, frame)
     longest = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2).max(axis=1)
+    reach = np.full(len(positions), -np.inf)
+    reach[vertices] = _outline_distance(positions[vertices] @ frame, positions, small_loops, frame,
+                                        beyond=float(longest.max()) + margin)
     far = ~apart & (reach[triangles[big]] >= (longest + margin)[:, None]).all(axis=1)
     removed = ~apart & ~far
     near_outline = big[removed]
@@ -975,13 +976,15 @@ def _inside(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], 
 
 
 def _outline_distance(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], frame: np.ndarray,
-                      exact: float | None = None) -> np.ndarray:
+                      exact: float | None = None, beyond: float = np.inf) -> np.ndarray:
     """(p,) a lower bound on each 2D point's distance to the loops' edges: to their nearest vertex less half the
-    longest edge (a k-d tree query, where exact distances would pair every point with every edge). With `exact`,
-    the points whose bound is not above it get their exact distance (when there are not too many of them)."""
+    longest edge (a k-d tree query, where exact distances would pair every point with every edge); inf for points
+    farther than `beyond` (the query stops there). With `exact`, the points whose bound is not above it get their
+    exact distance (when there are not too many of them)."""
     start = np.concatenate([positions[loop] @ frame for loop in loops])
     edge = np.concatenate([positions[np.roll(loop, -1)] @ frame for loop in loops]) - start
-    bound = cKDTree(start).query(points)[0] - float(np.linalg.norm(edge, axis=1).max()) / 2
+    half = float(np.linalg.norm(edge, axis=1).max()) / 2
+    bound = cKDTree(start).query(points, distance_upper_bound=beyond + half)[0] - half
     doubtful = np.flatnonzero(bound <= exact) if exact is not None else np.zeros(0, dtype=np.int64)
     for k in doubtful if len(doubtful) * len(edge) <= 2 ** 22 else ():
         along = np.clip(np.einsum("ej,ej->e", points[k] - start, edge) / np.maximum((edge ** 2).sum(axis=1), 1e-300),
