@@ -306,12 +306,13 @@ def hold_group_count(labels: np.ndarray, contacts: Contacts, volumes: np.ndarray
     weight = np.asarray(contacts.area, dtype=np.float64) if weight is None else weight
     labels, merged = merge_small_groups(split_disconnected(labels, contacts), pairs, weight, volumes, min_volume)
     uncuttable: set[bytes] = set()
+    inherited: dict[bytes, np.ndarray] = {}
     while True:
         labels = merge_to_count(labels, pairs, weight, volumes, group_count)
         count = labels.max() + 1
         if count >= group_count:
             break
-        cut = cut_largest_group(labels, pairs, weight, volumes, min_volume, uncuttable, probabilities)
+        cut = cut_largest_group(labels, pairs, weight, volumes, min_volume, uncuttable, inherited, probabilities)
         if cut is None:
             break
         # A side of the cut may fall apart into pieces that do not touch; those under the size join a neighbour.
@@ -402,11 +403,17 @@ def _merge_strongest_joint(labels: np.ndarray, pairs: np.ndarray, weight: np.nda
 
 
 def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
-                      min_volume: float, uncuttable: set[bytes],
+                      min_volume: float, uncuttable: set[bytes], inherited: dict[bytes, np.ndarray],
                       probabilities: np.ndarray | None = None) -> np.ndarray | None:
     """Labels with the largest group that has a cut (both sides at least `min_volume`) cut along its weakest one,
     the cut side as a new group; None when no group can be cut. Groups whose members are in `uncuttable` (their
-    index bytes) are skipped, and the group cut is added to it, so a cut that the clean-up undoes is not retried."""
+    index bytes) are skipped, and the group cut is added to it, so a cut that the clean-up undoes is not retried.
+
+    The sweep vectors (`weakest_cut`) are the network's slots that tell the group's pieces apart, else the group's
+    Laplacian eigenvectors. A cut leaves the larger side the group's eigenvectors restricted to it, in `inherited`
+    (keyed by its members): most cuts chip a few pieces off, which hardly changes them, and the eigensolve was most
+    of the contract's cost (each cut of a 450-piece remainder solved again for 4-5 ms). A group is marked
+    `uncuttable` only once its own eigenvectors were tried."""
     volume = np.bincount(labels, weights=volumes)
     for group in np.argsort(-volume, kind="stable"):
         if volume[group] < 2 * min_volume:
@@ -415,10 +422,19 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
         key = members.tobytes()
         if len(members) < 2 or key in uncuttable:
             continue
-        uncuttable.add(key)
-        side = weakest_cut(members, pairs, weight, volumes, min_volume,
-                           probabilities=None if probabilities is None else probabilities[members])
+        vectors = None if probabilities is None else telling_slots(probabilities[members])
+        eigen, side = vectors is None, None
+        if eigen and key in inherited:  # the rest of a group just cut: its parent's eigenvectors first
+            vectors = inherited.pop(key)
+            side = weakest_cut(members, pairs, weight, volumes, min_volume, vectors)
+        if side is None:  # else a cut the clean-up undoes gets one more try, along the group's own eigenvectors
+            uncuttable.add(key)
+            if eigen:
+                vectors = laplacian_vectors(members, pairs, weight, volumes)
+            side = weakest_cut(members, pairs, weight, volumes, min_volume, vectors)
         if side is not None:
+            if eigen:
+                inherited[members[~side].tobytes()] = vectors[~side]
             out = labels.copy()
             out[members[side]] = labels.max() + 1
             return renumber(out)
@@ -440,34 +456,48 @@ CUT_SIZE_EXPONENT = 1 / 3
 SLOT_SPREAD = 0.5
 
 
+def telling_slots(probabilities: np.ndarray) -> np.ndarray | None:
+    """(n, s) the columns of a group's probabilities (n, K) spanning at least SLOT_SPREAD, or None if none do."""
+    telling = np.ptp(probabilities, axis=0) >= SLOT_SPREAD
+    return probabilities[:, telling] if telling.any() else None
+
+
+def _group_edges(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
+                 count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, w): the contacts inside the group `members` of `count` pieces, in indices into members, and weights."""
+    local = np.full(count, -1)
+    local[members] = np.arange(len(members))
+    inside = (local[pairs[:, 0]] >= 0) & (local[pairs[:, 1]] >= 0)
+    return local[pairs[inside, 0]], local[pairs[inside, 1]], weight[inside]
+
+
+def laplacian_vectors(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
+                      volumes: np.ndarray) -> np.ndarray:
+    """(n, <= CUT_VECTORS) the group's smallest non-constant generalised eigenvectors of L u = lambda V u (L the
+    contact-weight Laplacian of the group, V the piece volumes)."""
+    n = len(members)
+    if n == 2:
+        return np.array([[0.0], [1.0]])
+    i, j, w = _group_edges(members, pairs, weight, len(volumes))
+    lap = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+    lap = lap + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))
+    volume = volumes[members]
+    mass = np.maximum(volume / volume.mean(), 1e-9)
+    # a sweep order needs no more than 1e-4 (ARPACK's residual tolerance): 2-3x fewer iterations
+    return smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n), tol=1e-4)[:, 1:]
+
+
 def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volumes: np.ndarray,
-                min_volume: float, *, probabilities: np.ndarray | None = None) -> np.ndarray | None:
+                min_volume: float, vectors: np.ndarray) -> np.ndarray | None:
     """(len(members),) bool, the smaller side of the weakest cut of the group `members` (a connected set of
     pieces), connected, or None when no sweep cut leaves both sides at least `min_volume`.
 
-    Candidates are sweep cuts: pieces ordered by a vector, every prefix a side. The vectors are the network's slots
-    that tell the group's pieces apart (`probabilities` (len(members), K) of its pieces, a slot spanning at least
-    SLOT_SPREAD), else the group's smallest generalised eigenvectors of L u = lambda V u (L the contact-weight
-    Laplacian, V the piece volumes). The weakest is the one with the least contact weight across it per (smaller
-    side's volume)^CUT_SIZE_EXPONENT: a thin joint freeing a large part (a leg) first, else a chip."""
+    Candidates are sweep cuts: pieces ordered by one of the `vectors` (len(members), c), every prefix a side. The
+    weakest is the one with the least contact weight across it per (smaller side's volume)^CUT_SIZE_EXPONENT: a
+    thin joint freeing a large part (a leg) first, else a chip."""
     n = len(members)
-    local = np.full(len(volumes), -1)
-    local[members] = np.arange(n)
-    inside = (local[pairs[:, 0]] >= 0) & (local[pairs[:, 1]] >= 0)
-    i, j, w = local[pairs[inside, 0]], local[pairs[inside, 1]], weight[inside]
+    i, j, w = _group_edges(members, pairs, weight, len(volumes))
     volume = volumes[members]
-    vectors = None
-    if probabilities is not None:
-        telling = np.ptp(probabilities, axis=0) >= SLOT_SPREAD
-        vectors = probabilities[:, telling] if telling.any() else None
-    if vectors is None and n == 2:
-        vectors = np.array([[0.0], [1.0]])
-    elif vectors is None:
-        lap = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
-        lap = lap + sp.diags(np.bincount(i, w, n) + np.bincount(j, w, n))
-        mass = np.maximum(volume / volume.mean(), 1e-9)
-        # a sweep order needs no more than 1e-4 (ARPACK's residual tolerance): 2-3x fewer iterations
-        vectors = smallest_eigenvectors(lap.tocsr(), mass, min(CUT_VECTORS + 1, n), tol=1e-4)[:, 1:]
     candidates = []  # (score, side) of each vector's best sweep cut
     for vector in vectors.T:
         order = np.argsort(vector, kind="stable")
