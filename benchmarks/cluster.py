@@ -32,7 +32,6 @@ import json  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
 
@@ -45,6 +44,7 @@ from scipy.sparse.linalg import eigsh  # noqa: E402
 from usdfrac import features as F  # noqa: E402
 from usdfrac import model as M  # noqa: E402
 from usdfrac.cluster import neural_groupings, neural_seeds  # noqa: E402
+from timing import timed  # noqa: E402  (benchmarks/timing.py: the script's folder is on sys.path)
 
 SIZES = (100, 500, 1000, 2000)
 SEEDS = range(10)
@@ -88,12 +88,8 @@ def previous_eigenvectors(lap, mass, count):
 
 
 def median_seconds(run, repeats: int) -> float:
-    times = []
-    for _ in range(repeats + 1):  # the first run warms up allocators and is dropped
-        t0 = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times[1:]))
+    """Median wall seconds of `repeats` runs after one dropped warm-up run."""
+    return timed(run, repeats, warmup=1)[0]
 
 
 def time_features(n: int, repeats: int, names) -> tuple[float, float]:

@@ -6,8 +6,11 @@ import time
 import numpy as np
 
 
-def timed(run, repeats: int) -> tuple[float, float]:
-    """(median wall seconds, median CPU seconds of this process) of `repeats` calls of `run`."""
+def timed(run, repeats: int, *, warmup: int = 0) -> tuple[float, float]:
+    """(median wall seconds, median CPU seconds of this process) of `repeats` calls of `run`, after `warmup` calls
+    that are not counted (the first call warms up allocators and caches)."""
+    for _ in range(warmup):
+        run()
     walls, cpus = [], []
     for _ in range(repeats):
         wall, cpu = time.perf_counter(), time.process_time()
