@@ -8,8 +8,8 @@ torch held to one thread, median of several runs:
 - neighbourhoods:  FPS + k-d trees (numpy/scipy), forward: the shipped network
 - sample + post:   one seed's draws, smoothing and group-count contract at K = 8 (usdfrac.cluster.neural_groupings)
                    on the shipped model's probabilities for that cloud, the median over seeds 0-9 (one seed's cost
-                   varies tenfold: a draw with fewer than K groups needs cuts, each an eigensolve, one with more only
-                   merges); seed 0 alone in brackets
+                   varies tenfold: a draw with fewer than K groups needs cuts, an eigensolve for each group not
+                   just cut from another, one with more only merges); seed 0 alone in brackets
 - total:           all of it, for the shipped configuration and for the paper's reference default (random weights,
                    the same features and post-processing), and the ratio reference / shipped
 - before:          the same step as it was before the group-count contract (the previous eigensolver, the draws

@@ -407,13 +407,13 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
                       probabilities: np.ndarray | None = None) -> np.ndarray | None:
     """Labels with the largest group that has a cut (both sides at least `min_volume`) cut along its weakest one,
     the cut side as a new group; None when no group can be cut. Groups whose members are in `uncuttable` (their
-    index bytes) are skipped, and the group cut is added to it, so a cut that the clean-up undoes is not retried.
+    index bytes) are skipped, and a group tried is added to it, so a cut that the clean-up undoes is not retried.
 
     The sweep vectors (`weakest_cut`) are the network's slots that tell the group's pieces apart, else the group's
-    Laplacian eigenvectors. A cut leaves the larger side the group's eigenvectors restricted to it, in `inherited`
-    (keyed by its members): most cuts chip a few pieces off, which hardly changes them, and the eigensolve was most
-    of the contract's cost (each cut of a 450-piece remainder solved again for 4-5 ms). A group is marked
-    `uncuttable` only once its own eigenvectors were tried."""
+    Laplacian eigenvectors. A cut leaves its larger side the group's eigenvectors restricted to it, in `inherited`
+    (keyed by its members), for its next cut: most cuts chip a few pieces off, which hardly changes them, and one
+    eigensolve per cut was most of the contract's cost (4-5 ms for each cut of a 450-piece group, again and again
+    for the rest of it)."""
     volume = np.bincount(labels, weights=volumes)
     for group in np.argsort(-volume, kind="stable"):
         if volume[group] < 2 * min_volume:
@@ -424,10 +424,12 @@ def cut_largest_group(labels: np.ndarray, pairs: np.ndarray, weight: np.ndarray,
             continue
         vectors = None if probabilities is None else telling_slots(probabilities[members])
         eigen, side = vectors is None, None
-        if eigen and key in inherited:  # the rest of a group just cut: its parent's eigenvectors first
+        if eigen and key in inherited:
+            # the rest of a group just cut: its parent's eigenvectors first, the group not marked, so that a cut
+            # along them that fails or that the clean-up undoes is tried again along the group's own
             vectors = inherited.pop(key)
             side = weakest_cut(members, pairs, weight, volumes, min_volume, vectors)
-        if side is None:  # else a cut the clean-up undoes gets one more try, along the group's own eigenvectors
+        if side is None:
             uncuttable.add(key)
             if eigen:
                 vectors = laplacian_vectors(members, pairs, weight, volumes)
