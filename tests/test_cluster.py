@@ -181,6 +181,23 @@ def test_the_contract_cuts_along_the_weakest_cut_and_counts_merges():
     assert grouping.shortfall == ""
 
 
+def test_the_rest_of_a_cut_group_reuses_its_eigenvectors(monkeypatch):
+    # A chain of 40 equal pieces in one group, K = 5 at a minimum size of 3 pieces: four cuts, but the rest of a
+    # group just cut is cut next along its parent's eigenvectors, without an eigensolve of its own.
+    import usdfrac.cluster as cluster
+
+    solves = []
+    solve = cluster.laplacian_vectors
+    monkeypatch.setattr(cluster, "laplacian_vectors", lambda members, *a: solves.append(len(members)) or
+                        solve(members, *a))
+    n = 40
+    chain = SimpleNamespace(pairs=np.c_[np.arange(n - 1), np.arange(1, n)], area=np.ones(n - 1))
+    grouping = hold_group_count(np.zeros(n, int), chain, np.ones(n), 5, min_volume=3.0)
+    assert grouping.groups == 5 and groups_connected(grouping.labels, chain)
+    assert np.bincount(grouping.labels).min() >= 3
+    assert solves[0] == n and len(solves) < grouping.groups - 1
+
+
 def test_the_contract_says_why_when_k_cannot_be_met():
     chain = SimpleNamespace(pairs=np.array([[0, 1], [1, 2]]), area=np.ones(2))
     few = hold_group_count(np.zeros(3, int), chain, np.ones(3), 5)
