@@ -32,12 +32,23 @@ def table() -> Manifold:
     return Manifold.batch_boolean([top, *legs], _add())
 
 
-def mug() -> Manifold:
-    """A cup with a handle: the handle is the weak spot."""
-    body = Manifold.cylinder(12, 5, 5, SEGMENTS) - Manifold.cylinder(12, 4.2, 4.2, SEGMENTS).translate([0, 0, 1])
-    ring = CrossSection.circle(0.9, 16).translate([3.5, 0]).revolve(SEGMENTS)  # a torus
-    handle = (ring.rotate([90, 0, 0]).translate([5.5, 0, 6]) - Manifold.cylinder(12, 4.6, 4.6, SEGMENTS))
+def mug(wall: float = 0.8, tube: float = 0.9) -> Manifold:
+    """A cup with a handle: outer radius 5, height 12, a `wall` thick side, the handle a torus of tube radius
+    `tube` joined to the wall at two roots. At the defaults (the sample scene's mug) the wall is the weak spot
+    (see `sturdy_mug`)."""
+    inner = 5 - wall
+    body = Manifold.cylinder(12, 5, 5, SEGMENTS) - Manifold.cylinder(12, inner, inner, SEGMENTS).translate([0, 0, 1])
+    ring = CrossSection.circle(tube, 16).translate([3.5, 0]).revolve(SEGMENTS)  # a torus
+    inside = 5 - wall / 2  # the handle ends half-way into the wall
+    handle = (ring.rotate([90, 0, 0]).translate([5.5, 0, 6]) - Manifold.cylinder(12, inside, inside, SEGMENTS))
     return (body + handle).rotate([-90, 0, 0])
+
+
+def sturdy_mug() -> Manifold:
+    """A mug whose handle is the weak spot: a 1.4 cm wall and a handle tube 1.2 cm across (the sample mug's wall
+    is 0.8 cm and its tube 1.8 cm across, so it breaks through the wall). Not in SAMPLES: samples/weak_spots.py
+    cuts it on its own."""
+    return mug(wall=1.4, tube=0.6)
 
 
 def bottle() -> Manifold:

@@ -4,9 +4,12 @@
   of the height of the neck (y = 16 of 0..32).
 - Bottle, K = 2: a seed passes when at least 80 % of the contact area between the two groups lies on the neck
   (y = 23 to 32; the shoulder ends at 24, the lip begins at 31.5).
-- Mug, K = 3 (a hollow cup with a handle): a seed passes when no group holds both a piece of the handle (wholly
-  outside the cup's outer radius, 5) and a piece of the cup (wholly inside it): the handle comes off whole or in
-  parts, never with a piece of the wall.
+- Mug, K = 3 (build_samples.sturdy_mug: a hollow cup with a 1.4 cm wall and a handle tube 1.2 cm across): a seed
+  passes when no group holds both a piece of the handle (wholly outside the cup's outer radius, 5) and a piece of
+  the cup (wholly inside it): the handle comes off whole or in parts, never with a piece of the wall. Not the sample
+  scene's mug: its 0.8 cm wall is thinner than its 1.8 cm tube, and the ground-truth physics (`usdfrac-train
+  gen-data --mesh`, 3 tessellations) frees its handle in 0 of 44 distinct K = 3 labellings (0 of 514 impacts); on
+  this mug in 33 of 81 (186 of 260 impacts).
 - Table, K = 5 (a top and four legs): a seed passes when no group holds both a piece of the top (wholly above the
   top's underside, y = 40) and a piece of a leg (wholly below it). A piece that straddles the joint (a Voronoi cell
   holding the head of a leg and a corner of the top) can go either way: the break then runs through the leg just
@@ -28,7 +31,7 @@ from typing import Callable
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from build_samples import bottle, hourglass, mug, table  # noqa: E402
+from build_samples import bottle, hourglass, sturdy_mug, table  # noqa: E402
 
 from usdfrac.cluster import cluster_seeds  # noqa: E402
 from usdfrac.fracture import Fracture, fracture, sample_sites  # noqa: E402
@@ -83,7 +86,7 @@ def handle_off_the_cup(fr: Fracture, labels: np.ndarray) -> bool:
 
 
 CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off_the_top),
-          "bottle": (bottle, 2, cut_at_bottle_neck), "mug": (mug, 3, handle_off_the_cup)}
+          "bottle": (bottle, 2, cut_at_bottle_neck), "mug": (sturdy_mug, 3, handle_off_the_cup)}
 
 
 def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10), model=None) -> float:

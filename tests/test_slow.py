@@ -97,7 +97,7 @@ def test_the_bottle_and_cup_checks_tell_the_weak_spot_from_elsewhere():
     assert W.cut_at_bottle_neck(bottle, (y > 27).astype(int))
     assert not W.cut_at_bottle_neck(bottle, (y > 10).astype(int))
 
-    cup = W.cut_fracture(W.mug, 0)
+    cup = W.cut_fracture(W.sturdy_mug, 0)
     outside = np.array([np.hypot(p.positions[:, 0], p.positions[:, 2]).min() >= W.MUG_RADIUS - 1e-3
                         for p in cup.pieces])
     height = np.array([p.centroid[1] for p in cup.pieces])
