@@ -656,6 +656,17 @@ class Contact:
     widest: float
 
 
+def _pairs_within(label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
+                  tolerance: float) -> tuple[list[tuple[int, int]], list[np.ndarray], np.ndarray, np.ndarray]:
+    """The pairs (i, j) of positions in `shells` whose bounding boxes come within `tolerance` of each other, and
+    each shell's faces and box corners (lo, hi): the candidates for a contact."""
+    faces = [np.flatnonzero(label == s) for s in shells]
+    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
+    pairs = [(int(i), int(j)) for i, j in zip(*np.triu_indices(len(shells), 1))
+             if not ((lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any())]
+    return pairs, faces, lo, hi
+
+
 def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
                     *, size: float, limits: RepairLimits) -> list[Contact]:
     """The pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts
@@ -663,12 +674,9 @@ def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, box
     side whose faces cover more of the contact (a cap fanned from its rim has no corner inside the contact, the
     other side's faces do). `boxes`: `_face_boxes(outward)`."""
     tolerance = limits.max_gap * size
-    faces = [np.flatnonzero(label == s) for s in shells]
-    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
+    pairs, faces, lo, hi = _pairs_within(label, shells, boxes, tolerance)
     contacts = []
-    for i, j in zip(*np.triu_indices(len(shells), 1)):
-        if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
-            continue
+    for i, j in pairs:
         sides = [_facing_faces(outward, boxes, faces[a], (lo[a], hi[a]), faces[b], tolerance)
                  for a, b in ((i, j), (j, i))]
         area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum()
@@ -747,12 +755,9 @@ def flat_contacts(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes
     distances over the caps; None when any pair is anything else (curved, interlocking, or near in more than one
     place): `touching_shells` measures those. `boxes`: `_face_boxes(outward)`."""
     tolerance, flat = limits.max_gap * size, limits.overlap * size / 4
-    faces = [np.flatnonzero(label == s) for s in shells]
-    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
+    pairs, faces, lo, hi = _pairs_within(label, shells, boxes, tolerance)
     contacts = []
-    for i, j in zip(*np.triu_indices(len(shells), 1)):
-        if (lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any():
-            continue
+    for i, j in pairs:
         near = [f[_boxes_meet(boxes[0][f], boxes[1][f], lo[k] - tolerance, hi[k] + tolerance)]
                 for f, k in ((faces[i], j), (faces[j], i))]
         found = _flat_contact_plane(outward, near[0], near[1], tolerance, flat)
