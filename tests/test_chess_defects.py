@@ -190,7 +190,7 @@ def test_one_cap_in_two_contacts_fuses_by_slabs():
     """Two boxes on one top: the top is in two contacts, which the weld does not take; the slab union fuses them."""
     parts = [_box((0, 0, 0), (4, 1, 2)), _box((0.5, 1.001, 0.5), (1.5, 2, 1.5)), _box((2.5, 1.001, 0.5), (3.5, 2, 1.5))]
     meshes = [SourceMesh(f"/Prop/Part_{k}", *part, False, "none") for k, part in enumerate(parts)]
-    solid, repairs = one_solid(meshes, "/Prop")
+    _, repairs = one_solid(meshes, "/Prop")
     assert "by slabs across the gaps" in repairs["fused-shells"].message and "3 shells became 1" in \
         repairs["fused-shells"].message
 
