@@ -22,10 +22,11 @@ import os
 import resource
 import subprocess
 import sys
-import time
 
 import manifold3d
 import numpy as np
+
+from timing import timed
 
 from usdfrac import fracture as F
 from usdfrac.solid import Solid
@@ -72,15 +73,8 @@ def measure(method: str, segments: int, count: int, repeats: int) -> dict:
 
         def run():
             info["output_triangles"] = sum((target ^ cutter).num_tri() for cutter in cutters)  # num_tri evaluates
-    seconds, cpu = [], []
-    for _ in range(repeats):
-        started, started_cpu = time.perf_counter(), time.process_time()
-        run()
-        seconds.append(time.perf_counter() - started)
-        cpu.append(time.process_time() - started_cpu)
-        if method == "per-cell" and seconds[-1] > SLOW_BASELINE_S:
-            break
-    info["seconds"], info["cpu_seconds"] = float(np.median(seconds)), float(np.median(cpu))
+    info["seconds"], info["cpu_seconds"] = timed(run, repeats,
+                                                 enough=SLOW_BASELINE_S if method == "per-cell" else np.inf)
     info["peak_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return info
 
