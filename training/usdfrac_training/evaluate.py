@@ -119,9 +119,13 @@ def _finite_mean(x: np.ndarray) -> float:
 
 def set_diversity(labellings: np.ndarray, *, similarity: str = "ari") -> float:
     """1 - mean pairwise similarity of a set of labellings (the ground truth's own diversity)."""
+    if len(labellings) < 2:
+        return 0.0
+    if similarity == "ari":  # every pair at once
+        return 1.0 - float(pairwise_ari(labellings)[np.triu_indices(len(labellings), 1)].mean())
     sim = SIMILARITIES[similarity]
     among = [sim(labellings[i], labellings[j]) for i in range(len(labellings)) for j in range(i + 1, len(labellings))]
-    return 1.0 - float(np.mean(among)) if among else 0.0
+    return 1.0 - float(np.mean(among))
 
 
 def pairwise_ari(labellings: np.ndarray) -> np.ndarray:
