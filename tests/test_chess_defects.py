@@ -195,28 +195,32 @@ def test_one_cap_in_two_contacts_fuses_by_slabs():
         repairs["fused-shells"].message
 
 
-@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("seed", range(40))
 def test_random_stacks_weld_into_one_closed_solid(seed):
-    """Random stacks of 2-4 prisms (3 to 64 sides, random radii and twist, 1e-3 apart, each cap inside the one it
-    meets): welded into one closed, consistently wound solid with no float32 slivers, holding the parts' volume and
-    the gaps'. (Outlines that cross, a triangle on a disc it overhangs, are beyond the weld and the slabs alike.)"""
+    """Random stacks of 2-4 prisms (3 to 64 sides, random radii and turns, 1e-5 to 1e-3 apart, each cap inside the one
+    it meets or equal to it), the whole stack turned any way and sometimes far from the origin: welded into one
+    closed, consistently wound solid with no float32 slivers, holding the parts' volume and the gaps'. (Outlines that
+    cross, a triangle on a disc it overhangs, are beyond the weld and the slabs alike.)"""
     from manifold3d import Manifold
 
     rng = np.random.default_rng(seed)
-    parts, y, top, sides = [], 0.0, None, None
+    parts, z, top, sides, turn = [], 0.0, None, None, 0.0
     for _ in range(rng.integers(2, 5)):
-        height, n = rng.uniform(0.3, 2.0), int(rng.integers(3, 65))
-        bottom = rng.uniform(0.5, 2.0)
-        if top is not None:  # nest this bottom in the top below it, or the top below in this bottom
-            if rng.random() < 0.5:
-                bottom = top * np.cos(np.pi / sides) * rng.uniform(0.5, 0.9)
-            else:
-                bottom = top / np.cos(np.pi / n) * rng.uniform(1.1, 1.5)
+        height, n, bottom, layout = rng.uniform(0.3, 2.0), int(rng.integers(3, 65)), rng.uniform(0.5, 2.0), rng.random()
+        if top is not None and layout < 0.4:  # this bottom inside the top below
+            bottom = top * np.cos(np.pi / sides) * rng.uniform(0.5, 0.9)
+        elif top is not None and layout < 0.8:  # the top below inside this bottom
+            bottom = top / np.cos(np.pi / n) * rng.uniform(1.1, 1.5)
+        elif top is not None:  # equal caps, turned alike
+            bottom, n = top, sides
+        if top is None or layout < 0.8:
+            turn = rng.uniform(0, 360)
         top, sides = rng.uniform(0.5, 2.0), n
-        part = Manifold.cylinder(height, bottom, top, n).rotate([0, 0, rng.uniform(0, 360)])
-        parts.append(part.rotate([-90, 0, 0]).translate([0, y, 0]))
-        y += height + 1e-3
-    meshes = [SourceMesh(f"/Stack/Part_{k}", *_shell(p), False, "none") for k, p in enumerate(parts)]
+        parts.append(Manifold.cylinder(height, bottom, top, n).rotate([0, 0, turn]).translate([0, 0, z]))
+        z += height + rng.choice([1e-5, 1e-4, 1e-3])
+    place = rng.uniform(0, 360, 3), rng.uniform(-1000, 1000, 3) * (rng.random() < 0.3)
+    meshes = [SourceMesh(f"/Stack/Part_{k}", *_shell(p.rotate(list(place[0])).translate(list(place[1]))), False,
+                         "none") for k, p in enumerate(parts)]
     solid, repairs = one_solid(meshes, "/Stack")
     assert "welded at their flat contacts" in repairs["fused-shells"].message
     census = edge_census(solid.triangles)

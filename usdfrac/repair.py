@@ -950,7 +950,7 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
     flat_points = positions[order] @ frame
     a, b, c = (flat_points[band[:, k]] for k in range(3)) if len(band) else (np.zeros((0, 2)),) * 3
     area = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
-    outline = 2 * sum(_polygon_area(positions[loop] @ frame) for loop in loops)
+    outline = 2 * sum(_polygon_area(positions[loop] @ frame, flat_points[0]) for loop in loops)
     if len(band) == 0 or (area <= 0).any() or abs(area.sum() - outline) > 1e-9 * abs(outline):
         return None  # the outlines cross or touch: the triangulation overlaps itself
     band = order[band]
@@ -1058,9 +1058,10 @@ def _simple_loops(edges: np.ndarray) -> list[np.ndarray] | None:
     return loops
 
 
-def _polygon_area(points: np.ndarray) -> float:
-    """Signed area of a closed 2D polygon (positive counter-clockwise)."""
-    x, y = points[:, 0], points[:, 1]
+def _polygon_area(points: np.ndarray, origin: np.ndarray) -> float:
+    """Signed area of a closed 2D polygon (positive counter-clockwise), its points taken from `origin`: far from
+    (0, 0) the shoelace's products would cancel away the digits."""
+    x, y = (points - origin).T
     return float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) / 2
 
 
