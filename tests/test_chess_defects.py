@@ -186,13 +186,41 @@ def test_equal_caps_stacked_flush_are_merged_rim_to_rim():
     assert_cut_across(solid, [1.0], cells=16)
 
 
-def test_one_cap_in_two_contacts_fuses_by_slabs():
-    """Two boxes on one top: the top is in two contacts, which the weld does not take; the slab union fuses them."""
-    parts = [_box((0, 0, 0), (4, 1, 2)), _box((0.5, 1.001, 0.5), (1.5, 2, 1.5)), _box((2.5, 1.001, 0.5), (3.5, 2, 1.5))]
+@pytest.mark.parametrize("layout", ["two on a top", "table on four legs"])
+def test_parts_on_one_cap_are_welded_together(layout):
+    """Two boxes on one top, and a table top (its underside two triangles) on four leg shells: one larger cap in
+    several contacts, welded in one band around all the smaller outlines."""
+    if layout == "two on a top":
+        parts = [_box((0, 0, 0), (4, 1, 2)), _box((0.5, 1.001, 0.5), (1.5, 2, 1.5)),
+                 _box((2.5, 1.001, 0.5), (3.5, 2, 1.5))]
+    else:
+        parts = [_box((0, 3.001, 0), (4, 3.3, 2))] + [_box((x, 0, z), (x + 0.3, 3, z + 0.3))
+                                                       for x in (0.2, 3.5) for z in (0.2, 1.5)]
     meshes = [SourceMesh(f"/Prop/Part_{k}", *part, False, "none") for k, part in enumerate(parts)]
-    _, repairs = one_solid(meshes, "/Prop")
-    assert "by slabs across the gaps" in repairs["fused-shells"].message and "3 shells became 1" in \
-        repairs["fused-shells"].message
+    solid, repairs = one_solid(meshes, "/Prop")
+    fused = repairs["fused-shells"].message
+    assert "welded at their flat contacts" in fused and f"{len(parts)} shells became 1" in fused
+    assert not mesh_defects(solid.positions, solid.triangles)
+    separate = sum(abs(extract([m], prim="/Prop")[0].volume) for m in meshes)
+    assert solid.volume == pytest.approx(separate, rel=1e-3)
+    assert_cut_across(solid, [1.0] if layout == "two on a top" else [3.0], cells=24)
+
+
+def test_crossing_outlines_fuse_by_a_flat_slab():
+    """A square on a square turned 45 degrees (outlines that cross; both caps refined, so faces lie wholly in the
+    overlap): not welded, fused by the slab union, the flat patch bridged by a prism on its outline."""
+    from manifold3d import Manifold
+
+    lower = Manifold.cube([2, 1, 2], center=True).refine(8)
+    upper = Manifold.cube([2, 1, 2], center=True).refine(8).rotate([0, 45, 0]).translate([0, 1.001, 0])
+    meshes = [SourceMesh(f"/Prop/Part_{k}", *_shell(p), False, "none") for k, p in enumerate([lower, upper])]
+    solid, repairs = one_solid(meshes, "/Prop")
+    assert "by slabs across the gaps" in repairs["fused-shells"].message
+    census = edge_census(solid.triangles)
+    assert (census.uses == 2).all() and (census.forward == 1).all()
+    separate = sum(abs(extract([m], prim="/Prop")[0].volume) for m in meshes)
+    assert solid.volume == pytest.approx(separate, rel=2e-3)
+    assert_cut_across(solid, [0.5], cells=16)
 
 
 @pytest.mark.parametrize("seed", range(40))

@@ -843,13 +843,14 @@ def plane_of(outward: Surface, label: np.ndarray, contact: Contact, *, size: flo
     return FlatContact(contact.shells, axis, level, (caps[0], caps[1]))
 
 
-def weld_flat_contacts(outward: Surface, contacts: list[FlatContact], *, size: float, limits: RepairLimits) -> tuple[Surface, EdgeCensus, float] | None:
+def weld_flat_contacts(outward: Surface, contacts: list[FlatContact], *, size: float,
+                       limits: RepairLimits) -> tuple[Surface, EdgeCensus, float] | None:
     """Touching outward shells fused without a boolean, where every contact is flat and one cap lies inside the
-    other (stacked parts: a rook's rings on its tower) or both outlines match vertex for vertex (stacked equal
-    crates). At each contact the larger cap keeps the faces that stay clear of the smaller cap's outline; the band
-    between them and that outline is triangulated from their edges (manifold3d.triangulate), the smaller cap is
-    dropped and its rim moved onto the larger cap's plane (by the gap). Matching outlines are merged: both caps go,
-    the rims become one. The band's corner attributes are interpolated on the larger cap's faces.
+    other (stacked parts: a rook's rings on its tower; legs under a table top) or both outlines match vertex for
+    vertex (stacked equal crates). The larger cap keeps the faces that stay clear of the smaller caps' outlines;
+    the band between them and those outlines is triangulated from their edges (manifold3d.triangulate), the smaller
+    caps are dropped and their rims moved onto the larger cap's plane (by the gap). Matching outlines are merged:
+    both caps go, the rims become one. The band's corner attributes are interpolated on the larger cap's faces.
 
     Returns the fused surface, its edge census and the widest gap, or None when a contact is not like that or the
     result is not closed and manifold: the slab union fuses those."""
@@ -857,8 +858,8 @@ def weld_flat_contacts(outward: Surface, contacts: list[FlatContact], *, size: f
     moved, keep = outward.positions.copy(), np.ones(len(outward.triangles), dtype=bool)
     remap = np.arange(len(moved))
     bands, sources, gaps = [], [], []
-    for contact in contacts:  # each weld reads the faces as authored; caps of different contacts are disjoint
-        welded = _weld_flat_contact(outward, contact, flat, limits.max_gap * size, moved, keep, remap)
+    for big, smalls, normal in _caps_on_planes(outward, contacts, flat):  # each reads the faces as authored
+        welded = _weld_nested_caps(outward, big, smalls, normal, flat, limits.max_gap * size, moved, keep, remap)
         if welded is None:
             return None
         bands.append(welded[0])
@@ -878,50 +879,72 @@ def weld_flat_contacts(outward: Surface, contacts: list[FlatContact], *, size: f
     return fused, census, max(gaps)
 
 
-def _weld_flat_contact(outward: Surface, contact: FlatContact, flat: float, tolerance: float, moved: np.ndarray,
-                       keep: np.ndarray, remap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """One contact of `weld_flat_contacts`: clears the faces it drops in `keep`, moves the smaller cap's rim onto
-    the larger cap's plane in `moved` (or merges it into the larger cap's matching rim in `remap`), and returns the
-    band (b, 3), per corner the big-cap face to interpolate its attributes on (b, 3), and the gap; None when the
-    caps are not nested or matching."""
+def _caps_on_planes(outward: Surface, contacts: list[FlatContact],
+                    flat: float) -> list[tuple[np.ndarray, list[np.ndarray], np.ndarray]]:
+    """The contacts' caps as (larger cap, the smaller caps on it, its outward normal): contacts whose larger caps
+    lie on one plane of one shell (parts standing on one top) share that cap, the union of their faces of it. Of
+    two nested caps the one holding the other has more area."""
     positions, triangles = outward.positions, outward.triangles
-    areas = [np.linalg.norm(_face_normals(positions, triangles[cap]), axis=1).sum() for cap in contact.caps]
-    big = int(np.argmax(areas))  # nested caps: the one holding the other has more area
-    return _weld_nested_caps(outward, contact.caps[big], contact.caps[1 - big],
-                             contact.axis if big == 0 else -contact.axis, flat, tolerance, moved, keep, remap)
+    groups: list[tuple[int, np.ndarray, float, list[np.ndarray], list[np.ndarray]]] = []
+    for contact in contacts:
+        areas = [np.linalg.norm(_face_normals(positions, triangles[cap]), axis=1).sum() for cap in contact.caps]
+        big = int(np.argmax(areas))
+        normal = contact.axis if big == 0 else -contact.axis
+        level = float(np.mean(positions[triangles[contact.caps[big]]] @ normal))
+        for shell, axis, at, bigs, smalls in groups:
+            if shell == contact.shells[big] and axis @ normal > 1 - 1e-9 and abs(at - level) <= flat:
+                bigs.append(contact.caps[big])
+                smalls.append(contact.caps[1 - big])
+                break
+        else:
+            groups.append((contact.shells[big], normal, level, [contact.caps[big]], [contact.caps[1 - big]]))
+    return [(np.unique(np.concatenate(bigs)), smalls, axis) for _, axis, _, bigs, smalls in groups]
 
 
-def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, normal: np.ndarray, flat: float,
+def _weld_nested_caps(outward: Surface, big: np.ndarray, smalls: list[np.ndarray], normal: np.ndarray, flat: float,
                       tolerance: float, moved: np.ndarray, keep: np.ndarray,
                       remap: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """Weld the cap `small` (faces) onto the cap `big` (faces, facing along `normal`) when its outline lies inside
-    it or matches big's vertex for vertex, as `_weld_flat_contact` says. All tests are in the plane."""
+    """Weld the caps `smalls` (faces each) onto the cap `big` (faces, facing along `normal`) when their outlines lie
+    inside it, apart from each other, or one matches big's vertex for vertex, as `weld_flat_contacts` says: clears
+    the faces it drops in `keep`, moves the small rims onto big's plane in `moved` (or merges a matching one in
+    `remap`), and returns the band (b, 3), per corner the big-cap face to interpolate its attributes on (b, 3), and
+    the widest gap. All tests are in the plane."""
     positions, triangles = outward.positions, outward.triangles
     big_level = float(np.mean(positions[triangles[big]] @ normal))
-    small_edges = _open_edges(triangles[small])
-    small_loops = _simple_loops(small_edges)
-    if small_loops is None or not keep[big].all() or not keep[small].all():
+    small_edges = [_open_edges(triangles[small]) for small in smalls]
+    each_loops = [_simple_loops(edges) for edges in small_edges]
+    if any(loops is None for loops in each_loops) or not keep[big].all() or \
+            not all(keep[small].all() for small in smalls):
         return None  # loops that touch, or a cap another contact already welded
-    rim = np.concatenate(small_loops)
-    gap = float(np.mean(positions[rim] @ normal) - big_level)
+    small_loops = [loop for loops in each_loops for loop in loops]
+    rims = [np.concatenate(loops) for loops in each_loops]
+    rim = np.concatenate(rims)
+    gap = max(abs(float(np.mean(positions[r] @ normal) - big_level)) for r in rims)
     big_census = edge_census(triangles[big])  # the cap's own edges: its outline, and its regions below
     directed = triangles[big][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     big_edges = directed[big_census.uses[big_census.inverse] == 1]
-    if _merge_equal_outlines(positions, big, small, big_edges, small_edges, rim, normal, tolerance, keep, remap):
-        return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64), abs(gap)
+    if len(smalls) == 1 and _merge_equal_outlines(positions, big, smalls[0], big_edges, small_edges[0], rim, normal,
+                                                  tolerance, keep, remap):
+        return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64), gap
     u = _unit(np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])[None])[0]
     frame = np.stack([u, np.cross(normal, u)], axis=1)  # right-handed about normal
     margin = 4 * flat
     big_loops = _simple_loops(big_edges)
-    # The small outline lies inside the big cap, clear of its outline.
+    # The small outlines lie inside the big cap, clear of its outline and of each other.
     if big_loops is None or not _inside(positions[rim] @ frame, positions, big_loops, frame).all() or \
             (_outline_distance(positions[rim] @ frame, positions, big_loops, frame, exact=margin) <= margin).any():
         return None
+    for k, own in enumerate(rims):
+        others = [loop for j, loops in enumerate(each_loops) if j != k for loop in loops]
+        if others and (_inside(positions[own] @ frame, positions, others, frame).any() or
+                       (_outline_distance(positions[own] @ frame, positions, others, frame, exact=margin)
+                        <= margin).any()):
+            return None
     # A big-cap face is kept when it cannot reach the small outline and lies outside it: its box misses the
     # outline's, or each corner lies farther from the outline than the face's longest edge and the faces so far
     # from it that it meets (a region the outline does not cross) lie outside.
     corners = positions[triangles[big]]
-    grow = abs(gap) + margin  # across the gap too: the outline lies the gap off the big cap's plane
+    grow = gap + margin  # across the gap too: the outlines lie the gap off the big cap's plane
     lo, hi = positions[rim].min(axis=0) - grow, positions[rim].max(axis=0) + grow
     apart = (corners.min(axis=1) > hi).any(axis=1) | (corners.max(axis=1) < lo).any(axis=1)
     vertices = np.unique(triangles[big[~apart]])
@@ -955,14 +978,16 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, small: np.ndarray, norm
         return None  # the outlines cross or touch: the triangulation overlaps itself
     band = order[band]
     moved[rim] -= np.outer(positions[rim] @ normal - big_level, normal)
-    keep[removed] = keep[small] = False
+    keep[removed] = False
+    for small in smalls:
+        keep[small] = False
     # Corner attributes from the big cap: a removed face at each of its vertices, at the rim's the nearest of those
     # near the outline.
     source = np.zeros(len(positions), dtype=np.int64)
     source[triangles[removed].ravel()] = np.repeat(removed, 3)
     nearest = cKDTree(positions[triangles[near_outline]].mean(axis=1)).query(positions[rim])[1]
     source[rim] = near_outline[nearest]
-    return band, source[band], abs(gap)
+    return band, source[band], gap
 
 
 def _inside(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], frame: np.ndarray) -> np.ndarray:
