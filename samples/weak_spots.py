@@ -16,6 +16,12 @@
   below it or through the top just above it. Classifying pieces by centroid instead (top above y = 40, legs below
   y = 34) counted such a cell (y 24-44, centroid 33) as leg and failed every seed that kept it with the top.
 
+In the mug and table checks a piece under the minimum fragment size (usdfrac:minFragmentSize's fallback, 0.5 % of
+the volume) also goes either way: every method's group-count contract merges it into the neighbour it shares most
+area with, so its group says nothing about where the prop breaks. The sturdy mug's 64-cell tessellation has such a
+crumb at the handle (0.01 % of the volume, touching the handle's other piece over 0.3 cm² and a root piece over
+more): counted as handle, it put the cup in the handle's group in every seed of every method.
+
 Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
 result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
 
@@ -33,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from build_samples import bottle, hourglass, sturdy_mug, table  # noqa: E402
 
-from usdfrac.cluster import cluster_seeds  # noqa: E402
+from usdfrac.cluster import MIN_FRAGMENT_SIZE, cluster_seeds  # noqa: E402
 from usdfrac.fracture import Fracture, fracture, sample_sites  # noqa: E402
 from usdfrac.pipeline import SITE_SEED  # noqa: E402
 from usdfrac.solid import Solid  # noqa: E402
@@ -68,20 +74,26 @@ cut_at_neck = cut_between(NECK_Y - 0.1 * HEIGHT, NECK_Y + 0.1 * HEIGHT)
 cut_at_bottle_neck = cut_between(*BOTTLE_NECK_Y)
 
 
+def counted(fr: Fracture) -> np.ndarray:
+    """(n,) bool: the pieces at least the minimum fragment size, whose groups the checks read."""
+    volume = np.array([p.volume for p in fr.pieces])
+    return volume >= MIN_FRAGMENT_SIZE * volume.sum()
+
+
 def legs_off_the_top(fr: Fracture, labels: np.ndarray) -> bool:
     low = np.array([p.positions[:, 1].min() for p in fr.pieces])
     high = np.array([p.positions[:, 1].max() for p in fr.pieces])
     tolerance = 1e-6 * TABLE_UNDERSIDE_Y
-    top = set(labels[low >= TABLE_UNDERSIDE_Y - tolerance].tolist())
-    legs = set(labels[high <= TABLE_UNDERSIDE_Y + tolerance].tolist())
+    top = set(labels[(low >= TABLE_UNDERSIDE_Y - tolerance) & counted(fr)].tolist())
+    legs = set(labels[(high <= TABLE_UNDERSIDE_Y + tolerance) & counted(fr)].tolist())
     return not (top & legs)
 
 
 def handle_off_the_cup(fr: Fracture, labels: np.ndarray) -> bool:
     radius = [np.hypot(p.positions[:, 0], p.positions[:, 2]) for p in fr.pieces]  # the cup's axis is y
     tolerance = 1e-6 * MUG_RADIUS
-    handle = set(labels[np.array([r.min() >= MUG_RADIUS - tolerance for r in radius])].tolist())
-    cup = set(labels[np.array([r.max() <= MUG_RADIUS + tolerance for r in radius])].tolist())
+    handle = set(labels[np.array([r.min() >= MUG_RADIUS - tolerance for r in radius]) & counted(fr)].tolist())
+    cup = set(labels[np.array([r.max() <= MUG_RADIUS + tolerance for r in radius]) & counted(fr)].tolist())
     return bool(handle) and not (handle & cup)
 
 

@@ -65,7 +65,8 @@ def count(folder: Path, build: str, shape_id: str | None) -> None:
     for ex in examples:
         fr = fracture(shape.solid, sample_sites(shape.solid, ex.meta["cells"], seed=ex.meta["site_seed"]))
         assert np.allclose([p.centroid for p in fr.pieces], ex.cloud.centroid), "not the example's tessellation"
-        tally(SimpleNamespace(pieces=[SimpleNamespace(positions=p.positions / scale + offset) for p in fr.pieces]),
+        tally(SimpleNamespace(pieces=[SimpleNamespace(positions=p.positions / scale + offset, volume=p.volume)
+                                      for p in fr.pieces]),
               ex.labels, rows)
     report(f"{folder}, {shape_id}: the dataset's {len(examples)} tessellations", rows)
     physics = load_physics(folder / "shapes" / f"{shape_id}.npz")
