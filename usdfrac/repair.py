@@ -362,8 +362,7 @@ def boundary_loops(triangles: np.ndarray, census: EdgeCensus) -> list[np.ndarray
     traverse them (a fill must traverse them the other way)."""
     if not (census.uses == 1).any():  # closed: nothing to gather
         return []
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    edges = directed[census.uses[census.inverse] == 1]
+    edges = _open_edges(triangles, census)[0]
     order = np.lexsort((edges[:, 1], edges[:, 0]))
     edges = edges[order]
     starts = {}
@@ -565,6 +564,7 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     expected = np.abs(volume[~drop & ~cavity]).sum() - np.abs(volume[cavity]).sum()
     # Shells whose bounding boxes are apart cannot overlap: then the union (and the shells' manifolds, which cost
     # about as much) need not be built to know.
+    shell_lo, shell_hi = lo, hi
     lo, hi = lo[sign != 0], hi[sign != 0]
     boxes_meet = ((lo[:, None] < hi[None]) & (lo[None] < hi[:, None])).all(axis=2)
     np.fill_diagonal(boxes_meet, False)
@@ -577,12 +577,13 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     # (touching_shells), welded when flat after all, else bridged by slabs and united.
     fused, contacts, touching = None, [], np.zeros((0, 2), dtype=np.int64)
     weldable = not overlap and not cavity.any()
-    flat = flat_contacts(outward, kept_label, solids, boxes, size=size, limits=limits) if weldable else None
+    near = near_pairs(kept_label, solids, shell_lo, shell_hi, limits.max_gap * size)
+    flat = flat_contacts(outward, near, boxes, size=size, limits=limits) if weldable else None
     if flat:
         fused = weld_flat_contacts(outward, flat, size=size, limits=limits)
         touching = np.array([c.shells for c in flat], dtype=np.int64).reshape(-1, 2)
     if fused is None and flat != []:
-        contacts = touching_shells(outward, kept_label, solids, boxes, size=size, limits=limits)
+        contacts = touching_shells(outward, near, boxes, size=size, limits=limits)
         planes = [plane_of(outward, kept_label, c, size=size, limits=limits) for c in contacts] if weldable else []
         if contacts and planes and all(p is not None for p in planes):
             fused = weld_flat_contacts(outward, planes, size=size, limits=limits)
@@ -656,27 +657,38 @@ class Contact:
     widest: float
 
 
-def _pairs_within(label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
-                  tolerance: float) -> tuple[list[tuple[int, int]], list[np.ndarray], np.ndarray, np.ndarray]:
-    """The pairs (i, j) of positions in `shells` whose bounding boxes come within `tolerance` of each other, and
-    each shell's faces and box corners (lo, hi): the candidates for a contact."""
-    faces = [np.flatnonzero(label == s) for s in shells]
-    lo, hi = (corner[shells] for corner in _shell_boxes(boxes, label, int(label.max()) + 1))
+@dataclass(frozen=True)
+class NearPairs:
+    """Outward shells whose bounding boxes come within the fusing tolerance of each other: `pairs` (i, j) of
+    positions in `shells` (their ids), and each shell's `faces` and box corners `lo`, `hi` ((len(shells), 3)). What
+    `flat_contacts` and `touching_shells` examine."""
+
+    shells: np.ndarray
+    pairs: list[tuple[int, int]]
+    faces: list[np.ndarray]
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def near_pairs(label: np.ndarray, shells: np.ndarray, shell_lo: np.ndarray, shell_hi: np.ndarray,
+               tolerance: float) -> NearPairs:
+    """The NearPairs of `shells` (ids; `label` gives each face's), from every shell's box (`_shell_boxes`)."""
+    lo, hi = shell_lo[shells], shell_hi[shells]
     pairs = [(int(i), int(j)) for i, j in zip(*np.triu_indices(len(shells), 1))
              if not ((lo[i] > hi[j] + tolerance).any() or (lo[j] > hi[i] + tolerance).any())]
-    return pairs, faces, lo, hi
+    return NearPairs(shells, pairs, [np.flatnonzero(label == s) for s in shells], lo, hi)
 
 
-def touching_shells(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
-                    *, size: float, limits: RepairLimits) -> list[Contact]:
+def touching_shells(outward: Surface, near: NearPairs, boxes: tuple[np.ndarray, np.ndarray], *, size: float,
+                    limits: RepairLimits) -> list[Contact]:
     """The pairs of outward shells whose surfaces come within `limits.max_gap` x size of each other (stacked parts
     that touch without overlapping: a rook's rings), each with the faces of one side that face the other: from the
     side whose faces cover more of the contact (a cap fanned from its rim has no corner inside the contact, the
     other side's faces do). `boxes`: `_face_boxes(outward)`."""
     tolerance = limits.max_gap * size
-    pairs, faces, lo, hi = _pairs_within(label, shells, boxes, tolerance)
+    shells, faces, lo, hi = near.shells, near.faces, near.lo, near.hi
     contacts = []
-    for i, j in pairs:
+    for i, j in near.pairs:
         sides = [_facing_faces(outward, boxes, faces[a], (lo[a], hi[a]), faces[b], tolerance)
                  for a, b in ((i, j), (j, i))]
         area = [np.linalg.norm(_face_normals(outward.positions, outward.triangles[f]), axis=1).sum()
@@ -748,22 +760,22 @@ class FlatContact:
     caps: tuple[np.ndarray, np.ndarray]
 
 
-def flat_contacts(outward: Surface, label: np.ndarray, shells: np.ndarray, boxes: tuple[np.ndarray, np.ndarray],
-                  *, size: float, limits: RepairLimits) -> list[FlatContact] | None:
+def flat_contacts(outward: Surface, near: NearPairs, boxes: tuple[np.ndarray, np.ndarray], *, size: float,
+                  limits: RepairLimits) -> list[FlatContact] | None:
     """The contacts between outward shells whose boxes come within `limits.max_gap` x size, when every one of them
     is a clean flat contact (caps on caps, as stacked parts meet) found from the faces near it without measuring
     distances over the caps; None when any pair is anything else (curved, interlocking, or near in more than one
     place): `touching_shells` measures those. `boxes`: `_face_boxes(outward)`."""
     tolerance, flat = limits.max_gap * size, limits.overlap * size / 4
-    pairs, faces, lo, hi = _pairs_within(label, shells, boxes, tolerance)
+    faces, lo, hi = near.faces, near.lo, near.hi
     contacts = []
-    for i, j in pairs:
-        near = [f[_boxes_meet(boxes[0][f], boxes[1][f], lo[k] - tolerance, hi[k] + tolerance)]
-                for f, k in ((faces[i], j), (faces[j], i))]
-        found = _flat_contact_plane(outward, near[0], near[1], tolerance, flat)
+    for i, j in near.pairs:
+        close = [f[_boxes_meet(boxes[0][f], boxes[1][f], lo[k] - tolerance, hi[k] + tolerance)]
+                 for f, k in ((faces[i], j), (faces[j], i))]
+        found = _flat_contact_plane(outward, close[0], close[1], tolerance, flat)
         if found is None:
             return None
-        contacts.append(FlatContact((int(shells[i]), int(shells[j])), *found))
+        contacts.append(FlatContact((int(near.shells[i]), int(near.shells[j])), *found))
     return contacts
 
 
@@ -911,7 +923,7 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, smalls: list[np.ndarray
     the widest gap. All tests are in the plane."""
     positions, triangles = outward.positions, outward.triangles
     big_level = float(np.mean(positions[triangles[big]] @ normal))
-    small_edges = [_open_edges(triangles[small]) for small in smalls]
+    small_edges = [_open_edges(triangles[small])[0] for small in smalls]
     each_loops = [_simple_loops(edges) for edges in small_edges]
     if any(loops is None for loops in each_loops) or not keep[big].all() or \
             not all(keep[small].all() for small in smalls):
@@ -921,8 +933,7 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, smalls: list[np.ndarray
     rim = np.concatenate(rims)
     gap = max(abs(float(np.mean(positions[r] @ normal) - big_level)) for r in rims)
     big_census = edge_census(triangles[big])  # the cap's own edges: its outline, and its regions below
-    directed = triangles[big][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    big_edges = directed[big_census.uses[big_census.inverse] == 1]
+    big_edges = _open_edges(triangles[big], big_census)[0]
     if len(smalls) == 1 and _merge_equal_outlines(positions, big, smalls[0], big_edges, small_edges[0], rim, normal,
                                                   tolerance, keep, remap):
         return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3), dtype=np.int64), gap
@@ -931,14 +942,11 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, smalls: list[np.ndarray
     margin = 4 * flat
     big_loops = _simple_loops(big_edges)
     # The small outlines lie inside the big cap, clear of its outline and of each other.
-    if big_loops is None or not _inside(positions[rim] @ frame, positions, big_loops, frame).all() or \
-            (_outline_distance(positions[rim] @ frame, positions, big_loops, frame, exact=margin) <= margin).any():
+    if big_loops is None or not _placed(positions[rim] @ frame, positions, big_loops, frame, margin, inside=True):
         return None
     for k, own in enumerate(rims):
         others = [loop for j, loops in enumerate(each_loops) if j != k for loop in loops]
-        if others and (_inside(positions[own] @ frame, positions, others, frame).any() or
-                       (_outline_distance(positions[own] @ frame, positions, others, frame, exact=margin)
-                        <= margin).any()):
+        if others and not _placed(positions[own] @ frame, positions, others, frame, margin, inside=False):
             return None
     # A big-cap face is kept when it cannot reach the small outline and lies outside it: its box misses the
     # outline's, or each corner lies farther from the outline than the face's longest edge and the faces so far
@@ -961,6 +969,7 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, smalls: list[np.ndarray
         removed[far] = inside[region.ravel()]
     # The removed faces' outline: their edges that no other removed face shares.
     removed_uses = np.bincount(big_census.inverse, weights=np.repeat(removed, 3), minlength=len(big_census.uses))
+    directed = triangles[big][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     outer_edges = directed[np.repeat(removed, 3) & (removed_uses[big_census.inverse] == 1)]
     removed = big[removed]
     outer_loops = _simple_loops(outer_edges) if len(removed) else None
@@ -988,6 +997,14 @@ def _weld_nested_caps(outward: Surface, big: np.ndarray, smalls: list[np.ndarray
     nearest = cKDTree(positions[triangles[near_outline]].mean(axis=1)).query(positions[rim])[1]
     source[rim] = near_outline[nearest]
     return band, source[band], gap
+
+
+def _placed(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], frame: np.ndarray, margin: float,
+            *, inside: bool) -> bool:
+    """Whether every 2D point lies inside (or, `inside=False`, outside) the loops and farther than `margin` from
+    their edges."""
+    return bool((_inside(points, positions, loops, frame) == inside).all() and
+                (_outline_distance(points, positions, loops, frame, exact=margin) > margin).all())
 
 
 def _inside(points: np.ndarray, positions: np.ndarray, loops: list[np.ndarray], frame: np.ndarray) -> np.ndarray:
@@ -1058,11 +1075,12 @@ def _merge_equal_outlines(positions: np.ndarray, big: np.ndarray, small: np.ndar
     return True
 
 
-def _open_edges(triangles: np.ndarray) -> np.ndarray:
-    """(e, 2) the directed edges of a patch of faces that no other face of the patch shares, as its faces run."""
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    _, inverse, uses = unique_rows(np.sort(directed, axis=1))
-    return directed[uses[inverse] == 1]
+def _open_edges(triangles: np.ndarray, census: EdgeCensus | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(e, 2) the directed edges of a patch of faces that no other face of the patch shares, as its faces run, and
+    (e,) the face each lies on. `census`: the patch's `edge_census`, when at hand."""
+    census = edge_census(triangles) if census is None else census
+    rows = np.flatnonzero(census.uses[census.inverse] == 1)
+    return triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)[rows], rows // 3
 
 
 def _simple_loops(edges: np.ndarray) -> list[np.ndarray] | None:
@@ -1099,10 +1117,8 @@ def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.n
     vertices, local = np.unique(patch, return_inverse=True)
     local = local.reshape(-1, 3)
     normal = _face_normals(positions, patch)
-    directed = local[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    _, inverse, uses = unique_rows(np.sort(directed, axis=1))
-    on_rim = uses[inverse] == 1
-    rim, rim_face = directed[on_rim], faces[np.flatnonzero(on_rim) // 3]  # the rim runs as its faces do
+    rim, rim_face = _open_edges(local)  # the rim runs as its faces do
+    rim_face = faces[rim_face]
     gap = gap[vertices]
     prism = _flat_patch_prism(positions[vertices], local, normal, rim, rim_face, faces, float(gap.max()), overlap)
     if prism is not None:
@@ -1129,19 +1145,9 @@ def _flat_patch_prism(points: np.ndarray, local: np.ndarray, normal: np.ndarray,
         return None
     on_rim, rim = np.unique(rim, return_inverse=True)  # the rim's own vertices, numbered 0..
     rim = rim.reshape(-1, 2)
-    following = np.full(len(on_rim), -1)
-    following[rim[:, 0]] = rim[:, 1]
-    if len(rim) != len(on_rim) or (following < 0).any():
+    loops = _simple_loops(rim[np.argsort(rim[:, 0], kind="stable")])  # each loop from its lowest vertex
+    if loops is None:
         return None  # a rim vertex with two outgoing rim edges (loops that touch): the general slab handles it
-    loops, seen = [], np.zeros(len(on_rim), dtype=bool)
-    for start in range(len(on_rim)):
-        loop = []
-        while not seen[start]:
-            seen[start] = True
-            loop.append(start)
-            start = following[start]
-        if loop:
-            loops.append(np.array(loop))
     u = _unit(np.cross(axis, np.eye(3)[np.argmin(np.abs(axis))])[None])[0]
     flat = np.stack([points[on_rim] @ u, points[on_rim] @ np.cross(axis, u)], axis=1)  # right-handed about axis
     caps = np.asarray(manifold3d.triangulate([np.ascontiguousarray(flat[loop]) for loop in loops]), dtype=np.int64)
