@@ -56,14 +56,17 @@ def main(verbose: int) -> None:
               help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all 'test').")
 @click.option("--split", "only_split", type=click.Choice(["train", "val", "test"]), default=None,
               help="Make only the shapes of this split (the same files a full run makes for them).")
+@click.option("--target-tets", default=GeneratorConfig.target_tets, show_default=True, type=click.IntRange(min=100),
+              help="Tets of each shape's volume mesh: more resolve thinner parts (legs ~1 voxel thick are lost).")
 def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str,
-             meshes: tuple[str, ...], only_split: str | None) -> None:
+             meshes: tuple[str, ...], only_split: str | None, target_tets: int) -> None:
     """Generate (or resume) a dataset: shapes -> fracture modes -> impacts -> labelled Voronoi pieces.
 
     A killed run continues where it stopped when started again with the same options.
     """
     config = GeneratorConfig(seed=seed, families=tuple(f.strip() for f in families.split(",") if f.strip()),
-                             tessellations=tessellations, meshes=tuple(os.path.abspath(m) for m in meshes))
+                             tessellations=tessellations, meshes=tuple(os.path.abspath(m) for m in meshes),
+                             target_tets=target_tets)
     start = time.perf_counter()
 
     def progress(done: int, total: int, summary: dict) -> None:

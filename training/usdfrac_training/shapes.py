@@ -442,6 +442,48 @@ def lamp(rng: np.random.Generator):
     return _union(parts), params, landmarks
 
 
+def cup(rng: np.random.Generator):
+    """A hollow open cup with a ring handle whose two ends sink half-way into the wall. The handle's tube ranges
+    from thinner than the wall to as thick, so the physics takes the handle off at its roots or breaks the wall
+    (the mug of dataset v1 has a solid body, so its handle is always the weak spot)."""
+    r, h = _u(rng, 0.25, 0.36), _u(rng, 0.6, 0.95)
+    wall = _u(rng, 0.075, 0.11)
+    body = _vessel([0.0, h], [r, r * _u(rng, 1.0, 1.12)], wall, samples=4)
+    minor = wall * _u(rng, 0.45, 0.75)  # the tube's radius: its diameter 0.9-1.5 x the wall
+    major, zc = _u(rng, 0.15, 0.22) * h / 0.75, _u(rng, 0.45, 0.6) * h
+    ring = m3d.Manifold.revolve(m3d.CrossSection.circle(minor, SEGMENTS).translate((major, 0.0)), SEGMENTS)
+    inside = r - wall / 2  # the handle's ends stop half-way into the wall, as on a glued handle
+    handle = ring.rotate((90.0, 0.0, 0.0)).translate((r + major * 0.1, 0.0, zc)) - _rod((0, 0, -1), (0, 0, 2), inside)
+    params = dict(radius=r, height=h, wall=wall, handle_major=major, handle_minor=minor, handle_height=zc)
+    return _union([body, handle]), params, {"handle": [r + major * 1.1, 0.0, zc]}
+
+
+def stand(rng: np.random.Generator):
+    """A thin slab on three or four thin legs (side table, plant stand, stool): legs thinner than dataset v1's
+    tables, so they snap off at the top or along their length."""
+    round_top = bool(rng.random() < 0.4)
+    legs_count = 3 if round_top and rng.random() < 0.5 else 4
+    w, h = _u(rng, 0.6, 1.0), _u(rng, 0.55, 1.0)
+    d = w if round_top else w * _u(rng, 0.55, 1.0)
+    top, leg = _u(rng, 0.065, 0.09), _u(rng, 0.07, 0.09)
+    inset = leg / 2 + _u(rng, 0.02, 0.1)
+    if round_top:
+        slab = m3d.Manifold.cylinder(top, w / 2, w / 2, SEGMENTS * 2).translate((0.0, 0.0, h))
+        angles = 2 * np.pi * (np.arange(legs_count) + 0.5) / legs_count
+        feet = [((w / 2 - inset) * np.cos(a), (w / 2 - inset) * np.sin(a)) for a in angles]
+    else:
+        slab = _box((-w / 2, -d / 2, h), (w / 2, d / 2, h + top))
+        feet = [(sx * (w / 2 - inset), sy * (d / 2 - inset)) for sx in (-1, 1) for sy in (-1, 1)]
+    splay = _u(rng, 0.0, 0.06)  # legs lean outwards a little at the floor
+    parts = [slab]
+    for x, y in feet:
+        out = np.array([x, y]) / max(np.hypot(x, y), 1e-9) * splay
+        parts.append(_rod((x + out[0], y + out[1], 0.0), (x, y, h + 1e-3), leg / 2))
+    params = dict(width=w, depth=d, height=h, top=top, leg=leg, inset=inset, legs=legs_count, round_top=round_top,
+                  splay=splay)
+    return _union(parts), params, {"leg_top": [feet[0][0], feet[0][1], h]}
+
+
 FAMILIES: dict[str, Callable] = {
     "hourglass": hourglass,
     "dumbbell": dumbbell,
@@ -460,6 +502,9 @@ FAMILIES: dict[str, Callable] = {
     "vase": vase,
     "bucket": bucket,
     "lamp": lamp,
+    # issue 11, weak spots: a hollow cup with a handle, thin slabs on thin legs
+    "cup": cup,
+    "stand": stand,
 }
 
 # The families of dataset v1 (generator version 1): GeneratorConfig's default, so it stays byte-identical.
