@@ -132,3 +132,15 @@ def test_eval_scores_a_candidate_model_running_it_once_per_cell(tiny_dataset, tm
     example = next(iter(iter_dataset(tiny_dataset)))
     E.evaluate([example], {"neural": E.runtime_method("neural", model=M.load_model(weights))}, samples=4, ks_per_example=1)
     assert len(calls) == 1 + 1  # the cell's K, then K = 2 for the weak-spot check (a dumbbell has a neck)
+
+
+def test_gen_data_passes_the_tet_count_to_the_generator(tmp_path, monkeypatch):
+    from usdfrac_training import cli
+
+    seen = []
+    monkeypatch.setattr(cli, "generate", lambda out, shapes, *, config, **kw: seen.append(config) or 0)
+    for extra, tets in (([], 1200), (["--target-tets", "2400"], 2400)):
+        result = CliRunner().invoke(main, ["gen-data", "--out", str(tmp_path), "--families", "cup,stand", *extra])
+        assert result.exit_code == 0, result.output
+        assert seen[-1].target_tets == tets and seen[-1].families == ("cup", "stand")
+    assert CliRunner().invoke(main, ["gen-data", "--out", str(tmp_path), "--target-tets", "10"]).exit_code == 2

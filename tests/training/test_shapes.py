@@ -1,4 +1,4 @@
-"""The shape families of issue 11 (shelf, frame, bowl, vase, bucket, lamp): closed, connected, deterministic solids
+"""The shape families of issue 11 (shelf, frame, bowl, vase, bucket, lamp, cup, stand): closed, connected, deterministic solids
 in the unit-cube frame whose coarse tet mesh stays in one piece; and dataset v1's default keeps the original ten."""
 from __future__ import annotations
 
@@ -12,8 +12,11 @@ from usdfrac_training.shapes import FAMILIES, V1_FAMILIES, make_shape
 
 from usdfrac.solid import mesh_defects
 
-NEW = ("shelf", "frame", "bowl", "vase", "bucket", "lamp")
+NEW = ("shelf", "frame", "bowl", "vase", "bucket", "lamp", "cup", "stand")
 SEEDS = (0, 1, 2, 3)
+# The stand's legs and the cup's handle are about one voxel thick at 1,200 tets: their data is made with
+# gen-data --target-tets 2400.
+TARGET_TETS = {"cup": 2400, "stand": 2400}
 
 
 def test_the_new_families_come_after_the_ten_of_dataset_v1():
@@ -69,10 +72,11 @@ def test_new_family_tetrahedralises_into_one_connected_mesh(family, monkeypatch)
     for seed in SEEDS:
         found.clear()
         shape = make_shape(family, seed)
-        mesh = tetmesh.tetrahedralise(shape.solid, target_tets=1200)
+        target = TARGET_TETS.get(family, 1200)
+        mesh = tetmesh.tetrahedralise(shape.solid, target_tets=target)
         sizes = found[0]
         assert sizes.max() >= 0.97 * sizes.sum(), (family, seed, sizes)
-        assert 900 <= len(mesh.tets) <= 1500, (family, seed)
+        assert 0.75 * target <= len(mesh.tets) <= 1.25 * target, (family, seed)
         assert 0.75 <= mesh.volume.sum() / shape.solid.volume <= 1.25, (family, seed)
         n, pairs = len(mesh.tets), mesh.pairs  # and the kept mesh is one component
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
