@@ -117,6 +117,20 @@ def test_a_seed_never_leaves_the_object_whole_when_the_network_hesitates(bar):
     assert np.array_equal(again[7], labels[7]) and np.array_equal(again[3], labels[3])  # per seed, not per call
 
 
+
+def test_each_seed_is_drawn_from_its_own_distribution_when_the_model_gives_one_per_seed(bar):
+    from usdfrac.cluster import neural_groupings
+
+    x = np.array([p.centroid[0] for p in bar.pieces])
+    volumes = np.array([p.volume for p in bar.pieces])
+    at = {cut: np.stack([x <= cut, x > cut], axis=1).astype(float) * 0.98 + 0.01 for cut in (1.0, 3.0)}
+    per_seed = neural_groupings({0: at[1.0], 1: at[3.0]}, bar.contacts, volumes, [0, 1])
+    for seed, cut in ((0, 1.0), (1, 3.0)):
+        alone = neural_groupings(at[cut], bar.contacts, volumes, [seed])[seed]
+        assert np.array_equal(per_seed[seed].labels, alone.labels)
+    assert not np.array_equal(per_seed[0].labels, per_seed[1].labels)
+
+
 # ------------------------------------------------------------------------------------------ the group-count contract
 
 from types import SimpleNamespace  # noqa: E402

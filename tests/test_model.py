@@ -165,3 +165,29 @@ def test_group_count_encodings():
     assert probs.shape == (30, 3) and np.allclose(probs.sum(1), 1.0)
     with pytest.raises(ValueError, match="group_count_encoding"):
         M.small_config(BASE_FEATURES, group_count_encoding="onehot")
+
+
+def test_a_zero_latent_layer_leaves_the_model_as_it_was_and_a_trained_one_varies_by_seed(net):
+    xyz, feats = cloud(40)
+    latent = M.PointTransformerUNet(M.ModelConfig(**{**CONFIG.to_dict(), "latent_dim": 4})).eval()
+    missing, unexpected = latent.load_state_dict(net.state_dict(), strict=False)
+    assert sorted(missing) == ["latent.bias", "latent.weight"] and not unexpected
+    base = M.predict(net, xyz, feats, 5)
+    per_seed = M.predict(latent, xyz, feats, 5, seeds=[0, 1, 2])
+    assert per_seed.shape == (3, 40, 5)
+    np.testing.assert_allclose(per_seed, np.broadcast_to(base, per_seed.shape), atol=1e-6)  # zero-initialised
+    np.testing.assert_allclose(M.predict(latent, xyz, feats, 5), base, atol=1e-6)  # no seeds: z = 0
+    with torch.no_grad():
+        latent.latent.weight.normal_(0.0, 1.0)
+    varied = M.predict(latent, xyz, feats, 5, seeds=[0, 1, 2, 0])
+    np.testing.assert_allclose(varied.sum(axis=2), 1.0, atol=1e-6)
+    assert np.abs(varied[0] - varied[1]).max() > 1e-2 and np.array_equal(varied[0], varied[3])  # z from the seed
+    np.testing.assert_array_equal(M.seed_latent(7, 4), M.seed_latent(7, 4))
+
+
+def test_seeds_without_a_latent_share_one_distribution(net):
+    xyz, feats = cloud(20)
+    per_seed = M.predict(net, xyz, feats, 3, seeds=range(4))
+    assert per_seed.shape == (4, 20, 3)
+    for p in per_seed:
+        np.testing.assert_array_equal(p, M.predict(net, xyz, feats, 3))

@@ -142,13 +142,16 @@ def _enforce_connectivity(labels, volumes, contacts: Contacts) -> np.ndarray:
 SMOOTHING_PASSES = 2
 
 
-def neural_probabilities(fracture: Fracture, group_count: int, *, threads: int = 1, model=None) -> np.ndarray:
-    """(n, K) group probabilities from `model` (default: the shipped one; imports torch only when used)."""
+def neural_probabilities(fracture: Fracture, group_count: int, seeds: Sequence[int], *, threads: int = 1,
+                         model=None) -> dict[int, np.ndarray]:
+    """Per seed, (n, K) group probabilities from `model` (default: the shipped one; imports torch only when used):
+    from the seed's latent where the model has one, else the same for every seed."""
     try:
         from .model import group_probabilities
     except ImportError as error:
         raise RuntimeError(f"clustering = neural needs PyTorch: pip install 'torch==2.13.0' ({error})") from error
-    return group_probabilities(fracture, group_count, threads=threads, model=model)
+    seeds = list(seeds)
+    return dict(zip(seeds, group_probabilities(fracture, group_count, threads=threads, model=model, seeds=seeds)))
 
 
 def smoothing_weights(contacts: Contacts, n: int) -> sp.csr_matrix:
@@ -559,7 +562,7 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
         return hybrid_groupings(fracture, group_count, seeds, min_fragment_size=min_fragment_size, threads=threads,
                                 model=model, mode_graph=mode_graph)
     if method == "neural":
-        probabilities = neural_probabilities(fracture, group_count, threads=threads, model=model)
+        probabilities = neural_probabilities(fracture, group_count, seeds, threads=threads, model=model)
         return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
     if method == "modes":
         raw = modes_seeds(fracture, group_count, seeds, graph=mode_graph)
@@ -590,15 +593,22 @@ def hybrid_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int],
     return {seed: made[seed] for seed in seeds}
 
 
-def neural_groupings(probabilities: np.ndarray, contacts: Contacts, volumes: np.ndarray, seeds: Sequence[int], *,
-                     min_fragment_size: float = MIN_FRAGMENT_SIZE) -> dict[int, Grouping]:
-    """`neural`'s groups per seed from the model's (n, K) probabilities: the draws (`neural_seeds`), then the
-    group-count contract along the network's probabilities (usdfrac_training scores models so)."""
+def neural_groupings(probabilities: np.ndarray | dict[int, np.ndarray], contacts: Contacts, volumes: np.ndarray,
+                     seeds: Sequence[int], *, min_fragment_size: float = MIN_FRAGMENT_SIZE) -> dict[int, Grouping]:
+    """`neural`'s groups per seed from the model's (n, K) probabilities (one array for every seed, or one per seed
+    from a model with a latent): the draws (`neural_seed_labels`), then the group-count contract along the
+    network's probabilities (usdfrac_training scores models so)."""
     min_volume = min_fragment_size * float(np.sum(volumes))
-    weight = contacts.area * probability_affinity(probabilities, contacts)  # merges and cuts follow the network
-    return {seed: hold_group_count(labels, contacts, volumes, probabilities.shape[1], min_volume=min_volume,
-                                   weight=weight, probabilities=probabilities)
-            for seed, labels in neural_seeds(probabilities, contacts, seeds).items()}
+    per_seed = probabilities if isinstance(probabilities, dict) else {seed: probabilities for seed in seeds}
+    smoothing = smoothing_weights(contacts, len(volumes))
+    made = {}
+    for seed in seeds:
+        p = per_seed[seed]
+        weight = contacts.area * probability_affinity(p, contacts)  # merges and cuts follow the network
+        labels = neural_seed_labels(p, contacts, seed=seed, weights=smoothing)
+        made[seed] = hold_group_count(labels, contacts, volumes, p.shape[1], min_volume=min_volume, weight=weight,
+                                      probabilities=p)
+    return made
 
 
 def cluster_seeds(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],

@@ -67,6 +67,10 @@ class ModelConfig:
     # How the requested K enters every point's input: "fraction" is K / k_max alone, as in the paper; "scales" adds
     # log K / log k_max and 1 / K, which keep small K (2, 3: where the weak spots show) far apart.
     group_count_encoding: str = "fraction"
+    # A random latent z (one per sample) modulates the head's hidden layer (a gain and a shift per channel, FiLM):
+    # different z give different labellings from one pass of the backbone. 0: no latent (one distribution per
+    # piece, as in the paper).
+    latent_dim: int = 0
 
     def __post_init__(self):
         n = len(self.widths)
@@ -337,10 +341,16 @@ class PointTransformerUNet(nn.Module):
             self.decoder.append(nn.ModuleList([up] + blocks))
         self.head = nn.Sequential(nn.Linear(widths[0], widths[0]), nn.LayerNorm(widths[0]), nn.ReLU(inplace=True),
                                   nn.Linear(widths[0], config.k_max))
+        if config.latent_dim:  # zero at first: a model fine-tuned from one without a latent starts as that model
+            self.latent = nn.Linear(config.latent_dim, 2 * widths[0])
+            nn.init.zeros_(self.latent.weight)
+            nn.init.zeros_(self.latent.bias)
 
-    def forward(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level]) -> torch.Tensor:
-        """features (n, in_features) for the packed points of level 0; group_count (B,) int64, 1 <= K <= k_max.
-        Returns logits (n, k_max), -inf in the slots at or beyond each cloud's K."""
+    def forward(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level],
+                latents: torch.Tensor | None = None) -> torch.Tensor:
+        """features (n, in_features) for the packed points of level 0; group_count (B,) int64, 1 <= K <= k_max;
+        latents (S, B, latent_dim) for a model with a latent: S samples per cloud from one pass of the backbone.
+        Returns logits (n, k_max), or (S, n, k_max) with latents, -inf in the slots at or beyond each cloud's K."""
         n_clouds = len(group_count)
         k_of_point = group_count[levels[0].batch]  # (n,)
         x = torch.cat([levels[0].xyz, features, group_count_inputs(k_of_point, self.config)], dim=1)  # (n, c_in)
@@ -358,24 +368,45 @@ class PointTransformerUNet(nn.Module):
                 x = up(x, levels[l + 1], skip=skips[l])  # (n_l, c_l)
             for block in blocks:
                 x = block(x, levels[l])
-        logits = self.head(x)  # (n, k_max)
+        if latents is None:
+            logits = self.head(x)  # (n, k_max); with a latent, that of z = 0
+        else:
+            hidden = self.head[1](self.head[0](x))  # (n, c_0): the head's hidden layer before its ReLU
+            gain, shift = self.latent(latents)[:, levels[0].batch].chunk(2, dim=-1)  # (S, n, c_0) each
+            logits = self.head[3](F.relu(hidden * (1.0 + gain) + shift))  # (S, n, k_max)
         slots = torch.arange(self.config.k_max, device=logits.device)
-        return logits.masked_fill(slots[None, :] >= k_of_point[:, None], float("-inf"))  # (n, k_max)
+        return logits.masked_fill(slots >= k_of_point[:, None], float("-inf"))  # (n, k_max) or (S, n, k_max)
+
+
+def seed_latent(seed: int, latent_dim: int) -> np.ndarray:
+    """(latent_dim,) float32: a seed's latent z ~ N(0, I), from its own stream (not the one its draws use)."""
+    return np.random.default_rng([seed, LATENT_STREAM]).standard_normal(latent_dim).astype(np.float32)
+
+
+LATENT_STREAM = 0x1A7E  # a seed's latent comes from numpy's SeedSequence([seed, LATENT_STREAM])
 
 
 def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int, *,
-            temperature: float | None = None) -> np.ndarray:
+            temperature: float | None = None, seeds: Sequence[int] | None = None) -> np.ndarray:
     """(n, group_count) float64 probabilities softmax(logits / T) for one cloud: xyz (n, 3) unit-cube frame,
-    features (n, F); T defaults to the model's calibrated sampling temperature."""
+    features (n, F); T defaults to the model's calibrated sampling temperature. With `seeds`, (S, n, group_count):
+    one distribution per seed, from the seed's latent (`seed_latent`); a model without a latent gives every seed
+    the same one."""
     temperature = model.temperature if temperature is None else temperature
     if not 1 <= group_count <= model.config.k_max:
         raise ValueError(f"the model handles 1 to {model.config.k_max} groups, {group_count} were requested")
     levels = pack([neighbourhoods(xyz, model.config)])
+    latent = model.config.latent_dim and seeds is not None
+    latents = (torch.from_numpy(np.stack([seed_latent(s, model.config.latent_dim) for s in seeds]))[:, None]
+               if latent else None)  # (S, 1, d)
     with torch.no_grad():
         logits = model(torch.from_numpy(np.asarray(features, dtype=np.float32)),
-                       torch.tensor([group_count]), levels)  # (n, k_max)
-        probs = (logits[:, :group_count] / temperature).softmax(dim=1)  # (n, K)
-    return probs.double().numpy()
+                       torch.tensor([group_count]), levels, latents)  # (n, k_max) or (S, n, k_max)
+        probs = (logits[..., :group_count] / temperature).softmax(dim=-1)  # (n, K) or (S, n, K)
+    probs = probs.double().numpy()
+    if seeds is not None and not latent:
+        probs = np.broadcast_to(probs, (len(seeds), *probs.shape))
+    return probs
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -452,13 +483,15 @@ def shipped_checksum() -> str:
 
 
 def group_probabilities(fracture, group_count: int, *, model: PointTransformerUNet | None = None,
-                        threads: int = 1, temperature: float | None = None) -> np.ndarray:
+                        threads: int = 1, temperature: float | None = None,
+                        seeds: Sequence[int] | None = None) -> np.ndarray:
     """(n, group_count) float64: per piece of `fracture` (usdfrac.fracture.Fracture), the probability of each group.
 
     Rows sum to 1: the distribution to sample each piece's group from, softmax(logits / T) with the model's
     calibrated temperature T (see the model card) unless `temperature` is given (a sampler that smooths its draws
-    wants a warmer T than independent draws do). Deterministic (the caller samples per seed). Uses `threads` torch
-    threads and restores the previous setting.
+    wants a warmer T than independent draws do). Deterministic (the caller samples per seed). With `seeds`,
+    (S, n, group_count): each seed's distributions, from its latent when the model has one (`predict`). Uses
+    `threads` torch threads and restores the previous setting.
     """
     model = model if model is not None else shipped_model()
     xyz, features = features_from_fracture(fracture, model.config.features)
@@ -466,6 +499,6 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
     torch.set_num_threads(threads)
     try:
         model.eval()
-        return predict(model, xyz, features, group_count, temperature=temperature)
+        return predict(model, xyz, features, group_count, temperature=temperature, seeds=seeds)
     finally:
         torch.set_num_threads(previous)

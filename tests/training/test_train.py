@@ -166,3 +166,27 @@ def test_fine_tuning_from_exported_weights_keeps_their_lineage(tmp_path, monkeyp
     card_path.write_text(card_path.read_text().replace(M.sha256_file(shipped), "0" * 64))
     with pytest.raises(M.ModelLoadError):
         T.train(clouds, tmp_path / "c", T.TrainArgs(**{**frozen.__dict__, "seed": 1}))
+
+
+def test_a_latent_is_added_to_weights_without_one_and_trained_on_the_best_of_its_samples(tmp_path):
+    clouds = toy_clouds()
+    first = T.train(clouds, tmp_path / "a", ARGS)
+    frozen = T.TrainArgs(**{**ARGS.__dict__, "init": str(first), "lr": 0.0, "warmup": 1, "latent_dim": 4})
+    after = torch.load(T.train(clouds, tmp_path / "b", frozen), weights_only=False)["model"]
+    before = torch.load(first, weights_only=False)["model"]
+    assert set(after) - set(before) == {"latent.weight", "latent.bias"}
+    assert all(torch.equal(before[key], after[key]) for key in before)  # lr 0: the starting weights, latent at 0
+    assert not after["latent.weight"].any()
+
+    latent = T.TrainArgs(**{**ARGS.__dict__, "latent_dim": 4, "latent_samples": 3})
+    config = T.CONFIGS[latent.config](T.FEATURE_SETS[latent.feature_set], latent_dim=4)
+    torch.manual_seed(0)
+    model = T.M.PointTransformerUNet(config)
+    torch.nn.init.normal_(model.latent.weight)
+    features, ks, levels, labels = T.draw_batch(clouds, config, np.random.default_rng(0), batch=2)
+    loss = T.loss_of(model, features, ks, levels, labels, latent, torch.Generator().manual_seed(1))
+    z = torch.randn(3, 2, 4, generator=torch.Generator().manual_seed(1))  # the same latents, scored one by one
+    each = torch.stack([T.cloud_losses(model(features, ks, levels, z[s:s + 1])[0], labels, levels[0].batch, 2)
+                        for s in range(3)])
+    torch.testing.assert_close(loss, each.min(dim=0).values.mean())
+    assert loss < each.mean()  # the best sample of each cloud, not their mean

@@ -7,8 +7,10 @@ holds them, set-wise against the physics labellings with that K:
     modes             the runtime's `modes`: mode atoms of the shortest prefix with >= 2K, random area merges
     atoms<m>k-b<b>    the atoms of the shortest prefix with >= mK, merged at random with probability ~ contact area x
                       (Bhattacharyya affinity of the two atoms' mean network distributions) ** b
-    mix<m>[-T1.5]     the first m seeds from neural (at T 1, or 1.5), the other 10 - m from modes (`hybrid` is
-                      mix5 by seed parity)
+    neural-perm       neural's draws with the slots in a random order per draw (the shared uniform couples other
+                      groups each time; every piece's marginal unchanged)
+    mix<m>[-T1.5|-perm]  the first m seeds from neural (at T 1 or 1.5, or neural-perm), the other 10 - m from modes
+                      (`hybrid` is mix5 by seed parity)
 
     python training/experiments/sampler_choice.py --data training/data/v1 --split val --tessellations 2 \
         --json choice.json      # prints the harness's table with intervals, paired against modes
@@ -22,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from usdfrac.cluster import (MIN_FRAGMENT_SIZE, cluster_groupings, hold_group_count, neural_groupings,
-                             piece_graph_modes, probability_affinity, renumber)
-from usdfrac.model import group_probabilities, shipped_model
+from usdfrac.cluster import (DRAWS_PER_SEED, MIN_FRAGMENT_SIZE, cluster_groupings, hold_group_count,
+                             neural_groupings, neural_seeds, piece_graph_modes, probability_affinity, renumber,
+                             smooth_labels, smoothing_weights, split_disconnected)
+from usdfrac.model import group_probabilities, load_model, shipped_model
 from usdfrac_training.dataset import iter_dataset
 from usdfrac_training.evaluate import ci_table, evaluate, summarise
 
@@ -55,33 +58,71 @@ def guided_merges(atoms, probabilities, contacts, volumes, k, rng, power):
     return labels
 
 
-def candidates(fr, graph, k, volumes, model) -> dict[str, list[np.ndarray]]:
+def permuted_slot_labels(probabilities, contacts, seed):
+    """`neural_seed_labels` with the slots in a random order per draw before the shared-uniform inverse CDF: each
+    piece's marginal is still P[i], but which groups the one uniform couples changes from draw to draw."""
+    stream, k = np.random.default_rng(seed), probabilities.shape[1]
+    weights = smoothing_weights(contacts, len(probabilities))
+    for _ in range(DRAWS_PER_SEED):
+        order = stream.permutation(k)
+        cumulative = np.cumsum(probabilities[:, order], axis=1)
+        slot = np.minimum((cumulative < stream.random() * cumulative[:, -1:]).sum(axis=1), k - 1)
+        labels = split_disconnected(smooth_labels(order[slot], contacts, weights=weights), contacts)
+        if labels.max() > 0 or k < 2:
+            break
+    return labels
+
+
+def candidates(fr, graph, k, volumes, model, wanted) -> dict[str, list[np.ndarray]]:
     out = {}
-    probabilities = {t: group_probabilities(fr, k, model=model, temperature=t) for t in TEMPERATURES}
+    temperatures = [t for t in TEMPERATURES if any(name.endswith(f"T{t}") for name in wanted)] or [1.0]
+    # per seed (from its latent, when the model has one), and the one of z = 0 for the atoms' guidance
+    probabilities = {t: dict(enumerate(group_probabilities(fr, k, model=model, temperature=t, seeds=range(SAMPLES))))
+                     for t in set(temperatures) | {1.0}}
     for t, p in probabilities.items():
         made = neural_groupings(p, fr.contacts, volumes, range(SAMPLES))
         out[f"neural-T{t}"] = [made[s].labels for s in range(SAMPLES)]
     made = cluster_groupings(fr, k, method="modes", seeds=range(SAMPLES), mode_graph=graph)
     out["modes"] = [made[s].labels for s in range(SAMPLES)]
-    p1, min_volume = probabilities[1.0], MIN_FRAGMENT_SIZE * volumes.sum()
+    p1, min_volume = group_probabilities(fr, k, model=model), MIN_FRAGMENT_SIZE * volumes.sum()
     weight = fr.contacts.area * probability_affinity(p1, fr.contacts)
     for multiple in (2, 3):
         atoms = graph.prefix_atoms(multiple * k)
         for power in (1.0, 2.0, 4.0):
-            out[f"atoms{multiple}k-b{power}"] = [
-                hold_group_count(guided_merges(atoms, p1, fr.contacts, volumes, k, np.random.default_rng(s), power),
-                                 fr.contacts, volumes, k, min_volume=min_volume, weight=weight,
-                                 probabilities=p1).labels for s in range(SAMPLES)]
+            name = f"atoms{multiple}k-b{power}"
+            if name in wanted:
+                out[name] = [hold_group_count(guided_merges(atoms, p1, fr.contacts, volumes, k,
+                                                            np.random.default_rng(s), power),
+                                              fr.contacts, volumes, k, min_volume=min_volume, weight=weight,
+                                              probabilities=p1).labels for s in range(SAMPLES)]
+    seeded = probabilities[1.0]
+    out["neural-perm"] = [hold_group_count(permuted_slot_labels(seeded[s], fr.contacts, s), fr.contacts, volumes, k,
+                                           min_volume=min_volume, probabilities=seeded[s],
+                                           weight=fr.contacts.area * probability_affinity(seeded[s], fr.contacts)
+                                           ).labels for s in range(SAMPLES)]
+    if any(name.startswith("neural-up") or name.startswith("mix5-up") for name in wanted):
+        for extra in (1, 2):  # draws at K + extra groups, merged down to K along the network's affinities
+            p_up = group_probabilities(fr, k + extra, model=model, seeds=range(SAMPLES))
+            out[f"neural-up{extra}"] = [
+                hold_group_count(neural_seeds(p_up[s], fr.contacts, [s])[s], fr.contacts, volumes, k,
+                                 min_volume=min_volume, probabilities=p_up[s],
+                                 weight=fr.contacts.area * probability_affinity(p_up[s], fr.contacts)).labels
+                for s in range(SAMPLES)]
+            out[f"mix5-up{extra}"] = out[f"neural-up{extra}"][:5] + out["modes"][5:]
+        out["neural-upmix"] = [out[("neural-T1.0", "neural-up1", "neural-up2")[s % 3]][s] for s in range(SAMPLES)]
+        out["mix5-upmix"] = out["neural-upmix"][:5] + out["modes"][5:]
     for m in (5, 7):
         out[f"mix{m}"] = out["neural-T1.0"][:m] + out["modes"][m:]
-        out[f"mix{m}-T1.5"] = out["neural-T1.5"][:m] + out["modes"][m:]
+        if 1.5 in probabilities:
+            out[f"mix{m}-T1.5"] = out["neural-T1.5"][:m] + out["modes"][m:]
+        out[f"mix{m}-perm"] = out["neural-perm"][:m] + out["modes"][m:]
     return out
 
 
-def candidate_methods(names: list[str]) -> dict:
+def candidate_methods(names: list[str], model=None) -> dict:
     """The candidates as harness methods `(fracture, k, seed) -> labels`: all of them are made together once per
     (fracture, K), so the network runs once per K and the fracture modes once per fracture."""
-    model, last = shipped_model(), {}
+    model, last = model or shipped_model(), {}
 
     def samples(fr, k):
         if last.get("fracture") is not fr:
@@ -89,7 +130,7 @@ def candidate_methods(names: list[str]) -> dict:
             last.update(fracture=fr, graph=piece_graph_modes(fr), made={})
         if k not in last["made"]:
             volumes = np.array([p.volume for p in fr.pieces])
-            last["made"][k] = candidates(fr, last["graph"], k, volumes, model)
+            last["made"][k] = candidates(fr, last["graph"], k, volumes, model, set(names))
         return last["made"][k]
 
     return {name: (lambda fr, k, seed, name=name: samples(fr, k)[name][seed]) for name in names}
@@ -97,7 +138,7 @@ def candidate_methods(names: list[str]) -> dict:
 
 CANDIDATES = ([f"neural-T{t}" for t in TEMPERATURES] + ["modes"]
               + [f"atoms{m}k-b{b}" for m in (2, 3) for b in (1.0, 2.0, 4.0)]
-              + [f"mix{m}{t}" for m in (5, 7) for t in ("", "-T1.5")])
+              + ["neural-perm"] + [f"mix{m}{t}" for m in (5, 7) for t in ("", "-T1.5", "-perm")])
 
 
 def main() -> None:
@@ -106,9 +147,13 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--tessellations", type=int, default=2)
     parser.add_argument("--json", help="Write the per-cell scores here.")
+    parser.add_argument("--candidates", default=",".join(CANDIDATES), help="Comma-separated candidates to score.")
+    parser.add_argument("--model", help="model.pt (with its model.json) instead of the shipped weights")
     args = parser.parse_args()
     examples = (e for e in iter_dataset(args.data, split=args.split) if e.meta["tessellation"] < args.tessellations)
-    cells = evaluate(examples, candidate_methods(CANDIDATES), samples=SAMPLES, oracle=False).cells
+    names = [n for n in args.candidates.split(",") if n]
+    model = load_model(args.model) if args.model else None
+    cells = evaluate(examples, candidate_methods(names, model), samples=SAMPLES, oracle=False).cells
     if args.json:
         Path(args.json).write_text(json.dumps([dataclasses.asdict(c) for c in cells], indent=1))
     overall = summarise(cells)["overall"]

@@ -36,10 +36,15 @@ def pairwise_loss(probs: torch.Tensor, labels: torch.Tensor, *, alpha: float = A
     return (bce.sum() + alpha * (column @ column)) / (n * n)
 
 
+def cloud_losses(logits: torch.Tensor, labels: torch.Tensor, batch: torch.Tensor, n_clouds: int, *,
+                 alpha: float = ALPHA) -> torch.Tensor:
+    """(B,) `pairwise_loss` of each cloud of a packed batch: logits (n, K_max) (-inf where masked), labels (n,),
+    batch (n,) cloud index of each point."""
+    probs = logits.softmax(dim=1)  # (n, K_max)
+    return torch.stack([pairwise_loss(probs[batch == b], labels[batch == b], alpha=alpha) for b in range(n_clouds)])
+
+
 def batch_loss(logits: torch.Tensor, labels: torch.Tensor, batch: torch.Tensor, n_clouds: int, *,
                alpha: float = ALPHA) -> torch.Tensor:
-    """Mean of `pairwise_loss` over the clouds of a packed batch: logits (n, K_max) (-inf where masked),
-    labels (n,), batch (n,) cloud index of each point."""
-    probs = logits.softmax(dim=1)  # (n, K_max)
-    losses = [pairwise_loss(probs[batch == b], labels[batch == b], alpha=alpha) for b in range(n_clouds)]
-    return torch.stack(losses).mean()
+    """Mean of `pairwise_loss` over the clouds of a packed batch (see `cloud_losses`)."""
+    return cloud_losses(logits, labels, batch, n_clouds, alpha=alpha).mean()

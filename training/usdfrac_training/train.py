@@ -31,7 +31,7 @@ import torch
 
 from usdfrac import model as M
 from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, piece_features, unit_cube_frame
-from usdfrac_training.loss import batch_loss
+from usdfrac_training.loss import batch_loss, cloud_losses
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +85,8 @@ class TrainArgs:
     balance_k: bool = False  # draw K uniformly among a cloud's group counts, then a labelling with that K
     label_power: float = 0.0  # draw a labelling with probability ~ weight ** label_power (0: distinct ones alike)
     init: str = ""  # start from this checkpoint's weights (fine-tuning) instead of a random initialisation
+    latent_dim: int = 0  # usdfrac.model.ModelConfig.latent_dim: 0, no latent
+    latent_samples: int = 8  # with a latent: z drawn per cloud and step, the loss that of the best (see `loss_of`)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -165,7 +167,7 @@ def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: 
         ks = ks[(n >= 2) & (ks <= model.config.k_max)]
         chosen = np.random.default_rng(index).choice(ks, size=min(ks_per_cloud, len(ks)), replace=False)
         for k in sorted(chosen.tolist()):
-            probs = M.predict(model, cloud.centroids, feats, k)
+            probs = dict(enumerate(M.predict(model, cloud.centroids, feats, k, seeds=range(samples))))
             contacts = SimpleNamespace(pairs=cloud.pairs, area=cloud.contact_area)
             volumes = np.exp(cloud.features[:, FEATURE_NAMES.index("log_volume")].astype(np.float64))
             drawn = np.array([g.labels for g in neural_groupings(probs, contacts, volumes, range(samples)).values()])
@@ -185,6 +187,19 @@ def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], **kwargs) -> di
 
 # ----------------------------------------------------------------------------------------------------------------
 # the loop
+
+
+def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: TrainArgs,
+            generator: torch.Generator) -> torch.Tensor:
+    """The batch's loss. With a latent, `latent_samples` latents z per cloud, each cloud's loss that of its best z
+    (implicit maximum likelihood, Li & Malik 2018): every ground-truth labelling pulls only the sample nearest to
+    it, so different z learn different fractures instead of one average of them all."""
+    if not model.config.latent_dim:
+        return batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
+    latents = torch.randn(args.latent_samples, len(ks), model.config.latent_dim, generator=generator)
+    logits = model(features, ks, levels, latents)  # (S, n, k_max)
+    losses = torch.stack([cloud_losses(logits[s], labels, levels[0].batch, len(ks)) for s in range(len(latents))])
+    return losses.min(dim=0).values.mean()  # (S, B) -> the best z of each cloud
 
 
 def _atomic_save(obj, path: Path) -> None:
@@ -229,7 +244,8 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     eval_set = [held_out[i] for i in np.random.default_rng(args.seed).permutation(len(held_out))[:args.eval_clouds]]
     log.info("%d training clouds (%d shapes), %d %s clouds (%d shapes) to monitor", len(train_set),
              len({c.shape_id for c in train_set}), len(held_out), monitor, len({c.shape_id for c in held_out}))
-    config = CONFIGS[args.config](FEATURE_SETS[args.feature_set], group_count_encoding=args.group_count_encoding)
+    config = CONFIGS[args.config](FEATURE_SETS[args.feature_set], group_count_encoding=args.group_count_encoding,
+                                  latent_dim=args.latent_dim)
     torch.manual_seed(args.seed)
     model = M.PointTransformerUNet(config)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -245,12 +261,16 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         log.info("resumed at step %d", step)
     elif args.init:
         start = load_checkpoint(args.init)
-        if M.ModelConfig.from_dict(start["config"]) != config:
+        start_config = M.ModelConfig.from_dict(start["config"])
+        # a latent may be added to weights without one: its layer starts at zero, so the model starts as they are
+        adds_latent = start_config.latent_dim == 0 and dataclasses.replace(start_config,
+                                                                           latent_dim=config.latent_dim) == config
+        if start_config != config and not adds_latent:
             raise click.UsageError(f"{args.init} has another model configuration: {start['config']}")
-        if "state_dict" in start:  # exported weights (model.pt from `export`): checked against their card
-            model.load_state_dict(M.load_model(args.init).state_dict())
-        else:
-            model.load_state_dict(start["model"])
+        weights = M.load_model(args.init).state_dict() if "state_dict" in start else start["model"]
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+        if unexpected or any(not key.startswith("latent.") for key in missing):
+            raise click.UsageError(f"{args.init} does not fit this model: missing {missing}, unexpected {unexpected}")
         log.info("starting from the weights of %s (step %s)", args.init, start.get("step", "exported"))
     provenance = {"args": dataclasses.asdict(args), "config": config.to_dict(), "data": data_info or {},
                   "monitor_split": monitor, "train_shapes": sorted({c.shape_id for c in train_set}),
@@ -263,7 +283,8 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
                                                   balance_k=args.balance_k, label_power=args.label_power)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
-        loss = batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
+        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        loss = loss_of(model, features, ks, levels, labels, args, generator)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -340,14 +361,20 @@ def load_clouds(data_dirs: Path | Sequence[Path]) -> tuple[list[Cloud], dict]:
               help="Draw labellings with probability ~ (impacts giving them) ** power: 1 as the physics does, "
                    "0 every distinct labelling alike.")
 @click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Start from this checkpoint's weights (fine-tuning; same model configuration).")
+              help="Start from this checkpoint's weights (fine-tuning; same model configuration, or the same without "
+                   "a latent).")
+@click.option("--latent-dim", type=click.IntRange(min=0), default=TrainArgs.latent_dim, show_default=True,
+              help="A random latent of this size per sample modulates the head (0: none).")
+@click.option("--latent-samples", type=click.IntRange(min=1), default=TrainArgs.latent_samples, show_default=True,
+              help="Latents drawn per cloud and step; each cloud's loss is its best one's.")
 def train_command(data_dirs, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
-                  group_count_encoding, balance_k, label_power, init):
+                  group_count_encoding, balance_k, label_power, init, latent_dim, latent_samples):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dirs)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
-                     balance_k=balance_k, label_power=label_power, init=init or "")
+                     balance_k=balance_k, label_power=label_power, init=init or "", latent_dim=latent_dim,
+                     latent_samples=latent_samples)
     last = train(clouds, run_dir, args, data_info=info)
     history = load_checkpoint(last)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
