@@ -111,12 +111,15 @@ def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repe
     volume, pairs, areas, xyz = inputs[0], inputs[3], inputs[4], inputs[5]
     feats = torch.from_numpy(F.piece_features(*inputs, names=config.features))
     levels = M.pack([M.neighbourhoods(xyz, config)])
+    # one seed's latent where the model has one (the backbone runs once for all seeds, the head once per seed)
+    latents = torch.from_numpy(M.seed_latent(0, config.latent_dim))[None, None] if config.latent_dim else None
     with torch.no_grad():
-        probabilities = (net(feats, torch.tensor([GROUPS]), levels)[:, :GROUPS] / net.temperature).softmax(1).double()
+        logits = net(feats, torch.tensor([GROUPS]), levels, latents).reshape(len(xyz), -1)
+        probabilities = (logits[:, :GROUPS] / net.temperature).softmax(1).double()
     contacts = SimpleNamespace(pairs=pairs, area=areas)
     out = {"neighbourhoods": median_seconds(lambda: M.pack([M.neighbourhoods(xyz, config)]), repeats)}
     with torch.no_grad():
-        out["forward"] = median_seconds(lambda: net(feats, torch.tensor([GROUPS]), levels), repeats)
+        out["forward"] = median_seconds(lambda: net(feats, torch.tensor([GROUPS]), levels, latents), repeats)
     per_seed = [median_seconds(lambda: neural_groupings(probabilities.numpy(), contacts, volume, [seed]), repeats)
                 for seed in SEEDS]
     out["sample"], out["sample seed 0"] = float(np.median(per_seed)), per_seed[0]
@@ -141,7 +144,7 @@ def real_prop_line(net: M.PointTransformerUNet, repeats: int) -> str:
     volume = np.array([p.volume for p in fr.pieces])
 
     def step(seed):
-        neural_groupings(group_probabilities(fr, GROUPS, model=net), fr.contacts, volume, [seed])
+        neural_groupings(group_probabilities(fr, GROUPS, model=net, seeds=[seed])[0], fr.contacts, volume, [seed])
 
     per_seed = [median_seconds(lambda: step(seed), max(1, repeats // 2)) for seed in SEEDS]
     return (f"sample creature, {len(fr.pieces)} pieces, K = {GROUPS}: the whole step (features, network, sampling, "

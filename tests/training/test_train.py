@@ -113,7 +113,9 @@ def test_the_temperature_is_the_best_coverage_among_plausible_ones():
               0.7: dict(plausibility=0.64, coverage=0.53)}
     assert choose_temperature(scores) == 1.0  # the hottest covers most but is not plausible enough
     below = {t: dict(s, plausibility=s["plausibility"] - 0.1) for t, s in scores.items()}
-    assert choose_temperature(below) == 0.7  # none reaches the floor: the most plausible
+    assert choose_temperature(below) == 1.0  # relative to the most plausible: the same clouds' scale
+    flat = {t: dict(s, plausibility=0.59 + 0.001 * (t < 1)) for t, s in scores.items()}
+    assert choose_temperature(flat) == 1.5  # every T about as plausible: the best coverage
 
 
 def test_export_traces_a_fine_tuned_run_back_and_checks_every_run_for_leaks(tmp_path, monkeypatch):
@@ -190,3 +192,6 @@ def test_a_latent_is_added_to_weights_without_one_and_trained_on_the_best_of_its
                         for s in range(3)])
     torch.testing.assert_close(loss, each.min(dim=0).values.mean())
     assert loss < each.mean()  # the best sample of each cloud, not their mean
+    half = T.TrainArgs(**{**latent.__dict__, "latent_mean_weight": 0.5})
+    mixed = T.loss_of(model, features, ks, levels, labels, half, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(mixed, 0.5 * each.min(dim=0).values.mean() + 0.5 * each.mean())

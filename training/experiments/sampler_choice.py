@@ -32,7 +32,7 @@ from usdfrac_training.dataset import iter_dataset
 from usdfrac_training.evaluate import ci_table, evaluate, summarise
 
 SAMPLES = 10
-TEMPERATURES = (1.0, 1.5, 2.0, 3.0)
+TEMPERATURES = (0.5, 0.7, 1.0, 1.5, 2.0, 3.0)
 
 
 def guided_merges(atoms, probabilities, contacts, volumes, k, rng, power):

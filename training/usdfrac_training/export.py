@@ -38,16 +38,18 @@ def held_out_metrics(model: M.PointTransformerUNet, clouds, *, split: str = "tes
 
 TEMPERATURES = (1.5, 1.0, 0.7, 0.5, 0.35, 0.25)
 # Samples must first look like physics (plausibility), then cover as much of it as they can: the temperature is
-# the one with the best coverage among those whose samples reach this plausibility (ARI) on the validation shapes,
-# or the most plausible one when none does. Coverage alone picks the hottest T, whose samples are least plausible.
-PLAUSIBILITY_FLOOR = 0.6
+# the one with the best coverage among those whose samples are at most this much (ARI) less plausible than the
+# most plausible temperature's on the validation shapes. Coverage alone picks the hottest T, whose samples are least
+# plausible. The margin is relative because the plausibility a model reaches depends on which clouds are scored: an
+# absolute floor of 0.6 chose T 1.0 for the 0.2.0 weights and T 0.25 (the most plausible, none reaching 0.6) for a
+# model whose every T scored 0.59-0.60, losing 0.01 of coverage and 0.05 of diversity for 0.005 of plausibility.
+PLAUSIBILITY_MARGIN = 0.05
 
 
 def choose_temperature(calibration: dict[float, dict]) -> float:
-    """The sampling temperature from calibrate_temperature's scores (see PLAUSIBILITY_FLOOR)."""
-    plausible = [t for t, s in calibration.items() if s["plausibility"] >= PLAUSIBILITY_FLOOR]
-    if not plausible:
-        return max(calibration, key=lambda t: (calibration[t]["plausibility"], t))
+    """The sampling temperature from calibrate_temperature's scores (see PLAUSIBILITY_MARGIN)."""
+    best = max(s["plausibility"] for s in calibration.values())
+    plausible = [t for t, s in calibration.items() if s["plausibility"] >= best - PLAUSIBILITY_MARGIN]
     return max(plausible, key=lambda t: (calibration[t]["coverage"], t))
 
 
@@ -84,8 +86,8 @@ def render_card(card: dict) -> str:
     table = "\n".join(f"| {name} | {m.get('plausibility', float('nan')):.3f} | {m.get('coverage', float('nan')):.3f} "
                       f"| {m.get('diversity', float('nan')):.3f} |" for name, m in rows)
     if "temperature_calibration" in metrics:
-        temperature = (f"chosen on\n  the validation shapes as the one with the best coverage among those with plausibility >= "
-                       f"{PLAUSIBILITY_FLOOR},\n  see model.json")
+        temperature = (f"chosen on\n  the validation shapes as the one with the best coverage among those at most "
+                       f"{PLAUSIBILITY_MARGIN} less plausible\n  than the most plausible one, see model.json")
     else:
         temperature = "not calibrated at this export (no --data):\n  the default"
     curve = "\n".join(f"| {h['step']} | {h['loss']:.4f} | {h.get('plausibility', float('nan')):.3f} | "

@@ -87,6 +87,7 @@ class TrainArgs:
     init: str = ""  # start from this checkpoint's weights (fine-tuning) instead of a random initialisation
     latent_dim: int = 0  # usdfrac.model.ModelConfig.latent_dim: 0, no latent
     latent_samples: int = 8  # with a latent: z drawn per cloud and step, the loss that of the best (see `loss_of`)
+    latent_mean_weight: float = 0.0  # with a latent: this much of each cloud's loss is the mean over its z
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -193,13 +194,17 @@ def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: T
             generator: torch.Generator) -> torch.Tensor:
     """The batch's loss. With a latent, `latent_samples` latents z per cloud, each cloud's loss that of its best z
     (implicit maximum likelihood, Li & Malik 2018): every ground-truth labelling pulls only the sample nearest to
-    it, so different z learn different fractures instead of one average of them all."""
+    it, so different z learn different fractures instead of one average of them all. The best z alone covers rare
+    fractures as readily as common ones (it split the sample bottle's body in 5 of 10 seeds, where the physics
+    nearly always cuts the neck); `latent_mean_weight` of the loss is the mean over every z, which pulls each one
+    towards the fractures as often as the physics gives them."""
     if not model.config.latent_dim:
         return batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
     latents = torch.randn(args.latent_samples, len(ks), model.config.latent_dim, generator=generator)
     logits = model(features, ks, levels, latents)  # (S, n, k_max)
     losses = torch.stack([cloud_losses(logits[s], labels, levels[0].batch, len(ks)) for s in range(len(latents))])
-    return losses.min(dim=0).values.mean()  # (S, B) -> the best z of each cloud
+    best, mean = losses.min(dim=0).values, losses.mean(dim=0)  # (S, B) -> (B,) each
+    return ((1.0 - args.latent_mean_weight) * best + args.latent_mean_weight * mean).mean()
 
 
 def _atomic_save(obj, path: Path) -> None:
@@ -367,14 +372,16 @@ def load_clouds(data_dirs: Path | Sequence[Path]) -> tuple[list[Cloud], dict]:
               help="A random latent of this size per sample modulates the head (0: none).")
 @click.option("--latent-samples", type=click.IntRange(min=1), default=TrainArgs.latent_samples, show_default=True,
               help="Latents drawn per cloud and step; each cloud's loss is its best one's.")
+@click.option("--latent-mean-weight", type=click.FloatRange(0.0, 1.0), default=TrainArgs.latent_mean_weight,
+              show_default=True, help="The share of each cloud's loss that is the mean over its latents.")
 def train_command(data_dirs, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
-                  group_count_encoding, balance_k, label_power, init, latent_dim, latent_samples):
+                  group_count_encoding, balance_k, label_power, init, latent_dim, latent_samples, latent_mean_weight):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dirs)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
                      balance_k=balance_k, label_power=label_power, init=init or "", latent_dim=latent_dim,
-                     latent_samples=latent_samples)
+                     latent_samples=latent_samples, latent_mean_weight=latent_mean_weight)
     last = train(clouds, run_dir, args, data_info=info)
     history = load_checkpoint(last)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
