@@ -202,8 +202,11 @@ def _wait_for(condition, timeout: float, step: float = 0.05):
 
 
 def _start(scene: Path, *args) -> subprocess.Popen:
+    # SIGINT at its default, as in a terminal: a test run started in the background (`make test &`) ignores it, the
+    # child would inherit that, and usdfrac keeps a SIGINT its launcher ignores ignored (as a shell's `&` asks)
     return subprocess.Popen(CLI + ["process", str(scene), "-j", "2", *map(str, args)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,8 @@ Read top to bottom:
    counts are clamped and short neighbourhoods masked, so clouds of 1 point work. Clouds of any size are packed one
    after another (offsets), like Pointcept's point_transformer_seg.py.
 3. The blocks, named after the paper: PointTransformerLayer, PointTransformerBlock (residual), TransitionDown,
-   TransitionUp, and the U-Net with a per-point head over `k_max` slots masked to the requested K.
+   TransitionUp, and the U-Net with a per-point head over `k_max` slots masked to the requested K (optionally
+   modulated by a random latent per sample, `ModelConfig.latent_dim`; the shipped weights have none).
    LayerNorm everywhere a BatchNorm sat in the reference: one small cloud per batch must work.
 4. Checkpoints: config + weights; `load_model` verifies the SHA-256 recorded in the model card (`model.json`) beside
    the weights and raises `ModelLoadError` on any mismatch, never falling back silently.
