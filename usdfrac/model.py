@@ -397,7 +397,7 @@ def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, 
     if not 1 <= group_count <= model.config.k_max:
         raise ValueError(f"the model handles 1 to {model.config.k_max} groups, {group_count} were requested")
     levels = pack([neighbourhoods(xyz, model.config)])
-    latent = model.config.latent_dim and seeds is not None
+    latent = bool(model.config.latent_dim) and seeds is not None
     latents = (torch.from_numpy(np.stack([seed_latent(s, model.config.latent_dim) for s in seeds]))[:, None]
                if latent else None)  # (S, 1, d)
     with torch.no_grad():

@@ -186,12 +186,13 @@ def test_a_latent_is_added_to_weights_without_one_and_trained_on_the_best_of_its
     model = T.M.PointTransformerUNet(config)
     torch.nn.init.normal_(model.latent.weight)
     features, ks, levels, labels = T.draw_batch(clouds, config, np.random.default_rng(0), batch=2)
-    loss = T.loss_of(model, features, ks, levels, labels, latent, torch.Generator().manual_seed(1))
-    z = torch.randn(3, 2, 4, generator=torch.Generator().manual_seed(1))  # the same latents, scored one by one
+    loss = T.loss_of(model, features, ks, levels, labels, latent, np.random.default_rng(1))
+    stream = torch.Generator().manual_seed(int(np.random.default_rng(1).integers(2**62)))
+    z = torch.randn(3, 2, 4, generator=stream)  # the same latents, scored one by one
     each = torch.stack([T.cloud_losses(model(features, ks, levels, z[s:s + 1])[0], labels, levels[0].batch, 2)
                         for s in range(3)])
     torch.testing.assert_close(loss, each.min(dim=0).values.mean())
     assert loss < each.mean()  # the best sample of each cloud, not their mean
     half = T.TrainArgs(**{**latent.__dict__, "latent_mean_weight": 0.5})
-    mixed = T.loss_of(model, features, ks, levels, labels, half, torch.Generator().manual_seed(1))
+    mixed = T.loss_of(model, features, ks, levels, labels, half, np.random.default_rng(1))
     torch.testing.assert_close(mixed, 0.5 * each.min(dim=0).values.mean() + 0.5 * each.mean())

@@ -9,8 +9,10 @@ holds them, set-wise against the physics labellings with that K:
                       (Bhattacharyya affinity of the two atoms' mean network distributions) ** b
     neural-perm       neural's draws with the slots in a random order per draw (the shared uniform couples other
                       groups each time; every piece's marginal unchanged)
-    mix<m>[-T1.5|-perm]  the first m seeds from neural (at T 1 or 1.5, or neural-perm), the other 10 - m from modes
-                      (`hybrid` is mix5 by seed parity)
+    neural-up<e>      draws at K + e groups (e = 1, 2), merged down to K by the contract; neural-upmix: seeds in turn
+                      from neural-T1.0, neural-up1, neural-up2
+    mix<m>[-<x>]      the first m seeds from neural-T1.0 (or neural-<x>: T0.5 ... T3.0, perm, up1, up2, upmix), the
+                      other 10 - m from modes (`hybrid` is mix5 by seed parity)
 
     python training/experiments/sampler_choice.py --data training/data/v1 --split val --tessellations 2 \
         --json choice.json      # prints the harness's table with intervals, paired against modes
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from usdfrac.cluster import (DRAWS_PER_SEED, MIN_FRAGMENT_SIZE, cluster_groupings, hold_group_count,
-                             neural_groupings, neural_seeds, piece_graph_modes, probability_affinity, renumber,
+                             neural_groupings, neural_seed_labels, piece_graph_modes, probability_affinity, renumber,
                              smooth_labels, smoothing_weights, split_disconnected)
 from usdfrac.model import group_probabilities, load_model, shipped_model
 from usdfrac_training.dataset import iter_dataset
@@ -84,38 +86,35 @@ def candidates(fr, graph, k, volumes, model, wanted) -> dict[str, list[np.ndarra
         out[f"neural-T{t}"] = [made[s].labels for s in range(SAMPLES)]
     made = cluster_groupings(fr, k, method="modes", seeds=range(SAMPLES), mode_graph=graph)
     out["modes"] = [made[s].labels for s in range(SAMPLES)]
-    p1, min_volume = group_probabilities(fr, k, model=model), MIN_FRAGMENT_SIZE * volumes.sum()
-    weight = fr.contacts.area * probability_affinity(p1, fr.contacts)
-    for multiple in (2, 3):
-        atoms = graph.prefix_atoms(multiple * k)
-        for power in (1.0, 2.0, 4.0):
-            name = f"atoms{multiple}k-b{power}"
-            if name in wanted:
-                out[name] = [hold_group_count(guided_merges(atoms, p1, fr.contacts, volumes, k,
-                                                            np.random.default_rng(s), power),
-                                              fr.contacts, volumes, k, min_volume=min_volume, weight=weight,
-                                              probabilities=p1).labels for s in range(SAMPLES)]
+    min_volume = MIN_FRAGMENT_SIZE * volumes.sum()
+
+    def held(labels, p):  # the group-count contract along the network's probabilities p, as `neural` holds it
+        return hold_group_count(labels, fr.contacts, volumes, k, min_volume=min_volume, probabilities=p,
+                                weight=fr.contacts.area * probability_affinity(p, fr.contacts)).labels
+
+    if any(name.startswith("atoms") for name in wanted):
+        p0 = group_probabilities(fr, k, model=model)  # z = 0 where the model has a latent
+        for multiple in (2, 3):
+            atoms = graph.prefix_atoms(multiple * k)
+            for power in (1.0, 2.0, 4.0):
+                name = f"atoms{multiple}k-b{power}"
+                if name in wanted:
+                    out[name] = [held(guided_merges(atoms, p0, fr.contacts, volumes, k, np.random.default_rng(s),
+                                                    power), p0) for s in range(SAMPLES)]
     seeded = probabilities[1.0]
-    out["neural-perm"] = [hold_group_count(permuted_slot_labels(seeded[s], fr.contacts, s), fr.contacts, volumes, k,
-                                           min_volume=min_volume, probabilities=seeded[s],
-                                           weight=fr.contacts.area * probability_affinity(seeded[s], fr.contacts)
-                                           ).labels for s in range(SAMPLES)]
-    if any(name.startswith("neural-up") or name.startswith("mix5-up") for name in wanted):
+    if any(name.endswith("-perm") for name in wanted):
+        out["neural-perm"] = [held(permuted_slot_labels(seeded[s], fr.contacts, s), seeded[s])
+                              for s in range(SAMPLES)]
+    if any("-up" in name for name in wanted):
         for extra in (1, 2):  # draws at K + extra groups, merged down to K along the network's affinities
             p_up = group_probabilities(fr, k + extra, model=model, seeds=range(SAMPLES))
-            out[f"neural-up{extra}"] = [
-                hold_group_count(neural_seeds(p_up[s], fr.contacts, [s])[s], fr.contacts, volumes, k,
-                                 min_volume=min_volume, probabilities=p_up[s],
-                                 weight=fr.contacts.area * probability_affinity(p_up[s], fr.contacts)).labels
-                for s in range(SAMPLES)]
-            out[f"mix5-up{extra}"] = out[f"neural-up{extra}"][:5] + out["modes"][5:]
+            out[f"neural-up{extra}"] = [held(neural_seed_labels(p_up[s], fr.contacts, seed=s), p_up[s])
+                                        for s in range(SAMPLES)]
         out["neural-upmix"] = [out[("neural-T1.0", "neural-up1", "neural-up2")[s % 3]][s] for s in range(SAMPLES)]
-        out["mix5-upmix"] = out["neural-upmix"][:5] + out["modes"][5:]
-    for m in (5, 7):
-        out[f"mix{m}"] = out["neural-T1.0"][:m] + out["modes"][m:]
-        if 1.5 in probabilities:
-            out[f"mix{m}-T1.5"] = out["neural-T1.5"][:m] + out["modes"][m:]
-        out[f"mix{m}-perm"] = out["neural-perm"][:m] + out["modes"][m:]
+    for name in [n for n in out if n.startswith("neural-")]:  # mixes: the first m seeds from it, the rest modes
+        suffix = name.removeprefix("neural-").removeprefix("T1.0")
+        for m in (5, 7):
+            out[f"mix{m}" + (f"-{suffix}" if suffix else "")] = out[name][:m] + out["modes"][m:]
     return out
 
 

@@ -191,7 +191,7 @@ def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], **kwargs) -> di
 
 
 def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: TrainArgs,
-            generator: torch.Generator) -> torch.Tensor:
+            rng: np.random.Generator) -> torch.Tensor:
     """The batch's loss. With a latent, `latent_samples` latents z per cloud, each cloud's loss that of its best z
     (implicit maximum likelihood, Li & Malik 2018): every ground-truth labelling pulls only the sample nearest to
     it, so different z learn different fractures instead of one average of them all. The best z alone covers rare
@@ -200,6 +200,7 @@ def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: T
     towards the fractures as often as the physics gives them."""
     if not model.config.latent_dim:
         return batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))  # the step's stream: a resume repeats it
     latents = torch.randn(args.latent_samples, len(ks), model.config.latent_dim, generator=generator)
     logits = model(features, ks, levels, latents)  # (S, n, k_max)
     losses = torch.stack([cloud_losses(logits[s], labels, levels[0].batch, len(ks)) for s in range(len(latents))])
@@ -288,8 +289,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
                                                   balance_k=args.balance_k, label_power=args.label_power)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
-        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        loss = loss_of(model, features, ks, levels, labels, args, generator)
+        loss = loss_of(model, features, ks, levels, labels, args, rng)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
