@@ -352,6 +352,10 @@ class PointTransformerUNet(nn.Module):
         """features (n, in_features) for the packed points of level 0; group_count (B,) int64, 1 <= K <= k_max;
         latents (S, B, latent_dim) for a model with a latent: S samples per cloud from one pass of the backbone.
         Returns logits (n, k_max), or (S, n, k_max) with latents, -inf in the slots at or beyond each cloud's K."""
+        return self.head_logits(self.backbone(features, group_count, levels), group_count, levels, latents)
+
+    def backbone(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level]) -> torch.Tensor:
+        """(n, widths[0]) the features of level 0's points that the head reads."""
         n_clouds = len(group_count)
         k_of_point = group_count[levels[0].batch]  # (n,)
         x = torch.cat([levels[0].xyz, features, group_count_inputs(k_of_point, self.config)], dim=1)  # (n, c_in)
@@ -369,6 +373,12 @@ class PointTransformerUNet(nn.Module):
                 x = up(x, levels[l + 1], skip=skips[l])  # (n_l, c_l)
             for block in blocks:
                 x = block(x, levels[l])
+        return x
+
+    def head_logits(self, x: torch.Tensor, group_count: torch.Tensor, levels: list[Level],
+                    latents: torch.Tensor | None = None) -> torch.Tensor:
+        """The head on the backbone's features x (n, widths[0]); arguments and result as `forward`'s."""
+        k_of_point = group_count[levels[0].batch]  # (n,)
         if latents is None:
             logits = self.head(x)  # (n, k_max); with a latent, that of z = 0
         else:

@@ -196,3 +196,64 @@ def test_a_latent_is_added_to_weights_without_one_and_trained_on_the_best_of_its
     half = T.TrainArgs(**{**latent.__dict__, "latent_mean_weight": 0.5})
     mixed = T.loss_of(model, features, ks, levels, labels, half, np.random.default_rng(1))
     torch.testing.assert_close(mixed, 0.5 * each.min(dim=0).values.mean() + 0.5 * each.mean())
+
+
+def test_a_conditional_vae_latent_trains_resumes_and_exports_without_its_encoder(tmp_path, monkeypatch):
+    from usdfrac import model as M
+    from usdfrac_training import export
+
+    cvae = T.TrainArgs(**{**ARGS.__dict__, "latent_dim": 4, "latent_kl": 0.1})
+    straight = torch.load(T.train(toy_clouds(), tmp_path / "a", cvae), weights_only=False)
+    assert set(straight["encoder"]) and "latent.weight" in straight["model"]
+    assert straight["model"]["latent.weight"].any()  # the head learned to read z
+    save = T._atomic_save
+
+    def save_then_die(obj, path):
+        save(obj, path)
+        if obj["step"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(T, "_atomic_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(toy_clouds(), tmp_path / "b", cvae)
+    monkeypatch.setattr(T, "_atomic_save", save)
+    resumed = torch.load(T.train(toy_clouds(), tmp_path / "b", cvae), weights_only=False)
+    for part in ("model", "encoder"):
+        for key, value in straight[part].items():
+            assert torch.equal(value, resumed[part][key]), (part, key)
+
+    export.export_run(tmp_path / "a" / "last.pt", out_dir=tmp_path / "model")
+    assert not any(key.startswith("piece.") for key in M.load_model(tmp_path / "model" / "model.pt").state_dict())
+    with pytest.raises(T.click.UsageError, match="--latent-dim"):
+        T.train(toy_clouds(), tmp_path / "c", T.TrainArgs(**{**ARGS.__dict__, "latent_kl": 0.1}))
+
+
+def test_the_labelling_encoder_ignores_how_groups_are_numbered_and_the_kl_weight_rises():
+    from usdfrac_training.posterior import LabellingEncoder, kl_to_prior
+
+    clouds = toy_clouds()
+    config = T.CONFIGS["small"](T.FEATURE_SETS["all"], latent_dim=4)
+    torch.manual_seed(0)
+    model, encoder = T.M.PointTransformerUNet(config), LabellingEncoder(config.widths[0], 4)
+    features, ks, levels, labels = T.draw_batch(clouds, config, np.random.default_rng(0), batch=3)
+    x = model.backbone(features, ks, levels)
+    torch.testing.assert_close(model.head_logits(x, ks, levels), model(features, ks, levels))
+    batch = levels[0].batch
+    mu, log_var = encoder(x, labels, batch, 3)
+    swapped = torch.where(batch == 0, ks[0] - 1 - labels, labels)  # the first cloud's groups numbered backwards
+    mu_swapped, log_var_swapped = encoder(x, swapped, batch, 3)
+    torch.testing.assert_close(mu, mu_swapped)
+    torch.testing.assert_close(log_var, log_var_swapped)
+    other = torch.where(batch == 0, torch.zeros_like(labels), labels)  # the first cloud in one group: another labelling
+    assert not torch.allclose(encoder(x, other, batch, 3)[0][0], mu[0])
+    torch.testing.assert_close(encoder(x, other, batch, 3)[0][1:], mu[1:])  # the other clouds keep theirs
+    assert torch.equal(kl_to_prior(torch.zeros(2, 4), torch.zeros(2, 4)), torch.zeros(2))
+    assert (kl_to_prior(mu, log_var) > 0).all()
+
+    cvae = T.TrainArgs(**{**ARGS.__dict__, "latent_dim": 4, "latent_kl": 1.0, "steps": 10})
+    at = {step: T.loss_of(model, features, ks, levels, labels, cvae, np.random.default_rng(1), encoder=encoder,
+                          step=step) for step in (0, 3, 100)}
+    # the latent layer is zero, so z has no effect: the loss differs only by the KL at its rising weight
+    kl = kl_to_prior(mu, log_var).mean()
+    torch.testing.assert_close(at[3] - at[0], kl, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(at[100] - at[0], kl, rtol=1e-4, atol=1e-5)

@@ -32,6 +32,7 @@ import torch
 from usdfrac import model as M
 from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, piece_features, unit_cube_frame
 from usdfrac_training.loss import batch_loss, cloud_losses
+from usdfrac_training.posterior import LabellingEncoder, kl_to_prior
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +89,7 @@ class TrainArgs:
     latent_dim: int = 0  # usdfrac.model.ModelConfig.latent_dim: 0, no latent
     latent_samples: int = 8  # with a latent: z drawn per cloud and step, the loss that of the best (see `loss_of`)
     latent_mean_weight: float = 0.0  # with a latent: this much of each cloud's loss is the mean over its z
+    latent_kl: float = 0.0  # with a latent, > 0: train it as a conditional VAE with this KL weight (see `loss_of`)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -190,17 +192,32 @@ def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], **kwargs) -> di
 # the loop
 
 
+KL_RAMP = 0.3  # the share of a conditional VAE's steps over which its KL weight rises from 0 to --latent-kl
+
+
 def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: TrainArgs,
-            rng: np.random.Generator) -> torch.Tensor:
+            rng: np.random.Generator, *, encoder: LabellingEncoder | None = None, step: int = 0) -> torch.Tensor:
     """The batch's loss. With a latent, `latent_samples` latents z per cloud, each cloud's loss that of its best z
     (implicit maximum likelihood, Li & Malik 2018): every ground-truth labelling pulls only the sample nearest to
     it, so different z learn different fractures instead of one average of them all. The best z alone covers rare
     fractures as readily as common ones (it split the sample bottle's body in 5 of 10 seeds, where the physics
     nearly always cuts the neck); `latent_mean_weight` of the loss is the mean over every z, which pulls each one
-    towards the fractures as often as the physics gives them."""
+    towards the fractures as often as the physics gives them.
+
+    With an `encoder` (`latent_kl` > 0) the latent is a conditional VAE's (usdfrac_training.posterior): one z per
+    cloud from the labelling's posterior, the loss at it plus the KL weight × KL(q ‖ N(0, I)). The weight rises
+    from 0 over the first KL_RAMP of the steps: the latent layer starts at zero, so z has no effect at first, and a
+    full KL from step 0 would make every posterior the prior before the head learns to read z."""
     if not model.config.latent_dim:
         return batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
     generator = torch.Generator().manual_seed(int(rng.integers(2**62)))  # the step's stream: a resume repeats it
+    if encoder is not None:
+        x = model.backbone(features, ks, levels)
+        mu, log_var = encoder(x.detach(), labels, levels[0].batch, len(ks))  # the encoder does not shape x
+        z = mu + (0.5 * log_var).exp() * torch.randn(mu.shape, generator=generator)  # (B, d)
+        logits = model.head_logits(x, ks, levels, z[None])[0]  # (n, k_max)
+        weight = args.latent_kl * min(1.0, step / max(1.0, KL_RAMP * args.steps))
+        return (cloud_losses(logits, labels, levels[0].batch, len(ks)) + weight * kl_to_prior(mu, log_var)).mean()
     latents = torch.randn(args.latent_samples, len(ks), model.config.latent_dim, generator=generator)
     logits = model(features, ks, levels, latents)  # (S, n, k_max)
     losses = torch.stack([cloud_losses(logits[s], labels, levels[0].batch, len(ks)) for s in range(len(latents))])
@@ -250,11 +267,16 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     eval_set = [held_out[i] for i in np.random.default_rng(args.seed).permutation(len(held_out))[:args.eval_clouds]]
     log.info("%d training clouds (%d shapes), %d %s clouds (%d shapes) to monitor", len(train_set),
              len({c.shape_id for c in train_set}), len(held_out), monitor, len({c.shape_id for c in held_out}))
+    if args.latent_kl and not args.latent_dim:
+        raise click.UsageError("--latent-kl trains a latent: give it a size with --latent-dim")
     config = CONFIGS[args.config](FEATURE_SETS[args.feature_set], group_count_encoding=args.group_count_encoding,
                                   latent_dim=args.latent_dim)
     torch.manual_seed(args.seed)
     model = M.PointTransformerUNet(config)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    # a conditional VAE's encoder trains beside the model and stays in the checkpoint (export leaves it out)
+    encoder = LabellingEncoder(config.widths[0], config.latent_dim) if args.latent_kl else None
+    trained = [*model.parameters(), *(encoder.parameters() if encoder else ())]
+    optimiser = torch.optim.AdamW(trained, lr=args.lr, weight_decay=args.weight_decay)
     last = run_dir / "last.pt"
     step, history = 0, []
     if last.exists():
@@ -262,6 +284,8 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
         if ckpt["args"] != dataclasses.asdict(args):
             raise click.UsageError(f"{last} was made with other arguments: {ckpt['args']}; use a new --run")
         model.load_state_dict(ckpt["model"])
+        if encoder is not None:
+            encoder.load_state_dict(ckpt["encoder"])
         optimiser.load_state_dict(ckpt["optimiser"])
         step, history = ckpt["step"], ckpt["history"]
         log.info("resumed at step %d", step)
@@ -289,7 +313,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
                                                   balance_k=args.balance_k, label_power=args.label_power)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
-        loss = loss_of(model, features, ks, levels, labels, args, rng)
+        loss = loss_of(model, features, ks, levels, labels, args, rng, encoder=encoder, step=step)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -308,8 +332,9 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
             log.info("step %d  loss %.4f  (%.2f s/step)", step, np.mean(running[-50:]),
                      (time.perf_counter() - started) / (step - first_step))
         if step % args.checkpoint_every == 0 or step == args.steps:
+            encoder_state = {"encoder": encoder.state_dict()} if encoder is not None else {}
             _atomic_save(dict(provenance, step=step, model=model.state_dict(), optimiser=optimiser.state_dict(),
-                              history=history), last)
+                              history=history, **encoder_state), last)
     return last
 
 
@@ -374,14 +399,18 @@ def load_clouds(data_dirs: Path | Sequence[Path]) -> tuple[list[Cloud], dict]:
               help="Latents drawn per cloud and step; each cloud's loss is its best one's.")
 @click.option("--latent-mean-weight", type=click.FloatRange(0.0, 1.0), default=TrainArgs.latent_mean_weight,
               show_default=True, help="The share of each cloud's loss that is the mean over its latents.")
+@click.option("--latent-kl", type=click.FloatRange(min=0.0), default=TrainArgs.latent_kl, show_default=True,
+              help="> 0: train the latent as a conditional VAE (an encoder reads each labelling) with this KL "
+                   "weight, instead of on the best of its samples.")
 def train_command(data_dirs, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
-                  group_count_encoding, balance_k, label_power, init, latent_dim, latent_samples, latent_mean_weight):
+                  group_count_encoding, balance_k, label_power, init, latent_dim, latent_samples, latent_mean_weight,
+                  latent_kl):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
     clouds, info = load_clouds(data_dirs)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
                      balance_k=balance_k, label_power=label_power, init=init or "", latent_dim=latent_dim,
-                     latent_samples=latent_samples, latent_mean_weight=latent_mean_weight)
+                     latent_samples=latent_samples, latent_mean_weight=latent_mean_weight, latent_kl=latent_kl)
     last = train(clouds, run_dir, args, data_info=info)
     history = load_checkpoint(last)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
