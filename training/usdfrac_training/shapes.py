@@ -267,7 +267,8 @@ def _vessel(heights: list[float], radii: list[float], wall: float, *, samples: i
     right = list(zip(r.tolist(), z.tolist())) + [(float(r[-1]), up)]
     silhouette = m3d.CrossSection([[(-x, y) for x, y in reversed(right)] + right])  # mirrored: offset at the axis
     outer = silhouette - m3d.CrossSection.square((4.0, 1.0)).translate((-2.0, top))
-    cavity = silhouette.offset(-wall, m3d.JoinType.Round, circular_segments=SEGMENTS)
+    # positional: manifold3d 4 names the segment count `quality`, 3 named it `circular_segments`
+    cavity = silhouette.offset(-wall, m3d.JoinType.Round, 2.0, SEGMENTS)
     # simplify: the offset's round joins can leave vertices ~1e-8 apart, which would make sliver triangles
     return m3d.Manifold.revolve((outer - cavity).simplify(1e-6), SEGMENTS)  # revolve keeps the x >= 0 half
 
