@@ -86,7 +86,9 @@ def test_fragments_have_two_bound_partition_subsets_and_real_materials(processed
             assert np.allclose(np.linalg.norm(normals, axis=2), 1, atol=1e-5)
             sound = interior[~np.isnan(flat[interior, 0])]
             assert len(sound) > 0.9 * len(interior)
-            assert np.allclose(normals[sound], flat[sound][:, None, :], atol=1e-3)
+            # within 0.5°: rounding the points to float32 turns a thin triangle's normal by up to 0.16° (manifold3d
+            # 4.0's triangulation of the Creature's cuts); a smooth or wrong-plane normal is off by degrees
+            assert (np.einsum("tcj,tj->tc", normals[sound], flat[sound]) > np.cos(np.radians(0.5))).all()
             assert not UsdGeom.Mesh(mesh).GetNormalsAttr().HasAuthoredValue()  # only primvars:normals
             assert UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").IsIndexed()
         stage.GetPrimAtPath(f"/World/{prop}").GetVariantSets().SetSelection("fracture", "intact")

@@ -12,7 +12,7 @@ from datetime import timedelta
 import manifold3d
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, event, given, settings
+from hypothesis import HealthCheck, Phase, event, example, given, settings
 from hypothesis import strategies as st
 from manifold3d import Manifold
 from pxr import Sdf, UsdGeom
@@ -132,8 +132,14 @@ def test_solids_with_defects(parts, repair, cells, seed, scheme):
     event(check(parts, repair=repair, cells=cells, seed=seed, scheme=scheme))
 
 
+# Two open triangles sharing a vertex: manifold3d 4 raises where 3 returned a Manifold with a bad status.
+TWO_OPEN_TRIANGLES = [(np.array([[0, 1, 0], [1, 0, 0], *[[0, 0, 0]] * 5, [0, 0, 1], *[[0, 0, 0]] * 5, [0, 0, 4], [1, 0, 1]],
+                                dtype=np.float64), np.array([[0, 1, 7], [0, 2, 14]]))]
+
+
 @settings(FUZZ, max_examples=max(1, EXAMPLES // 4))
 @given(parts=soups(), repair=st.booleans())
+@example(parts=TWO_OPEN_TRIANGLES, repair=True)
 def test_random_soups(parts, repair):
     event(check(parts, repair=repair, cells=3, seed=0))
 

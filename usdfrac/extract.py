@@ -11,7 +11,6 @@ import logging
 from dataclasses import replace
 from typing import Sequence
 
-import manifold3d
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse import coo_matrix
@@ -21,7 +20,7 @@ from .discover import SourceMesh
 from .repair import (EdgeCensus, Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface,
                      signed_volumes, unique_rows, unite)
 from .report import PrimError
-from .solid import Solid
+from .solid import NotAManifold, Solid
 
 log = logging.getLogger(__name__)
 
@@ -287,9 +286,10 @@ def _check_volume_and_overlaps(solid: Solid, census: EdgeCensus, prim: str, name
     if volume < 0:
         raise PrimError("inside-out", prim, f"{names} face inward (volume {volume:.4g}): check the "
                         "orientation attribute (rightHanded/leftHanded) or reverse the normals")
-    status = solid.manifold.status()
-    if status != manifold3d.Error.NoError:
-        raise PrimError("not-manifold", prim, f"manifold3d rejects {names}: {status.name}")
+    try:
+        solid.manifold
+    except NotAManifold as error:
+        raise PrimError("not-manifold", prim, f"manifold3d rejects {names}: {error}") from None
     # Overlapping shells (kit-bashed props) are the common self-intersection: their exact union
     # (inward shells are hollows, subtracted) holds less than the sum of their volumes. A single
     # shell folding over itself is not checked.

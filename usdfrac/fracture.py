@@ -5,7 +5,7 @@ Public API::
     sites = sample_sites(solid, 256, seed=0)     # (c, 3) sites inside the solid
     result = fracture(solid, sites)              # Fracture(sites, pieces, contacts)
     fragment = result.merge([0, 3, 4])           # the paper's post-processing: one closed Piece for a group
-    piece_to_manifold(fragment).status()         # manifold3d view of a piece, for checks
+    piece_to_manifold(fragment).genus()          # manifold3d view of a piece, for checks
 
 How it works (all in double precision):
 
@@ -48,7 +48,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import QhullError, Voronoi, cKDTree
 
-from usdfrac.solid import AUTHORED_STEPS, Solid, authored_step
+from usdfrac.solid import AUTHORED_STEPS, NotAManifold, Solid, authored_step, manifold_of
 
 log = logging.getLogger(__name__)
 
@@ -157,13 +157,11 @@ def concatenate_pieces(pieces) -> tuple[np.ndarray, np.ndarray]:
 
 
 def piece_to_manifold(piece: Piece | Solid) -> manifold3d.Manifold:
-    """A manifold3d view of a piece's (or a solid's) positions and triangles, without attributes.
-
-    Check `.status()` (manifold3d.Error.NoError for a valid closed manifold), `.genus()`, `.volume()`.
-    """
+    """A manifold3d view of a piece's (or a solid's) positions and triangles, without attributes, for `.genus()`,
+    `.volume()`, ...; NotAManifold where it is not a valid closed manifold."""
     mesh = manifold3d.Mesh64(np.array(piece.positions, dtype=np.float64),
                              np.array(piece.triangles, dtype=np.uint64))
-    return manifold3d.Manifold(mesh)
+    return manifold_of(mesh)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -483,10 +481,10 @@ def _cells_manifold(cells: _Cells, cell_ids: Sequence[int]) -> manifold3d.Manifo
     mesh = manifold3d.Mesh64(np.ascontiguousarray(cells.vertices[used]),
                              triangles.reshape(-1, 3).astype(np.uint64),
                              face_id=np.flatnonzero(mask).astype(np.uint64))
-    manifold = manifold3d.Manifold(mesh)
-    if manifold.status() != manifold3d.Error.NoError:
-        raise RuntimeError(f"Voronoi cells {list(cell_ids)[:8]} do not form a manifold: {manifold.status()}")
-    return manifold
+    try:
+        return manifold_of(mesh)
+    except NotAManifold as error:
+        raise RuntimeError(f"Voronoi cells {list(cell_ids)[:8]} do not form a manifold: {error}") from None
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -522,9 +520,10 @@ class _SolidManifold:
 
     @classmethod
     def build(cls, solid: Solid) -> _SolidManifold:
-        manifold, original_id = solid.manifold, solid.manifold_id
-        if manifold.status() != manifold3d.Error.NoError:
-            raise ValueError(f"the solid is not a closed manifold: {manifold.status()}")
+        try:
+            manifold, original_id = solid.manifold, solid.manifold_id
+        except NotAManifold as error:
+            raise ValueError(f"the solid is not a closed manifold: {error}") from None
         corners = solid.positions[solid.triangles]
         edges = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=2)  # (t, 3, 2)
         attributes = np.concatenate([a for a in (solid.corner_uvs, solid.corner_normals) if a is not None]
@@ -825,9 +824,10 @@ def _merge(pieces: Sequence[Piece], partners: Sequence[np.ndarray], indices: np.
     used, welded = np.unique(vertex[triangles[kept]], return_inverse=True)
     positions = positions[used]
     triangles = welded.reshape(-1, 3)
-    manifold = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(positions), triangles.astype(np.uint64)))
-    if manifold.status() != manifold3d.Error.NoError:
-        raise RuntimeError(f"the shared faces of pieces {indices.tolist()[:8]} do not match ({manifold.status()}); "
+    try:
+        manifold_of(manifold3d.Mesh64(np.ascontiguousarray(positions), triangles.astype(np.uint64)))
+    except NotAManifold as error:
+        raise RuntimeError(f"the shared faces of pieces {indices.tolist()[:8]} do not match ({error}); "
                            "near-degenerate sites cause this: use random sites or jitter them by more than "
                            f"{_WELD_TOLERANCE:g} of their extent")
     attributes = {name: None if getattr(pieces[0], name) is None

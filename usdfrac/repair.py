@@ -43,7 +43,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, shor
 from scipy.spatial import cKDTree
 
 from .report import PrimError
-from .solid import corner_fans
+from .solid import NotAManifold, corner_fans, manifold_of
 
 log = logging.getLogger(__name__)
 
@@ -591,7 +591,7 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
     if contacts and fused is None:
         slabs = [_slab(outward.positions, outward.triangles[c.facing], c.facing, c.distance[0],
                        limits.overlap * size) for c in contacts]
-        valid = [slab.status() == manifold3d.Error.NoError and slab.volume() > 0 for slab in slabs]
+        valid = [slab is not None and slab.volume() > 0 for slab in slabs]
         contacts = [c for c, ok in zip(contacts, valid) if ok]
         bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim,
                         bridges=[slab for slab, ok in zip(slabs, valid) if ok], built=built)
@@ -1109,11 +1109,12 @@ def _polygon_area(points: np.ndarray, origin: np.ndarray) -> float:
 
 
 def _slab(positions: np.ndarray, patch: np.ndarray, faces: np.ndarray, gap: np.ndarray,
-          overlap: float) -> manifold3d.Manifold:
+          overlap: float) -> manifold3d.Manifold | None:
     """The patch of faces (k, 3) extruded along its vertex normals from `overlap` inside to `overlap` past the gap
     at each vertex, closed by walls along its rim; face IDs are the patch faces it comes from, so the union carries
     their attributes. A flat patch (stacked parts: caps on caps) becomes a prism on its outline instead, with a few
-    triangles per cap rather than a copy of its tessellation: the union's cost grows with its input."""
+    triangles per cap rather than a copy of its tessellation: the union's cost grows with its input. None where
+    manifold3d rejects the slab (a patch folded over itself)."""
     vertices, local = np.unique(patch, return_inverse=True)
     local = local.reshape(-1, 3)
     normal = _face_normals(positions, patch)
@@ -1161,18 +1162,20 @@ def _flat_patch_prism(points: np.ndarray, local: np.ndarray, normal: np.ndarray,
 
 
 def _extrusion(inner: np.ndarray, outer: np.ndarray, caps: np.ndarray, rim: np.ndarray, cap_face: np.ndarray,
-               rim_face: np.ndarray) -> manifold3d.Manifold:
+               rim_face: np.ndarray) -> manifold3d.Manifold | None:
     """A closed solid between the same triangles `caps` on vertices `inner` and `outer` (outer as they run, inner
     reversed), walled along the `rim` edges; face IDs `cap_face` (outer caps, then inner), then `rim_face` (each
-    wall's two triangles)."""
+    wall's two triangles). None where manifold3d rejects it (a prism that fails falls back to the general slab)."""
     n = len(inner)
     triangles = np.concatenate([caps + n, caps[:, ::-1],
                                 np.stack([rim[:, 0], rim[:, 1], rim[:, 1] + n], 1),
                                 np.stack([rim[:, 0], rim[:, 1] + n, rim[:, 0] + n], 1)])
-    return manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(np.vstack([inner, outer])),
-                                                 np.ascontiguousarray(triangles, dtype=np.uint64),
-                                                 face_id=np.concatenate([cap_face, rim_face, rim_face])
-                                                 .astype(np.uint64)))
+    try:
+        return manifold_of(manifold3d.Mesh64(np.ascontiguousarray(np.vstack([inner, outer])),
+                                             np.ascontiguousarray(triangles, dtype=np.uint64),
+                                             face_id=np.concatenate([cap_face, rim_face, rim_face]).astype(np.uint64)))
+    except NotAManifold:
+        return None
 
 
 def _face_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -1204,13 +1207,13 @@ def unite(positions: np.ndarray, triangles: np.ndarray, label: np.ndarray, sign:
         a, b, c = (points[local[:, k]] for k in range(3))
         if np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0:
             local = local[:, ::-1]
-        manifold = manifold3d.Manifold(manifold3d.Mesh64(points,
-                                                         np.ascontiguousarray(local, dtype=np.uint64),
-                                                         face_id=faces.astype(np.uint64)))
-        if manifold.status() != manifold3d.Error.NoError:
+        try:
+            manifold = manifold_of(manifold3d.Mesh64(points, np.ascontiguousarray(local, dtype=np.uint64),
+                                                     face_id=faces.astype(np.uint64)))
+        except NotAManifold as error:
             raise PrimError("not-manifold", prim, f"a closed shell of {len(faces)} faces is not a valid manifold "
-                            f"for manifold3d ({manifold.status().name}), so overlapping shells cannot be checked or "
-                            "united; union the shells in the DCC")
+                            f"for manifold3d ({error}), so overlapping shells cannot be checked or united; union the "
+                            "shells in the DCC") from None
         built[s] = manifold
         (solids if sign[s] > 0 else hollows).append(manifold)
     result = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)

@@ -18,6 +18,22 @@ from scipy.sparse.csgraph import connected_components
 AUTHORED_STEPS = 8
 
 
+class NotAManifold(ValueError):
+    """manifold3d would not build a Manifold of a mesh (open, non-manifold, ...); the message is manifold3d's."""
+
+
+def manifold_of(mesh: manifold3d.Mesh | manifold3d.Mesh64) -> manifold3d.Manifold:
+    """manifold3d's Manifold of a mesh, or NotAManifold where manifold3d rejects it: manifold3d 4 raises its
+    ManifoldError for that, where 3 returned a Manifold whose status() named the fault."""
+    try:
+        manifold = manifold3d.Manifold(mesh)
+    except manifold3d.ManifoldError as error:
+        raise NotAManifold(str(error)) from None
+    if manifold.status() != manifold3d.Error.NoError:
+        raise NotAManifold(manifold.status().name)
+    return manifold
+
+
 @dataclass(frozen=True)
 class Solid:
     """A closed, oriented, manifold triangle mesh with optional per-corner attributes.
@@ -36,10 +52,10 @@ class Solid:
     @cached_property
     def manifold(self) -> manifold3d.Manifold:
         """The solid as a manifold3d Manifold, built on first use and then shared: extract's validity check
-        (`.status()`), the site sampling's ray casts and fracture's booleans each built their own, which on a
-        200k-triangle solid cost about as much as the booleans. Face ID = triangle index; one run whose original ID
-        is `manifold_id`, so booleans can tell the solid's triangles from the cutters'."""
-        return manifold3d.Manifold(manifold3d.Mesh64(
+        (NotAManifold where manifold3d rejects it), the site sampling's ray casts and fracture's booleans each built
+        their own, which on a 200k-triangle solid cost about as much as the booleans. Face ID = triangle index; one
+        run whose original ID is `manifold_id`, so booleans can tell the solid's triangles from the cutters'."""
+        return manifold_of(manifold3d.Mesh64(
             np.array(self.positions, dtype=np.float64), self.triangles.astype(np.uint64),
             run_index=np.array([0, self.triangles.size], dtype=np.uint64),
             run_original_id=np.array([self.manifold_id], dtype=np.uint32),

@@ -20,7 +20,7 @@ import manifold3d as m3d
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from usdfrac.solid import Solid
+from usdfrac.solid import NotAManifold, Solid, manifold_of
 
 log = logging.getLogger(__name__)
 
@@ -267,8 +267,7 @@ def _vessel(heights: list[float], radii: list[float], wall: float, *, samples: i
     right = list(zip(r.tolist(), z.tolist())) + [(float(r[-1]), up)]
     silhouette = m3d.CrossSection([[(-x, y) for x, y in reversed(right)] + right])  # mirrored: offset at the axis
     outer = silhouette - m3d.CrossSection.square((4.0, 1.0)).translate((-2.0, top))
-    # positional: manifold3d 4 names the segment count `quality`, 3 named it `circular_segments`
-    cavity = silhouette.offset(-wall, m3d.JoinType.Round, 2.0, SEGMENTS)
+    cavity = silhouette.offset(-wall, m3d.JoinType.Round, quality=SEGMENTS)
     # simplify: the offset's round joins can leave vertices ~1e-8 apart, which would make sliver triangles
     return m3d.Manifold.revolve((outer - cavity).simplify(1e-6), SEGMENTS)  # revolve keeps the x >= 0 half
 
@@ -556,9 +555,12 @@ def load_mesh(path: str | Path, *, normalised: bool = True) -> Shape:
 
     mesh = trimesh.load(str(path), force="mesh", process=True, skip_materials=True)
     mesh.merge_vertices(merge_tex=True, merge_norm=True)  # texture seams would otherwise leave the mesh open
-    manifold = m3d.Manifold(m3d.Mesh(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32)))
-    if manifold.status() != m3d.Error.NoError or manifold.is_empty():
-        raise ValueError(f"{path}: not a closed manifold mesh ({manifold.status()})")
+    try:
+        manifold = manifold_of(m3d.Mesh(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32)))
+    except NotAManifold as error:
+        raise ValueError(f"{path}: not a closed manifold mesh ({error})") from None
+    if manifold.is_empty():
+        raise ValueError(f"{path}: an empty mesh")
     solid = solid_from_manifold(manifold)
     if solid.volume < 0:
         solid = Solid(solid.positions, solid.triangles[:, ::-1].copy())
