@@ -25,8 +25,9 @@ def toy_clouds():
 ARGS = T.TrainArgs(steps=4, batch=2, warmup=2, eval_every=4, eval_clouds=2, checkpoint_every=2)
 
 
-def test_a_killed_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
-    straight = torch.load(T.train(toy_clouds(), tmp_path / "a", ARGS), weights_only=False)
+def straight_and_resumed(args, tmp_path, monkeypatch) -> tuple[dict, dict]:
+    """The checkpoints of a run made in one go (in a/) and of the same run killed at step 2 and resumed (in b/)."""
+    straight = torch.load(T.train(toy_clouds(), tmp_path / "a", args), weights_only=False)
     save = T._atomic_save
 
     def save_then_die(obj, path):
@@ -36,9 +37,13 @@ def test_a_killed_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
 
     monkeypatch.setattr(T, "_atomic_save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        T.train(toy_clouds(), tmp_path / "b", ARGS)
+        T.train(toy_clouds(), tmp_path / "b", args)
     monkeypatch.setattr(T, "_atomic_save", save)
-    resumed = torch.load(T.train(toy_clouds(), tmp_path / "b", ARGS), weights_only=False)
+    return straight, torch.load(T.train(toy_clouds(), tmp_path / "b", args), weights_only=False)
+
+
+def test_a_killed_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    straight, resumed = straight_and_resumed(ARGS, tmp_path, monkeypatch)
     assert resumed["step"] == straight["step"] == 4
     for key, value in straight["model"].items():
         assert torch.equal(value, resumed["model"][key]), key
@@ -203,21 +208,9 @@ def test_a_conditional_vae_latent_trains_resumes_and_exports_without_its_encoder
     from usdfrac_training import export
 
     cvae = T.TrainArgs(**{**ARGS.__dict__, "latent_dim": 4, "latent_kl": 0.1})
-    straight = torch.load(T.train(toy_clouds(), tmp_path / "a", cvae), weights_only=False)
+    straight, resumed = straight_and_resumed(cvae, tmp_path, monkeypatch)
     assert set(straight["encoder"]) and "latent.weight" in straight["model"]
     assert straight["model"]["latent.weight"].any()  # the head learned to read z
-    save = T._atomic_save
-
-    def save_then_die(obj, path):
-        save(obj, path)
-        if obj["step"] == 2:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(T, "_atomic_save", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        T.train(toy_clouds(), tmp_path / "b", cvae)
-    monkeypatch.setattr(T, "_atomic_save", save)
-    resumed = torch.load(T.train(toy_clouds(), tmp_path / "b", cvae), weights_only=False)
     for part in ("model", "encoder"):
         for key, value in straight[part].items():
             assert torch.equal(value, resumed[part][key]), (part, key)
