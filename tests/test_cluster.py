@@ -5,7 +5,8 @@ from manifold3d import Manifold
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from usdfrac.cluster import cluster_seeds, renumber, sample_labels, smooth_labels, split_disconnected
+from usdfrac.cluster import (cluster_seeds, connected_parts, renumber, sample_labels, smooth_labels,
+                             split_disconnected)
 from usdfrac.fracture import fracture, sample_sites
 from usdfrac.solid import Solid
 
@@ -286,3 +287,14 @@ def test_hybrid_takes_even_seeds_from_the_network_and_odd_ones_from_the_mode_ato
         assert hybrid[seed].groups == 4 and groups_connected(hybrid[seed].labels, bar.contacts)
     alone = cluster_groupings(bar, 4, method="hybrid", seeds=[3])  # a seed's variant does not depend on the others
     assert np.array_equal(alone[3].labels, hybrid[3].labels)
+
+
+def test_connected_parts_number_the_components_as_scipy_does():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n = int(rng.integers(1, 60))
+        a, b = rng.integers(0, n, (2, int(rng.integers(0, 3 * n))))
+        _, expected = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+        assert np.array_equal(connected_parts(n, a, b), expected)
+    path = np.arange(199)  # a long path, numbered backwards: the hooks must still reach its far end
+    assert not connected_parts(200, 199 - path, 198 - path).any()

@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .features import smallest_eigenvectors
@@ -41,12 +40,28 @@ log = logging.getLogger(__name__)
 
 def split_disconnected(labels: np.ndarray, contacts: Contacts) -> np.ndarray:
     """(n,) int labels -> labels where every group is connected through contacts, renumbered."""
-    n = len(labels)
     a, b = contacts.pairs.T if len(contacts.pairs) else (np.zeros(0, int), np.zeros(0, int))
     same = labels[a] == labels[b]
-    graph = coo_matrix((np.ones(same.sum()), (a[same], b[same])), shape=(n, n))
-    _, component = connected_components(graph, directed=False)
-    return renumber(component)
+    return connected_parts(len(labels), a[same], b[same])
+
+
+def connected_parts(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n,) the connected component of each of n nodes joined by the edges (a, b), numbered in order of their lowest
+    node, as scipy's connected_components numbers them. Hooks and pointer jumping in numpy: building a scipy sparse
+    matrix per call cost more than the search, and the contract calls this hundreds of times per seed."""
+    root = np.arange(n)
+    while True:
+        ra, rb = root[a], root[b]  # every entry of `root` is a root here
+        low, high = np.minimum(ra, rb), np.maximum(ra, rb)
+        apart = low != high
+        if not apart.any():
+            return renumber(root)
+        np.minimum.at(root, high[apart], low[apart])  # hang each root under the lowest root it touches
+        while True:  # then point every node at its root
+            above = root[root]
+            if np.array_equal(above, root):
+                break
+            root = above
 
 
 def renumber(labels: np.ndarray) -> np.ndarray:
@@ -525,8 +540,7 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
     candidates.sort(key=lambda c: c[:2])
     for _, _, side in candidates:
         same = side[i] & side[j]
-        _, part = connected_components(sp.coo_matrix((np.ones(same.sum()), (i[same], j[same])), shape=(n, n)),
-                                       directed=False)
+        part = connected_parts(n, i[same], j[same])
         part_volume = np.bincount(part[side], weights=volume[side])
         largest = int(np.argmax(part_volume))
         if part_volume[largest] >= min_volume:
