@@ -287,7 +287,7 @@ def _check_volume_and_overlaps(solid: Solid, census: EdgeCensus, prim: str, name
         raise PrimError("inside-out", prim, f"{names} face inward (volume {volume:.4g}): check the "
                         "orientation attribute (rightHanded/leftHanded) or reverse the normals")
     try:
-        solid.manifold
+        solid.manifold  # built here once and kept for the site sampling and the booleans
     except NotAManifold as error:
         raise PrimError("not-manifold", prim, f"manifold3d rejects {names}: {error}") from None
     # Overlapping shells (kit-bashed props) are the common self-intersection: their exact union

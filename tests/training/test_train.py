@@ -216,7 +216,8 @@ def test_a_conditional_vae_latent_trains_resumes_and_exports_without_its_encoder
             assert torch.equal(value, resumed[part][key]), (part, key)
 
     export.export_run(tmp_path / "a" / "last.pt", out_dir=tmp_path / "model")
-    assert not any(key.startswith("piece.") for key in M.load_model(tmp_path / "model" / "model.pt").state_dict())
+    exported = M.load_model(tmp_path / "model" / "model.pt").state_dict()
+    assert set(exported) == set(straight["model"])  # the model's weights and nothing of the encoder
     with pytest.raises(T.click.UsageError, match="--latent-dim"):
         T.train(toy_clouds(), tmp_path / "c", T.TrainArgs(**{**ARGS.__dict__, "latent_kl": 0.1}))
 
@@ -245,8 +246,10 @@ def test_the_labelling_encoder_ignores_how_groups_are_numbered_and_the_kl_weight
 
     cvae = T.TrainArgs(**{**ARGS.__dict__, "latent_dim": 4, "latent_kl": 1.0, "steps": 10})
     at = {step: T.loss_of(model, features, ks, levels, labels, cvae, np.random.default_rng(1), encoder=encoder,
-                          step=step) for step in (0, 3, 100)}
-    # the latent layer is zero, so z has no effect: the loss differs only by the KL at its rising weight
+                          step=step) for step in (0, 1, 3, 100)}
+    # the latent layer is zero, so z has no effect: the loss differs only by the KL at its rising weight, which
+    # reaches its full value after KL_RAMP of the 10 steps
     kl = kl_to_prior(mu, log_var).mean()
+    torch.testing.assert_close(at[1] - at[0], kl / 3, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(at[3] - at[0], kl, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(at[100] - at[0], kl, rtol=1e-4, atol=1e-5)

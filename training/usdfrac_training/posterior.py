@@ -32,9 +32,9 @@ class LabellingEncoder(nn.Module):
                 n_clouds: int) -> tuple[torch.Tensor, torch.Tensor]:
         """x (n, width) backbone features of the packed pieces; labels (n,) their ground-truth group in their cloud;
         batch (n,) their cloud. Returns mean and log variance, (B, latent_dim) each."""
-        keys = batch * (int(labels.max()) + 1) + labels  # one key per (cloud, group)
-        groups, group_of = torch.unique(keys, return_inverse=True)
-        cloud_of_group = groups // (int(labels.max()) + 1)
+        stride = int(labels.max()) + 1
+        groups, group_of = torch.unique(batch * stride + labels, return_inverse=True)  # one per (cloud, group)
+        cloud_of_group = groups // stride
         pieces = torch.bincount(group_of, minlength=len(groups)).to(x.dtype)  # (G,)
         h = self.piece(x)
         mean = h.new_zeros(len(groups), h.shape[1]).index_add_(0, group_of, h) / pieces[:, None]
