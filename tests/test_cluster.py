@@ -275,14 +275,14 @@ def test_random_merges_follow_contact_area():
     assert np.mean([d[2] == d[3] for d in draws]) > 0.8
 
 
-def test_hybrid_takes_even_seeds_from_the_network_and_odd_ones_from_the_mode_atoms(bar):
+def test_hybrid_takes_even_seeds_from_the_network_and_odd_ones_from_the_impacts(bar):
     seeds = [0, 1, 2, 3, 5]
     hybrid = cluster_groupings(bar, 4, method="hybrid", seeds=seeds)
     neural = cluster_groupings(bar, 4, method="neural", seeds=[0, 2])
-    modes = cluster_groupings(bar, 4, method="modes", seeds=[1, 3, 5])
+    impacts = cluster_groupings(bar, 4, method="impacts", seeds=[1, 3, 5])
     assert list(hybrid) == seeds
     for seed in seeds:
-        expected = (neural if seed % 2 == 0 else modes)[seed]
+        expected = (neural if seed % 2 == 0 else impacts)[seed]
         assert np.array_equal(hybrid[seed].labels, expected.labels)
         assert hybrid[seed].groups == 4 and groups_connected(hybrid[seed].labels, bar.contacts)
     alone = cluster_groupings(bar, 4, method="hybrid", seeds=[3])  # a seed's variant does not depend on the others
@@ -298,3 +298,31 @@ def test_connected_parts_number_the_components_as_scipy_does():
         assert np.array_equal(connected_parts(n, a, b), expected)
     path = np.arange(199)  # a long path, numbered backwards: the hooks must still reach its far end
     assert not connected_parts(200, 199 - path, 198 - path).any()
+
+
+def test_impacts_are_deterministic_per_seed_and_vary_across_seeds(bar):
+    first = cluster_groupings(bar, 3, method="impacts", seeds=[0, 1, 2, 3])
+    again = cluster_groupings(bar, 3, method="impacts", seeds=[2, 0])
+    assert np.array_equal(first[2].labels, again[2].labels) and np.array_equal(first[0].labels, again[0].labels)
+    assert len({g.labels.tobytes() for g in first.values()}) > 1
+
+
+def dumbbell_cut_on_bar(method):
+    # A 1 x 1 x 1 block and a 2 x 1.5 x 1.5 one joined by a 0.3 x 0.3 bar, 1 long: the physics' cheapest crack
+    # crosses the bar; K coarse Voronoi sites mostly cut a block.
+    shape = Manifold.cube([1, 1, 1]) + Manifold.cube([1, 0.3, 0.3]).translate([1, 0.35, 0.35]) + \
+        Manifold.cube([2, 1.5, 1.5]).translate([2, -0.25, -0.25])
+    solid = Solid(*manifold_arrays(shape))
+    fr = fracture(solid, sample_sites(solid, 48, seed=0))
+    cuts = []
+    for grouping in cluster_groupings(fr, 2, method=method, seeds=range(10)).values():
+        assert grouping.groups == 2
+        cut = grouping.labels[fr.contacts.pairs[:, 0]] != grouping.labels[fr.contacts.pairs[:, 1]]
+        x = fr.contacts.centroid[cut, 0]
+        cuts.append(bool(((x > 1) & (x < 2)).all()))
+    return cuts
+
+
+def test_impacts_break_a_dumbbell_at_its_neck():
+    assert all(dumbbell_cut_on_bar("impacts"))
+    assert sum(dumbbell_cut_on_bar("voronoi")) <= 5  # the check can tell

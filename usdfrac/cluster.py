@@ -2,11 +2,14 @@
 
 Methods give raw labels per seed:
 - `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i] (see below).
+- `impacts`: the ground truth's physics run on the pieces themselves (usdfrac.modes.PieceGraphImpacts, not
+             learned): random impacts diffused through the piece graph, projected on its fracture modes and cut
+             where the field jumps; a seed's is the first of its impacts giving exactly K fragments.
 - `modes`:   fracture modes on the piece contact graph (usdfrac.modes, not learned): the atoms of the shortest
              prefix of modes giving at least 2K of them, merged at random, an adjacent pair drawn by contact area.
 - `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
-- `hybrid`:  even seeds are `neural`'s, odd seeds `modes`' (see `hybrid_groupings`).
+- `hybrid`:  even seeds are `neural`'s, odd seeds `impacts`' (see `hybrid_groupings`).
 The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
 
 Every method's labels then go through `hold_group_count`, the group-count contract: groups are split into connected
@@ -263,6 +266,49 @@ def modes_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
     atoms = graph.prefix_atoms(2 * group_count)
     return {seed: random_merges(atoms, fracture.contacts, group_count, rng=np.random.default_rng(seed))
             for seed in seeds}
+
+
+# How many impacts each `impacts` seed draws: the first whose fracture has exactly K fragments is the seed's.
+IMPACTS_PER_SEED = 256
+
+
+def impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
+                  graph: PieceGraphModes | None = None) -> dict[int, np.ndarray]:
+    """Per seed, the first of its impacts (usdfrac.modes.PieceGraphImpacts) whose fracture has exactly K connected
+    fragments; failing that, the one nearest above K (the contract merges it down), else nearest below. Each seed
+    draws from its own stream, so its labels do not depend on the other seeds."""
+    simulation = piece_graph_impacts(fracture, graph)
+    return {seed: _impact_labels(simulation, fracture.contacts, group_count, seed) for seed in seeds}
+
+
+def _impact_labels(simulation, contacts: Contacts, group_count: int, seed: int) -> np.ndarray:
+    fields, sigma = simulation.fields(np.random.default_rng(seed), IMPACTS_PER_SEED)
+    best: tuple[tuple[int, int], np.ndarray] | None = None
+    for i in range(IMPACTS_PER_SEED):
+        fragments = simulation.fracture(fields[:, i], sigma[i])
+        if fragments is None:
+            continue
+        labels = split_disconnected(fragments, contacts)
+        count = int(labels.max()) + 1
+        if count == group_count:
+            return labels
+        rank = (0, count) if count > group_count else (1, -count)
+        if best is None or rank < best[0]:
+            best = (rank, labels)
+    return best[1] if best is not None else np.zeros(len(simulation.volume), dtype=np.int64)
+
+
+def piece_graph_impacts(fracture: Fracture, graph: PieceGraphModes | None = None):
+    """The impact simulation on a fracture's pieces (usdfrac.modes.PieceGraphImpacts), on `graph`'s modes."""
+    from .modes import PieceGraphImpacts
+
+    graph = piece_graph_modes(fracture) if graph is None else graph
+    surface, owner = [], []
+    for i, piece in enumerate(fracture.pieces):
+        outside = piece.triangles[~np.asarray(piece.interior, dtype=bool)]
+        surface.append(piece.positions[outside])
+        owner.append(np.full(len(outside), i))
+    return PieceGraphImpacts(graph, np.concatenate(surface).reshape(-1, 3, 3), np.concatenate(owner))
 
 
 def piece_graph_modes(fracture: Fracture) -> PieceGraphModes:
@@ -561,6 +607,7 @@ METHODS: dict[str, Callable[..., dict[int, np.ndarray]]] = {
     "voronoi": _each_seed(voronoi_labels),
     "kmeans": _each_seed(kmeans_labels),
     "modes": modes_seeds,
+    "impacts": impacts_seeds,
 }
 MIN_FRAGMENT_SIZE = 0.005  # the fallback of usdfrac:minFragmentSize: a fraction of the object's volume
 
@@ -570,7 +617,7 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
                       mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
     """Every seed's groups under the group-count contract (`hold_group_count`); the neural model (`model`, default
     the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
-    modes across calls for `modes`."""
+    modes across calls for `modes`, `impacts` and `hybrid`."""
     _, volumes = _piece_arrays(fracture)
     if method == "hybrid":
         return hybrid_groupings(fracture, group_count, seeds, min_fragment_size=min_fragment_size, threads=threads,
@@ -578,8 +625,8 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
     if method == "neural":
         probabilities = neural_probabilities(fracture, group_count, seeds, threads=threads, model=model)
         return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
-    if method == "modes":
-        raw = modes_seeds(fracture, group_count, seeds, graph=mode_graph)
+    if method in ("modes", "impacts"):
+        raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
     elif method in METHODS:
         raw = METHODS[method](fracture, group_count, seeds)
     else:
@@ -589,20 +636,20 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
             for seed, labels in raw.items()}
 
 
-# `hybrid` draws half its seeds from the network and half from the mode atoms. The network's samples are the more
-# plausible, the mode atoms' the more varied, and they find different fractures of the physics: on the validation
-# shapes the two together covered more of the ground truth than either alone (training/EVAL.md). The seed's parity
-# decides, so a seed's variant does not depend on which other seeds are asked for.
+# `hybrid` draws half its seeds from the network and half from the impacts on the piece graph. They find different
+# fractures of the physics: on the validation shapes the two together covered more of the ground truth than either
+# alone, and more than the network with the mode atoms, the default until 0.4 (training/EVAL.md, "Impacts on the
+# pieces"). The seed's parity decides, so a seed's variant does not depend on which other seeds are asked for.
 def hybrid_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], *, min_fragment_size: float,
                      threads: int = 1, model=None, mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
-    """`hybrid`'s groups per seed: `neural`'s for even seeds, `modes`' for odd ones."""
-    network, atoms = [s for s in seeds if s % 2 == 0], [s for s in seeds if s % 2 == 1]
+    """`hybrid`'s groups per seed: `neural`'s for even seeds, `impacts`' for odd ones."""
+    network, physics = [s for s in seeds if s % 2 == 0], [s for s in seeds if s % 2 == 1]
     made: dict[int, Grouping] = {}
     if network:
         made.update(cluster_groupings(fracture, group_count, method="neural", seeds=network,
                                       min_fragment_size=min_fragment_size, threads=threads, model=model))
-    if atoms:
-        made.update(cluster_groupings(fracture, group_count, method="modes", seeds=atoms,
+    if physics:
+        made.update(cluster_groupings(fracture, group_count, method="impacts", seeds=physics,
                                       min_fragment_size=min_fragment_size, mode_graph=mode_graph))
     return {seed: made[seed] for seed in seeds}
 

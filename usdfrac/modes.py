@@ -31,7 +31,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import eigsh
+from scipy.sparse.linalg import eigsh, splu
+from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
@@ -166,22 +167,151 @@ class PieceGraphModes:
     _modes: Iterator | None = field(default=None, repr=False)
     _values: list = field(default_factory=list, repr=False)
 
-    def prefix_atoms(self, k: int) -> np.ndarray:
-        """(n,) atoms of the shortest prefix of modes giving at least `k` of them (all modes when none does)."""
-        n = len(self.volume)
-        if n < 3:  # too few cells for a starting guess: every piece is an atom
-            return np.arange(n)
+    def leading(self, count: int) -> np.ndarray:
+        """(<= count, n) the first `count` modes, the constant first (fewer when the starting guesses run out)."""
+        if len(self.volume) < 3:  # too few cells for a starting guess
+            return np.ones((1, len(self.volume)))
         if self._modes is None:
             self._modes = iter_modes(self.volume, self.pairs, self.area, self.centroid, count=self.count,
                                      iterations=self.iterations)
+        while len(self._values) < count:
+            mode = next(self._modes, None)
+            if mode is None:
+                break
+            self._values.append(mode[0])
+        return np.array(self._values[:count])
+
+    def prefix_atoms(self, k: int) -> np.ndarray:
+        """(n,) atoms of the shortest prefix of modes giving at least `k` of them (all modes when none does)."""
+        n = len(self.volume)
+        if n < 3:  # every piece is an atom
+            return np.arange(n)
         j = 1
         while True:
-            while len(self._values) < j:
-                mode = next(self._modes, None)
-                if mode is None:
-                    return segment(np.array(self._values), self.pairs)
-                self._values.append(mode[0])
-            atoms = segment(np.array(self._values[:j]), self.pairs)
-            if atoms.max() + 1 >= k:
+            modes = self.leading(j)
+            atoms = segment(modes, self.pairs)
+            if atoms.max() + 1 >= k or len(modes) < j:
                 return atoms
             j += 1
+
+
+# ------------------------------------------------------------------------------------------------ impacts
+
+@dataclass(frozen=True)
+class ImpactKnobs:
+    """The ground truth's impact simulation (usdfrac_training.impacts.ImpactConfig's defaults, which dataset v1 and
+    every later set were made with; a training test holds the two equal). Lengths in the unit-cube frame (the
+    object's longest side is 1).
+
+    radius: (lo, hi) impact radius, uniform;  steps: diffusion step sizes h, one drawn per impact
+    sigma: (lo, hi) cut threshold on the [0, 1]-scaled field, log-uniform;  energy_power: p of the energy^-p weights
+    min_fragments, max_fragments, min_fragment_fraction: which fractures count (Breaking Bad's volume rule)"""
+
+    radius: tuple[float, float] = (0.02, 0.12)
+    steps: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3)
+    sigma: tuple[float, float] = (0.03, 0.8)
+    energy_power: float = 0.5
+    min_fragments: int = 2
+    max_fragments: int = 20
+    min_fragment_fraction: float = 1 / 50
+
+
+def mode_energy(modes: np.ndarray, pairs: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(k,) E(u) of each mode, floored at 1e-9 of the largest (the constant mode has none), for energy^-p weights."""
+    energy = np.abs(modes[:, pairs[:, 0]] - modes[:, pairs[:, 1]]) @ weight
+    return np.maximum(energy, 1e-9 * energy.max())
+
+
+def modal_projection(field_: np.ndarray, modes: np.ndarray, energy: np.ndarray, volume: np.ndarray,
+                     power: float) -> np.ndarray:
+    """(n, s) diffused impact fields -> their M-projections on the non-constant unit-RMS modes, each weighted by
+    energy^-power, as Breaking Good's runtime does: cheap cracks (thin necks) dominate."""
+    coef = (modes[1:] * volume) @ field_ / volume.sum()  # (k - 1, s)
+    return modes[1:].T @ (coef * energy[1:, None] ** -power)
+
+
+def scaled_to_unit(field_: np.ndarray) -> np.ndarray:
+    """(a, s) fields, each column scaled to [0, 1] (in place)."""
+    field_ -= field_.min(axis=0, keepdims=True)
+    field_ /= np.maximum(field_.max(axis=0, keepdims=True), 1e-300)
+    return field_
+
+
+@dataclass
+class PieceGraphImpacts:
+    """The ground truth's impact simulation (usdfrac_training.impacts.simulate) with the Voronoi pieces as its cells:
+    an impact is a point on the object's surface with a radius; its load on the surface within the radius diffuses
+    through the pieces ((M + hL) u = f), is projected on the piece graph's fracture modes and cut where the field,
+    constant per atom, jumps by more than sigma. Not learned; it needs every mode (20), where `modes` needs a prefix.
+
+    graph: the pieces' fracture modes;  surface: (t, 3, 3) the object's surface triangles;  owner: (t,) their pieces
+    All lengths are scaled to the unit-cube frame first, where the knobs hold."""
+
+    graph: PieceGraphModes
+    surface: np.ndarray
+    owner: np.ndarray
+    knobs: ImpactKnobs = ImpactKnobs()
+    mode_count: int = 20
+
+    def __post_init__(self) -> None:
+        g = self.graph
+        lo, hi = self.surface.reshape(-1, 3).min(0), self.surface.reshape(-1, 3).max(0)
+        scale = 1.0 / max(float((hi - lo).max()), 1e-300)
+        self.volume, self.area = g.volume * scale ** 3, g.area * scale ** 2
+        self.modes = g.leading(self.mode_count)
+        self.energy = mode_energy(self.modes, g.pairs, self.area)
+        self.atoms = segment(self.modes, g.pairs)
+        cross = self.atoms[g.pairs[:, 0]] != self.atoms[g.pairs[:, 1]]
+        self.atom_pairs = np.unique(np.sort(self.atoms[g.pairs[cross]], axis=1), axis=0).reshape(-1, 2)
+        n, atom_count = len(g.volume), int(self.atoms.max()) + 1
+        self.to_atoms = sp.csr_matrix((self.volume / np.bincount(self.atoms, self.volume, atom_count)[self.atoms],
+                                       (self.atoms, np.arange(n))), shape=(atom_count, n))  # volume-weighted means
+        self.triangles = (self.surface - lo) * scale
+        edge = np.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
+        self.triangle_area = np.linalg.norm(edge, axis=1) / 2
+        self._centres = cKDTree(self.triangles.mean(axis=1))
+        self.load_of = sp.csr_matrix((self.triangle_area, (self.owner, np.arange(len(self.owner)))),
+                                     shape=(n, len(self.owner)))  # triangle loads -> piece loads
+        lap = dual_laplacian(self.volume, g.pairs, self.area, (g.centroid - lo) * scale)
+        self._solvers = {h: splu((sp.diags(self.volume) + h * lap).tocsc()) for h in self.knobs.steps}
+
+    def fields(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """`count` impacts drawn from `rng`: ((atoms, count) their projected fields scaled to [0, 1], (count,) sigma)."""
+        k = self.knobs
+        face = rng.choice(len(self.triangle_area), size=count, p=self.triangle_area / self.triangle_area.sum())
+        points = np.einsum("ik,ikj->ij", rng.dirichlet(np.ones(3), size=count), self.triangles[face])
+        radius = rng.uniform(*k.radius, size=count)
+        step = np.asarray(k.steps)[rng.integers(len(k.steps), size=count)]
+        sigma = np.exp(rng.uniform(*np.log(k.sigma), size=count))
+        hits = self._centres.query_ball_point(points, radius)
+        rows = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits] + [face])  # the struck one, however large
+        cols = np.concatenate([np.full(len(h), i) for i, h in enumerate(hits)] + [np.arange(count)])
+        near = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(self.owner), count))
+        near.data[:] = 1.0  # a triangle found twice loads once
+        load = (self.load_of @ near).toarray()  # (n, count)
+        projected = np.empty((len(self.volume), count))
+        for h, solver in self._solvers.items():
+            chosen = np.flatnonzero(step == h)
+            if len(chosen):
+                projected[:, chosen] = modal_projection(solver.solve(load[:, chosen]), self.modes, self.energy,
+                                                        self.volume, k.energy_power)
+        return scaled_to_unit(self.to_atoms @ projected), sigma
+
+    def fracture(self, atom_field: np.ndarray, sigma: float) -> np.ndarray | None:
+        """(n,) the fragments of one impact's (atoms,) field cut at `sigma`, or None when the ground truth would not
+        keep it (fragment count or volume rule)."""
+        kept = self.atom_pairs[np.abs(atom_field[self.atom_pairs[:, 0]] - atom_field[self.atom_pairs[:, 1]]) <= sigma]
+        fragments = graph_components(len(atom_field), kept)[self.atoms]
+        count = int(fragments.max()) + 1
+        k = self.knobs
+        if not k.min_fragments <= count <= k.max_fragments:
+            return None
+        if np.bincount(fragments, self.volume).min() < k.min_fragment_fraction * self.volume.sum() / count:
+            return None
+        return fragments
+
+
+def graph_components(n: int, pairs: np.ndarray) -> np.ndarray:
+    """(n,) the connected component of each of n nodes joined by the (m, 2) `pairs`."""
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]

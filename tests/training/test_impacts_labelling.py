@@ -64,3 +64,14 @@ def test_piece_labellings_are_connected_distinct_and_in_range(dumbbell_mesh, dum
     for lab in labels.labels.astype(np.int64):
         assert _components_per_label(lab, cloud.pairs)
     assert labels.weight.sum() <= dumbbell_fractures.multiplicity.sum()
+
+
+def test_the_runtime_impacts_simulate_with_the_ground_truths_knobs():
+    # usdfrac's `impacts` clustering claims to run the ground truth's simulation on the pieces
+    import dataclasses
+
+    from usdfrac.modes import ImpactKnobs
+    from usdfrac_training.impacts import ImpactConfig
+
+    truth = dataclasses.asdict(ImpactConfig())
+    assert dataclasses.asdict(ImpactKnobs()) == {name: truth[name] for name in dataclasses.asdict(ImpactKnobs())}

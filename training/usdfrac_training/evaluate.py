@@ -201,19 +201,23 @@ def diversity_by_k(labellings: np.ndarray, weights: np.ndarray | None = None, *,
 SEED_BATCH = 10
 
 
-def runtime_method(name: str, *, model=None) -> Method:
+def runtime_method(name: str, *, model=None, graphs: dict | None = None) -> Method:
     """usdfrac's clustering `name` as the pipeline runs it (usdfrac.cluster.cluster_groupings). Seeds are made
-    SEED_BATCH at a time and kept for the last fracture, so the network runs once per (fracture, K) and the
-    fracture modes of `modes` are computed once per fracture, as far as the largest K needs them."""
+    SEED_BATCH at a time and kept for the last fracture, so the network runs once per (fracture, K). The fracture
+    modes of the last fracture are kept in `graphs`, which methods may share, so each fracture's are computed once,
+    as far as the methods need them."""
     last: dict = {}
+    graphs = {} if graphs is None else graphs
 
     def run(fr: Fracture, k: int, seed: int) -> np.ndarray:
         if last.get("fracture") is not fr:
             last.clear()
-            last.update(fracture=fr, graph=piece_graph_modes(fr) if name in ("modes", "hybrid") else None, labels={})
+            last.update(fracture=fr, labels={})
+        if graphs.get("fracture") is not fr:
+            graphs.update(fracture=fr, graph=piece_graph_modes(fr))
         if (k, seed) not in last["labels"]:
             made = cluster_groupings(fr, k, method=name, seeds=range(seed, seed + SEED_BATCH), model=model,
-                                     mode_graph=last["graph"])
+                                     mode_graph=graphs["graph"])
             last["labels"].update({(k, s): grouping.labels for s, grouping in made.items()})
         return last["labels"][(k, seed)]
 
@@ -243,16 +247,18 @@ def modes_graph_method() -> Method:
 def methods(*, neural: bool = False, model=None) -> dict[str, Method]:
     """The clustering methods the harness knows, by name (the oracle is handled by `evaluate`); `neural` scores
     `model` (a usdfrac.model.PointTransformerUNet) or, by default, the shipped weights."""
+    graphs: dict = {}  # the last fracture's modes, shared by the methods that use them
     table: dict[str, Method] = {
         "random": random_labels,
         "voronoi": runtime_method("voronoi"),
         "kmeans": runtime_method("kmeans"),
         "modes-graph": modes_graph_method(),
-        "modes": runtime_method("modes"),
+        "modes": runtime_method("modes", graphs=graphs),
+        "impacts": runtime_method("impacts", graphs=graphs),
     }
     if neural:
         table["neural"] = runtime_method("neural", model=model)
-        table["hybrid"] = runtime_method("hybrid", model=model)
+        table["hybrid"] = runtime_method("hybrid", model=model, graphs=graphs)
     return table
 
 

@@ -20,10 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
-from usdfrac.modes import dual_laplacian, segment
+from usdfrac.modes import dual_laplacian, graph_components, modal_projection, mode_energy, scaled_to_unit, segment
 from .tetmesh import TetMesh
 
 log = logging.getLogger(__name__)
@@ -83,17 +82,11 @@ def canonical(labels: np.ndarray) -> np.ndarray:
     return rank[inverse.ravel()]
 
 
-def _components(n: int, pairs: np.ndarray) -> np.ndarray:
-    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False)[1]
-
-
 def simulate(mesh: TetMesh, modes: np.ndarray, atoms: np.ndarray, *, seed: int,
              config: ImpactConfig = ImpactConfig(), mode_threshold: float = 0.1) -> Fractures:
     """Distinct fractures of `mesh`: the segmentations of the (k, n) `modes`, then impacts on the (n,) `atoms`."""
     rng = np.random.default_rng(seed)
-    energy = np.abs(modes[:, mesh.pairs[:, 0]] - modes[:, mesh.pairs[:, 1]]) @ mesh.face_area
-    energy = np.maximum(energy, 1e-9 * energy.max())
+    energy = mode_energy(modes, mesh.pairs, mesh.face_area)
     n, volume = len(mesh.tets), mesh.volume
     total = volume.sum()
     seen: dict[bytes, int] = {}
@@ -151,16 +144,14 @@ def simulate(mesh: TetMesh, modes: np.ndarray, atoms: np.ndarray, *, seed: int,
             (np.ones(len(b)), (np.arange(len(b)), mesh.boundary_tet)), shape=(len(b), n))  # (s, n)
         u = splu((sp.diags(volume) + h * lap).tocsc()).solve(np.asarray(load.todense()).T)  # (n, s)
         if config.energy_power is not None:
-            coef = (modes[1:] * volume) @ u / volume.sum()  # (k - 1, s): M-projection on the unit-RMS modes
-            u = modes[1:].T @ (coef * energy[1:, None] ** -config.energy_power)
+            u = modal_projection(u, modes, energy, volume, config.energy_power)
         field[:, sel] = (to_atoms @ u) / atom_volume[:, None]
-    field -= field.min(axis=0, keepdims=True)
-    field /= np.maximum(field.max(axis=0, keepdims=True), 1e-300)
+    scaled_to_unit(field)
 
     jumps = np.abs(field[atom_pairs[:, 0]] - field[atom_pairs[:, 1]])  # (q, count)
     for i in range(count):
         kept = atom_pairs[jumps[:, i] <= sigma[i]]
-        fragments = _components(atom_count, kept)
+        fragments = graph_components(atom_count, kept)
         accept(fragments[atoms], -1, np.r_[points[i], radius[i], step[i], sigma[i]])
     log.debug("%d distinct fractures from %d modes and %d impacts", len(labels), len(modes) - 1, count)
     return Fractures(np.array(labels, np.int16).reshape(-1, n), np.array(source, np.int16),

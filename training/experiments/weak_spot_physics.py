@@ -1,13 +1,14 @@
-"""Does the ground-truth physics take a sample mug's handle off whole? (training/EVAL.md, "Weak spots on the sample
-props".) Counts the K = 2..5 labellings of a `gen-data --mesh` folder that pass samples/weak_spots.py's
-handle_off_the_cup, as distinct labellings and by impacts (the labellings' weights): on the folder's own
-tessellations (re-cut from each example's cells and site seed, mapped back to the mesh's centimetres), then at
-K = 3 on the weak-spot check's tessellations (64 cells, site seeds 0, 1, 2) labelled by the same fractures.
+"""Does the ground-truth physics break a sample prop where samples/weak_spots.py checks it? (training/EVAL.md, "Weak
+spots on the sample props".) Counts the K = 2..5 labellings of a `gen-data --mesh` folder that pass the prop's check
+(weak_spots.CHECKS: hourglass, table, bottle, mug), as distinct labellings and by impacts (the labellings' weights):
+on the folder's own tessellations (re-cut from each example's cells and site seed, mapped back to the mesh's
+centimetres), then at the check's K on its own tessellations (64 cells, site seeds 0, 1, 2) labelled by the same
+fractures: what a sampler of the physics' own distribution would score.
 
-    python training/experiments/mug_physics.py obj sturdy_mug /tmp/sturdy_mug.obj
+    python training/experiments/weak_spot_physics.py obj mug /tmp/sturdy_mug.obj
     usdfrac-train gen-data --out /tmp/mugphys --mesh /tmp/sturdy_mug.obj --tessellations 3
-    python training/experiments/mug_physics.py count /tmp/mugphys sturdy_mug
-    python training/experiments/mug_physics.py count OLD_FOLDER mug --shape mesh_sample_mug   # the scene's mug
+    python training/experiments/weak_spot_physics.py count /tmp/mugphys mug
+    python training/experiments/weak_spot_physics.py count OLD_FOLDER mug --build mug --shape mesh_sample_mug
 """
 from __future__ import annotations
 
@@ -28,19 +29,19 @@ from usdfrac_training.labelling import distinct_labellings  # noqa: E402
 from usdfrac_training.shapes import load_mesh, normalise  # noqa: E402
 
 
-def write_obj(build: str, path: Path) -> None:
-    """The builder's mesh as a plain OBJ, in centimetres."""
-    mesh = getattr(build_samples, build)().to_mesh()
+def write_obj(prop: str, path: Path) -> None:
+    """The prop's mesh (as the check builds it) as a plain OBJ, in centimetres."""
+    mesh = weak_spots.CHECKS[prop][0]().to_mesh()
     lines = [f"v {x} {y} {z}" for x, y, z in np.asarray(mesh.vert_properties, np.float64)[:, :3].tolist()]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(mesh.tri_verts).tolist()]
     path.write_text("\n".join(lines) + "\n")
 
 
-def tally(fr, labellings, rows: dict) -> None:
+def tally(fr, labellings, rows: dict, check) -> None:
     """Adds each labelling with K in `rows` to rows[K] = [distinct, passing, impacts, passing impacts]."""
     for labels, weight, k in zip(labellings.labels, labellings.weight, labellings.group_counts):
         if k in rows:
-            ok = weak_spots.handle_off_the_cup(fr, labels.astype(np.int64))
+            ok = check(fr, labels.astype(np.int64))
             rows[k] += [1, ok, weight, ok * weight]
 
 
@@ -51,7 +52,9 @@ def report(title: str, rows: dict) -> None:
               f"by impacts {ok_w} / {w} ({ok_w / max(w, 1):.0%})")
 
 
-def count(folder: Path, build: str, shape_id: str | None) -> None:
+def count(folder: Path, prop: str, shape_id: str | None, build: str | None) -> None:
+    builder, group_count, check = weak_spots.CHECKS[prop]
+    builder = getattr(build_samples, build) if build else builder
     examples = list(iter_dataset(folder))
     shape_ids = sorted({ex.shape_id for ex in examples})
     if shape_id is None and len(shape_ids) > 1:
@@ -67,33 +70,34 @@ def count(folder: Path, build: str, shape_id: str | None) -> None:
         assert np.allclose([p.centroid for p in fr.pieces], ex.cloud.centroid), "not the example's tessellation"
         tally(SimpleNamespace(pieces=[SimpleNamespace(positions=p.positions / scale + offset, volume=p.volume)
                                       for p in fr.pieces]),
-              ex.labels, rows)
+              ex.labels, rows, check)
     report(f"{folder}, {shape_id}: the dataset's {len(examples)} tessellations", rows)
     physics = load_physics(folder / "shapes" / f"{shape_id}.npz")
-    rows = {3: np.zeros(4, np.int64)}
+    rows = {group_count: np.zeros(4, np.int64)}
     for site_seed in (0, 1, 2):
-        fr = weak_spots.cut_fracture(getattr(build_samples, build), site_seed)
+        fr = weak_spots.cut_fracture(builder, site_seed)
         tets = physics.mesh.locate((np.array([p.centroid for p in fr.pieces]) - offset) * scale)
         tally(fr, distinct_labellings(physics.fractures.labels[:, tets], np.asarray(fr.contacts.pairs, np.int64),
-                                      weights=physics.fractures.multiplicity), rows)
-    report(f"{build}: the weak-spot check's tessellations (64 cells, site seeds 0, 1, 2)", rows)
+                                      weights=physics.fractures.multiplicity), rows, check)
+    report(f"{prop}: the weak-spot check's tessellations (64 cells, site seeds 0, 1, 2)", rows)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    obj = sub.add_parser("obj", help="write a samples/build_samples.py builder's mesh to OBJ")
-    obj.add_argument("build")
+    obj = sub.add_parser("obj", help="write a checked prop's mesh to OBJ")
+    obj.add_argument("prop", choices=weak_spots.CHECKS)
     obj.add_argument("path", type=Path)
-    counting = sub.add_parser("count", help="count the labellings that free the handle")
+    counting = sub.add_parser("count", help="count the labellings that pass the prop's check")
     counting.add_argument("folder", type=Path)
-    counting.add_argument("build", help="the builder the shape's mesh came from (for the check's tessellations)")
+    counting.add_argument("prop", choices=weak_spots.CHECKS, help="the check, and the prop whose tessellations it cuts")
+    counting.add_argument("--build", help="another samples/build_samples.py builder for the check's tessellations")
     counting.add_argument("--shape", help="the shape id, when the folder holds several")
     args = parser.parse_args()
     if args.command == "obj":
-        write_obj(args.build, args.path)
+        write_obj(args.prop, args.path)
     else:
-        count(args.folder, args.build, args.shape)
+        count(args.folder, args.prop, args.shape, args.build)
 
 
 if __name__ == "__main__":
