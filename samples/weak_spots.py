@@ -25,7 +25,8 @@ more): counted as handle, it put the cup in the handle's group in every seed of 
 Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
 result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
 
-    python samples/weak_spots.py [--methods neural,modes,kmeans,voronoi] [--site-seeds 3] [--model model.pt]
+    python samples/weak_spots.py [--methods hybrid,neural,impacts,modes,kmeans,voronoi] [--site-seeds 3]
+        [--model model.pt] [--cells 64]
 """
 from __future__ import annotations
 
@@ -101,21 +102,23 @@ CHECKS = {"hourglass": (hourglass, 2, cut_at_neck), "table": (table, 5, legs_off
           "bottle": (bottle, 2, cut_at_bottle_neck), "mug": (sturdy_mug, 3, handle_off_the_cup)}
 
 
-def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10), model=None) -> float:
+def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range(10), model=None,
+              cells: int = CELLS) -> float:
     """Share of `seeds` whose grouping of the prop passes its check; `model` replaces the shipped weights for
     `neural`."""
     build, k, check = CHECKS[prop]
-    fr = cut_fracture(build, site_seed)
+    fr = cut_fracture(build, site_seed, cells)
     labels = cluster_seeds(fr, k, method=method, seeds=list(seeds), model=model)
     return float(np.mean([check(fr, labels[s]) for s in seeds]))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--methods", default="neural,modes,kmeans,voronoi")
+    parser.add_argument("--methods", default="hybrid,neural,impacts,modes,kmeans,voronoi")
     parser.add_argument("--props", default=",".join(CHECKS), help="Comma-separated props to check.")
     parser.add_argument("--site-seeds", type=int, default=3, help="Tessellations per prop (the first is SITE_SEED).")
     parser.add_argument("--model", type=Path, help="model.pt (with its model.json) to score instead of the shipped one")
+    parser.add_argument("--cells", type=int, default=CELLS, help="Voronoi cells per prop (the sample scene's: 64).")
     args = parser.parse_args()
     model = None
     if args.model:
@@ -128,7 +131,7 @@ def main() -> None:
     for prop in args.props.split(","):
         k = CHECKS[prop][1]
         for method in args.methods.split(","):
-            rates = [pass_rate(prop, method, site_seed=s, model=model) for s in site_seeds]
+            rates = [pass_rate(prop, method, site_seed=s, model=model, cells=args.cells) for s in site_seeds]
             print(f"| {prop} | {k} | {method} | {rates[0]:.1f} | {np.mean(rates):.2f} |", flush=True)
 
 

@@ -203,16 +203,18 @@ def two_props(tmp_path, cube_arrays):
 
 
 def test_large_requests_are_refused_before_any_work(two_props):
-    report = usdfrac.process(two_props, memory_limit=512 * 2**20)  # the default clustering loads the network
+    report = usdfrac.process(two_props, memory_limit=300 * 2**20)
     assert report.exit_code == EXIT_PRIM_FAILED
     results = {r.prim: r for r in report.prims}
     assert results["/World/Small"].status == "done"
     huge = results["/World/Huge"]
     assert huge.status == "failed" and huge.timings == {}  # refused before extraction
-    (issue,) = huge.issues
+    slow, issue = sorted(huge.issues, key=lambda i: i.code)
+    # the default clustering's LPs would take minutes on 4,096 pieces: said up front, with the fast way out
+    assert slow.code == "slow-clustering" and "about 13 min" in slow.message and "neural" in slow.message
     assert issue.code == "too-large" and "GiB" in issue.message and "usdfrac:cellCount = 4096" in issue.message
-    assert "more than the memory limit (0.5 GiB)" in issue.message
-    result = CliRunner().invoke(main, ["process", str(two_props), "--dry-run", "--max-memory", "0.5"])
+    assert "more than the memory limit (0.3 GiB)" in issue.message
+    result = CliRunner().invoke(main, ["process", str(two_props), "--dry-run", "--max-memory", "0.3"])
     assert result.exit_code == EXIT_PRIM_FAILED and "[too-large]" in result.output
     assert usdfrac.process(two_props, dry_run=True).exit_code == EXIT_OK  # 3/4 of this machine's memory
 

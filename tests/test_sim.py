@@ -28,7 +28,7 @@ BALL_MAX_RADIUS = 0.06  # m
 @pytest.fixture(scope="module")
 def fractured(tmp_path_factory):
     """The sample props as `make demo` builds them, fractured with seeds 0 and 1 and a PhysicsScene, grouped by
-    the default clustering (`hybrid`: seed_0 by `neural`, seed_1 by `modes`)."""
+    the default clustering (`impacts`)."""
     import usdfrac
     from build_samples import build_scene
 

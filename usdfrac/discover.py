@@ -418,6 +418,24 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
                           strength, min_fragment_size)
 
 
+# Seconds per prim at 1,000 cells on one core for the clusterings that solve fracture-mode LPs on the piece graph
+# (benchmarks/impacts.py: 20 modes for impacts and hybrid, a prefix for modes), and the cell count above which a
+# run says how long they will take. The LPs grow with about the square of the cell count.
+LP_SECONDS_AT_1000_CELLS = {"impacts": 45.0, "hybrid": 45.0, "modes": 13.0}
+SLOW_CELLS = 1024
+
+
+def slow_clustering(params: FractureParams) -> str:
+    """Why this prim's clustering will take minutes ("" when it will not)."""
+    seconds = LP_SECONDS_AT_1000_CELLS.get(params.clustering)
+    if seconds is None or params.cell_count <= SLOW_CELLS:
+        return ""
+    minutes = seconds * (params.cell_count / 1000) ** 2 / 60
+    return (f"usdfrac:clustering = {params.clustering} solves fracture-mode linear programs on its "
+            f"{params.cell_count} pieces: about {minutes:.0f} min on one core ({seconds:.0f} s at 1,000 cells, "
+            "growing with the square of the cell count); usdfrac:clustering = neural groups them in about a second")
+
+
 def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
     """All rendered meshes under `prim` (itself excluded), in `prim`'s local frame."""
     cache = UsdGeom.XformCache(time)
@@ -516,6 +534,9 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         except PrimError as error:
             issues.append(error.issue)
             continue
+        slow = slow_clustering(params)
+        if slow:
+            issues.append(Issue(WARNING, "slow-clustering", path, slow))
         prim_time = _mesh_time(prim, time)
         if prim_time != time:
             issues.append(Issue(WARNING, "animated-points", path, "its mesh points are time-sampled with no default "

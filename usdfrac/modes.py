@@ -276,7 +276,8 @@ class PieceGraphImpacts:
         self._solvers = {h: splu((sp.diags(self.volume) + h * lap).tocsc()) for h in self.knobs.steps}
 
     def fields(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
-        """`count` impacts drawn from `rng`: ((atoms, count) their projected fields scaled to [0, 1], (count,) sigma)."""
+        """`count` impacts drawn from `rng`: (atoms, count) their projected fields, each scaled to [0, 1], and
+        (count,) their cut thresholds sigma."""
         k = self.knobs
         face = rng.choice(len(self.triangle_area), size=count, p=self.triangle_area / self.triangle_area.sum())
         points = np.einsum("ik,ikj->ij", rng.dirichlet(np.ones(3), size=count), self.triangles[face])

@@ -2,8 +2,8 @@
 spots on the sample props".) Counts the K = 2..5 labellings of a `gen-data --mesh` folder that pass the prop's check
 (weak_spots.CHECKS: hourglass, table, bottle, mug), as distinct labellings and by impacts (the labellings' weights):
 on the folder's own tessellations (re-cut from each example's cells and site seed, mapped back to the mesh's
-centimetres), then at the check's K on its own tessellations (64 cells, site seeds 0, 1, 2) labelled by the same
-fractures: what a sampler of the physics' own distribution would score.
+centimetres), then at the check's K on its own tessellations (64 cells or --cells, site seeds 0, 1, 2) labelled by
+the same fractures: what a sampler of the physics' own distribution would score.
 
     python training/experiments/weak_spot_physics.py obj mug /tmp/sturdy_mug.obj
     usdfrac-train gen-data --out /tmp/mugphys --mesh /tmp/sturdy_mug.obj --tessellations 3
@@ -52,7 +52,7 @@ def report(title: str, rows: dict) -> None:
               f"by impacts {ok_w} / {w} ({ok_w / max(w, 1):.0%})")
 
 
-def count(folder: Path, prop: str, shape_id: str | None, build: str | None) -> None:
+def count(folder: Path, prop: str, shape_id: str | None, build: str | None, cells: int) -> None:
     builder, group_count, check = weak_spots.CHECKS[prop]
     builder = getattr(build_samples, build) if build else builder
     examples = list(iter_dataset(folder))
@@ -75,11 +75,11 @@ def count(folder: Path, prop: str, shape_id: str | None, build: str | None) -> N
     physics = load_physics(folder / "shapes" / f"{shape_id}.npz")
     rows = {group_count: np.zeros(4, np.int64)}
     for site_seed in (0, 1, 2):
-        fr = weak_spots.cut_fracture(builder, site_seed)
+        fr = weak_spots.cut_fracture(builder, site_seed, cells)
         tets = physics.mesh.locate((np.array([p.centroid for p in fr.pieces]) - offset) * scale)
         tally(fr, distinct_labellings(physics.fractures.labels[:, tets], np.asarray(fr.contacts.pairs, np.int64),
                                       weights=physics.fractures.multiplicity), rows, check)
-    report(f"{prop}: the weak-spot check's tessellations (64 cells, site seeds 0, 1, 2)", rows)
+    report(f"{prop}: the weak-spot check's tessellations ({cells} cells, site seeds 0, 1, 2)", rows)
 
 
 def main() -> None:
@@ -92,12 +92,13 @@ def main() -> None:
     counting.add_argument("folder", type=Path)
     counting.add_argument("prop", choices=weak_spots.CHECKS, help="the check, and the prop whose tessellations it cuts")
     counting.add_argument("--build", help="another samples/build_samples.py builder for the check's tessellations")
+    counting.add_argument("--cells", type=int, default=weak_spots.CELLS, help="cells of the check's tessellations")
     counting.add_argument("--shape", help="the shape id, when the folder holds several")
     args = parser.parse_args()
     if args.command == "obj":
         write_obj(args.prop, args.path)
     else:
-        count(args.folder, args.prop, args.shape, args.build)
+        count(args.folder, args.prop, args.shape, args.build, args.cells)
 
 
 if __name__ == "__main__":
