@@ -53,15 +53,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--peak", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    import torch
-
-    torch.set_num_threads(1)
     if args.peak:
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # python + usdfrac imported
         cluster_once(creature_fracture(args.peak), "impacts")
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps({"peak_mib": peak, "above_imports_mib": peak - before}))
         return
+    import torch  # for neural and hybrid only: the peak above is measured without it
+
+    torch.set_num_threads(1)
     print(f"sample creature, K = {GROUPS}, {len(SEEDS)} seeds per prim, 1 thread; seconds per prim (wall)")
     print(f"{'N':>5} | {'pieces':>6} | " + " | ".join(f"{m:>8}" for m in METHODS) + " | impacts/modes | hybrid/neural")
     sizes = [int(s) for s in args.sizes.split(",")]

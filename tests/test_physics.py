@@ -8,8 +8,8 @@ from manifold3d import Manifold
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 import usdfrac
-from usdfrac.collection import (BOND_AREA_FLOOR, break_limits, build_collection, merge_small_groups,
-                                piece_colliders)
+from usdfrac.collection import (BOND_AREA_FLOOR, BOND_SHADOW_RATIO, break_limits, build_collection,
+                                merge_small_groups, piece_colliders, shadowed_bonds)
 from usdfrac.discover import discover
 from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
 from usdfrac.report import EXIT_OK
@@ -98,7 +98,8 @@ def _union(hulls) -> Manifold:
 
 def test_fragment_layout_colliders_and_joints(props):
     """Render meshes without collision API; guide hulls with it; one breakable fixed joint per bond above the
-    area floor, at the bond's centroid, with limits from usdfrac:strength in stage units."""
+    area floor and not shadowed by a much stronger path, at the bond's centroid, with limits from usdfrac:strength in
+    stage units."""
     output, report = props
     stage = Usd.Stage.Open(str(output))
     dropped = 0
@@ -126,8 +127,10 @@ def test_fragment_layout_colliders_and_joints(props):
             volume = sum(UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in groups) * 1000  # 1000 kg/m^3, cm
             floor = BOND_AREA_FLOOR * volume ** (2 / 3)
             joints = root.GetChild("Bonds").GetChildren()
-            assert len(joints) == (area >= floor).sum()
-            dropped += int((area < floor).sum())
+            authored = area >= floor
+            authored[np.flatnonzero(authored)[shadowed_bonds(pairs[authored], area[authored])]] = False
+            assert sorted(j.GetAttribute("usdfrac:bond").Get() for j in joints) == np.flatnonzero(authored).tolist()
+            dropped += int((~authored).sum())
             for joint_prim in joints:
                 joint = UsdPhysics.FixedJoint(joint_prim)
                 row = joint_prim.GetAttribute("usdfrac:bond").Get()
@@ -320,3 +323,13 @@ def test_small_groups_merge_into_the_neighbour_sharing_most_area():
     collection = build_collection(result, labels, seed=0, density=1000, min_fragment_size=fraction)
     assert collection.merged_groups == 1 and len(collection.groups) == len(volumes) - 1
     assert sum(g.mass.mass for g in collection.groups) == pytest.approx(8000)
+
+
+def test_a_bond_shadowed_by_a_much_stronger_path_is_dropped_and_the_groups_stay_joined():
+    # groups 0-1-2 in a triangle: 0-1 and 1-2 strong, 0-2 a sliver; 2-3 hangs on a weak bond of its own
+    pairs = np.array([[0, 1], [1, 2], [0, 2], [2, 3]])
+    area = np.array([10.0, 8.0, 8.0 / BOND_SHADOW_RATIO, 0.01])
+    assert shadowed_bonds(pairs, area).tolist() == [False, False, True, False]  # 2-3 is the only way to 3
+    area[2] = 1.01 * 8.0 / BOND_SHADOW_RATIO  # a bond not that much weaker than the path's weakest stays
+    assert not shadowed_bonds(pairs, area).any()
+    assert not shadowed_bonds(np.zeros((0, 2), int), np.zeros(0)).any()

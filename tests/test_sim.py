@@ -59,8 +59,22 @@ def assert_rests(run, label, record_property):
     assert not run.broken, f"{label}: bonds broke at rest: {run.broken}"
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("name", PROPS)
+def variants(known: dict[tuple[str, int], str]) -> list:
+    """(name, seed) of every prop and seed, those in `known` expected to fail (strict: a fix shows as a pass)."""
+    return [pytest.param(name, seed, marks=pytest.mark.xfail(strict=True, reason=known[(name, seed)]))
+            if (name, seed) in known else (name, seed) for name in PROPS for seed in SEEDS]
+
+
+# Open (README, "Measured in Newton"): XPBD's Jacobi joint corrections are soft, and a creature whose legs break
+# mid-shaft hangs its feet on chains of two joints; the whole prop creeps at a steady 3 mm/s (1.7 mm/s at 64
+# iterations, so a convergence effect). Over seeds 0-5 of the four props this happens to 1 of 24 variants of
+# `impacts`, 3 of 24 of `neural` and 3 of 24 of `modes` (drift, or a bond breaking at rest).
+AT_REST_KNOWN = {("Creature", 1): "soft XPBD joint chains: the creature's seed_1 creeps 3.3 mm in 1 s"}
+# `impacts`' seed_1 of the mug is one fragment of 0.30 kg and seven chips; the ball's peak load is 0.96 of a limit.
+BALL_KNOWN = {("Mug", 1): "the mug's seed_1 keeps 0.30 of its 0.36 kg in one fragment: no bond reaches its limit"}
+
+
+@pytest.mark.parametrize(("name", "seed"), variants(AT_REST_KNOWN))
 def test_seed_variant_stands_whole_at_rest(fractured, name, seed, record_property):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -169,8 +183,7 @@ def ball_radius(fractured, name):
     return min(float(np.min((upper - lower)[[0, 2]]) / 2), BALL_MAX_RADIUS / meters)
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("name", PROPS)
+@pytest.mark.parametrize(("name", "seed"), variants(BALL_KNOWN))
 def test_heavy_ball_breaks_bonds_at_their_authored_limits(fractured, name, seed, record_property):
     prop, state = load(fractured, name, f"seed_{seed}", ball_radius=ball_radius(fractured, name),
                        ball_density=BALL_DENSITY, ball_speed=BALL_SPEED)

@@ -11,7 +11,8 @@ Physics on top of that:
   pieces; a piece far from convex (cut from a concave or hollow surface) is split by planes until each
   part's hull is within `max_excess` of the part's volume, so the hulls follow the real shape.
 - Joints: every group bond of at least `bond_area_floor` becomes a breakable joint whose limits come
-  from the material strength (`break_limits`); smaller bonds are dust and are dropped (counted).
+  from the material strength (`break_limits`); smaller bonds are dust and are dropped (counted), and so are
+  bonds shadowed by a much stronger path between the same two groups (`shadowed_bonds`).
 - No dust fragments: a group under the minimum fragment size is merged into the neighbour it shares
   the most contact area with (`merge_small_groups`), before anything is built.
 """
@@ -28,6 +29,11 @@ from .fracture import Contacts, Fracture, Piece, concatenate_pieces, piece_to_ma
 # bond: 1e-4 is a 1 % x 1 % patch of a cube's face. Such slivers come from cells that graze each other
 # at an edge or a corner; authored as joints they would hold nothing and break at once.
 BOND_AREA_FLOOR = 1e-4
+# A bond whose two groups are also joined by a path of bonds each at least this many times its area is shadowed
+# and not authored. Engines give every fixed joint the same stiffness whatever its area, so in a cycle such a bond
+# takes as much strain as the strong path and, with a limit this much smaller, breaks at rest (the sample
+# hourglass's 0.06 cm^2 bond beside a 65 cm^2 path did in Newton); without it the groups stay joined as strongly.
+BOND_SHADOW_RATIO = 20.0
 
 
 @dataclass(frozen=True)
@@ -74,7 +80,7 @@ class GeometryCollection:
     levels: int
     joints: Joints
     merged_groups: int = 0  # groups under the minimum fragment size merged here into a neighbour
-    dropped_bonds: int = 0  # group bonds under the area floor, not authored as joints
+    dropped_bonds: int = 0  # group bonds under the area floor or shadowed, not authored as joints
 
 
 @dataclass(frozen=True)
@@ -175,6 +181,7 @@ def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, densi
                             [hull for i in members for hull in colliders[i]]))
     bonds = group_bonds(fracture.contacts, labels)
     kept = bonds.area >= bond_area_floor(fracture)
+    kept[np.flatnonzero(kept)[shadowed_bonds(bonds.pairs[kept], bonds.area[kept])]] = False
     joint_bonds = Contacts(bonds.pairs[kept], bonds.area[kept], bonds.centroid[kept], bonds.normal[kept])
     force, torque = break_limits(joint_bonds.area, strength=strength, meters_per_unit=meters_per_unit,
                                  kilograms_per_unit=kilograms_per_unit)
@@ -197,6 +204,50 @@ def intact_body(fracture: Fracture, colliders: list[list[Hull]], *, density: flo
 
 def object_volume(fracture: Fracture) -> float:
     return float(sum(piece.volume for piece in fracture.pieces))
+
+
+def shadowed_bonds(pairs: np.ndarray, area: np.ndarray) -> np.ndarray:
+    """(e,) bool: the bonds whose groups a path of bonds each at least BOND_SHADOW_RATIO times its area also joins.
+    That path exists exactly when the widest path through the maximum spanning forest is that wide, so the forest
+    (its bonds are never shadowed) keeps every group joined that was."""
+    order = np.lexsort((np.arange(len(area)), -area))  # widest first, ties by index: deterministic
+    parent = list(range(int(pairs.max()) + 1 if len(pairs) else 0))
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    tree: dict[int, list[tuple[int, float]]] = {}
+    in_tree = np.zeros(len(area), dtype=bool)
+    for e in order:
+        a, b = (int(v) for v in pairs[e])
+        ra, rb = root(a), root(b)
+        if ra != rb:
+            parent[ra] = rb
+            in_tree[e] = True
+            tree.setdefault(a, []).append((b, float(area[e])))
+            tree.setdefault(b, []).append((a, float(area[e])))
+    shadowed = np.zeros(len(area), dtype=bool)
+    for e in np.flatnonzero(~in_tree):
+        a, b = (int(v) for v in pairs[e])
+        shadowed[e] = _widest_tree_path(tree, a, b) >= BOND_SHADOW_RATIO * area[e]
+    return shadowed
+
+
+def _widest_tree_path(tree: dict[int, list[tuple[int, float]]], start: int, goal: int) -> float:
+    """The narrowest bond on the forest's path from start to goal (0 when they are not joined)."""
+    stack, seen = [(start, np.inf)], {start}
+    while stack:
+        node, narrowest = stack.pop()
+        if node == goal:
+            return narrowest
+        for other, width in tree.get(node, []):
+            if other not in seen:
+                seen.add(other)
+                stack.append((other, min(narrowest, width)))
+    return 0.0
 
 
 def bond_area_floor(fracture: Fracture) -> float:
