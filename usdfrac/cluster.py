@@ -313,7 +313,7 @@ def piece_graph_impacts(fracture: Fracture, graph: PieceGraphModes | None = None
 
 def piece_graph_modes(fracture: Fracture) -> PieceGraphModes:
     """The (lazily computed) fracture modes of a fracture's piece contact graph."""
-    from .modes import PieceGraphModes  # scipy.optimize only when `modes` is used
+    from .modes import PieceGraphModes  # scipy.optimize only when `modes` or `impacts` is used
 
     centroids, volumes = _piece_arrays(fracture)
     return PieceGraphModes(volumes, fracture.contacts.pairs.reshape(-1, 2), np.asarray(fracture.contacts.area),

@@ -20,6 +20,8 @@ object's volume.
 
 The runtime's `modes` clustering (usdfrac.cluster) solves the same problem with the Voronoi pieces as cells and
 their contact areas as face weights (`PieceGraphModes`); usdfrac_training uses it on tetrahedra for the ground truth.
+The runtime's `impacts` clustering runs the ground truth's impacts on those piece-graph modes (`PieceGraphImpacts`),
+sharing the projection with usdfrac_training.impacts.
 """
 from __future__ import annotations
 
@@ -278,12 +280,12 @@ class PieceGraphImpacts:
     def fields(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
         """`count` impacts drawn from `rng`: (atoms, count) their projected fields, each scaled to [0, 1], and
         (count,) their cut thresholds sigma."""
-        k = self.knobs
+        knobs = self.knobs
         face = rng.choice(len(self.triangle_area), size=count, p=self.triangle_area / self.triangle_area.sum())
         points = np.einsum("ik,ikj->ij", rng.dirichlet(np.ones(3), size=count), self.triangles[face])
-        radius = rng.uniform(*k.radius, size=count)
-        step = np.asarray(k.steps)[rng.integers(len(k.steps), size=count)]
-        sigma = np.exp(rng.uniform(*np.log(k.sigma), size=count))
+        radius = rng.uniform(*knobs.radius, size=count)
+        step = np.asarray(knobs.steps)[rng.integers(len(knobs.steps), size=count)]
+        sigma = np.exp(rng.uniform(*np.log(knobs.sigma), size=count))
         hits = self._centres.query_ball_point(points, radius)
         rows = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits] + [face])  # the struck one, however large
         cols = np.concatenate([np.full(len(h), i) for i, h in enumerate(hits)] + [np.arange(count)])
@@ -295,7 +297,7 @@ class PieceGraphImpacts:
             chosen = np.flatnonzero(step == h)
             if len(chosen):
                 projected[:, chosen] = modal_projection(solver.solve(load[:, chosen]), self.modes, self.energy,
-                                                        self.volume, k.energy_power)
+                                                        self.volume, knobs.energy_power)
         return scaled_to_unit(self.to_atoms @ projected), sigma
 
     def fracture(self, atom_field: np.ndarray, sigma: float) -> np.ndarray | None:
@@ -304,10 +306,10 @@ class PieceGraphImpacts:
         kept = self.atom_pairs[np.abs(atom_field[self.atom_pairs[:, 0]] - atom_field[self.atom_pairs[:, 1]]) <= sigma]
         fragments = graph_components(len(atom_field), kept)[self.atoms]
         count = int(fragments.max()) + 1
-        k = self.knobs
-        if not k.min_fragments <= count <= k.max_fragments:
+        knobs = self.knobs
+        if not knobs.min_fragments <= count <= knobs.max_fragments:
             return None
-        if np.bincount(fragments, self.volume).min() < k.min_fragment_fraction * self.volume.sum() / count:
+        if np.bincount(fragments, self.volume).min() < knobs.min_fragment_fraction * self.volume.sum() / count:
             return None
         return fragments
 
