@@ -67,8 +67,8 @@ def variants(known: dict[tuple[str, int], str]) -> list:
 
 # Open (README, "Measured in Newton"): XPBD's Jacobi joint corrections are soft, and a creature whose legs break
 # mid-shaft hangs its feet on chains of two joints; the whole prop creeps at a steady 3 mm/s (1.7 mm/s at 64
-# iterations, so a convergence effect). Over seeds 0-5 of the four props this happens to 1 of 24 variants of
-# `impacts`, 3 of 24 of `neural` and 3 of 24 of `modes` (drift, or a bond breaking at rest).
+# iterations, so a convergence effect). Over seeds 0-5 of the four props (samples/rest_survey.py) this happens to 1
+# of 24 variants of `impacts`, 3 of 24 of `neural` and 3 of 24 of `modes` (drift, or a bond breaking at rest).
 AT_REST_KNOWN = {("Creature", 1): "soft XPBD joint chains: the creature's seed_1 creeps 3.3 mm in 1 s"}
 # `impacts`' seed_1 of the mug is one fragment of 0.30 kg and seven chips; the ball's peak load is 0.96 of a limit.
 BALL_KNOWN = {("Mug", 1): "the mug's seed_1 keeps 0.30 of its 0.36 kg in one fragment: no bond reaches its limit"}

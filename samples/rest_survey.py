@@ -1,0 +1,60 @@
+"""Do the sample props' seed variants stand whole at rest in Newton, over more seeds than tests/test_sim.py checks?
+
+Builds the sample scene with seeds 0..N-1, fractures it with one clustering (usdfrac:clustering authored on every
+prop), and runs test_sim's rest check on each (prop, seed): 1 s of XPBD on a ground plane, at most 1 mm of
+displacement, 0.05 m/s of speed and no bond broken (tests/sim_helpers.py). Prints one line per variant. Needs the
+`sim` extra (NVIDIA Newton).
+
+    python samples/rest_survey.py impacts build/rest_impacts --seeds 6
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE), str(HERE.parent / "tests")]
+from build_samples import SAMPLES, build_scene  # noqa: E402
+
+import sim_helpers  # noqa: E402
+import usdfrac  # noqa: E402
+
+MAX_DISPLACEMENT, MAX_SPEED = 1e-3, 0.05  # m, m/s: tests/test_sim.py's bars
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("clustering")
+    parser.add_argument("folder", type=Path)
+    parser.add_argument("--seeds", type=int, default=6)
+    args = parser.parse_args()
+    from pxr import Usd
+
+    seeds = list(range(args.seeds))
+    args.folder.mkdir(parents=True, exist_ok=True)
+    scene = build_scene(args.folder / "props.usda", seeds=seeds)
+    stage = Usd.Stage.Open(str(scene))
+    for prop in stage.GetPrimAtPath("/World").GetChildren():
+        prop.GetAttribute("usdfrac:clustering").Set(args.clustering)
+    stage.Save()
+    output = args.folder / "props.fractured.usda"
+    report = usdfrac.process(str(scene), output=str(output), physics_scene=True)
+    if report.exit_code:
+        raise SystemExit(f"usdfrac process exited {report.exit_code}")
+    failed = 0
+    for name in SAMPLES:
+        for seed in seeds:
+            prop, state = sim_helpers.load_prop(sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"),
+                                                f"/World/{name}")
+            run = sim_helpers.simulate(prop, state, 1.0)
+            rests = run.max_displacement < MAX_DISPLACEMENT and run.max_speed < MAX_SPEED and not run.broken
+            failed += not rests
+            print(f"{args.clustering} {name} seed_{seed}: {'rests' if rests else 'FAILS'}, "
+                  f"{run.max_displacement * 1e3:.2f} mm, {run.max_speed:.3f} m/s, {len(run.broken)} bonds broke",
+                  flush=True)
+    print(f"{failed} of {len(SAMPLES) * len(seeds)} variants fail the rest check")
+
+
+if __name__ == "__main__":
+    main()
