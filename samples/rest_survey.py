@@ -19,8 +19,7 @@ from build_samples import SAMPLES, build_scene  # noqa: E402
 
 import sim_helpers  # noqa: E402
 import usdfrac  # noqa: E402
-
-MAX_DISPLACEMENT, MAX_SPEED = 1e-3, 0.05  # m, m/s: tests/test_sim.py's bars
+from sim_helpers import MAX_REST_DISPLACEMENT, MAX_REST_SPEED, REST_SECONDS  # noqa: E402
 
 
 def main() -> None:
@@ -47,8 +46,8 @@ def main() -> None:
         for seed in seeds:
             prop, state = sim_helpers.load_prop(sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"),
                                                 f"/World/{name}")
-            run = sim_helpers.simulate(prop, state, 1.0)
-            rests = run.max_displacement < MAX_DISPLACEMENT and run.max_speed < MAX_SPEED and not run.broken
+            run = sim_helpers.simulate(prop, state, REST_SECONDS)
+            rests = run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
             failed += not rests
             print(f"{args.clustering} {name} seed_{seed}: {'rests' if rests else 'FAILS'}, "
                   f"{run.max_displacement * 1e3:.2f} mm, {run.max_speed:.3f} m/s, {len(run.broken)} bonds broke",

@@ -36,6 +36,11 @@ import numpy as np
 import warp as wp
 
 VARIANT_SET = "fracture"
+# The rest check (tests/test_sim.py, samples/rest_survey.py): a variant left on the ground this long stands whole
+# when no bond breaks and no fragment moves further or faster than this.
+REST_SECONDS = 1.0
+MAX_REST_DISPLACEMENT = 1e-3  # m: no fragment moves more than 1 mm
+MAX_REST_SPEED = 0.05  # m/s
 # XPBD relaxation of joint corrections: each fragment has several bonds whose corrections add up in one iteration
 # (Jacobi), so Newton's defaults (0.7, 0.4) overshoot and diverge on the mug; these settle every sample.
 JOINT_LINEAR_RELAXATION, JOINT_ANGULAR_RELAXATION = 0.3, 0.2

@@ -13,12 +13,10 @@ pytest.importorskip("newton", reason="NVIDIA Newton is not installed: pip instal
 
 import usd_helpers  # noqa: F401,E402  (puts samples/ on sys.path)
 import sim_helpers  # noqa: E402
+from sim_helpers import MAX_REST_DISPLACEMENT, MAX_REST_SPEED, REST_SECONDS  # noqa: E402
 
 PROPS = ("Hourglass", "Table", "Mug", "Creature")
 SEEDS = (0, 1)
-REST_SECONDS = 1.0
-MAX_REST_DISPLACEMENT = 1e-3  # m: no fragment moves more than 1 mm
-MAX_REST_SPEED = 0.05  # m/s
 BALL_SECONDS = 0.25
 BALL_SPEED = 5.0  # m/s at release, just above the prop: a drop from about 1.3 m
 BALL_DENSITY = 7800.0  # kg/m^3, steel

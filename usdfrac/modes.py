@@ -36,6 +36,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import eigsh, splu
 from scipy.spatial import cKDTree
 
+from .cluster import connected_parts  # numpy: a scipy sparse matrix per impact costs more than the search
+
 log = logging.getLogger(__name__)
 
 
@@ -304,7 +306,7 @@ class PieceGraphImpacts:
         """(n,) the fragments of one impact's (atoms,) field cut at `sigma`, or None when the ground truth would not
         keep it (fragment count or volume rule)."""
         kept = self.atom_pairs[np.abs(atom_field[self.atom_pairs[:, 0]] - atom_field[self.atom_pairs[:, 1]]) <= sigma]
-        fragments = graph_components(len(atom_field), kept)[self.atoms]
+        fragments = connected_parts(len(atom_field), kept[:, 0], kept[:, 1])[self.atoms]
         count = int(fragments.max()) + 1
         knobs = self.knobs
         if not knobs.min_fragments <= count <= knobs.max_fragments:
@@ -312,9 +314,3 @@ class PieceGraphImpacts:
         if np.bincount(fragments, self.volume).min() < knobs.min_fragment_fraction * self.volume.sum() / count:
             return None
         return fragments
-
-
-def graph_components(n: int, pairs: np.ndarray) -> np.ndarray:
-    """(n,) the connected component of each of n nodes joined by the (m, 2) `pairs`."""
-    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False)[1]

@@ -22,7 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from usdfrac.modes import dual_laplacian, graph_components, modal_projection, mode_energy, scaled_to_unit, segment
+from usdfrac.cluster import connected_parts
+from usdfrac.modes import dual_laplacian, modal_projection, mode_energy, scaled_to_unit, segment
 from .tetmesh import TetMesh
 
 log = logging.getLogger(__name__)
@@ -151,7 +152,7 @@ def simulate(mesh: TetMesh, modes: np.ndarray, atoms: np.ndarray, *, seed: int,
     jumps = np.abs(field[atom_pairs[:, 0]] - field[atom_pairs[:, 1]])  # (q, count)
     for i in range(count):
         kept = atom_pairs[jumps[:, i] <= sigma[i]]
-        fragments = graph_components(atom_count, kept)
+        fragments = connected_parts(atom_count, kept[:, 0], kept[:, 1])
         accept(fragments[atoms], -1, np.r_[points[i], radius[i], step[i], sigma[i]])
     log.debug("%d distinct fractures from %d modes and %d impacts", len(labels), len(modes) - 1, count)
     return Fractures(np.array(labels, np.int16).reshape(-1, n), np.array(source, np.int16),
