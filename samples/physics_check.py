@@ -30,6 +30,7 @@ class VariantCheck:
     hull_excess: float  # summed hull volume / object volume - 1
     merged_groups: int
     dropped_bonds: int
+    folded_bonds: int
 
 
 def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +98,8 @@ def check_variant(stage, prim_path: str, variant: str) -> VariantCheck:
     dust = dict(dict(payload.customLayerData or {}).get("usdfrac", {}).get("dust", {}))
     return VariantCheck(prim_path, variant, len(bodies), len(joints), sum(len(h) for h in colliders), volume,
                         overlap_volume(colliders) / volume, hull_volume / volume - 1,
-                        int(dust.get("mergedGroups", 0)), int(dust.get("droppedBonds", 0)))
+                        int(dust.get("mergedGroups", 0)), int(dust.get("droppedBonds", 0)),
+                        int(dust.get("foldedBonds", 0)))
 
 
 def check_scene(path: str | Path) -> list[VariantCheck]:
@@ -122,11 +124,12 @@ def main() -> None:
     parser.add_argument("scene", type=Path, help="a usdfrac process output layer")
     args = parser.parse_args()
     print("| prop | variant | fragments | joints | hulls | collider overlap | hull volume over the object | merged groups | "
-          "dropped bonds |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+          "dropped bonds | folded bonds |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for c in check_scene(args.scene):
         print(f"| {c.prim.rsplit('/', 1)[-1]} | {c.variant} | {c.groups} | {c.joints} | {c.hulls} | {100 * c.overlap:.2g} % | "
-              f"+{100 * c.hull_excess:.1f} % | {c.merged_groups} | {c.dropped_bonds} |")
+              f"+{100 * c.hull_excess:.1f} % | {c.merged_groups} | {c.dropped_bonds} | "
+              f"{c.folded_bonds} |")
 
 
 if __name__ == "__main__":

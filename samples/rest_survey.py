@@ -3,7 +3,9 @@
 Builds the sample scene with seeds 0..N-1, fractures it with one clustering (usdfrac:clustering authored on every
 prop), and runs test_sim's rest check on each (prop, seed): 1 s of XPBD on a ground plane, at most 1 mm of
 displacement, 0.05 m/s of speed and no bond broken (tests/sim_helpers.py). Prints one line per variant. Needs the
-`sim` extra (NVIDIA Newton).
+`sim` extra (NVIDIA Newton). `--newton-defaults` steps XPBD with Newton's own settings (2 iterations) instead of
+the tests' 16 iterations: what a user who does not tune the solver gets. `--reuse` simulates FOLDER's fractured
+scene again without fracturing.
 
     python samples/rest_survey.py impacts build/rest_impacts --seeds 6
 """
@@ -27,26 +29,29 @@ def main() -> None:
     parser.add_argument("clustering")
     parser.add_argument("folder", type=Path)
     parser.add_argument("--seeds", type=int, default=6)
+    parser.add_argument("--newton-defaults", action="store_true", help="Newton's own XPBD settings")
+    parser.add_argument("--reuse", action="store_true", help="simulate FOLDER's fractured scene as it is")
     args = parser.parse_args()
     from pxr import Usd
 
     seeds = list(range(args.seeds))
-    args.folder.mkdir(parents=True, exist_ok=True)
-    scene = build_scene(args.folder / "props.usda", seeds=seeds)
-    stage = Usd.Stage.Open(str(scene))
-    for prop in stage.GetPrimAtPath("/World").GetChildren():
-        prop.GetAttribute("usdfrac:clustering").Set(args.clustering)
-    stage.Save()
     output = args.folder / "props.fractured.usda"
-    report = usdfrac.process(str(scene), output=str(output), physics_scene=True)
-    if report.exit_code:
-        raise SystemExit(f"usdfrac process exited {report.exit_code}")
+    if not args.reuse:
+        args.folder.mkdir(parents=True, exist_ok=True)
+        scene = build_scene(args.folder / "props.usda", seeds=seeds)
+        stage = Usd.Stage.Open(str(scene))
+        for prop in stage.GetPrimAtPath("/World").GetChildren():
+            prop.GetAttribute("usdfrac:clustering").Set(args.clustering)
+        stage.Save()
+        report = usdfrac.process(str(scene), output=str(output), physics_scene=True)
+        if report.exit_code:
+            raise SystemExit(f"usdfrac process exited {report.exit_code}")
     failed = 0
     for name in SAMPLES:
         for seed in seeds:
             prop, state = sim_helpers.load_prop(sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"),
                                                 f"/World/{name}")
-            run = sim_helpers.simulate(prop, state, REST_SECONDS)
+            run = sim_helpers.simulate(prop, state, REST_SECONDS, stock=args.newton_defaults)
             rests = run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
             failed += not rests
             print(f"{args.clustering} {name} seed_{seed}: {'rests' if rests else 'FAILS'}, "

@@ -41,9 +41,9 @@ VARIANT_SET = "fracture"
 REST_SECONDS = 1.0
 MAX_REST_DISPLACEMENT = 1e-3  # m: no fragment moves more than 1 mm
 MAX_REST_SPEED = 0.05  # m/s
-# XPBD relaxation of joint corrections: each fragment has several bonds whose corrections add up in one iteration
-# (Jacobi), so Newton's defaults (0.7, 0.4) overshoot and diverge on the mug; these settle every sample.
-JOINT_LINEAR_RELAXATION, JOINT_ANGULAR_RELAXATION = 0.3, 0.2
+# XPBD's iterations per step: Newton's default is 2, soft enough that the props sag and creep millimetres at rest
+# (samples/rest_survey.py --newton-defaults); everything else is Newton's own setting.
+ITERATIONS = 16
 
 
 def open_variant(scene: str, prim_path: str, variant: str):
@@ -160,12 +160,18 @@ def si_stage(stage):
     return si
 
 
+# A ball thrown from the side flies at this fraction of the prop's height, where a hit bends it.
+SIDE_HIT_HEIGHT = 0.85
+
+
 def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_density: float = 7800.0,
-              ball_speed: float = 5.0) -> tuple[Prop, object]:
+              ball_speed: float = 5.0, ball_from: str = "above") -> tuple[Prop, object]:
     """Import the prop at `prim_path` (its variant already selected), converted to SI (`si_stage`), with Newton's
     USD importer, build its bonds with Newton's API, stand it on a ground plane at its lowest collider point and,
-    with `ball_radius` (in `stage`'s units), start a ball of `ball_density` (kg/m^3) just above its top centre
-    moving down at `ball_speed` (m/s). Returns the prop (in metres, kilograms and seconds) and its initial state."""
+    with `ball_radius` (in `stage`'s units), start a ball of `ball_density` (kg/m^3) moving at `ball_speed` (m/s):
+    `ball_from` "above" just over its top centre, moving down; "side" just beside it along +x at
+    SIDE_HIT_HEIGHT of its height, moving along -x. Returns the prop (in metres, kilograms and seconds) and its
+    initial state."""
     import newton
     from pxr import UsdGeom, UsdPhysics
 
@@ -194,7 +200,12 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     ball = None
     if ball_radius is not None:
         center = (lower + upper) / 2
-        center[up] = upper[up] + 1.05 * ball_radius
+        if ball_from == "above":
+            center[up], direction = upper[up] + 1.05 * ball_radius, up
+        else:
+            across = next(k for k in range(3) if k != up)  # x in a Y-up or Z-up stage
+            center[up] = lower[up] + SIDE_HIT_HEIGHT * (upper[up] - lower[up])
+            center[across], direction = upper[across] + 1.05 * ball_radius, across
         ball = builder.add_body(xform=wp.transform(wp.vec3(*center), wp.quat_identity()), label="ball")
         density = ball_density * meters**3 / kilograms  # kg/m^3 -> stage mass unit / stage unit^3
         builder.add_shape_sphere(ball, radius=ball_radius, cfg=newton.ModelBuilder.ShapeConfig(density=density))
@@ -202,7 +213,7 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     state = model.state()
     if ball is not None:
         body_qd = state.body_qd.numpy()
-        body_qd[ball, up] = -ball_speed / meters
+        body_qd[ball, direction] = -ball_speed / meters
         state.body_qd.assign(body_qd)
     prop = Prop(model, bodies, corners, bonds, np.array(bond_joints, dtype=int), ball, meters,
                 np.asarray(model.gravity.numpy(), dtype=float).ravel()[:3])
@@ -241,11 +252,12 @@ def bond_wrenches(solver):
         solver_xpbd.convert_joint_impulse_to_parent_f = stock
 
 
-def make_solver(model, *, iterations: int = 16):
+def make_solver(model, *, iterations: int = ITERATIONS, stock: bool = False):
+    """XPBD with Newton's own settings but `iterations`, or with `stock` all Newton's own (2 iterations): what a
+    user who does not tune the solver gets."""
     import newton
 
-    return newton.solvers.SolverXPBD(model, iterations=iterations, joint_linear_relaxation=JOINT_LINEAR_RELAXATION,
-                                     joint_angular_relaxation=JOINT_ANGULAR_RELAXATION)
+    return newton.solvers.SolverXPBD(model) if stock else newton.solvers.SolverXPBD(model, iterations=iterations)
 
 
 @dataclass
@@ -260,13 +272,14 @@ class Run:
     final_displacement: np.ndarray  # per prop body: how far its centre of mass ended from where it started
 
 
-def simulate(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, iterations: int = 16) -> Run:
+def simulate(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, iterations: int = ITERATIONS,
+             stock: bool = False) -> Run:
     """Step XPBD for `seconds` and break a bond (turn its joint off) in the step after the wrench the solver
     applied through it passes its authored breakForce or breakTorque (torque taken about the joint's anchor)."""
     import newton
 
     model = prop.model
-    solver = make_solver(model, iterations=iterations)
+    solver = make_solver(model, iterations=iterations, stock=stock)
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
     following = model.state()

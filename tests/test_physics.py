@@ -8,8 +8,9 @@ from manifold3d import Manifold
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 import usdfrac
-from usdfrac.collection import (BOND_AREA_FLOOR, BOND_SHADOW_RATIO, break_limits, build_collection,
-                                merge_small_groups, piece_colliders, shadowed_bonds)
+from usdfrac.collection import (BOND_AREA_FLOOR, break_limits, build_collection, cut_joints, cut_lever, joint_tree,
+                                merge_small_groups, piece_colliders)
+from usdfrac.fracture import Contacts
 from usdfrac.discover import discover
 from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
 from usdfrac.report import EXIT_OK
@@ -97,12 +98,15 @@ def _union(hulls) -> Manifold:
 
 
 def test_fragment_layout_colliders_and_joints(props):
-    """Render meshes without collision API; guide hulls with it; one breakable fixed joint per bond above the
-    area floor and not shadowed by a much stronger path, at the bond's centroid, with limits from usdfrac:strength in
-    stage units."""
+    """Render meshes without collision API; guide hulls with it; breakable fixed joints along a maximum spanning
+    tree of the bonds above the area floor, each at its own bond's centroid, with the area and limits of the whole
+    cut it holds from usdfrac:strength in stage units."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     output, report = props
     stage = Usd.Stage.Open(str(output))
-    dropped = 0
+    dropped = folded = 0
     for name in PROPS:
         prim = stage.GetPrimAtPath(f"/World/{name}")
         for seed in SEEDS:
@@ -125,30 +129,48 @@ def test_fragment_layout_colliders_and_joints(props):
             area = np.array(root.GetAttribute("usdfrac:bonds:area").Get())
             centroid = np.array(root.GetAttribute("usdfrac:bonds:centroid").Get()).reshape(-1, 3)
             volume = sum(UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in groups) * 1000  # 1000 kg/m^3, cm
-            floor = BOND_AREA_FLOOR * volume ** (2 / 3)
+            kept = area >= BOND_AREA_FLOOR * volume ** (2 / 3)
             joints = root.GetChild("Bonds").GetChildren()
-            authored = area >= floor
-            authored[np.flatnonzero(authored)[shadowed_bonds(pairs[authored], area[authored])]] = False
-            assert sorted(j.GetAttribute("usdfrac:bond").Get() for j in joints) == np.flatnonzero(authored).tolist()
-            dropped += int((~authored).sum())
-            for joint_prim in joints:
+            rows = [j.GetAttribute("usdfrac:bond").Get() for j in joints]
+            assert kept[rows].all() and len(set(rows)) == len(rows)
+
+            def components(edges):
+                edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+                graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(groups),) * 2)
+                return connected_components(graph, directed=False)[1]
+
+            # a forest joining exactly the groups the kept bonds join
+            together = components(pairs[kept])
+            assert (components(pairs[rows]) == together).all()
+            assert len(rows) == len(groups) - len(set(together.tolist()))
+            dropped += int((~kept).sum())
+            folded += int(kept.sum()) - len(rows)
+            for joint_prim, row in zip(joints, rows):
                 joint = UsdPhysics.FixedJoint(joint_prim)
-                row = joint_prim.GetAttribute("usdfrac:bond").Get()
                 a, b = pairs[row]
                 assert a < b
                 assert joint.GetBody0Rel().GetTargets() == [groups[a].GetPath()]
                 assert joint.GetBody1Rel().GetTargets() == [groups[b].GetPath()]
+                # its cut: the kept bonds between the two sides the tree falls into without this joint
+                side = components([pairs[r] for r in rows if r != row])
+                cut = np.flatnonzero(kept & (side[pairs[:, 0]] != side[pairs[:, 1]]))
+                assert sorted(joint_prim.GetAttribute("usdfrac:cutBonds").Get()) == cut.tolist()
+                assert row in cut and all(area[c] <= area[row] for c in cut)  # widest across it: a maximum tree
+                cut_area = area[cut].sum()
+                assert joint_prim.GetAttribute("usdfrac:area").Get() == pytest.approx(cut_area, rel=1e-6)
                 assert np.allclose(joint.GetLocalPos0Attr().Get(), centroid[row], atol=1e-4)
                 assert joint.GetLocalPos1Attr().Get() == joint.GetLocalPos0Attr().Get()
                 assert joint.GetLocalRot0Attr().Get() == Gf.Quatf(1, 0, 0, 0) == joint.GetLocalRot1Attr().Get()
                 assert joint.GetExcludeFromArticulationAttr().Get() is True
                 # strength 1e6 Pa over area cm^2 = 1e-4 m^2 -> 100 N per cm^2; stage force unit kg cm / s^2
                 newtons = joint.GetBreakForceAttr().Get() * 1.0 * 0.01
-                assert newtons == pytest.approx(1e6 * area[row] * 1e-4, rel=1e-5)
-                lever_m = math.sqrt(area[row] * 1e-4 / math.pi) / 4
+                assert newtons == pytest.approx(1e6 * cut_area * 1e-4, rel=1e-5)
                 newton_metres = joint.GetBreakTorqueAttr().Get() * 1.0 * 0.01 ** 2
-                assert newton_metres == pytest.approx(newtons * lever_m, rel=1e-5)
+                centre = (area[cut, None] * centroid[cut]).sum(axis=0) / cut_area  # the section bends about it
+                lever_m = cut_lever(area[cut], centroid[cut] - centre) * 0.01
+                assert newton_metres == pytest.approx(newtons * lever_m, rel=1e-4)
     assert dropped == sum(r.dust[v]["droppedBonds"] for r in report.prims for v in r.dust)
+    assert folded == sum(r.dust[v]["foldedBonds"] for r in report.prims for v in r.dust) > 0
 
 
 def test_intact_variant_is_one_rigid_body_with_the_whole_mass(props):
@@ -295,6 +317,20 @@ def test_bad_strength_or_minimum_size_is_a_parameter_error(cube_arrays, name, va
     assert f"/World/Bad.{name} = " in issues[0].message
 
 
+def test_a_cut_bends_like_one_section():
+    # one bond: break_limits' own lever, sqrt(A / pi) / 4
+    assert cut_lever(np.array([4.0]), np.zeros((1, 3))) == pytest.approx(np.sqrt(4.0 / np.pi) / 4)
+    # a disc of radius 1 cut into many small patches bends like the disc itself (to the patches' discretisation)
+    x, y = np.meshgrid(np.linspace(-1, 1, 81), np.linspace(-1, 1, 81))
+    inside = x**2 + y**2 <= 1
+    patches = np.stack([x[inside], y[inside], np.zeros(inside.sum())], axis=1)
+    area = np.full(len(patches), (2 / 80) ** 2)
+    assert cut_lever(area, patches - patches.mean(axis=0)) == pytest.approx(1 / 4, rel=0.05)
+    # two patches far apart resist bending about the line through them only by their own sections
+    apart = cut_lever(np.array([1.0, 1.0]), np.array([[-5.0, 0, 0], [5.0, 0, 0]]))
+    assert apart == pytest.approx(2 * np.sqrt(1 / np.pi) ** 2 / 4 / (5 + np.sqrt(1 / np.pi)) / 2)
+
+
 def test_strength_scales_break_limits_and_units():
     area = np.array([1.0, 4.0])
     force, torque = break_limits(area, strength=2e6, meters_per_unit=0.01, kilograms_per_unit=0.001)
@@ -325,11 +361,33 @@ def test_small_groups_merge_into_the_neighbour_sharing_most_area():
     assert sum(g.mass.mass for g in collection.groups) == pytest.approx(8000)
 
 
-def test_a_bond_shadowed_by_a_much_stronger_path_is_dropped_and_the_groups_stay_joined():
-    # groups 0-1-2 in a triangle: 0-1 and 1-2 strong, 0-2 a sliver; 2-3 hangs on a weak bond of its own
-    pairs = np.array([[0, 1], [1, 2], [0, 2], [2, 3]])
-    area = np.array([10.0, 8.0, 8.0 / BOND_SHADOW_RATIO, 0.01])
-    assert shadowed_bonds(pairs, area).tolist() == [False, False, True, False]  # 2-3 is the only way to 3
-    area[2] = 1.01 * 8.0 / BOND_SHADOW_RATIO  # a bond not that much weaker than the path's weakest stays
-    assert not shadowed_bonds(pairs, area).any()
-    assert not shadowed_bonds(np.zeros((0, 2), int), np.zeros(0)).any()
+def test_the_joint_tree_holds_each_cut_with_all_the_bonds_across_it():
+    # groups 0-1-2 in a triangle (0-2 the weakest side), 2-3 on a bond of its own, 4-5 apart from the rest
+    pairs = np.array([[0, 1], [1, 2], [0, 2], [2, 3], [4, 5]])
+    area = np.array([10.0, 8.0, 2.0, 0.5, 3.0])
+    tree, sides = joint_tree(pairs, area)
+    assert tree.tolist() == [0, 1, 3, 4]  # 0-2 closes the cycle: the one bond with no joint of its own
+    cuts = [np.flatnonzero(side[pairs[:, 0]] != side[pairs[:, 1]]).tolist() for side in sides]
+    assert cuts == [[0, 2], [1, 2], [3], [4]]
+    # a cycle of equal bonds still gives a tree, chosen by index: the same tree on every run
+    assert joint_tree(np.array([[0, 1], [1, 2], [0, 2]]), np.ones(3))[0].tolist() == [0, 1]
+    assert joint_tree(np.zeros((0, 2), int), np.zeros(0))[0].tolist() == []
+
+
+def test_a_cut_joint_carries_the_whole_cut():
+    # a triangle: the tree keeps 0-1 and 1-2, and 0-2 crosses both their cuts ({0} | {1, 2} and {0, 1} | {2})
+    pairs = np.array([[0, 1], [0, 2], [1, 2]])
+    bonds = Contacts(pairs, np.array([4.0, 1.0, 2.0]), np.array([[0.0, 0, 0], [0, 2, 0], [2, 0, 0]]),
+                     np.array([[1.0, 0, 0], [0, 1, 0], [0, 1, 0]]))
+    kept = np.arange(3)
+    tree, sides = joint_tree(pairs, bonds.area)
+    joints = cut_joints(bonds, kept, tree, sides, strength=1.0)
+    assert joints.rows.tolist() == [0, 2] and [c.tolist() for c in joints.cuts] == [[0, 1], [1, 2]]
+    np.testing.assert_allclose(joints.bonds.area, [5.0, 3.0])
+    np.testing.assert_allclose(joints.bonds.centroid, bonds.centroid[[0, 2]])  # where each joint's own bond is
+    np.testing.assert_allclose(joints.break_force, [5.0, 3.0])
+    centre = (4.0 * bonds.centroid[0] + 1.0 * bonds.centroid[1]) / 5.0
+    lever = cut_lever(np.array([4.0, 1.0]), bonds.centroid[[0, 1]] - centre)
+    assert joints.break_torque[0] == pytest.approx(5.0 * lever)
+    # normals point from the joint's lower group's side: 0 -> 1 along x and 0 -> 2 along y, weighted by area
+    np.testing.assert_allclose(joints.bonds.normal, [np.array([4.0, 1, 0]) / np.sqrt(17), [0, 1, 0]])

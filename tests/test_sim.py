@@ -63,13 +63,20 @@ def variants(known: dict[tuple[str, int], str]) -> list:
             if (name, seed) in known else (name, seed) for name in PROPS for seed in SEEDS]
 
 
-# Open (README, "Measured in Newton"): XPBD's Jacobi joint corrections are soft, and a creature whose legs break
-# mid-shaft hangs its feet on chains of two joints; the whole prop creeps at a steady 3 mm/s (1.7 mm/s at 64
-# iterations, so a convergence effect). Over seeds 0-5 of the four props (samples/rest_survey.py) this happens to 1
-# of 24 variants of `impacts`, 3 of 24 of `neural` and 3 of 24 of `modes` (drift, or a bond breaking at rest).
-AT_REST_KNOWN = {("Creature", 1): "soft XPBD joint chains: the creature's seed_1 creeps 3.3 mm in 1 s"}
-# `impacts`' seed_1 of the mug is one fragment of 0.30 kg and seven chips; the ball's peak load is 0.96 of a limit.
-BALL_KNOWN = {("Mug", 1): "the mug's seed_1 keeps 0.30 of its 0.36 kg in one fragment: no bond reaches its limit"}
+# Open (README, "Measured in Newton"): a creature whose legs break mid-shaft hangs its feet on chains of two joints,
+# and the whole prop slides at a steady speed proportional to the step (XPBD leaves the feet a residual slip each
+# step). Over seeds 0-5 of the four props (samples/rest_survey.py) it is the only one of 24 `impacts` variants.
+AT_REST_KNOWN = {("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.24 mm in 1 s"}
+# The bonds are a tree whose joints hold whole cuts (collection.joint_tree), so a hit breaks one only where the load
+# across a whole cut passes its limit (before 0.5.0 a joint per bond broke small bonds in cycles, which took a
+# cycle's strain whatever their area). Over seeds 0-5 of the four props the ball breaks 18 of 24 variants from
+# above and 18 from the side, 19 from one or the other; the hourglass's seeds 0 and 2 and the mug's 0-2 hold.
+BALL_ABOVE_KNOWN = {("Hourglass", 0): "from above the ball loads the hourglass's neck in compression: peak 0.43",
+                    ("Mug", 0): "the mug's seed_0 keeps 0.62 of its mass in one fragment: peak load 0.43",
+                    ("Mug", 1): "the mug's seed_1 keeps 0.83 of its mass in one fragment: peak load 0.23"}
+BALL_SIDE_KNOWN = {("Hourglass", 0): "from the side the hourglass's seed_0 neck reaches 0.90 of its limit",
+                   ("Mug", 0): "the ball knocks the mug's seed_0 (0.62 of it one fragment) away whole",
+                   ("Mug", 1): "the ball knocks the mug's seed_1 (0.83 of it one fragment) away whole"}
 
 
 @pytest.mark.parametrize(("name", "seed"), variants(AT_REST_KNOWN))
@@ -84,6 +91,21 @@ def test_seed_variant_stands_whole_at_rest(fractured, name, seed, record_propert
     labels = connected_components(graph, directed=False)[1]
     assert len(prop.bodies) >= 2 and len(set(labels[prop.bodies])) == 1  # the bonds hold every fragment
     assert_rests(sim_helpers.simulate(prop, state, REST_SECONDS), f"{name} seed_{seed}", record_property)
+
+
+# Newton's own XPBD settings (2 iterations) are soft: at rest the props sag and creep by some millimetres. What this
+# guards is that they do not explode: before the bonds became a tree (collection.joint_tree) the cyclic bond graphs
+# flew apart at these settings (the hourglass, mug and creature moved 3-106 cm and broke 2-7 bonds).
+STOCK_MAX_DISPLACEMENT = 0.01  # m
+
+
+@pytest.mark.parametrize(("name", "seed"), variants({}))
+def test_seed_variant_holds_together_with_newtons_own_solver_settings(fractured, name, seed):
+    prop, state = load(fractured, name, f"seed_{seed}")
+    run = sim_helpers.simulate(prop, state, REST_SECONDS, stock=True)
+    print(f"{name} seed_{seed}, Newton's XPBD settings: max displacement {run.max_displacement * 1e3:.3f} mm, "
+          f"peak bond load {run.peak_load.max(initial=0):.3f} of its limit")
+    assert not run.broken and run.max_displacement < STOCK_MAX_DISPLACEMENT
 
 
 @pytest.mark.parametrize("name", PROPS)
@@ -181,23 +203,33 @@ def ball_radius(fractured, name):
     return min(float(np.min((upper - lower)[[0, 2]]) / 2), BALL_MAX_RADIUS / meters)
 
 
-@pytest.mark.parametrize(("name", "seed"), variants(BALL_KNOWN))
-def test_heavy_ball_breaks_bonds_at_their_authored_limits(fractured, name, seed, record_property):
+def hit(fractured, name, seed, ball_from, record_property):
     prop, state = load(fractured, name, f"seed_{seed}", ball_radius=ball_radius(fractured, name),
-                       ball_density=BALL_DENSITY, ball_speed=BALL_SPEED)
+                       ball_density=BALL_DENSITY, ball_speed=BALL_SPEED, ball_from=ball_from)
     run = sim_helpers.simulate(prop, state, BALL_SECONDS)
     record_property("bonds_broken", len(run.broken))
     record_property("sim_wall_s", run.wall_time)
-    print(f"{name} seed_{seed}: ball of {prop.model.body_mass.numpy()[prop.ball]:.2f} kg broke {len(run.broken)} "
-          f"of {len(prop.bonds)} bonds, {run.wall_time:.1f} s")
+    print(f"{name} seed_{seed}: ball of {prop.model.body_mass.numpy()[prop.ball]:.2f} kg from {ball_from} broke "
+          f"{len(run.broken)} of {len(prop.bonds)} bonds, peak load {run.peak_load.max():.3f}, {run.wall_time:.1f} s")
     assert run.broken, f"{name} seed_{seed}: no bond broke (peak load {run.peak_load.max():.3f} of the limit)"
     assert run.final_displacement.max() > MAX_REST_DISPLACEMENT  # fragments came apart
 
 
+@pytest.mark.parametrize(("name", "seed"), variants(BALL_ABOVE_KNOWN))
+def test_heavy_ball_from_above_breaks_bonds_at_their_authored_limits(fractured, name, seed, record_property):
+    hit(fractured, name, seed, "above", record_property)
+
+
+@pytest.mark.parametrize(("name", "seed"), variants(BALL_SIDE_KNOWN))
+def test_heavy_ball_from_the_side_breaks_bonds_at_their_authored_limits(fractured, name, seed, record_property):
+    hit(fractured, name, seed, "side", record_property)
+
+
 def test_bonds_as_strong_as_the_ball_hold(fractured):
-    """The same drop on the mug (a cyclic bond graph) with every authored limit raised 1000-fold breaks nothing:
-    bonds break because the solver's wrench passed the limit read from the file, not because they were struck."""
-    name = "Mug"
+    """The same drop on the table (which breaks 5 of its 7 bonds) with every authored limit raised 1000-fold breaks
+    nothing: bonds break because the solver's wrench passed the limit read from the file, not because they were
+    struck."""
+    name = "Table"
     prop, state = load(fractured, name, "seed_0", ball_radius=ball_radius(fractured, name),
                        ball_density=BALL_DENSITY, ball_speed=BALL_SPEED)
     prop.bonds = [sim_helpers.Bond(b.path, b.body0, b.body1, b.pose0, b.pose1, b.break_force * 1e3,
@@ -243,8 +275,8 @@ def test_bond_wrenches_are_newtons_own_report_per_joint(fractured):
 
 
 def test_newtons_usd_importer_and_the_authored_bonds(fractured):
-    """What Newton 1.8's own USD import does with the mug's bonds (a graph with cycles), as the README states it;
-    the first point is why the harness builds the bonds with Newton's API instead."""
+    """What Newton 1.8's own USD import does with the mug's bonds (a tree over its fragments), as the README states
+    it; the first point is why the harness builds the bonds with Newton's API instead."""
     import newton
     from newton import JointType
     from pxr import Usd, UsdPhysics
@@ -252,7 +284,7 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     prim = "/World/Mug"
     stage = sim_helpers.open_variant(fractured, prim, "seed_0")
     bonds = sim_helpers.read_bonds(stage, prim)
-    assert len(bonds) >= 8  # 8 fragments, so the graph has cycles
+    assert len(bonds) == 7  # a tree over the 8 fragments (collection.joint_tree)
     # As authored (no articulation root): the bonds import as orphan joints, which finalize refuses.
     builder = newton.ModelBuilder()
     builder.add_usd(stage, apply_up_axis_from_stage=True)
@@ -271,9 +303,10 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     frames = {builder.joint_label[j]: model.joint_X_p.numpy()[j][:3] for j in fixed}
     for bond in bonds:
         np.testing.assert_allclose(frames[bond.path], bond.pose0[0], atol=1e-4)
-    # Without excludeFromArticulation the cyclic graph is refused.
+    # Without excludeFromArticulation the importer makes the bonds an articulation tree, which wants every body0 the
+    # parent from one root; bonds name their lower group body0, so some point the other way and it refuses them.
     with Usd.EditContext(stage, stage.GetSessionLayer()):
         for bond in bonds:
             UsdPhysics.Joint(stage.GetPrimAtPath(bond.path)).GetExcludeFromArticulationAttr().Set(False)
-    with pytest.raises(ValueError, match="cycle"):
+    with pytest.raises(ValueError, match="Reversed joints are not supported"):
         newton.ModelBuilder().add_usd(stage, apply_up_axis_from_stage=True)

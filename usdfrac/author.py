@@ -133,7 +133,7 @@ class PayloadInfo:
     seed: int
     clustering: str
     model_checksum: str  # "" unless clustering = neural
-    dust: dict | None = None  # {"mergedGroups", "droppedBonds"}: recorded so a cached run reports them
+    dust: dict | None = None  # {"mergedGroups", "droppedBonds", "foldedBonds"}: recorded so a cached run reports them
     prop: str = "Prop"  # the tagged prim's name: fragment meshes are named after it (see fragment_name)
 
 
@@ -213,7 +213,7 @@ def write_payload(collection: GeometryCollection, fracture: Fracture, path: Path
                             level=2, materials=materials)
         _write_colliders(stage, group_prim.GetPath().AppendChild(COLLISION), group.colliders,
                          params.collision_approximation)
-    _write_joints(stage, root.GetPath().AppendChild(BONDS), collection.joints, collection.group_bonds)
+    _write_joints(stage, root.GetPath().AppendChild(BONDS), collection.joints)
     atomic_export(stage.GetRootLayer(), path)
 
 
@@ -269,14 +269,14 @@ def _write_colliders(stage: Usd.Stage, path: Sdf.Path, hulls: Sequence[Hull], ap
         UsdPhysics.MeshCollisionAPI.Apply(prim).CreateApproximationAttr(approximation)
 
 
-def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints, group_bonds: Contacts) -> None:
-    """One breakable fixed joint per bond, at the bond's centroid. The Group bodies have the identity
-    transform relative to /Fracture, so the centroid is the joint frame's position in both bodies' frames.
-    Bond graphs have cycles: the joints are loose (maximal-coordinate) constraints, never an articulation."""
+def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints) -> None:
+    """One breakable fixed joint per bond of the joint tree (collection.joint_tree), at that bond's centroid, with
+    the area and limits of the whole cut it holds. The Group bodies have the identity transform relative to /Fracture, so the centroid is the joint frame's
+    position in both bodies' frames. The joints are loose (maximal-coordinate) constraints, not an articulation:
+    the bond arrays beside them keep the whole contact graph, cycles and all, for engines with bonds of their own."""
     UsdGeom.Scope.Define(stage, path)
     fracture_path = path.GetParentPath()
     bonds = joints.bonds
-    row = {tuple(pair): k for k, pair in enumerate(group_bonds.pairs.tolist())}
     for k, (a, b) in enumerate(bonds.pairs.tolist()):
         joint = UsdPhysics.FixedJoint.Define(stage, path.AppendChild(f"Bond_{k:03d}"))
         joint.CreateBody0Rel().SetTargets([fracture_path.AppendChild(group_name(a))])
@@ -291,7 +291,8 @@ def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints, group_bonds:
         joint.CreateExcludeFromArticulationAttr(True)
         prim = joint.GetPrim()
         _set(prim, "usdfrac:area", Sdf.ValueTypeNames.Float, float(bonds.area[k]))
-        _set(prim, "usdfrac:bond", Sdf.ValueTypeNames.Int, row[(a, b)])  # row in usdfrac:bonds:*
+        _set(prim, "usdfrac:bond", Sdf.ValueTypeNames.Int, int(joints.rows[k]))  # row in usdfrac:bonds:*
+        _set(prim, "usdfrac:cutBonds", Sdf.ValueTypeNames.IntArray, Vt.IntArray(joints.cuts[k].tolist()))
 
 
 def group_name(index: int) -> str:

@@ -10,9 +10,10 @@ Physics on top of that:
   intersected with the solid, so its hull stays inside its cell and cannot reach into another cell's
   pieces; a piece far from convex (cut from a concave or hollow surface) is split by planes until each
   part's hull is within `max_excess` of the part's volume, so the hulls follow the real shape.
-- Joints: every group bond of at least `bond_area_floor` becomes a breakable joint whose limits come
-  from the material strength (`break_limits`); smaller bonds are dust and are dropped (counted), and so are
-  bonds shadowed by a much stronger path between the same two groups (`shadowed_bonds`).
+- Joints: the group bonds of at least `bond_area_floor` (smaller ones are dust, dropped and counted) are
+  authored along a maximum spanning tree (`joint_tree`), each joint holding every bond across the cut it
+  opens, with limits from the material strength (`cut_joints`, `break_limits`); the bonds that close
+  cycles are folded into those cuts (counted).
 - No dust fragments: a group under the minimum fragment size is merged into the neighbour it shares
   the most contact area with (`merge_small_groups`), before anything is built.
 """
@@ -29,11 +30,6 @@ from .fracture import Contacts, Fracture, Piece, concatenate_pieces, piece_to_ma
 # bond: 1e-4 is a 1 % x 1 % patch of a cube's face. Such slivers come from cells that graze each other
 # at an edge or a corner; authored as joints they would hold nothing and break at once.
 BOND_AREA_FLOOR = 1e-4
-# A bond whose two groups are also joined by a path of bonds each at least this many times its area is shadowed
-# and not authored. Engines give every fixed joint the same stiffness whatever its area, so in a cycle such a bond
-# takes as much strain as the strong path and, with a limit this much smaller, breaks at rest (the sample
-# hourglass's 0.06 cm^2 bond beside a 65 cm^2 path did in Newton); without it the groups stay joined as strongly.
-BOND_SHADOW_RATIO = 20.0
 
 
 @dataclass(frozen=True)
@@ -64,11 +60,14 @@ class Group:
 
 @dataclass(frozen=True)
 class Joints:
-    """The group bonds authored as breakable fixed joints (those of at least the area floor)."""
+    """The breakable fixed joints: one per bond of a maximum spanning tree of the group bonds (`joint_tree`), each
+    holding the whole cut its removal opens."""
 
-    bonds: Contacts  # pairs (a < b), area, centroid, normal: a subset of the group bonds' rows
-    break_force: np.ndarray  # (e,) in the stage's force unit
-    break_torque: np.ndarray  # (e,) in the stage's torque unit
+    bonds: Contacts  # per joint: its group pair (a < b); the area, centroid and normal of its whole cut
+    rows: np.ndarray  # (j,) the joint's own bond: its row in the group bonds
+    cuts: list[np.ndarray]  # per joint, the rows of the group bonds across its cut (its own row included)
+    break_force: np.ndarray  # (j,) in the stage's force unit
+    break_torque: np.ndarray  # (j,) in the stage's torque unit
 
 
 @dataclass(frozen=True)
@@ -80,7 +79,8 @@ class GeometryCollection:
     levels: int
     joints: Joints
     merged_groups: int = 0  # groups under the minimum fragment size merged here into a neighbour
-    dropped_bonds: int = 0  # group bonds under the area floor or shadowed, not authored as joints
+    dropped_bonds: int = 0  # group bonds under the area floor: dust, held by no joint
+    folded_bonds: int = 0  # group bonds closing a cycle: no joint of their own, held by the tree's joints' cuts
 
 
 @dataclass(frozen=True)
@@ -180,13 +180,12 @@ def build_collection(fracture: Fracture, labels: np.ndarray, *, seed: int, densi
         groups.append(Group(members, mesh, mass_properties(positions, triangles, density=stage_density),
                             [hull for i in members for hull in colliders[i]]))
     bonds = group_bonds(fracture.contacts, labels)
-    kept = bonds.area >= bond_area_floor(fracture)
-    kept[np.flatnonzero(kept)[shadowed_bonds(bonds.pairs[kept], bonds.area[kept])]] = False
-    joint_bonds = Contacts(bonds.pairs[kept], bonds.area[kept], bonds.centroid[kept], bonds.normal[kept])
-    force, torque = break_limits(joint_bonds.area, strength=strength, meters_per_unit=meters_per_unit,
-                                 kilograms_per_unit=kilograms_per_unit)
-    return GeometryCollection(seed, groups, bonds, labels, levels, Joints(joint_bonds, force, torque),
-                              merged_groups=merged, dropped_bonds=int((~kept).sum()))
+    kept = np.flatnonzero(bonds.area >= bond_area_floor(fracture))
+    tree, sides = joint_tree(bonds.pairs[kept], bonds.area[kept])
+    joints = cut_joints(bonds, kept, tree, sides, strength=strength, meters_per_unit=meters_per_unit,
+                        kilograms_per_unit=kilograms_per_unit)
+    return GeometryCollection(seed, groups, bonds, labels, levels, joints, merged_groups=merged,
+                              dropped_bonds=len(bonds.area) - len(kept), folded_bonds=len(kept) - len(tree))
 
 
 def intact_body(fracture: Fracture, colliders: list[list[Hull]], *, density: float,
@@ -206,12 +205,19 @@ def object_volume(fracture: Fracture) -> float:
     return float(sum(piece.volume for piece in fracture.pieces))
 
 
-def shadowed_bonds(pairs: np.ndarray, area: np.ndarray) -> np.ndarray:
-    """(e,) bool: the bonds whose groups a path of bonds each at least BOND_SHADOW_RATIO times its area also joins.
-    That path exists exactly when the widest path through the maximum spanning forest is that wide, so the forest
-    (its bonds are never shadowed) keeps every group joined that was."""
+def joint_tree(pairs: np.ndarray, area: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The bonds to author as joints, a maximum spanning forest of the bond graph by area, and per such bond which
+    groups lie on its first group's side: removing it from its tree splits the tree in two, and every bond between
+    the two sides crosses its cut.
+
+    Why a tree: engines that solve joints by Jacobi iteration (Newton's XPBD) sum each fragment's joint
+    corrections, and with cycles those overshoot and explode at the engine's default settings (the sample
+    hourglass, mug and creature did); and an engine gives every fixed joint the same stiffness whatever its
+    area, so in a cycle a small bond takes the strain of a large one and breaks at rest. A tree joint holding its
+    whole cut keeps what it takes to separate the two sides: all the area across it."""
     order = np.lexsort((np.arange(len(area)), -area))  # widest first, ties by index: deterministic
-    parent = list(range(int(pairs.max()) + 1 if len(pairs) else 0))
+    count = int(pairs.max()) + 1 if len(pairs) else 0
+    parent = list(range(count))
 
     def root(x: int) -> int:
         while parent[x] != x:
@@ -219,35 +225,73 @@ def shadowed_bonds(pairs: np.ndarray, area: np.ndarray) -> np.ndarray:
             x = parent[x]
         return x
 
-    tree: dict[int, list[tuple[int, float]]] = {}
-    in_tree = np.zeros(len(area), dtype=bool)
+    tree = []
     for e in order:
-        a, b = (int(v) for v in pairs[e])
-        ra, rb = root(a), root(b)
+        ra, rb = root(int(pairs[e, 0])), root(int(pairs[e, 1]))
         if ra != rb:
             parent[ra] = rb
-            in_tree[e] = True
-            tree.setdefault(a, []).append((b, float(area[e])))
-            tree.setdefault(b, []).append((a, float(area[e])))
-    shadowed = np.zeros(len(area), dtype=bool)
-    for e in np.flatnonzero(~in_tree):
+            tree.append(int(e))
+    tree = np.array(sorted(tree), dtype=np.int64)
+    neighbours: dict[int, list[tuple[int, int]]] = {}
+    for e in tree:
         a, b = (int(v) for v in pairs[e])
-        shadowed[e] = _widest_tree_path(tree, a, b) >= BOND_SHADOW_RATIO * area[e]
-    return shadowed
+        neighbours.setdefault(a, []).append((b, e))
+        neighbours.setdefault(b, []).append((a, e))
+    sides = []
+    for e in tree:
+        side = np.zeros(count, dtype=bool)
+        side[pairs[e, 0]] = True
+        stack = [int(pairs[e, 0])]
+        while stack:
+            for other, via in neighbours[stack.pop()]:
+                if via != e and not side[other]:
+                    side[other] = True
+                    stack.append(other)
+        sides.append(side)
+    return tree, sides
 
 
-def _widest_tree_path(tree: dict[int, list[tuple[int, float]]], start: int, goal: int) -> float:
-    """The narrowest bond on the forest's path from start to goal (0 when they are not joined)."""
-    stack, seen = [(start, np.inf)], {start}
-    while stack:
-        node, narrowest = stack.pop()
-        if node == goal:
-            return narrowest
-        for other, width in tree.get(node, []):
-            if other not in seen:
-                seen.add(other)
-                stack.append((other, min(narrowest, width)))
-    return 0.0
+def cut_joints(bonds: Contacts, kept: np.ndarray, tree: np.ndarray, sides: list[np.ndarray], *, strength: float,
+               meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0) -> Joints:
+    """The joints of `joint_tree` over the bonds `kept` (rows of `bonds`; `tree` indexes `kept`): each at its own
+    bond's centroid, where its two fragments touch, with the summed area of the bonds across its cut and the break
+    limits of the whole cut as one section (`break_limits` with `cut_lever`). Normals point from
+    the side of the joint's lower group to the other.
+
+    Not at the cut's centroid: that can lie far from both fragments (a ring cut in two places has it in the hole),
+    and a fixed joint anchored far away turns each correction into a long lever; Newton's XPBD at its default
+    relaxation then overshoots on light fragments (a `neural` mug's 3.6 g fragment flew off at rest)."""
+    pairs = bonds.pairs[kept]
+    area, normal, lever, cuts = [], [], [], []
+    for own, side in zip(tree, sides):
+        cut = np.flatnonzero(side[pairs[:, 0]] != side[pairs[:, 1]])
+        a, at = bonds.area[kept[cut]], bonds.centroid[kept[cut]]
+        toward = np.where(side[pairs[cut, 0]], 1.0, -1.0)  # a bond whose lower group is across faces back
+        direction = (a[:, None] * toward[:, None] * bonds.normal[kept[cut]]).sum(axis=0)
+        area.append(a.sum())
+        normal.append(direction / max(float(np.linalg.norm(direction)), 1e-300))
+        # the section bends about its own centroid, wherever the joint reports its torque
+        lever.append(cut_lever(a, at - (a[:, None] * at).sum(axis=0) / a.sum()))
+        cuts.append(kept[cut])
+    rows = kept[tree]
+    joint_bonds = Contacts(bonds.pairs[rows].reshape(-1, 2), np.array(area, dtype=np.float64),
+                           bonds.centroid[rows].reshape(-1, 3), np.array(normal, dtype=np.float64).reshape(-1, 3))
+    force, torque = break_limits(joint_bonds.area, strength=strength, meters_per_unit=meters_per_unit,
+                                 kilograms_per_unit=kilograms_per_unit, lever=np.array(lever, dtype=np.float64))
+    return Joints(joint_bonds, rows, cuts, force, torque)
+
+
+def cut_lever(area: np.ndarray, offset: np.ndarray) -> float:
+    """The lever (break torque / break force) of a cut made of bonds of `area` at `offset` from its centroid, each
+    bond a disc: the section's elastic bending limit sigma x I / c over sigma x area, I the second moment of area
+    about the weakest axis through the centroid (the discs' own A r^2 / 4 plus the parallel-axis terms A d^2) and
+    c the farthest fibre (|d| + r). One bond gives sqrt(area / pi) / 4, `break_limits`' own lever."""
+    radius = np.sqrt(area / np.pi)
+    spread = (area[:, None, None] * offset[:, :, None] * offset[:, None, :]).sum(axis=0)
+    # about an axis u the parallel-axis term is sum A |d|^2 - (d.u)^2: weakest along spread's largest eigenvector
+    second_moment = np.trace(spread) - np.linalg.eigvalsh(spread)[-1] + (area * radius**2 / 4).sum()
+    farthest = (np.linalg.norm(offset, axis=1) + radius).max()
+    return float(second_moment / farthest / area.sum())
 
 
 def bond_area_floor(fracture: Fracture) -> float:
@@ -256,19 +300,20 @@ def bond_area_floor(fracture: Fracture) -> float:
 
 
 def break_limits(area: np.ndarray, *, strength: float, meters_per_unit: float = 1.0,
-                 kilograms_per_unit: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                 kilograms_per_unit: float = 1.0, lever: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Break force and torque of bonds of `area` (stage units squared) for a material of `strength` (Pa).
 
     force  = strength x area: the bond fails when the mean stress over its face reaches the strength.
-    torque = strength x area x sqrt(area / pi) / 4: the bending moment at which a circular section of
-             the same area reaches the strength at its rim (sigma x pi r^3 / 4 with r = sqrt(area / pi)).
+    torque = force x lever, the lever sqrt(area / pi) / 4 by default: the bending moment at which a circular
+             section of the same area reaches the strength at its rim (sigma x pi r^3 / 4 with r = sqrt(area / pi)).
+             A cut of several bonds (`cut_joints`) passes the lever of the whole section (`cut_lever`).
     In stage units a force unit is kilogramsPerUnit kg x metersPerUnit m / s^2 and a torque unit
     kilogramsPerUnit kg x metersPerUnit^2 m^2 / s^2, so force = strength x area x metersPerUnit /
     kilogramsPerUnit (area in stage units squared) and torque = force x lever (lever in stage units).
     """
     area = np.asarray(area, dtype=np.float64)
     force = strength * area * meters_per_unit / kilograms_per_unit
-    return force, force * np.sqrt(area / np.pi) / 4
+    return force, force * (np.sqrt(area / np.pi) / 4 if lever is None else np.asarray(lever, dtype=np.float64))
 
 
 # --------------------------------------------------------------------------------------------------------------------

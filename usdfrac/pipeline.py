@@ -723,7 +723,8 @@ def _author(plan: ScenePlan, prim, computed: Computed, settings: Settings) -> No
                 collection = computed.collections[seed]
                 variant = author.variant_name(seed)
                 result.dust[variant] = {"mergedGroups": computed.merged_groups[seed] + collection.merged_groups,
-                                        "droppedBonds": collection.dropped_bonds}
+                                        "droppedBonds": collection.dropped_bonds,
+                                        "foldedBonds": collection.folded_bonds}
                 author.write_payload(collection, computed.fracture, payloads[seed], params=params, info=plan.info,
                                      payload=author.PayloadInfo(keys[seed], seed, params.clustering, checksum,
                                                                 result.dust[variant], prop=prim.path.rsplit("/", 1)[-1]))

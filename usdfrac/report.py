@@ -60,7 +60,8 @@ class PrimResult:
     timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     outputs: list[str] = field(default_factory=list)
     # variant name -> {"mergedGroups": groups under usdfrac:minFragmentSize merged into a neighbour,
-    #                  "droppedBonds": bonds under the area floor not authored as joints}
+    #                  "droppedBonds": bonds under the area floor, held by no joint,
+    #                  "foldedBonds": bonds closing a cycle, held by the joint tree's cuts (collection.joint_tree)}
     dust: dict[str, dict[str, int]] = field(default_factory=dict)
     issues: list[Issue] = field(default_factory=list)
 
