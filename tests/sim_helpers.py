@@ -11,15 +11,17 @@ What Newton's USD importer (`ModelBuilder.add_usd`) does with the output, and wh
   plane degrades to a single point (see `si_stage`): the creature's feet rocked and it crept 1.04 mm in 1 s.
 - It imports `PhysicsFixedJoint` but has no breakForce or breakTorque: its joints never break. `simulate` breaks
   a bond itself (turns its joint off) once the constraint wrench the solver applied to it passes the authored limit.
-- Joint graphs: under a `PhysicsArticulationRootAPI` it refuses a bond graph with a cycle ("Joint graph contains
-  a cycle") unless the joints carry `physics:excludeFromArticulation = true`. Without an articulation root (as
+- Joint graphs: under a `PhysicsArticulationRootAPI` it makes the joints an articulation tree ("Reversed joints
+  are not supported" for the bonds, which name their lower group body0) unless they carry
+  `physics:excludeFromArticulation = true`, as authored; then they are loop joints. Without an articulation root (as
   usdfrac authors it) the joints become orphans that `finalize` refuses ("joint(s) not belonging to any
   articulation"), and with the default Z-up builder their parent frames get the Y-up correction twice. So the
   bonds are not imported: `load_prop` builds them with Newton's Python API (`add_joint_fixed`) from the authored
   joints — body0, body1, localPos/localRot, breakForce, breakTorque read from the file — between the fragments the
   importer gave free joints, and the model keeps the stage's own up axis (`apply_up_axis_from_stage`).
-- Solver: XPBD. It integrates free rigid bodies in maximal coordinates, so fixed joints that close loops among
-  them (the mug's and the creature's bond graphs have cycles) are plain constraints; `Model.joint_enabled` turns a
+- Solver: XPBD. It integrates free rigid bodies in maximal coordinates, so fixed joints among them are plain
+  constraints (a tree since 0.5.0: with a joint per bond the cycles overshot and flew apart at Newton's default
+  relaxation, see collection.joint_tree); `Model.joint_enabled` turns a
   joint off mid-run; and it accumulates the constraint impulse of every joint. (Featherstone works in reduced
   coordinates, a tree with no loop closures, and does not support joint_enabled; SemiImplicit's joints and contacts
   are explicit penalty springs that need steps small enough for their stiffness; MuJoCo needs newton[sim]'s mujoco
@@ -191,9 +193,9 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     lower, upper = collider_bounds(stage, prim_path)
     builder.add_ground_plane(height=float(lower[up]))
     corners = np.stack([_body_corners(stage, builder.body_label[b]) for b in bodies])
-    # Bonded fragments do not collide (add_joint_fixed filters the pair, as PhysX does for jointed bodies), so the
-    # bonds carry compression too; the filter is fixed at finalize, so a pair whose bond broke stays filtered.
-    # The bond graph may have cycles: each joint is a loop closure between two free bodies.
+    # Jointed fragments do not collide (add_joint_fixed filters the pair, as PhysX does for jointed bodies), so the
+    # joints carry compression too; the filter is fixed at finalize, so a pair whose joint broke stays filtered.
+    # Touching fragments whose bond was folded into a cut (no joint of their own) collide like any bodies.
     bond_joints = [builder.add_joint_fixed(label_body[bond.body0], label_body[bond.body1],
                                            parent_xform=_transform(bond.pose0), child_xform=_transform(bond.pose1),
                                            label=bond.path) for bond in bonds]
