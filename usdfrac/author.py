@@ -133,7 +133,7 @@ class PayloadInfo:
     seed: int
     clustering: str
     model_checksum: str  # "" unless clustering = neural
-    dust: dict | None = None  # {"mergedGroups", "droppedBonds", "foldedBonds"}: recorded so a cached run reports them
+    dust: dict | None = None  # {"mergedGroups", "droppedBonds", "foldedBonds"}: so a cached run reports them
     prop: str = "Prop"  # the tagged prim's name: fragment meshes are named after it (see fragment_name)
 
 
@@ -271,9 +271,10 @@ def _write_colliders(stage: Usd.Stage, path: Sdf.Path, hulls: Sequence[Hull], ap
 
 def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints) -> None:
     """One breakable fixed joint per bond of the joint tree (collection.joint_tree), at that bond's centroid, with
-    the area and limits of the whole cut it holds. The Group bodies have the identity transform relative to /Fracture, so the centroid is the joint frame's
-    position in both bodies' frames. The joints are loose (maximal-coordinate) constraints, not an articulation:
-    the bond arrays beside them keep the whole contact graph, cycles and all, for engines with bonds of their own."""
+    the area and limits of the whole cut it holds. The Group bodies have the identity transform relative to
+    /Fracture, so the centroid is the joint frame's position in both bodies' frames. The joints are loose
+    (maximal-coordinate) constraints, not an articulation: the bond arrays beside them keep the whole contact
+    graph, cycles and all, for engines with bonds of their own."""
     UsdGeom.Scope.Define(stage, path)
     fracture_path = path.GetParentPath()
     bonds = joints.bonds

@@ -63,7 +63,7 @@ class Joints:
     """The breakable fixed joints: one per bond of a maximum spanning tree of the group bonds (`joint_tree`), each
     holding the whole cut its removal opens."""
 
-    bonds: Contacts  # per joint: its group pair (a < b); the area, centroid and normal of its whole cut
+    bonds: Contacts  # per joint: its group pair (a < b), its own bond's centroid (its anchor), its cut's area, normal
     rows: np.ndarray  # (j,) the joint's own bond: its row in the group bonds
     cuts: list[np.ndarray]  # per joint, the rows of the group bonds across its cut (its own row included)
     break_force: np.ndarray  # (j,) in the stage's force unit
@@ -255,8 +255,8 @@ def cut_joints(bonds: Contacts, kept: np.ndarray, tree: np.ndarray, sides: list[
                meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0) -> Joints:
     """The joints of `joint_tree` over the bonds `kept` (rows of `bonds`; `tree` indexes `kept`): each at its own
     bond's centroid, where its two fragments touch, with the summed area of the bonds across its cut and the break
-    limits of the whole cut as one section (`break_limits` with `cut_lever`). Normals point from
-    the side of the joint's lower group to the other.
+    limits of the whole cut as one section (`break_limits` with `cut_lever`). Normals point from the side of the
+    joint's lower group to the other.
 
     Not at the cut's centroid: that can lie far from both fragments (a ring cut in two places has it in the hole),
     and a fixed joint anchored far away turns each correction into a long lever; Newton's XPBD at its default
