@@ -1,13 +1,16 @@
-"""Do the sample props' seed variants stand whole at rest in Newton, over more seeds than tests/test_sim.py checks?
+"""Do the sample props' seed variants stand whole at rest in Newton, and break when hit, over more seeds than
+tests/test_sim.py checks?
 
 Builds the sample scene with seeds 0..N-1, fractures it with one clustering (usdfrac:clustering authored on every
 prop), and runs test_sim's rest check on each (prop, seed): 1 s of XPBD on a ground plane, at most 1 mm of
 displacement, 0.05 m/s of speed and no bond broken (tests/sim_helpers.py). Prints one line per variant. Needs the
 `sim` extra (NVIDIA Newton). `--newton-defaults` steps XPBD with Newton's own settings (2 iterations) instead of
-the tests' 16 iterations: what a user who does not tune the solver gets. `--reuse` simulates FOLDER's fractured
-scene again without fracturing.
+the tests' 16 iterations: what a user who does not tune the solver gets. `--hits` runs test_sim's hit check
+instead: a steel ball dropped from above and one thrown from the side, each counted when it breaks bonds and moves
+fragments apart. `--reuse` simulates FOLDER's fractured scene again without fracturing.
 
     python samples/rest_survey.py impacts build/rest_impacts --seeds 6
+    python samples/rest_survey.py impacts build/rest_impacts --seeds 6 --reuse --hits
 """
 from __future__ import annotations
 
@@ -21,7 +24,8 @@ from build_samples import SAMPLES, build_scene  # noqa: E402
 
 import sim_helpers  # noqa: E402
 import usdfrac  # noqa: E402
-from sim_helpers import MAX_REST_DISPLACEMENT, MAX_REST_SPEED, REST_SECONDS  # noqa: E402
+from sim_helpers import (BALL_DENSITY, BALL_SECONDS, BALL_SPEED, MAX_REST_DISPLACEMENT, MAX_REST_SPEED,  # noqa: E402
+                         REST_SECONDS)
 
 
 def main() -> None:
@@ -31,6 +35,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=6)
     parser.add_argument("--newton-defaults", action="store_true", help="Newton's own XPBD settings")
     parser.add_argument("--reuse", action="store_true", help="simulate FOLDER's fractured scene as it is")
+    parser.add_argument("--hits", action="store_true", help="the hit check instead of the rest check")
     args = parser.parse_args()
     from pxr import Usd
 
@@ -46,6 +51,9 @@ def main() -> None:
         report = usdfrac.process(str(scene), output=str(output), physics_scene=True)
         if report.exit_code:
             raise SystemExit(f"usdfrac process exited {report.exit_code}")
+    if args.hits:
+        hits(output, seeds, args.clustering, stock=args.newton_defaults)
+        return
     failed = 0
     for name in SAMPLES:
         for seed in seeds:
@@ -59,6 +67,27 @@ def main() -> None:
                   flush=True)
     print(f"{failed} of {len(SAMPLES) * len(seeds)} variants fail the rest check")
 
+
+def hits(output: Path, seeds: list[int], clustering: str, *, stock: bool) -> None:
+    broke = {"above": 0, "side": 0, "either": 0}
+    for name in SAMPLES:
+        radius = sim_helpers.ball_radius(output, f"/World/{name}")
+        for seed in seeds:
+            results = []
+            for ball_from in ("above", "side"):
+                prop, state = sim_helpers.load_prop(
+                    sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"), f"/World/{name}",
+                    ball_radius=radius, ball_density=BALL_DENSITY, ball_speed=BALL_SPEED, ball_from=ball_from)
+                run = sim_helpers.simulate(prop, state, BALL_SECONDS, stock=stock)
+                broke[ball_from] += sim_helpers.came_apart(run)
+                results.append((ball_from, run, len(prop.bonds)))
+            broke["either"] += any(sim_helpers.came_apart(run) for _, run, _ in results)
+            print(f"{clustering} {name} seed_{seed}: " + "; ".join(
+                f"from {ball_from} {len(run.broken)} of {bonds} bonds broke, peak load {run.peak_load.max():.2f}"
+                for ball_from, run, bonds in results), flush=True)
+    total = len(SAMPLES) * len(seeds)
+    print(f"the ball breaks {broke['above']} of {total} variants from above, {broke['side']} from the side, "
+          f"{broke['either']} one way or the other")
 
 if __name__ == "__main__":
     main()

@@ -162,7 +162,13 @@ def si_stage(stage):
     return si
 
 
-# A ball thrown from the side flies at this fraction of the prop's height, where a hit bends it.
+# The hit check (tests/test_sim.py, samples/rest_survey.py --hits): a steel ball, half the prop's narrower horizontal
+# extent across and at most BALL_MAX_RADIUS (4-7 kg on the samples), dropped from just above it or thrown from the
+# side at SIDE_HIT_HEIGHT of its height, where a hit bends it; simulated for BALL_SECONDS.
+BALL_SECONDS = 0.25
+BALL_SPEED = 5.0  # m/s at release: from above, a drop from about 1.3 m
+BALL_DENSITY = 7800.0  # kg/m^3, steel
+BALL_MAX_RADIUS = 0.06  # m
 SIDE_HIT_HEIGHT = 0.85
 
 
@@ -220,6 +226,22 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     prop = Prop(model, bodies, corners, bonds, np.array(bond_joints, dtype=int), ball, meters,
                 np.asarray(model.gravity.numpy(), dtype=float).ravel()[:3])
     return prop, state
+
+
+def ball_radius(scene: str, prim_path: str) -> float:
+    """The hit check's ball radius for the prop at `prim_path`, in the scene's units: half its narrower horizontal
+    extent (so it lands on the prop: it does not fit in the mug), at most BALL_MAX_RADIUS."""
+    from pxr import UsdGeom
+
+    stage = open_variant(scene, prim_path, "intact")
+    lower, upper = collider_bounds(stage, prim_path)
+    up = "XYZ".index(UsdGeom.GetStageUpAxis(stage))
+    return min(float(np.min(np.delete(upper - lower, up)) / 2), BALL_MAX_RADIUS / UsdGeom.GetStageMetersPerUnit(stage))
+
+
+def came_apart(run: Run) -> bool:
+    """A hit broke bonds and moved fragments apart."""
+    return bool(run.broken) and float(run.final_displacement.max()) > MAX_REST_DISPLACEMENT
 
 
 @wp.kernel

@@ -13,14 +13,11 @@ pytest.importorskip("newton", reason="NVIDIA Newton is not installed: pip instal
 
 import usd_helpers  # noqa: F401,E402  (puts samples/ on sys.path)
 import sim_helpers  # noqa: E402
-from sim_helpers import MAX_REST_DISPLACEMENT, MAX_REST_SPEED, REST_SECONDS  # noqa: E402
+from sim_helpers import (BALL_DENSITY, BALL_SECONDS, BALL_SPEED, MAX_REST_DISPLACEMENT, MAX_REST_SPEED,  # noqa: E402
+                         REST_SECONDS)
 
 PROPS = ("Hourglass", "Table", "Mug", "Creature")
 SEEDS = (0, 1)
-BALL_SECONDS = 0.25
-BALL_SPEED = 5.0  # m/s at release, just above the prop: a drop from about 1.3 m
-BALL_DENSITY = 7800.0  # kg/m^3, steel
-BALL_MAX_RADIUS = 0.06  # m
 
 
 @pytest.fixture(scope="module")
@@ -193,14 +190,7 @@ def test_every_hull_resting_on_the_ground_gets_a_contact_patch(fractured, name, 
 
 
 def ball_radius(fractured, name):
-    """Half the prop's narrower horizontal extent, at most 6 cm: a ball that lands on the prop (it does not fit in
-    the mug), of 4-7 kg in steel."""
-    from pxr import UsdGeom
-
-    stage = sim_helpers.open_variant(fractured, f"/World/{name}", "intact")
-    lower, upper = sim_helpers.collider_bounds(stage, f"/World/{name}")
-    meters = UsdGeom.GetStageMetersPerUnit(stage)
-    return min(float(np.min((upper - lower)[[0, 2]]) / 2), BALL_MAX_RADIUS / meters)
+    return sim_helpers.ball_radius(fractured, f"/World/{name}")
 
 
 def hit(fractured, name, seed, ball_from, record_property):
@@ -212,7 +202,7 @@ def hit(fractured, name, seed, ball_from, record_property):
     print(f"{name} seed_{seed}: ball of {prop.model.body_mass.numpy()[prop.ball]:.2f} kg from {ball_from} broke "
           f"{len(run.broken)} of {len(prop.bonds)} bonds, peak load {run.peak_load.max():.3f}, {run.wall_time:.1f} s")
     assert run.broken, f"{name} seed_{seed}: no bond broke (peak load {run.peak_load.max():.3f} of the limit)"
-    assert run.final_displacement.max() > MAX_REST_DISPLACEMENT  # fragments came apart
+    assert sim_helpers.came_apart(run)
 
 
 @pytest.mark.parametrize(("name", "seed"), variants(BALL_ABOVE_KNOWN))
