@@ -63,7 +63,7 @@ def variants(known: dict[tuple[str, int], str]) -> list:
 # Open (README, "Measured in Newton"): a creature whose legs break mid-shaft hangs its feet on chains of two joints,
 # and the whole prop slides at a steady speed proportional to the step (XPBD leaves the feet a residual slip each
 # step). Over seeds 0-5 of the four props (samples/rest_survey.py) it is the only one of 24 `impacts` variants.
-AT_REST_KNOWN = {("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.24 mm in 1 s"}
+AT_REST_KNOWN = {("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.13 mm in 1 s"}
 # The bonds are a tree whose joints hold whole cuts (collection.joint_tree), so a hit breaks one only where the load
 # across a whole cut passes its limit (before 0.5.0 a joint per bond broke small bonds in cycles, which took a
 # cycle's strain whatever their area). Over seeds 0-5 of the four props the ball breaks 18 of 24 variants from
@@ -92,7 +92,7 @@ def test_seed_variant_stands_whole_at_rest(fractured, name, seed, record_propert
 
 # Newton's own XPBD settings (2 iterations) are soft: at rest the props sag and creep by some millimetres. What this
 # guards is that they do not explode: before the bonds became a tree (collection.joint_tree) the cyclic bond graphs
-# flew apart at these settings (the hourglass, mug and creature moved 3-106 cm and broke 2-7 bonds).
+# flew apart at these settings in 12 of 24 `impacts` variants of seeds 0-5 (3 cm to 18 m, 2-15 bonds broken).
 STOCK_MAX_DISPLACEMENT = 0.01  # m
 
 
@@ -216,7 +216,7 @@ def test_heavy_ball_from_the_side_breaks_bonds_at_their_authored_limits(fracture
 
 
 def test_bonds_as_strong_as_the_ball_hold(fractured):
-    """The same drop on the table (which breaks 5 of its 7 bonds) with every authored limit raised 1000-fold breaks
+    """The same drop on the table (which breaks 6 of its 7 bonds) with every authored limit raised 1000-fold breaks
     nothing: bonds break because the solver's wrench passed the limit read from the file, not because they were
     struck."""
     name = "Table"
