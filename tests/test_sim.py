@@ -92,7 +92,7 @@ def test_seed_variant_stands_whole_at_rest(fractured, name, seed, record_propert
 
 # Newton's own XPBD settings (2 iterations) are soft: at rest the props sag and creep by some millimetres. What this
 # guards is that they do not explode: before the bonds became a tree (collection.joint_tree) the cyclic bond graphs
-# flew apart at these settings in 12 of 24 `impacts` variants of seeds 0-5 (3 cm to 18 m, 2-15 bonds broken).
+# flew apart at these settings in 11 of 24 `impacts` variants of seeds 0-5 (3 cm to 16 m, up to 12 bonds broken).
 STOCK_MAX_DISPLACEMENT = 0.01  # m
 
 
