@@ -24,8 +24,7 @@ from build_samples import SAMPLES, build_scene  # noqa: E402
 
 import sim_helpers  # noqa: E402
 import usdfrac  # noqa: E402
-from sim_helpers import (BALL_DENSITY, BALL_SECONDS, BALL_SPEED, MAX_REST_DISPLACEMENT, MAX_REST_SPEED,  # noqa: E402
-                         REST_SECONDS)
+from sim_helpers import REST_SECONDS  # noqa: E402
 
 
 def main() -> None:
@@ -60,7 +59,7 @@ def main() -> None:
             prop, state = sim_helpers.load_prop(sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"),
                                                 f"/World/{name}")
             run = sim_helpers.simulate(prop, state, REST_SECONDS, stock=args.newton_defaults)
-            rests = run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
+            rests = sim_helpers.rests(run)
             failed += not rests
             print(f"{args.clustering} {name} seed_{seed}: {'rests' if rests else 'FAILS'}, "
                   f"{run.max_displacement * 1e3:.2f} mm, {run.max_speed:.3f} m/s, {len(run.broken)} bonds broke",
@@ -71,14 +70,10 @@ def main() -> None:
 def hits(output: Path, seeds: list[int], clustering: str, *, stock: bool) -> None:
     broke = {"above": 0, "side": 0, "either": 0}
     for name in SAMPLES:
-        radius = sim_helpers.ball_radius(output, f"/World/{name}")
         for seed in seeds:
             results = []
             for ball_from in ("above", "side"):
-                prop, state = sim_helpers.load_prop(
-                    sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"), f"/World/{name}",
-                    ball_radius=radius, ball_density=BALL_DENSITY, ball_speed=BALL_SPEED, ball_from=ball_from)
-                run = sim_helpers.simulate(prop, state, BALL_SECONDS, stock=stock)
+                prop, run = sim_helpers.hit(output, f"/World/{name}", f"seed_{seed}", ball_from, stock=stock)
                 broke[ball_from] += sim_helpers.came_apart(run)
                 results.append((ball_from, run, len(prop.bonds)))
             broke["either"] += any(sim_helpers.came_apart(run) for _, run, _ in results)
@@ -88,6 +83,7 @@ def hits(output: Path, seeds: list[int], clustering: str, *, stock: bool) -> Non
     total = len(SAMPLES) * len(seeds)
     print(f"the ball breaks {broke['above']} of {total} variants from above, {broke['side']} from the side, "
           f"{broke['either']} one way or the other")
+
 
 if __name__ == "__main__":
     main()

@@ -239,9 +239,22 @@ def ball_radius(scene: str, prim_path: str) -> float:
     return min(float(np.min(np.delete(upper - lower, up)) / 2), BALL_MAX_RADIUS / UsdGeom.GetStageMetersPerUnit(stage))
 
 
+def hit(scene: str, prim_path: str, variant: str, ball_from: str, *, stock: bool = False) -> tuple[Prop, Run]:
+    """The hit check on one variant: the ball from `ball_from` ("above" or "side"), simulated BALL_SECONDS."""
+    prop, state = load_prop(open_variant(scene, prim_path, variant), prim_path,
+                            ball_radius=ball_radius(scene, prim_path), ball_density=BALL_DENSITY,
+                            ball_speed=BALL_SPEED, ball_from=ball_from)
+    return prop, simulate(prop, state, BALL_SECONDS, stock=stock)
+
+
 def came_apart(run: Run) -> bool:
     """A hit broke bonds and moved fragments apart."""
     return bool(run.broken) and float(run.final_displacement.max()) > MAX_REST_DISPLACEMENT
+
+
+def rests(run: Run) -> bool:
+    """The rest check: no bond broke, and no fragment moved further or faster than the bars."""
+    return run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
 
 
 @wp.kernel

@@ -38,9 +38,13 @@ def fractured(tmp_path_factory):
 def load(fractured, name, variant, **ball):
     stage = sim_helpers.open_variant(fractured, f"/World/{name}", variant)
     prop, state = sim_helpers.load_prop(stage, f"/World/{name}", **ball)
-    # The PhysicsScene's Earth gravity (981 in the stage's centimetres) reached Newton, converted to metres.
-    np.testing.assert_allclose(prop.gravity, [0, -9.81 / prop.meters_per_unit, 0], rtol=1e-6)
+    assert_earth_gravity(prop)
     return prop, state
+
+
+def assert_earth_gravity(prop):
+    """The PhysicsScene's Earth gravity (981 in the stage's centimetres) reached Newton, converted to metres."""
+    np.testing.assert_allclose(prop.gravity, [0, -9.81 / prop.meters_per_unit, 0], rtol=1e-6)
 
 
 def assert_rests(run, label, record_property):
@@ -194,9 +198,8 @@ def ball_radius(fractured, name):
 
 
 def hit(fractured, name, seed, ball_from, record_property):
-    prop, state = load(fractured, name, f"seed_{seed}", ball_radius=ball_radius(fractured, name),
-                       ball_density=BALL_DENSITY, ball_speed=BALL_SPEED, ball_from=ball_from)
-    run = sim_helpers.simulate(prop, state, BALL_SECONDS)
+    prop, run = sim_helpers.hit(fractured, f"/World/{name}", f"seed_{seed}", ball_from)
+    assert_earth_gravity(prop)
     record_property("bonds_broken", len(run.broken))
     record_property("sim_wall_s", run.wall_time)
     print(f"{name} seed_{seed}: ball of {prop.model.body_mass.numpy()[prop.ball]:.2f} kg from {ball_from} broke "

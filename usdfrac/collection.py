@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import manifold3d
 import numpy as np
 
+from .cluster import connected_parts, merge_small_groups as merge_by_weight, renumber
 from .fracture import Contacts, Fracture, Piece, concatenate_pieces, piece_to_manifold
 
 # A group bond smaller than this times the object's volume^(2/3) (its size squared) is dust, not a
@@ -232,22 +233,11 @@ def joint_tree(pairs: np.ndarray, area: np.ndarray) -> tuple[np.ndarray, list[np
             parent[ra] = rb
             tree.append(int(e))
     tree = np.array(sorted(tree), dtype=np.int64)
-    neighbours: dict[int, list[tuple[int, int]]] = {}
-    for e in tree:
-        a, b = (int(v) for v in pairs[e])
-        neighbours.setdefault(a, []).append((b, e))
-        neighbours.setdefault(b, []).append((a, e))
     sides = []
-    for e in tree:
-        side = np.zeros(count, dtype=bool)
-        side[pairs[e, 0]] = True
-        stack = [int(pairs[e, 0])]
-        while stack:
-            for other, via in neighbours[stack.pop()]:
-                if via != e and not side[other]:
-                    side[other] = True
-                    stack.append(other)
-        sides.append(side)
+    for k, e in enumerate(tree):
+        rest = pairs[np.delete(tree, k)].reshape(-1, 2)
+        parts = connected_parts(count, rest[:, 0], rest[:, 1])
+        sides.append(parts == parts[pairs[e, 0]])
     return tree, sides
 
 
@@ -325,8 +315,6 @@ def merge_small_groups(fracture: Fracture, labels: np.ndarray, min_fraction: flo
     most contact area with, smallest first, until none is left (a group without neighbours stays):
     the clustering's own rule (usdfrac.cluster.merge_small_groups), for labels from anywhere.
     Returns the labels, renumbered by lowest piece, and how many groups were merged."""
-    from .cluster import merge_small_groups as merge_by_weight, renumber
-
     volumes = np.array([piece.volume for piece in fracture.pieces])
     merged, count = merge_by_weight(renumber(np.asarray(labels)), fracture.contacts.pairs.reshape(-1, 2),
                                     fracture.contacts.area, volumes, min_fraction * volumes.sum())
