@@ -107,3 +107,47 @@ def test_names_pick_the_columns_and_unknown_names_are_refused():
     assert F.piece_features(volume, surface, cut, pairs, area, centroids, names=()).shape == (30, 0)
     with pytest.raises(ValueError, match="unknown piece features"):
         F.piece_features(volume, surface, cut, pairs, area, centroids, names=("curvature",))
+
+
+def u_chain():
+    """Pieces in a U: two arms 0.2 apart in space, 2.2 apart through the material."""
+    arm = np.linspace(1.0, 0.0, 11)
+    points = np.r_[np.c_[np.zeros(11), arm, np.zeros(11)], np.c_[[0.1], [-0.05], [0.0]],
+                   np.c_[np.full(11, 0.2), arm[::-1], np.zeros(11)]]
+    pairs = np.c_[np.arange(22), np.arange(1, 23)]
+    return points, pairs
+
+
+def test_impact_features_measure_through_the_material_and_ignore_rotation():
+    from usdfrac.features import IMPACT_FEATURES, impact_features
+
+    points, pairs = u_chain()
+    top_of_a = np.array([0.0, 1.02, 0.0])
+    f = impact_features(points, pairs, top_of_a, 0.1, 0.03)
+    assert f.shape == (23, len(IMPACT_FEATURES)) and f.dtype == np.float32
+    near, graph_near, d, g = f[:, 0], f[:, 1], f[:, 2], f[:, 3]
+    assert (g >= d - 1e-6).all()  # no path is shorter than the straight line
+    assert d[-1] == pytest.approx(0.2, abs=1e-3) and g[-1] > 2.0 - 1e-6  # the other arm's top: near, yet far along
+    assert near[0] > 0.9 and graph_near[-1] < 1e-6
+    np.testing.assert_allclose(f[:, 4:], np.log([[0.1 / 0.05, 0.03 / 0.05]] * 23), rtol=1e-6)
+    rotation = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))[0]
+    np.testing.assert_allclose(impact_features(points @ rotation.T, pairs, rotation @ top_of_a, 0.1, 0.03), f,
+                               atol=1e-5)
+
+
+def test_impacts_are_drawn_on_the_surface_from_the_ground_truths_ranges():
+    from usdfrac.features import draw_impact, object_frame
+
+    points, triangles = manifold_arrays(Manifold.cube((3.0, 1.0, 1.0), True))
+    solid = Solid(points, triangles)
+    result = fracture(solid, sample_sites(solid, 24, seed=0))
+    triangles, centroids = object_frame(result)
+    np.testing.assert_allclose(np.ptp(triangles.reshape(-1, 3), axis=0), [1.0, 1 / 3, 1 / 3])
+    assert len(centroids) == len(result.pieces)
+    np.testing.assert_allclose(np.ptp(centroids, axis=0).max(), 1.0, atol=0.3)
+    drawn = [draw_impact(np.random.default_rng(s), triangles) for s in range(50)]
+    for point, radius, step in drawn:
+        assert 0.02 <= radius <= 0.12 and step in (0.01, 0.03, 0.1, 0.3)
+        # on the bar's surface: some coordinate at a face of its box
+        assert np.isclose(point, 0.0, atol=1e-9).any() or np.isclose(point - [1, 1 / 3, 1 / 3], 0, atol=1e-9).any()
+    assert len({tuple(np.round(p, 9)) for p, _, _ in drawn}) == 50

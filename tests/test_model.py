@@ -185,6 +185,34 @@ def test_a_zero_latent_layer_leaves_the_model_as_it_was_and_a_trained_one_varies
     np.testing.assert_array_equal(M.seed_latent(7, 4), M.seed_latent(7, 4))
 
 
+def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follows_the_impact(net):
+    from scipy.spatial import cKDTree
+
+    xyz, feats = cloud(40)
+    pairs = np.array(sorted(cKDTree(xyz).query_pairs(0.35)))
+    box = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 0, 1], [0, 1, 1]],
+                    [[0, 0, 0], [0, 1, 0], [0, 0, 1]], [[1, 0, 0], [1, 1, 0], [1, 0, 1]]], dtype=float)
+    impact = M.PointTransformerUNet(M.ModelConfig(**{**CONFIG.to_dict(), "impact_conditioning": True})).eval()
+    missing, unexpected = impact.load_state_dict(net.state_dict(), strict=False)
+    assert sorted(missing) == ["impact.0.bias", "impact.0.weight", "impact.2.bias", "impact.2.weight"]
+    assert not unexpected
+    seeds = [0, 1, 2, 0]
+    impacts = M.seed_impacts(seeds, box, xyz, pairs)
+    assert impacts.features.shape == (4, 40, 6) and impacts.struck.shape == (4, 1)
+    base = M.predict(net, xyz, feats, 5)
+    per_seed = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)
+    np.testing.assert_allclose(per_seed, np.broadcast_to(base, per_seed.shape), atol=1e-6)  # zero-initialised
+    with pytest.raises(ValueError, match="impact per seed"):
+        M.predict(impact, xyz, feats, 5, seeds=seeds)
+    with torch.no_grad():
+        impact.impact[2].weight.normal_(0.0, 1.0)
+    varied = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)
+    np.testing.assert_allclose(varied.sum(axis=2), 1.0, atol=1e-6)
+    assert np.abs(varied[0] - varied[1]).max() > 1e-2 and np.array_equal(varied[0], varied[3])  # from the seed
+    with pytest.raises(ValueError, match="not both"):
+        M.ModelConfig(**{**CONFIG.to_dict(), "impact_conditioning": True, "latent_dim": 2})
+
+
 def test_seeds_without_a_latent_share_one_distribution(net):
     xyz, feats = cloud(20)
     per_seed = M.predict(net, xyz, feats, 3, seeds=range(4))

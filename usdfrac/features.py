@@ -159,3 +159,57 @@ def features_from_fracture(fracture, names: Sequence[str] = FEATURE_NAMES) -> tu
     contacts = fracture.contacts
     features = piece_features(volumes, surface, cut, contacts.pairs, contacts.area, centroids, names=names)
     return unit_cube_frame(centroids), features
+
+
+# ----------------------------------------------------------------------------------------------------- impacts
+# An impact-conditioned model (usdfrac.model.ModelConfig.impact_conditioning) reads, per seed, one impact drawn as
+# the ground truth draws them: a point on the object's surface (area-weighted), a radius and a diffusion step, in the
+# frame where the object's longest side is 1. Per piece it gets these, all invariant to rotation:
+IMPACT_FEATURES = ("impact_near", "impact_graph_near", "impact_distance", "impact_graph_distance",
+                   "impact_log_radius", "impact_log_step")
+_GRAPH_FAR = 2.0  # the graph distance of pieces the struck one does not reach (in units of the object's size)
+
+
+def impact_features(centroids: np.ndarray, pairs: np.ndarray, point: np.ndarray, radius: float,
+                    step: float) -> np.ndarray:
+    """(n, len(IMPACT_FEATURES)) float32 for one impact: centroids (n, 3) and point (3,) in the object's frame
+    (longest side 1). d is each centroid's distance to the point, g its distance along the contact graph (edges as
+    long as their centroids are apart) from the piece nearest the point, plus that piece's d: a mug's handle is near
+    its wall in space but not through the material. exp(-(d/r)^2) and exp(-(g/r)^2) say what the load reaches."""
+    from scipy.sparse.csgraph import dijkstra
+
+    centroids = np.asarray(centroids, np.float64)
+    n = len(centroids)
+    d = np.linalg.norm(centroids - np.asarray(point, np.float64), axis=1)
+    source = int(np.argmin(d))
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    length = np.maximum(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1), _TINY)
+    graph = sp.coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+    g = np.minimum(dijkstra(graph, directed=False, indices=source) + d[source], _GRAPH_FAR)
+    columns = [np.exp(-(d / radius) ** 2), np.exp(-(g / radius) ** 2), d, g,
+               np.full(n, np.log(radius / 0.05)), np.full(n, np.log(step / 0.05))]
+    return np.stack(columns, axis=1).astype(np.float32)
+
+
+def object_frame(fracture) -> tuple[np.ndarray, np.ndarray]:
+    """(exterior triangles (t, 3, 3), centroids (n, 3)) of a fracture's pieces in the object's frame: the bounding
+    box of its original surface moved to the origin and scaled so its longest side is 1 (the ground truth's frame)."""
+    pieces = fracture.pieces
+    surface = np.concatenate([p.positions[np.asarray(p.triangles)[~np.asarray(p.interior, dtype=bool)]]
+                              for p in pieces]).reshape(-1, 3, 3)
+    lo, hi = surface.reshape(-1, 3).min(0), surface.reshape(-1, 3).max(0)
+    scale = 1.0 / max(float((hi - lo).max()), _TINY)
+    centroids = np.array([p.centroid for p in pieces], dtype=np.float64).reshape(-1, 3)
+    return (surface - lo) * scale, (centroids - lo) * scale
+
+
+def draw_impact(rng: np.random.Generator, triangles: np.ndarray,
+                radius_range: tuple[float, float] = (0.02, 0.12),
+                steps: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3)) -> tuple[np.ndarray, float, float]:
+    """(point (3,), radius, step) of one impact, drawn as the ground truth draws them (its ImpactConfig's ranges):
+    an area-weighted point on the (t, 3, 3) triangles, a uniform radius, one of the steps."""
+    edge = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    area = np.linalg.norm(edge, axis=1)
+    face = rng.choice(len(area), p=area / area.sum())
+    point = rng.dirichlet(np.ones(3)) @ triangles[face]
+    return point, float(rng.uniform(*radius_range)), float(steps[rng.integers(len(steps))])

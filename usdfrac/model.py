@@ -38,7 +38,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from .features import FEATURE_NAMES, features_from_fracture
+from .features import (FEATURE_NAMES, IMPACT_FEATURES, draw_impact, features_from_fracture, impact_features,
+                       object_frame)
 from .report import InputError, sha256_file
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,10 @@ class ModelConfig:
     # different z give different labellings from one pass of the backbone. 0: no latent (one distribution per
     # piece, as in the paper).
     latent_dim: int = 0
+    # Each sample's impact (usdfrac.features.IMPACT_FEATURES per piece, and the struck piece's backbone features)
+    # modulates the head the same way, per piece: the network maps an impact to the fracture it gives, and a seed's
+    # variety is the physics' own, from where it strikes.
+    impact_conditioning: bool = False
 
     def __post_init__(self):
         n = len(self.widths)
@@ -83,6 +88,8 @@ class ModelConfig:
             raise ValueError("every width must be a multiple of share_planes")
         if self.group_count_encoding not in GROUP_COUNT_CHANNELS:
             raise ValueError(f"group_count_encoding must be one of {sorted(GROUP_COUNT_CHANNELS)}")
+        if self.latent_dim and self.impact_conditioning:
+            raise ValueError("a model takes a random latent or an impact, not both")
 
     @property
     def in_features(self) -> int:
@@ -346,13 +353,19 @@ class PointTransformerUNet(nn.Module):
             self.latent = nn.Linear(config.latent_dim, 2 * widths[0])
             nn.init.zeros_(self.latent.weight)
             nn.init.zeros_(self.latent.bias)
+        if config.impact_conditioning:  # its last layer zero at first, for the same reason
+            self.impact = nn.Sequential(nn.Linear(widths[0] + len(IMPACT_FEATURES), 64), nn.ReLU(inplace=True),
+                                        nn.Linear(64, 2 * widths[0]))
+            nn.init.zeros_(self.impact[2].weight)
+            nn.init.zeros_(self.impact[2].bias)
 
     def forward(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level],
-                latents: torch.Tensor | None = None) -> torch.Tensor:
+                latents: torch.Tensor | None = None, impacts: Impacts | None = None) -> torch.Tensor:
         """features (n, in_features) for the packed points of level 0; group_count (B,) int64, 1 <= K <= k_max;
-        latents (S, B, latent_dim) for a model with a latent: S samples per cloud from one pass of the backbone.
-        Returns logits (n, k_max), or (S, n, k_max) with latents, -inf in the slots at or beyond each cloud's K."""
-        return self.head_logits(self.backbone(features, group_count, levels), group_count, levels, latents)
+        latents (S, B, latent_dim) for a model with a latent, or `impacts` for an impact-conditioned one: S samples
+        per cloud from one pass of the backbone. Returns logits (n, k_max), or (S, n, k_max) with latents or
+        impacts, -inf in the slots at or beyond each cloud's K."""
+        return self.head_logits(self.backbone(features, group_count, levels), group_count, levels, latents, impacts)
 
     def backbone(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level]) -> torch.Tensor:
         """(n, widths[0]) the features of level 0's points that the head reads."""
@@ -376,17 +389,46 @@ class PointTransformerUNet(nn.Module):
         return x
 
     def head_logits(self, x: torch.Tensor, group_count: torch.Tensor, levels: list[Level],
-                    latents: torch.Tensor | None = None) -> torch.Tensor:
+                    latents: torch.Tensor | None = None, impacts: Impacts | None = None) -> torch.Tensor:
         """The head on the backbone's features x (n, widths[0]); arguments and result as `forward`'s."""
         k_of_point = group_count[levels[0].batch]  # (n,)
-        if latents is None:
+        if latents is None and impacts is None:
             logits = self.head(x)  # (n, k_max); with a latent, that of z = 0
         else:
             hidden = self.head[1](self.head[0](x))  # (n, c_0): the head's hidden layer before its ReLU
-            gain, shift = self.latent(latents)[:, levels[0].batch].chunk(2, dim=-1)  # (S, n, c_0) each
+            if impacts is not None:  # per piece: its impact features beside the struck piece's backbone features
+                struck = x[impacts.struck][:, levels[0].batch]  # (S, n, c_0)
+                modulation = self.impact(torch.cat([struck, impacts.features], dim=-1))
+            else:
+                modulation = self.latent(latents)[:, levels[0].batch]
+            gain, shift = modulation.chunk(2, dim=-1)  # (S, n, c_0) each
             logits = self.head[3](F.relu(hidden * (1.0 + gain) + shift))  # (S, n, k_max)
         slots = torch.arange(self.config.k_max, device=logits.device)
         return logits.masked_fill(slots >= k_of_point[:, None], float("-inf"))  # (n, k_max) or (S, n, k_max)
+
+
+@dataclass(frozen=True)
+class Impacts:
+    """S impacts per cloud of a packed batch: features (S, n, len(IMPACT_FEATURES)) float32 per point
+    (usdfrac.features.impact_features), struck (S, B) int64 the packed index of each cloud's struck piece."""
+
+    features: torch.Tensor
+    struck: torch.Tensor
+
+
+def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, centroids: np.ndarray, pairs: np.ndarray) -> Impacts:
+    """One impact per seed for one cloud, from the seed's own stream (not the one its draws use), drawn as the
+    ground truth draws them (usdfrac.features.draw_impact); triangles (t, 3, 3) and centroids (n, 3) in the
+    object's frame (usdfrac.features.object_frame)."""
+    features, struck = [], []
+    for seed in seeds:
+        point, radius, step = draw_impact(np.random.default_rng([seed, IMPACT_STREAM]), triangles)
+        features.append(impact_features(centroids, pairs, point, radius, step))
+        struck.append([int(np.argmin(np.linalg.norm(centroids - point, axis=1)))])
+    return Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64))
+
+
+IMPACT_STREAM = 0x1A7F  # a seed's impact comes from numpy's SeedSequence([seed, IMPACT_STREAM])
 
 
 def seed_latent(seed: int, latent_dim: int) -> np.ndarray:
@@ -398,24 +440,28 @@ LATENT_STREAM = 0x1A7E  # a seed's latent comes from numpy's SeedSequence([seed,
 
 
 def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int, *,
-            temperature: float | None = None, seeds: Sequence[int] | None = None) -> np.ndarray:
+            temperature: float | None = None, seeds: Sequence[int] | None = None,
+            impacts: Impacts | None = None) -> np.ndarray:
     """(n, group_count) float64 probabilities softmax(logits / T) for one cloud: xyz (n, 3) unit-cube frame,
     features (n, F); T defaults to the model's calibrated sampling temperature. With `seeds`, (S, n, group_count):
-    one distribution per seed, from the seed's latent (`seed_latent`); a model without a latent gives every seed
-    the same one."""
+    one distribution per seed, from the seed's latent (`seed_latent`) or, for an impact-conditioned model, its
+    impact (`impacts`, one per seed, required); a model with neither gives every seed the same one."""
     temperature = model.temperature if temperature is None else temperature
     if not 1 <= group_count <= model.config.k_max:
         raise ValueError(f"the model handles 1 to {model.config.k_max} groups, {group_count} were requested")
+    if model.config.impact_conditioning and seeds is not None and impacts is None:
+        raise ValueError("an impact-conditioned model needs an impact per seed")
     levels = pack([neighbourhoods(xyz, model.config)])
     latent = bool(model.config.latent_dim) and seeds is not None
     latents = (torch.from_numpy(np.stack([seed_latent(s, model.config.latent_dim) for s in seeds]))[:, None]
                if latent else None)  # (S, 1, d)
+    impacts = impacts if model.config.impact_conditioning and seeds is not None else None
     with torch.no_grad():
         logits = model(torch.from_numpy(np.asarray(features, dtype=np.float32)),
-                       torch.tensor([group_count]), levels, latents)  # (n, k_max) or (S, n, k_max)
+                       torch.tensor([group_count]), levels, latents, impacts)  # (n, k_max) or (S, n, k_max)
         probs = (logits[..., :group_count] / temperature).softmax(dim=-1)  # (n, K) or (S, n, K)
     probs = probs.double().numpy()
-    if seeds is not None and not latent:
+    if seeds is not None and not (latent or impacts is not None):
         probs = np.broadcast_to(probs, (len(seeds), *probs.shape))
     return probs
 
@@ -510,6 +556,10 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
     torch.set_num_threads(threads)
     try:
         model.eval()
-        return predict(model, xyz, features, group_count, temperature=temperature, seeds=seeds)
+        impacts = None
+        if model.config.impact_conditioning and seeds is not None:
+            triangles, centroids = object_frame(fracture)
+            impacts = seed_impacts(seeds, triangles, centroids, fracture.contacts.pairs)
+        return predict(model, xyz, features, group_count, temperature=temperature, seeds=seeds, impacts=impacts)
     finally:
         torch.set_num_threads(previous)

@@ -80,3 +80,26 @@ def test_a_split_alone_gives_the_same_files_as_a_full_run(tmp_path, tiny_config,
     assert not list((out / "examples").iterdir())
     assert D.generate(out, 2, config=tiny_config, split="train") == 2
     assert _tree(out) == _tree(tiny_dataset)
+
+
+def test_every_drawn_impact_is_kept_with_its_fracture_and_old_data_replays_them(tiny_dataset, tiny_config):
+    import dataclasses
+
+    path = sorted((tiny_dataset / "shapes").glob("*.npz"))[0]
+    physics = D.load_physics(path)
+    fr = physics.fractures
+    assert fr.drawn.shape == (tiny_config.impacts.impacts, 6)
+    kept = fr.drawn_fracture[fr.drawn_fracture >= 0]
+    # a fracture's multiplicity counts its impacts, and one from a mode its mode too
+    np.testing.assert_array_equal(np.bincount(kept, minlength=len(fr.labels)) + (fr.source >= 0), fr.multiplicity)
+    fractures, first = np.unique(kept, return_index=True)
+    from_impacts = fr.source[fractures] < 0  # the first impact giving each fracture that no mode gave
+    np.testing.assert_array_equal(fr.drawn[np.flatnonzero(fr.drawn_fracture >= 0)[first]][from_impacts],
+                                  fr.impact[fractures][from_impacts])
+    old = dataclasses.replace(physics, fractures=dataclasses.replace(fr, drawn=None, drawn_fracture=None))
+    replayed = D.with_drawn_impacts(old, tiny_config).fractures
+    np.testing.assert_array_equal(replayed.drawn, fr.drawn)
+    np.testing.assert_array_equal(replayed.drawn_fracture, fr.drawn_fracture)
+    wrong = dataclasses.replace(old, meta=dict(old.meta, shape_seed=old.meta["shape_seed"] + 1))
+    with pytest.raises(D.DatasetError, match="does not give the stored fractures"):
+        D.with_drawn_impacts(wrong, tiny_config)

@@ -56,7 +56,7 @@ def test_export_writes_weights_that_load_with_their_card(tmp_path, monkeypatch):
 
     clouds = toy_clouds()
     last = T.train(clouds, tmp_path / "run", ARGS)
-    monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
+    monkeypatch.setattr(T, "load_clouds", lambda folder, **_: (clouds, {}))
     (tmp_path / "notes.md").write_text("## Verdict\n\nThese weights lose to modes.\n")
     card = export.export_run(last, out_dir=tmp_path / "model", data_dir=tmp_path, notes=tmp_path / "notes.md")
     assert "## Verdict\n\nThese weights lose to modes." in (tmp_path / "model" / "MODEL_CARD.md").read_text()
@@ -129,7 +129,7 @@ def test_export_traces_a_fine_tuned_run_back_and_checks_every_run_for_leaks(tmp_
     clouds = toy_clouds()
     first = T.train(clouds, tmp_path / "a", ARGS)
     tuned = T.train(clouds, tmp_path / "b", T.TrainArgs(**{**ARGS.__dict__, "init": str(first)}))
-    monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
+    monkeypatch.setattr(T, "load_clouds", lambda folder, **_: (clouds, {}))
     card = export.export_run(tuned, out_dir=tmp_path / "model", data_dir=tmp_path)
     assert [run["args"]["init"] for run in card["training"]["lineage"]] == ["", str(first)]
     assert "2. 4 steps" in (tmp_path / "model" / "MODEL_CARD.md").read_text()
@@ -159,7 +159,7 @@ def test_fine_tuning_from_exported_weights_keeps_their_lineage(tmp_path, monkeyp
     from usdfrac_training import export
 
     clouds = toy_clouds()
-    monkeypatch.setattr(T, "load_clouds", lambda folder: (clouds, {}))
+    monkeypatch.setattr(T, "load_clouds", lambda folder, **_: (clouds, {}))
     export.export_run(T.train(clouds, tmp_path / "a", ARGS), out_dir=tmp_path / "shipped", data_dir=tmp_path)
     shipped = tmp_path / "shipped" / M.WEIGHTS_NAME
     frozen = T.TrainArgs(**{**ARGS.__dict__, "init": str(shipped), "lr": 0.0, "warmup": 1})
@@ -253,3 +253,38 @@ def test_the_labelling_encoder_ignores_how_groups_are_numbered_and_the_kl_weight
     torch.testing.assert_close(at[1] - at[0], kl / 3, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(at[3] - at[0], kl, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(at[100] - at[0], kl, rtol=1e-4, atol=1e-5)
+
+
+def test_an_impact_conditioned_model_learns_each_impacts_labelling_and_runs_as_the_runtime_does(tmp_path,
+                                                                                                tiny_dataset):
+    from usdfrac import model as M
+    from usdfrac.cluster import cluster_groupings
+    from usdfrac_training import export
+    from usdfrac_training.evaluate import rebuild_fracture
+    from usdfrac_training.dataset import iter_dataset
+
+    clouds, _ = T.load_clouds(tiny_dataset, impacts=True)
+    for cloud in clouds:
+        given = cloud.impact_labelling
+        assert len(cloud.impacts) == len(given) and given.max() < len(cloud.labellings)
+        hits = np.bincount(given[given >= 0], minlength=len(cloud.labellings))
+        assert (hits <= cloud.weights).all() and hits.sum() > 0  # the weights count these impacts (and modes)
+    config = T.CONFIGS["small"](T.FEATURE_SETS["all"], impact_conditioning=True)
+    features, ks, levels, labels, impacts = T.draw_impact_batch(clouds, config, np.random.default_rng(0), batch=3,
+                                                                samples=2)
+    assert labels.shape == (2, len(features)) and impacts.features.shape == (2, len(features), 6)
+    for b in range(3):  # both impacts of a cloud give labellings with its K, and strike one of its own pieces
+        members = levels[0].batch == b
+        assert all(int(labels[s][members].max()) + 1 == int(ks[b]) for s in range(2))
+        assert all(bool(members[int(impacts.struck[s, b])]) for s in range(2))
+
+    args = T.TrainArgs(**{**ARGS.__dict__, "impacts": True, "impact_samples": 2})
+    run = torch.load(T.train(clouds, tmp_path / "run", args), weights_only=False)
+    assert run["model"]["impact.2.weight"].any() and run["config"]["impact_conditioning"]
+    export.export_run(tmp_path / "run" / "last.pt", out_dir=tmp_path / "model")
+    model = M.load_model(tmp_path / "model" / "model.pt")
+    fr = rebuild_fracture(next(iter_dataset(tiny_dataset)))
+    per_seed = M.group_probabilities(fr, 3, model=model, seeds=[0, 1, 0])
+    assert np.array_equal(per_seed[0], per_seed[2]) and not np.array_equal(per_seed[0], per_seed[1])
+    made = cluster_groupings(fr, 3, method="neural", seeds=[0, 1], model=model)
+    assert all(g.labels.max() + 1 == 3 for g in made.values())

@@ -195,15 +195,30 @@ def save_physics(path: Path, physics: ShapePhysics) -> None:
     write_npz(path, dict(vertices=physics.mesh.vertices, tets=physics.mesh.tets, modes=physics.modes,
                          mode_energy=physics.mode_energy, atoms=physics.atoms.astype(np.int32),
                          fracture_labels=fr.labels, fracture_source=fr.source, fracture_impact=fr.impact,
-                         fracture_multiplicity=fr.multiplicity), physics.meta)
+                         fracture_multiplicity=fr.multiplicity,
+                         **({} if fr.drawn is None else dict(drawn_impacts=fr.drawn,
+                                                             drawn_fracture=fr.drawn_fracture))), physics.meta)
 
 
 def load_physics(path: Path) -> ShapePhysics:
     a, meta = read_npz(path)
     fractures = Fractures(a["fracture_labels"], a["fracture_source"], a["fracture_impact"],
-                          a["fracture_multiplicity"])
+                          a["fracture_multiplicity"], a.get("drawn_impacts"), a.get("drawn_fracture"))
     return ShapePhysics(from_tets(a["vertices"], a["tets"]), a["modes"], a["mode_energy"], a["atoms"].astype(np.int64),
                         fractures, meta)
+
+
+def with_drawn_impacts(physics: ShapePhysics, config: GeneratorConfig) -> ShapePhysics:
+    """`physics` with every impact drawn and the fracture it gave (Fractures.drawn). Shapes made before those were
+    kept re-run their impacts, which are deterministic given the shape's seed, on the stored modes and atoms; the
+    replay must give the stored fractures."""
+    if physics.fractures.drawn is not None:
+        return physics
+    replay = simulate(physics.mesh, physics.modes, physics.atoms, seed=physics.meta["shape_seed"],
+                      config=config.impacts, mode_threshold=config.mode_threshold)
+    if not np.array_equal(replay.labels, physics.fractures.labels):
+        raise DatasetError(f"{physics.meta['shape_id']}: re-running its impacts does not give the stored fractures")
+    return dataclasses.replace(physics, fractures=replay)
 
 
 def save_example(path: Path, cloud: PieceCloud, labels: Labellings, meta: dict) -> None:

@@ -184,7 +184,7 @@ def export_run(checkpoint: Path, *, out_dir: Path | None = None, data_dir: Path 
     if data_dir is not None:
         from usdfrac_training.train import load_clouds
 
-        clouds, _ = load_clouds(data_dir)
+        clouds, _ = load_clouds(data_dir, impacts=model.config.impact_conditioning)
         trained_on = {shape for run in runs for shape in run["train_shapes"]}
         leaked = sorted({c.shape_id for c in clouds if c.split != "train"} & trained_on)
         if leaked:

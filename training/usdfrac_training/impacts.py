@@ -63,12 +63,17 @@ class Fractures:
     source: (f,) int16, -1 for an impact, else the mode whose segmentation this is
     impact: (f, 6) float64 impact point (3), radius, step h, sigma of the first impact giving it (NaN for modes)
     multiplicity: (f,) int32, how many impacts (or modes) gave it: a measure of how likely it is
+    drawn: (m, 6) every impact drawn, in draw order (point, radius, step, sigma); None in data made before it was kept
+    drawn_fracture: (m,) int32, the fracture each drawn impact gave, -1 where none was kept (fragment count, volume
+                  rule, or past max_fractures): what an impact-conditioned network learns from
     """
 
     labels: np.ndarray
     source: np.ndarray
     impact: np.ndarray
     multiplicity: np.ndarray
+    drawn: np.ndarray | None = None
+    drawn_fracture: np.ndarray | None = None
 
     @property
     def fragment_counts(self) -> np.ndarray:
@@ -93,24 +98,26 @@ def simulate(mesh: TetMesh, modes: np.ndarray, atoms: np.ndarray, *, seed: int,
     seen: dict[bytes, int] = {}
     labels, source, impact, multiplicity = [], [], [], []
 
-    def accept(tet_labels: np.ndarray, src: int, row) -> None:
+    def accept(tet_labels: np.ndarray, src: int, row) -> int:
+        """The index of the fracture `tet_labels` gives (a new one or one seen before), -1 when not kept."""
         lab = canonical(tet_labels)
         count = int(lab.max()) + 1
         if not config.min_fragments <= count <= config.max_fragments:
-            return
+            return -1
         if np.bincount(lab, volume).min() < config.min_fragment_fraction * total / count:
-            return
+            return -1
         key = lab.astype(np.int16).tobytes()
         if key in seen:
             multiplicity[seen[key]] += 1
-            return
+            return seen[key]
         if len(labels) >= config.max_fractures:
-            return
+            return -1
         seen[key] = len(labels)
         labels.append(lab.astype(np.int16))
         source.append(src)
         impact.append(row)
         multiplicity.append(1)
+        return seen[key]
 
     for k in range(1, len(modes)):
         accept(segment(modes[k], mesh.pairs, threshold=mode_threshold), k, np.full(6, np.nan))
@@ -150,10 +157,13 @@ def simulate(mesh: TetMesh, modes: np.ndarray, atoms: np.ndarray, *, seed: int,
     scaled_to_unit(field)
 
     jumps = np.abs(field[atom_pairs[:, 0]] - field[atom_pairs[:, 1]])  # (q, count)
+    drawn = np.column_stack([points, radius, step, sigma])
+    drawn_fracture = np.empty(count, np.int32)
     for i in range(count):
         kept = atom_pairs[jumps[:, i] <= sigma[i]]
         fragments = connected_parts(atom_count, kept[:, 0], kept[:, 1])
-        accept(fragments[atoms], -1, np.r_[points[i], radius[i], step[i], sigma[i]])
+        drawn_fracture[i] = accept(fragments[atoms], -1, drawn[i])
     log.debug("%d distinct fractures from %d modes and %d impacts", len(labels), len(modes) - 1, count)
     return Fractures(np.array(labels, np.int16).reshape(-1, n), np.array(source, np.int16),
-                     np.array(impact, np.float64).reshape(-1, 6), np.array(multiplicity, np.int32))
+                     np.array(impact, np.float64).reshape(-1, 6), np.array(multiplicity, np.int32), drawn,
+                     drawn_fracture)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from usdfrac import model as M
-from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, piece_features, unit_cube_frame
+from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, impact_features, piece_features, unit_cube_frame
 from usdfrac_training.loss import batch_loss, cloud_losses
 from usdfrac_training.posterior import LabellingEncoder, kl_to_prior
 
@@ -60,6 +60,12 @@ class Cloud:
     contact_area: np.ndarray
     labellings: np.ndarray
     weights: np.ndarray
+    # For an impact-conditioned model (load_clouds(impacts=True)): the centroids in the object's frame (longest side
+    # 1, where the impacts were drawn), every impact the physics drew on the shape (m, 5: point, radius, step) and
+    # the row of `labellings` each one gives on these pieces (-1: none kept).
+    object_centroids: np.ndarray | None = None
+    impacts: np.ndarray | None = None
+    impact_labelling: np.ndarray | None = None
 
     def inputs(self, names: tuple[str, ...]) -> np.ndarray:
         """(n, len(names)) the feature columns a model with these input names takes."""
@@ -90,6 +96,8 @@ class TrainArgs:
     latent_samples: int = 8  # with a latent: z drawn per cloud and step, the loss that of the best (see `loss_of`)
     latent_mean_weight: float = 0.0  # with a latent: this much of each cloud's loss is the mean over its z
     latent_kl: float = 0.0  # with a latent, > 0: train it as a conditional VAE with this KL weight (see `loss_of`)
+    impacts: bool = False  # usdfrac.model.ModelConfig.impact_conditioning: learn the fracture each impact gives
+    impact_samples: int = 4  # with impacts: impacts per cloud and step, all giving labellings with the cloud's K
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -146,6 +154,53 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
             torch.from_numpy(np.concatenate(labels)))
 
 
+def draw_impact_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int,
+                      samples: int):
+    """Pack `batch` random clouds, each with `samples` of the impacts the physics drew on it, all giving labellings
+    with one K: (features (n, F), K (B,), levels, labels (S, n), M.Impacts).
+
+    K is drawn uniformly among the counts the cloud's impacts give (as `balance_k`); within it every impact is as
+    likely as in the physics, so a fracture that many impacts give is learned over as much of the surface as they
+    cover."""
+    xyz_features, ks, labels, levels, impact_inputs, struck, offset = [], [], [], [], [], [], 0
+    for _ in range(batch):
+        cloud = clouds[rng.integers(len(clouds))]
+        given = np.flatnonzero(cloud.impact_labelling >= 0)
+        counts = cloud.labellings.max(axis=1)[cloud.impact_labelling[given]] + 1
+        chosen = given[counts == rng.choice(np.unique(counts))]
+        rows = chosen[rng.integers(len(chosen), size=samples)]
+        k = min(int(cloud.labellings[cloud.impact_labelling[rows[0]]].max()) + 1, config.k_max)
+        cloud_labels, cloud_impacts, cloud_struck = [], [], []
+        for row in rows:
+            point, radius, step = cloud.impacts[row, :3], cloud.impacts[row, 3], cloud.impacts[row, 4]
+            cloud_labels.append(np.unique(cloud.labellings[cloud.impact_labelling[row]], return_inverse=True)[1])
+            cloud_impacts.append(impact_features(cloud.object_centroids, cloud.pairs, point, radius, step))
+            cloud_struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_centroids - point, axis=1))))
+        levels.append(M.neighbourhoods(augment(cloud.centroids, rng), config))
+        xyz_features.append(cloud.inputs(config.features))
+        ks.append(k)
+        labels.append(np.stack(cloud_labels))
+        impact_inputs.append(np.stack(cloud_impacts))
+        struck.append(cloud_struck)
+        offset += len(cloud.centroids)
+    impacts = M.Impacts(torch.from_numpy(np.concatenate(impact_inputs, axis=1)),
+                        torch.tensor(struck, dtype=torch.int64).T)  # (S, n, F), (S, B)
+    return (torch.from_numpy(np.concatenate(xyz_features)), torch.tensor(ks), M.pack(levels),
+            torch.from_numpy(np.concatenate(labels, axis=1)), impacts)
+
+
+def cloud_impacts(cloud: Cloud, seeds: Sequence[int]) -> M.Impacts:
+    """One impact per seed for a held-out cloud, drawn among the impacts the physics drew on its shape (the same
+    distribution the runtime draws from, on the tet mesh's surface)."""
+    features, struck = [], []
+    for seed in seeds:
+        row = cloud.impacts[np.random.default_rng([seed, M.IMPACT_STREAM]).integers(len(cloud.impacts))]
+        point, radius, step = row[:3], row[3], row[4]
+        features.append(impact_features(cloud.object_centroids, cloud.pairs, point, radius, step))
+        struck.append([int(np.argmin(np.linalg.norm(cloud.object_centroids - point, axis=1)))])
+    return M.Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64))
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # held-out metrics (the set-level scores of the physics-data issue)
 
@@ -170,7 +225,8 @@ def score_cells(model: M.PointTransformerUNet, clouds: list[Cloud], *, samples: 
         ks = ks[(n >= 2) & (ks <= model.config.k_max)]
         chosen = np.random.default_rng(index).choice(ks, size=min(ks_per_cloud, len(ks)), replace=False)
         for k in sorted(chosen.tolist()):
-            probs = dict(enumerate(M.predict(model, cloud.centroids, feats, k, seeds=range(samples))))
+            impacts = cloud_impacts(cloud, range(samples)) if model.config.impact_conditioning else None
+            probs = dict(enumerate(M.predict(model, cloud.centroids, feats, k, seeds=range(samples), impacts=impacts)))
             contacts = SimpleNamespace(pairs=cloud.pairs, area=cloud.contact_area)
             volumes = np.exp(cloud.features[:, FEATURE_NAMES.index("log_volume")].astype(np.float64))
             drawn = np.array([g.labels for g in neural_groupings(probs, contacts, volumes, range(samples)).values()])
@@ -196,7 +252,8 @@ KL_RAMP = 0.3  # the share of a conditional VAE's steps over which its KL weight
 
 
 def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: TrainArgs,
-            rng: np.random.Generator, *, encoder: LabellingEncoder | None = None, step: int = 0) -> torch.Tensor:
+            rng: np.random.Generator, *, encoder: LabellingEncoder | None = None, step: int = 0,
+            impacts: M.Impacts | None = None) -> torch.Tensor:
     """The batch's loss. With a latent, `latent_samples` latents z per cloud, each cloud's loss that of its best z
     (implicit maximum likelihood, Li & Malik 2018): every ground-truth labelling pulls only the sample nearest to
     it, so different z learn different fractures instead of one average of them all. The best z alone covers rare
@@ -208,6 +265,10 @@ def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: T
     cloud from the labelling's posterior, the loss at it plus the KL weight × KL(q ‖ N(0, I)). The weight rises
     from 0 over the first KL_RAMP of the steps: the latent layer starts at zero, so z has no effect at first, and a
     full KL from step 0 would make every posterior the prior before the head learns to read z."""
+    if impacts is not None:  # labels (S, n): each impact's own labelling
+        logits = model(features, ks, levels, impacts=impacts)  # (S, n, k_max)
+        return torch.stack([cloud_losses(logits[s], labels[s], levels[0].batch, len(ks))
+                            for s in range(len(logits))]).mean()
     if not model.config.latent_dim:
         return batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
     generator = torch.Generator().manual_seed(int(rng.integers(2**62)))  # the step's stream: a resume repeats it
@@ -269,8 +330,12 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
              len({c.shape_id for c in train_set}), len(held_out), monitor, len({c.shape_id for c in held_out}))
     if args.latent_kl and not args.latent_dim:
         raise click.UsageError("--latent-kl trains a latent: give it a size with --latent-dim")
+    if args.impacts and any(c.impacts is None for c in clouds):
+        raise click.UsageError("--impacts needs the clouds' impacts: load_clouds(..., impacts=True)")
+    if args.impacts:
+        train_set = [c for c in train_set if (c.impact_labelling >= 0).any()]
     config = CONFIGS[args.config](FEATURE_SETS[args.feature_set], group_count_encoding=args.group_count_encoding,
-                                  latent_dim=args.latent_dim)
+                                  latent_dim=args.latent_dim, impact_conditioning=args.impacts)
     torch.manual_seed(args.seed)
     model = M.PointTransformerUNet(config)
     # a conditional VAE's encoder trains beside the model and stays in the checkpoint (export leaves it out)
@@ -292,14 +357,15 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     elif args.init:
         start = load_checkpoint(args.init)
         start_config = M.ModelConfig.from_dict(start["config"])
-        # a latent may be added to weights without one: its layer starts at zero, so the model starts as they are
-        adds_latent = start_config.latent_dim == 0 and dataclasses.replace(start_config,
-                                                                           latent_dim=config.latent_dim) == config
-        if start_config != config and not adds_latent:
+        # a latent or an impact may be added to weights without one: its layer starts at zero, so the model starts
+        # as they are
+        adds = dataclasses.replace(start_config, latent_dim=config.latent_dim,
+                                   impact_conditioning=config.impact_conditioning) == config
+        if start_config != config and not adds:
             raise click.UsageError(f"{args.init} has another model configuration: {start['config']}")
         weights = M.load_model(args.init).state_dict() if "state_dict" in start else start["model"]
         missing, unexpected = model.load_state_dict(weights, strict=False)
-        if unexpected or any(not key.startswith("latent.") for key in missing):
+        if unexpected or any(not key.startswith(("latent.", "impact.")) for key in missing):
             raise click.UsageError(f"{args.init} does not fit this model: missing {missing}, unexpected {unexpected}")
         log.info("starting from the weights of %s (step %s)", args.init, start.get("step", "exported"))
     provenance = {"args": dataclasses.asdict(args), "config": config.to_dict(), "data": data_info or {},
@@ -309,11 +375,16 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     while step < args.steps:
         model.train()
         rng = np.random.default_rng([args.seed, step])
-        features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch,
-                                                  balance_k=args.balance_k, label_power=args.label_power)
+        impacts = None
+        if args.impacts:
+            features, ks, levels, labels, impacts = draw_impact_batch(train_set, config, rng, batch=args.batch,
+                                                                      samples=args.impact_samples)
+        else:
+            features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch,
+                                                      balance_k=args.balance_k, label_power=args.label_power)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
-        loss = loss_of(model, features, ks, levels, labels, args, rng, encoder=encoder, step=step)
+        loss = loss_of(model, features, ks, levels, labels, args, rng, encoder=encoder, step=step, impacts=impacts)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -338,21 +409,49 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     return last
 
 
-def load_clouds(data_dirs: Path | Sequence[Path]) -> tuple[list[Cloud], dict]:
+def impact_rows(example, physics) -> tuple[np.ndarray, np.ndarray]:
+    """(m, 5) every impact drawn on the example's shape (point, radius, step) and (m,) the row of the example's
+    labellings each gives on its pieces (-1: none kept), from the shape's physics (with Fractures.drawn)."""
+    from usdfrac_training.labelling import split_disconnected
+
+    c, fr = example.cloud, physics.fractures
+    rows = fr.labels[:, physics.mesh.locate(c.centroid)]  # (f, n): each piece takes its centroid's tet's fragment
+    known = {row.astype(np.int16).tobytes(): i for i, row in enumerate(example.labels.labels)}
+    of_fracture = np.array([known.get(split_disconnected(row.astype(np.int64), c.pairs).astype(np.int16).tobytes(), -1)
+                            for row in rows] + [-1], np.int64)  # index -1 (no fracture) maps to -1
+    return fr.drawn[:, :5].copy(), of_fracture[fr.drawn_fracture]
+
+
+def load_clouds(data_dirs: Path | Sequence[Path], *, impacts: bool = False) -> tuple[list[Cloud], dict]:
     """The examples of one or more usdfrac_training.dataset folders as Clouds (features by usdfrac.features, exactly
-    as at runtime), plus their provenance for the model card (manifests and counts)."""
-    from usdfrac_training.dataset import iter_dataset
+    as at runtime), plus their provenance for the model card (manifests and counts). With `impacts`, each cloud
+    also gets the impacts the physics drew on its shape (`impact_rows`); shapes made before those were kept
+    re-run their impacts once and keep them (dataset.with_drawn_impacts)."""
+    from usdfrac_training.dataset import (GeneratorConfig, iter_dataset, load_physics, save_physics,
+                                          with_drawn_impacts)
 
     folders = [Path(data_dirs)] if isinstance(data_dirs, (str, Path)) else [Path(d) for d in data_dirs]
     clouds = []
     for folder in folders:
+        config = GeneratorConfig.from_json(json.loads((folder / "manifest.json").read_text())["config"])
+        physics = {}
         for example in iter_dataset(folder, min_labellings=1):
             c = example.cloud
+            extra = {}
+            if impacts:
+                if example.shape_id not in physics:
+                    path = folder / "shapes" / f"{example.shape_id}.npz"
+                    stored = load_physics(path)
+                    physics = {example.shape_id: with_drawn_impacts(stored, config)}
+                    if stored.fractures.drawn is None:
+                        save_physics(path, physics[example.shape_id])
+                rows, labelling = impact_rows(example, physics[example.shape_id])
+                extra = dict(object_centroids=c.centroid, impacts=rows, impact_labelling=labelling)
             clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
                                 piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area,
                                                c.centroid),
                                 c.pairs, c.contact_area, example.labels.labels.astype(np.int64),
-                                example.labels.weight.astype(np.float64)))
+                                example.labels.weight.astype(np.float64), **extra))
     if not clouds:
         raise click.UsageError(f"{', '.join(map(str, folders))} hold no examples with labellings")
     manifests = [json.loads((folder / "manifest.json").read_text()) for folder in folders]
@@ -402,15 +501,21 @@ def load_clouds(data_dirs: Path | Sequence[Path]) -> tuple[list[Cloud], dict]:
 @click.option("--latent-kl", type=click.FloatRange(min=0.0), default=TrainArgs.latent_kl, show_default=True,
               help="> 0: train the latent as a conditional VAE (an encoder reads each labelling) with this KL "
                    "weight, instead of on the best of its samples.")
+@click.option("--impacts/--no-impacts", default=TrainArgs.impacts, show_default=True,
+              help="Condition the network on an impact: it learns the fracture each impact the physics drew gives, "
+                   "and a seed at runtime draws its own impact.")
+@click.option("--impact-samples", type=click.IntRange(min=1), default=TrainArgs.impact_samples, show_default=True,
+              help="With --impacts: impacts per cloud and step.")
 def train_command(data_dirs, run_dir, config, steps, batch, lr, seed, eval_every, threads, feature_set,
                   group_count_encoding, balance_k, label_power, init, latent_dim, latent_samples, latent_mean_weight,
-                  latent_kl):
+                  latent_kl, impacts, impact_samples):
     """Train the neural clustering model (resumable, deterministic given --seed; progress with -v)."""
-    clouds, info = load_clouds(data_dirs)
+    clouds, info = load_clouds(data_dirs, impacts=impacts)
     args = TrainArgs(config=config, steps=steps, batch=batch, lr=lr, seed=seed, eval_every=eval_every,
                      threads=threads, feature_set=feature_set, group_count_encoding=group_count_encoding,
                      balance_k=balance_k, label_power=label_power, init=init or "", latent_dim=latent_dim,
-                     latent_samples=latent_samples, latent_mean_weight=latent_mean_weight, latent_kl=latent_kl)
+                     latent_samples=latent_samples, latent_mean_weight=latent_mean_weight, latent_kl=latent_kl,
+                     impacts=impacts, impact_samples=impact_samples)
     last = train(clouds, run_dir, args, data_info=info)
     history = load_checkpoint(last)["history"]
     click.echo(json.dumps(history[-1] if history else {}, indent=2))
