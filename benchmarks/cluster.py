@@ -6,6 +6,8 @@ torch held to one thread, median of several runs:
 - features:        usdfrac.features.piece_features (the spectral ones included), and the ratio against the solver
                    they used before (ARPACK shift-invert with SuperLU's default COLAMD ordering, dense below 800)
 - neighbourhoods:  FPS + k-d trees (numpy/scipy), forward: the shipped network
+- impact:          for an impact-conditioned model, one seed's impact: its candidates' features (a graph search
+                   each), the count head's pick and the head (the backbone runs once for all seeds)
 - sample + post:   one seed's draws, smoothing and group-count contract at K = 8 (usdfrac.cluster.neural_groupings)
                    on the shipped model's probabilities for that cloud, the median over seeds 0-9 (one seed's cost
                    varies tenfold: a draw with fewer than K groups needs cuts, an eigensolve for each group not
@@ -58,7 +60,8 @@ def configs() -> dict[str, tuple[M.ModelConfig, M.PointTransformerUNet]]:
         torch.manual_seed(0)
         shipped = M.PointTransformerUNet(M.small_config(F.FEATURE_NAMES)).eval()
     torch.manual_seed(0)
-    reference = M.PointTransformerUNet(M.reference_config(shipped.config.features, k_max=shipped.config.k_max))
+    reference = M.PointTransformerUNet(M.reference_config(shipped.config.features, k_max=shipped.config.k_max,
+                                                          impact_conditioning=shipped.config.impact_conditioning))
     return {"shipped": (shipped.config, shipped), "reference": (reference.config, reference.eval())}
 
 
@@ -120,6 +123,19 @@ def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repe
     out = {"neighbourhoods": median_seconds(lambda: M.pack([M.neighbourhoods(xyz, config)]), repeats)}
     with torch.no_grad():
         out["forward"] = median_seconds(lambda: net(feats, torch.tensor([GROUPS]), levels, latents), repeats)
+    out["impact"] = 0.0
+    if config.impact_conditioning:  # one seed's candidate impacts on the centroids' hull, its pick and its head
+        from scipy.spatial import ConvexHull
+
+        hull = xyz[ConvexHull(xyz).simplices]
+        x = net.backbone(feats, torch.tensor([GROUPS]), levels).detach()
+
+        def impact_head():
+            with torch.no_grad():
+                chosen = M.pick_impacts(net, x, levels, *M.seed_impacts([0], hull, xyz, pairs), GROUPS)
+                net.head_logits(x, torch.tensor([GROUPS]), levels, impacts=chosen)
+
+        out["impact"] = median_seconds(impact_head, repeats)
     per_seed = [median_seconds(lambda: neural_groupings(probabilities.numpy(), contacts, volume, [seed]), repeats)
                 for seed in SEEDS]
     out["sample"], out["sample seed 0"] = float(np.median(per_seed)), per_seed[0]
@@ -177,17 +193,18 @@ def main() -> None:
     print(f"torch {torch.__version__}, 1 thread (BLAS too), K = {GROUPS}; shipped {cfgs['shipped'][0].widths} "
           f"{params['shipped'] / 1e6:.2f}M params, reference {cfgs['reference'][0].widths} "
           f"{params['reference'] / 1e6:.2f}M params")
-    print(f"{'N':>5} | {'features ms (previous solver)':>29} | {'nbhd ms':>7} | {'forward ms':>10} | "
+    print(f"{'N':>5} | {'features ms (previous solver)':>29} | {'nbhd ms':>7} | {'forward ms':>10} | {'impact ms':>9} | "
           f"{'sample+post ms (seed 0)':>23} | {'total ms':>8} | {'reference total ms':>18} | ref/shipped | "
           "before ms (before/now)")
     for n in [int(s) for s in args.sizes.split(",")]:
         features, previous = time_features(n, args.repeats, cfgs["shipped"][0].features)
         s, r = (time_config(*cfgs[k], n, args.repeats) for k in ("shipped", "reference"))
-        total = {k: features + t["neighbourhoods"] + t["forward"] + t["sample"]
+        total = {k: features + t["neighbourhoods"] + t["forward"] + t["impact"] + t["sample"]
                  for k, t in (("shipped", s), ("reference", r))}
         before = previous + s["neighbourhoods"] + s["forward"] + s["sample before"]
         cell = f"{features * 1e3:6.1f} ({previous * 1e3:6.1f}, {previous / features:4.1f}x)"
         print(f"{n:>5} | {cell:>29} | {s['neighbourhoods'] * 1e3:7.1f} | {s['forward'] * 1e3:10.1f} | "
+              f"{s['impact'] * 1e3:9.1f} | "
               f"{s['sample'] * 1e3:9.1f} ({s['sample seed 0'] * 1e3:7.1f})      | {total['shipped'] * 1e3:8.1f} | {total['reference'] * 1e3:18.1f} | "
               f"{total['reference'] / total['shipped']:10.2f}x | "
               f"{before * 1e3:7.1f} ({before / total['shipped']:4.2f}x)",

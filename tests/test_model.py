@@ -194,11 +194,13 @@ def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follow
                     [[0, 0, 0], [0, 1, 0], [0, 0, 1]], [[1, 0, 0], [1, 1, 0], [1, 0, 1]]], dtype=float)
     impact = M.PointTransformerUNet(M.ModelConfig(**{**CONFIG.to_dict(), "impact_conditioning": True})).eval()
     missing, unexpected = impact.load_state_dict(net.state_dict(), strict=False)
-    assert sorted(missing) == ["impact.0.bias", "impact.0.weight", "impact.2.bias", "impact.2.weight"]
+    assert sorted(missing) == [f"impact{part}.{layer}.{kind}" for part in ("", "_count") for layer in (0, 2)
+                               for kind in ("bias", "weight")]
     assert not unexpected
     seeds = [0, 1, 2, 0]
-    impacts = M.seed_impacts(seeds, box, xyz, pairs)
-    assert impacts.features.shape == (4, 40, 6) and impacts.struck.shape == (4, 1)
+    impacts = M.seed_impacts(seeds, box, xyz, pairs, candidates=3)
+    assert impacts[0].features.shape == (12, 40, 6) and impacts[0].struck.shape == (12, 1)
+    assert impacts[1].shape == (4,) and impacts[1][0] == impacts[1][3]
     base = M.predict(net, xyz, feats, 5)
     per_seed = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)
     np.testing.assert_allclose(per_seed, np.broadcast_to(base, per_seed.shape), atol=1e-6)  # zero-initialised
@@ -209,6 +211,18 @@ def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follow
     varied = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)
     np.testing.assert_allclose(varied.sum(axis=2), 1.0, atol=1e-6)
     assert np.abs(varied[0] - varied[1]).max() > 1e-2 and np.array_equal(varied[0], varied[3])  # from the seed
+    # a seed keeps the candidate its count head finds likely to give K: here the one whose load reaches most
+    with torch.no_grad():
+        head = impact.impact_count
+        head[0].weight.zero_(), head[0].bias.zero_(), head[2].weight.zero_()
+        head[0].weight[0, -2] = 1.0  # hidden unit 0 = log radius (the first of the two scalars)
+        head[2].bias.fill_(-5.0)
+        head[2].weight[5, 0] = 40.0  # p(K = 5) rises steeply with the radius
+    levels = M.pack([M.neighbourhoods(xyz, impact.config)])
+    x = impact.backbone(torch.from_numpy(feats), torch.tensor([5]), levels)
+    picked = M.pick_impacts(impact, x, levels, *impacts, 5)
+    radius = impacts[0].features[:, 0, 4].reshape(4, 3)
+    assert torch.equal(picked.features[:, 0, 4], radius.max(dim=1).values)
     with pytest.raises(ValueError, match="not both"):
         M.ModelConfig(**{**CONFIG.to_dict(), "impact_conditioning": True, "latent_dim": 2})
 

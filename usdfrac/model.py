@@ -358,6 +358,10 @@ class PointTransformerUNet(nn.Module):
                                         nn.Linear(64, 2 * widths[0]))
             nn.init.zeros_(self.impact[2].weight)
             nn.init.zeros_(self.impact[2].bias)
+            # How many groups the impact's fracture has on these pieces (0: the physics keeps none): a seed asked
+            # for K draws candidate impacts and keeps one by this, so its impact follows p(impact | K).
+            self.impact_count = nn.Sequential(nn.Linear(2 * widths[0] + 2, 64), nn.ReLU(inplace=True),
+                                              nn.Linear(64, config.k_max + 1))
 
     def forward(self, features: torch.Tensor, group_count: torch.Tensor, levels: list[Level],
                 latents: torch.Tensor | None = None, impacts: Impacts | None = None) -> torch.Tensor:
@@ -388,6 +392,16 @@ class PointTransformerUNet(nn.Module):
                 x = block(x, levels[l])
         return x
 
+    def count_logits(self, x: torch.Tensor, impacts: Impacts, levels: list[Level]) -> torch.Tensor:
+        """(S, B, k_max + 1) logits of how many groups each impact's fracture gives (0: none kept), from the struck
+        piece's features, the features of what its load reaches (weighted by exp(-(g/r)^2)), its radius and step."""
+        batch, (samples, clouds) = levels[0].batch, impacts.struck.shape
+        reach = impacts.features[..., 1:2]  # (S, n, 1)
+        pooled = torch.zeros(samples, clouds, x.shape[1]).index_add_(1, batch, reach * x[None])
+        pooled = pooled / torch.zeros(samples, clouds, 1).index_add_(1, batch, reach).clamp_min(1e-6)
+        scalars = impacts.features[torch.arange(samples)[:, None], impacts.struck, 4:6]  # (S, B, 2)
+        return self.impact_count(torch.cat([x[impacts.struck], pooled, scalars], dim=-1))
+
     def head_logits(self, x: torch.Tensor, group_count: torch.Tensor, levels: list[Level],
                     latents: torch.Tensor | None = None, impacts: Impacts | None = None) -> torch.Tensor:
         """The head on the backbone's features x (n, widths[0]); arguments and result as `forward`'s."""
@@ -416,19 +430,42 @@ class Impacts:
     struck: torch.Tensor
 
 
-def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, centroids: np.ndarray, pairs: np.ndarray) -> Impacts:
-    """One impact per seed for one cloud, from the seed's own stream (not the one its draws use), drawn as the
-    ground truth draws them (usdfrac.features.draw_impact); triangles (t, 3, 3) and centroids (n, 3) in the
-    object's frame (usdfrac.features.object_frame)."""
-    features, struck = [], []
+IMPACT_CANDIDATES = 16  # impacts a seed draws before keeping one by how likely each gives the K asked for
+
+
+def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, centroids: np.ndarray, pairs: np.ndarray, *,
+                 candidates: int = IMPACT_CANDIDATES) -> tuple[Impacts, np.ndarray]:
+    """`candidates` impacts per seed for one cloud, seed after seed, from each seed's own stream (not the one its
+    draws use), drawn as the ground truth draws them (usdfrac.features.draw_impact), and (S,) a uniform per seed
+    that picks one of them (`pick_impacts`); triangles (t, 3, 3) and centroids (n, 3) in the object's frame
+    (usdfrac.features.object_frame)."""
+    features, struck, uniforms = [], [], []
     for seed in seeds:
-        point, radius, step = draw_impact(np.random.default_rng([seed, IMPACT_STREAM]), triangles)
-        features.append(impact_features(centroids, pairs, point, radius, step))
-        struck.append([int(np.argmin(np.linalg.norm(centroids - point, axis=1)))])
-    return Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64))
+        rng = np.random.default_rng([seed, IMPACT_STREAM])
+        for _ in range(candidates):
+            point, radius, step = draw_impact(rng, triangles)
+            features.append(impact_features(centroids, pairs, point, radius, step))
+            struck.append([int(np.argmin(np.linalg.norm(centroids - point, axis=1)))])
+        uniforms.append(rng.random())
+    return Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64)), np.array(uniforms)
 
 
-IMPACT_STREAM = 0x1A7F  # a seed's impact comes from numpy's SeedSequence([seed, IMPACT_STREAM])
+def pick_impacts(model: PointTransformerUNet, x: torch.Tensor, levels: list[Level], candidates: Impacts,
+                 uniforms: np.ndarray, group_count: int) -> Impacts:
+    """Per seed, one of its candidate impacts (one cloud: candidates.struck (S * M, 1)), drawn with probability
+    ~ the model's p(K | impact): the impacts then follow p(impact | K), as the ground truth's impacts with K groups
+    do. A seed whose candidates all look unlikely to give K takes them alike."""
+    seeds = len(uniforms)
+    per_seed = len(candidates.struck) // seeds
+    p = model.count_logits(x, candidates, levels).softmax(dim=-1)[:, 0, group_count].detach().double().numpy()
+    p = p.reshape(seeds, per_seed) + 1e-12
+    cumulative = np.cumsum(p, axis=1)
+    chosen = np.minimum((cumulative < uniforms[:, None] * cumulative[:, -1:]).sum(axis=1), per_seed - 1)
+    rows = torch.from_numpy(np.arange(seeds) * per_seed + chosen)
+    return Impacts(candidates.features[rows], candidates.struck[rows])
+
+
+IMPACT_STREAM = 0x1A7F  # a seed's impacts come from numpy's SeedSequence([seed, IMPACT_STREAM])
 
 
 def seed_latent(seed: int, latent_dim: int) -> np.ndarray:
@@ -441,11 +478,12 @@ LATENT_STREAM = 0x1A7E  # a seed's latent comes from numpy's SeedSequence([seed,
 
 def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int, *,
             temperature: float | None = None, seeds: Sequence[int] | None = None,
-            impacts: Impacts | None = None) -> np.ndarray:
+            impacts: tuple[Impacts, np.ndarray] | None = None) -> np.ndarray:
     """(n, group_count) float64 probabilities softmax(logits / T) for one cloud: xyz (n, 3) unit-cube frame,
     features (n, F); T defaults to the model's calibrated sampling temperature. With `seeds`, (S, n, group_count):
     one distribution per seed, from the seed's latent (`seed_latent`) or, for an impact-conditioned model, its
-    impact (`impacts`, one per seed, required); a model with neither gives every seed the same one."""
+    impact (`impacts`: the seeds' candidates and uniforms from `seed_impacts`, required); a model with neither
+    gives every seed the same one."""
     temperature = model.temperature if temperature is None else temperature
     if not 1 <= group_count <= model.config.k_max:
         raise ValueError(f"the model handles 1 to {model.config.k_max} groups, {group_count} were requested")
@@ -455,13 +493,16 @@ def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, 
     latent = bool(model.config.latent_dim) and seeds is not None
     latents = (torch.from_numpy(np.stack([seed_latent(s, model.config.latent_dim) for s in seeds]))[:, None]
                if latent else None)  # (S, 1, d)
-    impacts = impacts if model.config.impact_conditioning and seeds is not None else None
     with torch.no_grad():
-        logits = model(torch.from_numpy(np.asarray(features, dtype=np.float32)),
-                       torch.tensor([group_count]), levels, latents, impacts)  # (n, k_max) or (S, n, k_max)
+        k = torch.tensor([group_count])
+        x = model.backbone(torch.from_numpy(np.asarray(features, dtype=np.float32)), k, levels)
+        chosen = None
+        if model.config.impact_conditioning and seeds is not None:
+            chosen = pick_impacts(model, x, levels, *impacts, group_count)
+        logits = model.head_logits(x, k, levels, latents, chosen)  # (n, k_max) or (S, n, k_max)
         probs = (logits[..., :group_count] / temperature).softmax(dim=-1)  # (n, K) or (S, n, K)
     probs = probs.double().numpy()
-    if seeds is not None and not (latent or impacts is not None):
+    if seeds is not None and not (latent or chosen is not None):
         probs = np.broadcast_to(probs, (len(seeds), *probs.shape))
     return probs
 

@@ -270,17 +270,21 @@ def test_an_impact_conditioned_model_learns_each_impacts_labelling_and_runs_as_t
         hits = np.bincount(given[given >= 0], minlength=len(cloud.labellings))
         assert (hits <= cloud.weights).all() and hits.sum() > 0  # the weights count these impacts (and modes)
     config = T.CONFIGS["small"](T.FEATURE_SETS["all"], impact_conditioning=True)
-    features, ks, levels, labels, impacts = T.draw_impact_batch(clouds, config, np.random.default_rng(0), batch=3,
-                                                                samples=2)
+    features, ks, levels, labels, impacts, (anywhere, counts) = T.draw_impact_batch(
+        clouds, config, np.random.default_rng(0), batch=3, samples=2)
     assert labels.shape == (2, len(features)) and impacts.features.shape == (2, len(features), 6)
+    assert anywhere.features.shape == (2, len(features), 6) and counts.shape == (2, 3)
     for b in range(3):  # both impacts of a cloud give labellings with its K, and strike one of its own pieces
         members = levels[0].batch == b
         assert all(int(labels[s][members].max()) + 1 == int(ks[b]) for s in range(2))
-        assert all(bool(members[int(impacts.struck[s, b])]) for s in range(2))
+        assert all(bool(members[int(impacts.struck[s, b])]) and bool(members[int(anywhere.struck[s, b])])
+                   for s in range(2))
+    assert ((counts == 0) | (counts >= 2)).all()  # none kept, or a labelling with at least two groups
 
     args = T.TrainArgs(**{**ARGS.__dict__, "impacts": True, "impact_samples": 2})
     run = torch.load(T.train(clouds, tmp_path / "run", args), weights_only=False)
     assert run["model"]["impact.2.weight"].any() and run["config"]["impact_conditioning"]
+    assert "impact_count.2.weight" in run["model"]
     export.export_run(tmp_path / "run" / "last.pt", out_dir=tmp_path / "model")
     model = M.load_model(tmp_path / "model" / "model.pt")
     fr = rebuild_fracture(next(iter_dataset(tiny_dataset)))

@@ -28,6 +28,7 @@ from typing import Sequence
 import click
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from usdfrac import model as M
 from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, impact_features, piece_features, unit_cube_frame
@@ -154,51 +155,73 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
             torch.from_numpy(np.concatenate(labels)))
 
 
+def _impact_inputs(cloud: Cloud, rows: np.ndarray, offset: int) -> tuple[np.ndarray, list[int]]:
+    """(len(rows), n, F) the impact features of the cloud's drawn impacts `rows`, and their struck pieces' indices
+    in a batch where the cloud's points start at `offset`."""
+    features, struck = [], []
+    for row in rows:
+        point, radius, step = cloud.impacts[row, :3], cloud.impacts[row, 3], cloud.impacts[row, 4]
+        features.append(impact_features(cloud.object_centroids, cloud.pairs, point, radius, step))
+        struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_centroids - point, axis=1))))
+    return np.stack(features), struck
+
+
 def draw_impact_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Generator, *, batch: int,
                       samples: int):
     """Pack `batch` random clouds, each with `samples` of the impacts the physics drew on it, all giving labellings
-    with one K: (features (n, F), K (B,), levels, labels (S, n), M.Impacts).
+    with one K: (features (n, F), K (B,), levels, labels (S, n), M.Impacts, (M.Impacts, counts (S, B))). The last
+    are `samples` more impacts per cloud drawn as the physics draws them, with the group count each gives (0:
+    none kept), for the model's count head.
 
     K is drawn uniformly among the counts the cloud's impacts give (as `balance_k`); within it every impact is as
     likely as in the physics, so a fracture that many impacts give is learned over as much of the surface as they
     cover."""
-    xyz_features, ks, labels, levels, impact_inputs, struck, offset = [], [], [], [], [], [], 0
+    xyz_features, ks, labels, levels, offset = [], [], [], [], 0
+    inputs, struck, count_inputs, count_struck, counts = [], [], [], [], []
     for _ in range(batch):
         cloud = clouds[rng.integers(len(clouds))]
         given = np.flatnonzero(cloud.impact_labelling >= 0)
-        counts = cloud.labellings.max(axis=1)[cloud.impact_labelling[given]] + 1
-        chosen = given[counts == rng.choice(np.unique(counts))]
+        group_counts = cloud.labellings.max(axis=1) + 1
+        of_impact = group_counts[cloud.impact_labelling[given]]
+        chosen = given[of_impact == rng.choice(np.unique(of_impact))]
         rows = chosen[rng.integers(len(chosen), size=samples)]
-        k = min(int(cloud.labellings[cloud.impact_labelling[rows[0]]].max()) + 1, config.k_max)
-        cloud_labels, cloud_impacts, cloud_struck = [], [], []
-        for row in rows:
-            point, radius, step = cloud.impacts[row, :3], cloud.impacts[row, 3], cloud.impacts[row, 4]
-            cloud_labels.append(np.unique(cloud.labellings[cloud.impact_labelling[row]], return_inverse=True)[1])
-            cloud_impacts.append(impact_features(cloud.object_centroids, cloud.pairs, point, radius, step))
-            cloud_struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_centroids - point, axis=1))))
+        k = min(int(group_counts[cloud.impact_labelling[rows[0]]]), config.k_max)
+        labels.append(np.stack([np.unique(cloud.labellings[cloud.impact_labelling[row]], return_inverse=True)[1]
+                                for row in rows]))
+        features, hit = _impact_inputs(cloud, rows, offset)
+        inputs.append(features)
+        struck.append(hit)
+        anywhere = rng.integers(len(cloud.impacts), size=samples)
+        features, hit = _impact_inputs(cloud, anywhere, offset)
+        count_inputs.append(features)
+        count_struck.append(hit)
+        labelling = cloud.impact_labelling[anywhere]
+        counts.append(np.where(labelling >= 0, np.minimum(group_counts[labelling], config.k_max), 0))
         levels.append(M.neighbourhoods(augment(cloud.centroids, rng), config))
         xyz_features.append(cloud.inputs(config.features))
         ks.append(k)
-        labels.append(np.stack(cloud_labels))
-        impact_inputs.append(np.stack(cloud_impacts))
-        struck.append(cloud_struck)
         offset += len(cloud.centroids)
-    impacts = M.Impacts(torch.from_numpy(np.concatenate(impact_inputs, axis=1)),
-                        torch.tensor(struck, dtype=torch.int64).T)  # (S, n, F), (S, B)
+
+    def packed(features, hit) -> M.Impacts:  # (S, n, F), (S, B)
+        return M.Impacts(torch.from_numpy(np.concatenate(features, axis=1)), torch.tensor(hit, dtype=torch.int64).T)
+
     return (torch.from_numpy(np.concatenate(xyz_features)), torch.tensor(ks), M.pack(levels),
-            torch.from_numpy(np.concatenate(labels, axis=1)), impacts)
+            torch.from_numpy(np.concatenate(labels, axis=1)), packed(inputs, struck),
+            (packed(count_inputs, count_struck), torch.tensor(np.stack(counts, axis=1), dtype=torch.int64)))
 
 
-def cloud_impacts(cloud: Cloud, seeds: Sequence[int]) -> M.Impacts:
-    """One impact per seed for a held-out cloud, drawn among the impacts the physics drew on its shape (the same
-    distribution the runtime draws from, on the tet mesh's surface)."""
-    features, struck = [], []
+def cloud_impacts(cloud: Cloud, seeds: Sequence[int], *,
+                  candidates: int = M.IMPACT_CANDIDATES) -> tuple[M.Impacts, np.ndarray]:
+    """Each seed's candidate impacts for a held-out cloud and its uniform that picks one, as M.seed_impacts gives
+    them at runtime, drawn among the impacts the physics drew on its shape (the same distribution, on the tet
+    mesh's surface)."""
+    rows, uniforms = [], []
     for seed in seeds:
-        row = cloud.impacts[np.random.default_rng([seed, M.IMPACT_STREAM]).integers(len(cloud.impacts))]
-        point, radius, step = row[:3], row[3], row[4]
-        features.append(impact_features(cloud.object_centroids, cloud.pairs, point, radius, step))
-        struck.append([int(np.argmin(np.linalg.norm(cloud.object_centroids - point, axis=1)))])
-    return M.Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64))
+        rng = np.random.default_rng([seed, M.IMPACT_STREAM])
+        rows.extend(rng.integers(len(cloud.impacts), size=candidates))
+        uniforms.append(rng.random())
+    features, struck = _impact_inputs(cloud, np.array(rows), 0)
+    return M.Impacts(torch.from_numpy(features), torch.tensor(struck, dtype=torch.int64)[:, None]), np.array(uniforms)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -248,12 +271,13 @@ def evaluate(model: M.PointTransformerUNet, clouds: list[Cloud], **kwargs) -> di
 # the loop
 
 
+COUNT_WEIGHT = 0.1  # of the count head's cross-entropy (about 2 nats at first) beside the labelling loss (about 0.4)
 KL_RAMP = 0.3  # the share of a conditional VAE's steps over which its KL weight rises from 0 to --latent-kl
 
 
 def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: TrainArgs,
             rng: np.random.Generator, *, encoder: LabellingEncoder | None = None, step: int = 0,
-            impacts: M.Impacts | None = None) -> torch.Tensor:
+            impacts: M.Impacts | None = None, count_targets=None) -> torch.Tensor:
     """The batch's loss. With a latent, `latent_samples` latents z per cloud, each cloud's loss that of its best z
     (implicit maximum likelihood, Li & Malik 2018): every ground-truth labelling pulls only the sample nearest to
     it, so different z learn different fractures instead of one average of them all. The best z alone covers rare
@@ -265,10 +289,14 @@ def loss_of(model: M.PointTransformerUNet, features, ks, levels, labels, args: T
     cloud from the labelling's posterior, the loss at it plus the KL weight × KL(q ‖ N(0, I)). The weight rises
     from 0 over the first KL_RAMP of the steps: the latent layer starts at zero, so z has no effect at first, and a
     full KL from step 0 would make every posterior the prior before the head learns to read z."""
-    if impacts is not None:  # labels (S, n): each impact's own labelling
-        logits = model(features, ks, levels, impacts=impacts)  # (S, n, k_max)
-        return torch.stack([cloud_losses(logits[s], labels[s], levels[0].batch, len(ks))
-                            for s in range(len(logits))]).mean()
+    if impacts is not None:  # labels (S, n): each impact's own labelling; counts: the count head's impacts
+        x = model.backbone(features, ks, levels)
+        logits = model.head_logits(x, ks, levels, impacts=impacts)  # (S, n, k_max)
+        labelling = torch.stack([cloud_losses(logits[s], labels[s], levels[0].batch, len(ks))
+                                 for s in range(len(logits))]).mean()
+        count_impacts, counts = count_targets
+        count = F.cross_entropy(model.count_logits(x, count_impacts, levels).flatten(0, 1), counts.flatten())
+        return labelling + COUNT_WEIGHT * count
     if not model.config.latent_dim:
         return batch_loss(model(features, ks, levels), labels, levels[0].batch, len(ks))
     generator = torch.Generator().manual_seed(int(rng.integers(2**62)))  # the step's stream: a resume repeats it
@@ -365,7 +393,7 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
             raise click.UsageError(f"{args.init} has another model configuration: {start['config']}")
         weights = M.load_model(args.init).state_dict() if "state_dict" in start else start["model"]
         missing, unexpected = model.load_state_dict(weights, strict=False)
-        if unexpected or any(not key.startswith(("latent.", "impact.")) for key in missing):
+        if unexpected or any(not key.startswith(("latent.", "impact.", "impact_count.")) for key in missing):
             raise click.UsageError(f"{args.init} does not fit this model: missing {missing}, unexpected {unexpected}")
         log.info("starting from the weights of %s (step %s)", args.init, start.get("step", "exported"))
     provenance = {"args": dataclasses.asdict(args), "config": config.to_dict(), "data": data_info or {},
@@ -375,16 +403,17 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     while step < args.steps:
         model.train()
         rng = np.random.default_rng([args.seed, step])
-        impacts = None
+        impacts = count_targets = None
         if args.impacts:
-            features, ks, levels, labels, impacts = draw_impact_batch(train_set, config, rng, batch=args.batch,
-                                                                      samples=args.impact_samples)
+            features, ks, levels, labels, impacts, count_targets = draw_impact_batch(
+                train_set, config, rng, batch=args.batch, samples=args.impact_samples)
         else:
             features, ks, levels, labels = draw_batch(train_set, config, rng, batch=args.batch,
                                                       balance_k=args.balance_k, label_power=args.label_power)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(step, args)
-        loss = loss_of(model, features, ks, levels, labels, args, rng, encoder=encoder, step=step, impacts=impacts)
+        loss = loss_of(model, features, ks, levels, labels, args, rng, encoder=encoder, step=step, impacts=impacts,
+                       count_targets=count_targets)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -409,9 +438,26 @@ def train(clouds: list[Cloud], run_dir: Path, args: TrainArgs, *, data_info: dic
     return last
 
 
-def impact_rows(example, physics) -> tuple[np.ndarray, np.ndarray]:
-    """(m, 5) every impact drawn on the example's shape (point, radius, step) and (m,) the row of the example's
-    labellings each gives on its pieces (-1: none kept), from the shape's physics (with Fractures.drawn)."""
+SURFACE_SAMPLES = 200_000  # points on a shape's surface that impacts snap to (about 0.004 apart on our shapes)
+
+
+def on_surface(points: np.ndarray, solid) -> np.ndarray:
+    """(m, 3) each point moved to the nearest of SURFACE_SAMPLES area-weighted points on `solid`'s surface. The
+    physics strikes its tet mesh's boundary, which lies up to a voxel (0.015 on average) off the surface, where
+    the runtime draws its impacts: at radii of 0.02-0.12 that offset would shift every distance the model reads."""
+    from scipy.spatial import cKDTree
+
+    corners = solid.positions[solid.triangles]
+    area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    rng = np.random.default_rng(0)
+    face = rng.choice(len(area), size=SURFACE_SAMPLES, p=area / area.sum())
+    samples = np.einsum("ik,ikj->ij", rng.dirichlet(np.ones(3), size=SURFACE_SAMPLES), corners[face])
+    return samples[cKDTree(samples).query(points)[1]]
+
+
+def impact_rows(example, physics) -> np.ndarray:
+    """(m,) the row of the example's labellings that each of the impacts drawn on its shape gives on its pieces
+    (-1: none kept), from the shape's physics (with Fractures.drawn)."""
     from usdfrac_training.labelling import split_disconnected
 
     c, fr = example.cloud, physics.fractures
@@ -419,15 +465,16 @@ def impact_rows(example, physics) -> tuple[np.ndarray, np.ndarray]:
     known = {row.astype(np.int16).tobytes(): i for i, row in enumerate(example.labels.labels)}
     of_fracture = np.array([known.get(split_disconnected(row.astype(np.int64), c.pairs).astype(np.int16).tobytes(), -1)
                             for row in rows] + [-1], np.int64)  # index -1 (no fracture) maps to -1
-    return fr.drawn[:, :5].copy(), of_fracture[fr.drawn_fracture]
+    return of_fracture[fr.drawn_fracture]
 
 
 def load_clouds(data_dirs: Path | Sequence[Path], *, impacts: bool = False) -> tuple[list[Cloud], dict]:
     """The examples of one or more usdfrac_training.dataset folders as Clouds (features by usdfrac.features, exactly
     as at runtime), plus their provenance for the model card (manifests and counts). With `impacts`, each cloud
-    also gets the impacts the physics drew on its shape (`impact_rows`); shapes made before those were kept
-    re-run their impacts once and keep them (dataset.with_drawn_impacts)."""
-    from usdfrac_training.dataset import (GeneratorConfig, iter_dataset, load_physics, save_physics,
+    also gets the impacts the physics drew on its shape, moved onto its surface (`on_surface`), and the labelling
+    each gives (`impact_rows`); shapes made before those were kept re-run their impacts once and keep them
+    (dataset.with_drawn_impacts)."""
+    from usdfrac_training.dataset import (GeneratorConfig, build_shape, iter_dataset, load_physics, save_physics,
                                           with_drawn_impacts)
 
     folders = [Path(data_dirs)] if isinstance(data_dirs, (str, Path)) else [Path(d) for d in data_dirs]
@@ -442,10 +489,15 @@ def load_clouds(data_dirs: Path | Sequence[Path], *, impacts: bool = False) -> t
                 if example.shape_id not in physics:
                     path = folder / "shapes" / f"{example.shape_id}.npz"
                     stored = load_physics(path)
-                    physics = {example.shape_id: with_drawn_impacts(stored, config)}
+                    shape = with_drawn_impacts(stored, config)
                     if stored.fractures.drawn is None:
-                        save_physics(path, physics[example.shape_id])
-                rows, labelling = impact_rows(example, physics[example.shape_id])
+                        save_physics(path, shape)
+                    meta, drawn = example.meta, shape.fractures.drawn
+                    solid = build_shape(meta["family"], meta["shape_seed"], meta.get("source", "")).solid
+                    physics = {example.shape_id: (shape, np.column_stack([on_surface(drawn[:, :3], solid),
+                                                                          drawn[:, 3:5]]))}
+                shape, rows = physics[example.shape_id]
+                labelling = impact_rows(example, shape)
                 extra = dict(object_centroids=c.centroid, impacts=rows, impact_labelling=labelling)
             clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
                                 piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area,
