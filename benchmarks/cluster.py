@@ -130,9 +130,10 @@ def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repe
         hull = xyz[ConvexHull(xyz).simplices]
         x = net.backbone(feats, torch.tensor([GROUPS]), levels).detach()
 
-        def impact_head():
+        def impact_head():  # from scratch: the diffusion's factorisations too, as for a prim's first seed
+            pieces = F.ObjectPieces(xyz, pairs, areas, volume, inputs[1] - inputs[2])
             with torch.no_grad():
-                chosen = M.pick_impacts(net, x, levels, *M.seed_impacts([0], hull, xyz, pairs), GROUPS)
+                chosen = M.pick_impacts(net, x, levels, *M.seed_impacts([0], hull, pieces), GROUPS)
                 net.head_logits(x, torch.tensor([GROUPS]), levels, impacts=chosen)
 
         out["impact"] = median_seconds(impact_head, repeats)

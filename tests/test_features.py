@@ -118,21 +118,32 @@ def u_chain():
     return points, pairs
 
 
+def u_pieces(points, pairs):
+    from usdfrac.features import ObjectPieces
+
+    return ObjectPieces(points, pairs, np.full(len(pairs), 0.01), np.full(len(points), 1e-3), np.full(len(points), 0.02))
+
+
 def test_impact_features_measure_through_the_material_and_ignore_rotation():
     from usdfrac.features import IMPACT_FEATURES, impact_features
 
     points, pairs = u_chain()
     top_of_a = np.array([0.0, 1.02, 0.0])
-    f = impact_features(points, pairs, top_of_a, 0.1, 0.03)
+    f = impact_features(u_pieces(points, pairs), top_of_a, 0.1, 0.03)
     assert f.shape == (23, len(IMPACT_FEATURES)) and f.dtype == np.float32
     near, graph_near, d, g = f[:, 0], f[:, 1], f[:, 2], f[:, 3]
     assert (g >= d - 1e-6).all()  # no path is shorter than the straight line
     assert d[-1] == pytest.approx(0.2, abs=1e-3) and g[-1] > 2.0 - 1e-6  # the other arm's top: near, yet far along
     assert near[0] > 0.9 and graph_near[-1] < 1e-6
-    np.testing.assert_allclose(f[:, 4:], np.log([[0.1 / 0.05, 0.03 / 0.05]] * 23), rtol=1e-6)
+    np.testing.assert_allclose(f[:, 4:6], np.log([[0.1 / 0.05, 0.03 / 0.05]] * 23), rtol=1e-6)
+    load = f[:, 6]  # the diffused load falls along the U, and the other arm's top gets the least of it
+    assert load[0] == pytest.approx(1.0) and (np.diff(load[:12]) < 0).all() and load.argmin() == 22
+    np.testing.assert_allclose(f[:, 7], np.log(load + 1e-4), atol=1e-6)
+    wider = impact_features(u_pieces(points, pairs), top_of_a, 0.1, 0.3)[:, 6]  # a longer step spreads it further
+    assert wider[11] > load[11]
     rotation = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))[0]
-    np.testing.assert_allclose(impact_features(points @ rotation.T, pairs, rotation @ top_of_a, 0.1, 0.03), f,
-                               atol=1e-5)
+    np.testing.assert_allclose(impact_features(u_pieces(points @ rotation.T, pairs), rotation @ top_of_a, 0.1, 0.03),
+                               f, atol=1e-5)
 
 
 def test_impacts_are_drawn_on_the_surface_from_the_ground_truths_ranges():
@@ -141,10 +152,13 @@ def test_impacts_are_drawn_on_the_surface_from_the_ground_truths_ranges():
     points, triangles = manifold_arrays(Manifold.cube((3.0, 1.0, 1.0), True))
     solid = Solid(points, triangles)
     result = fracture(solid, sample_sites(solid, 24, seed=0))
-    triangles, centroids = object_frame(result)
+    triangles, pieces = object_frame(result)
     np.testing.assert_allclose(np.ptp(triangles.reshape(-1, 3), axis=0), [1.0, 1 / 3, 1 / 3])
-    assert len(centroids) == len(result.pieces)
-    np.testing.assert_allclose(np.ptp(centroids, axis=0).max(), 1.0, atol=0.3)
+    assert len(pieces.centroids) == len(result.pieces)
+    np.testing.assert_allclose(np.ptp(pieces.centroids, axis=0).max(), 1.0, atol=0.3)
+    # in the frame where the bar is 1 long: its volume and original surface
+    assert pieces.volume.sum() == pytest.approx(1 / 9, rel=1e-6)
+    assert pieces.exterior_area.sum() == pytest.approx(4 / 3 + 2 / 9, rel=1e-6)
     drawn = [draw_impact(np.random.default_rng(s), triangles) for s in range(50)]
     for point, radius, step in drawn:
         assert 0.02 <= radius <= 0.12 and step in (0.01, 0.03, 0.1, 0.3)

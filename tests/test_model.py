@@ -198,8 +198,11 @@ def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follow
                                for kind in ("bias", "weight")]
     assert not unexpected
     seeds = [0, 1, 2, 0]
-    impacts = M.seed_impacts(seeds, box, xyz, pairs, candidates=3)
-    assert impacts[0].features.shape == (12, 40, 6) and impacts[0].struck.shape == (12, 1)
+    from usdfrac.features import IMPACT_FEATURES, ObjectPieces
+
+    pieces = ObjectPieces(xyz, pairs, np.full(len(pairs), 0.01), np.full(40, 1e-3), np.full(40, 0.02))
+    impacts = M.seed_impacts(seeds, box, pieces, candidates=3)
+    assert impacts[0].features.shape == (12, 40, len(IMPACT_FEATURES)) and impacts[0].struck.shape == (12, 1)
     assert impacts[1].shape == (4,) and impacts[1][0] == impacts[1][3]
     base = M.predict(net, xyz, feats, 5)
     per_seed = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)

@@ -22,6 +22,7 @@ The requested group count is not a feature here: the model concatenates K / k_ma
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -166,41 +167,75 @@ def features_from_fracture(fracture, names: Sequence[str] = FEATURE_NAMES) -> tu
 # the ground truth draws them: a point on the object's surface (area-weighted), a radius and a diffusion step, in the
 # frame where the object's longest side is 1. Per piece it gets these, all invariant to rotation:
 IMPACT_FEATURES = ("impact_near", "impact_graph_near", "impact_distance", "impact_graph_distance",
-                   "impact_log_radius", "impact_log_step")
+                   "impact_log_radius", "impact_log_step", "impact_load", "impact_log_load")
 _GRAPH_FAR = 2.0  # the graph distance of pieces the struck one does not reach (in units of the object's size)
+_LOAD_FLOOR = 1e-4  # of the diffused load's peak, for its log
 
 
-def impact_features(centroids: np.ndarray, pairs: np.ndarray, point: np.ndarray, radius: float,
-                    step: float) -> np.ndarray:
-    """(n, len(IMPACT_FEATURES)) float32 for one impact: centroids (n, 3) and point (3,) in the object's frame
-    (longest side 1). d is each centroid's distance to the point, g its distance along the contact graph (edges as
-    long as their centroids are apart) from the piece nearest the point, plus that piece's d: a mug's handle is near
-    its wall in space but not through the material. exp(-(d/r)^2) and exp(-(g/r)^2) say what the load reaches."""
+@dataclass
+class ObjectPieces:
+    """A cloud's pieces in the object's frame (longest side 1, where impacts are drawn): centroids (n, 3), the
+    contact pairs (e, 2) and areas (e,), volumes (n,) and original-surface areas (n,). Keeps the factorised
+    (M + hL) of each diffusion step it was asked for."""
+
+    centroids: np.ndarray
+    pairs: np.ndarray
+    contact_area: np.ndarray
+    volume: np.ndarray
+    exterior_area: np.ndarray
+    _solvers: dict = field(default_factory=dict, repr=False)
+
+    def diffuse(self, load: np.ndarray, step: float) -> np.ndarray:
+        """(n,) u with (M + hL) u = load: the ground truth's one implicit diffusion step, on the pieces."""
+        if step not in self._solvers:
+            from .modes import dual_laplacian
+
+            lap = dual_laplacian(self.volume, self.pairs, self.contact_area, self.centroids)
+            self._solvers[step] = splu((sp.diags(self.volume) + step * lap).tocsc())
+        return self._solvers[step].solve(load)
+
+
+def impact_features(pieces: ObjectPieces, point: np.ndarray, radius: float, step: float) -> np.ndarray:
+    """(n, len(IMPACT_FEATURES)) float32 for one impact at `point` (3,) in the object's frame. d is each centroid's
+    distance to the point, g its distance along the contact graph (edges as long as their centroids are apart) from
+    the piece nearest the point, plus that piece's d: a mug's handle is near its wall in space but not through the
+    material. exp(-(d/r)^2) and exp(-(g/r)^2) say what the load reaches. The load itself, the original surface of
+    the struck piece and of every piece whose centroid lies within r, diffuses through the pieces as the ground
+    truth's does, (M + hL) u = f; u scaled to a peak of 1 and its log follow necks and walls as no distance can."""
     from scipy.sparse.csgraph import dijkstra
 
-    centroids = np.asarray(centroids, np.float64)
+    centroids = np.asarray(pieces.centroids, np.float64)
     n = len(centroids)
     d = np.linalg.norm(centroids - np.asarray(point, np.float64), axis=1)
     source = int(np.argmin(d))
-    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    pairs = np.asarray(pieces.pairs, np.int64).reshape(-1, 2)
     length = np.maximum(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1), _TINY)
     graph = sp.coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
     g = np.minimum(dijkstra(graph, directed=False, indices=source) + d[source], _GRAPH_FAR)
+    reach = (d < radius).astype(np.float64)  # the ground truth loads the surface within the radius
+    reach[source] = 1.0
+    u = pieces.diffuse(np.asarray(pieces.exterior_area, np.float64) * reach, step)
+    u = np.clip(u / max(float(u.max()), _TINY), 0.0, 1.0)
     columns = [np.exp(-(d / radius) ** 2), np.exp(-(g / radius) ** 2), d, g,
-               np.full(n, np.log(radius / 0.05)), np.full(n, np.log(step / 0.05))]
+               np.full(n, np.log(radius / 0.05)), np.full(n, np.log(step / 0.05)), u, np.log(u + _LOAD_FLOOR)]
     return np.stack(columns, axis=1).astype(np.float32)
 
 
-def object_frame(fracture) -> tuple[np.ndarray, np.ndarray]:
-    """(exterior triangles (t, 3, 3), centroids (n, 3)) of a fracture's pieces in the object's frame: the bounding
-    box of its original surface moved to the origin and scaled so its longest side is 1 (the ground truth's frame)."""
+def object_frame(fracture) -> tuple[np.ndarray, ObjectPieces]:
+    """(exterior triangles (t, 3, 3), the pieces) of a fracture in the object's frame: the bounding box of its
+    original surface moved to the origin and scaled so its longest side is 1 (the ground truth's frame)."""
     pieces = fracture.pieces
-    surface = np.concatenate([p.positions[np.asarray(p.triangles)[~np.asarray(p.interior, dtype=bool)]]
-                              for p in pieces]).reshape(-1, 3, 3)
+    outside = [np.asarray(p.triangles)[~np.asarray(p.interior, dtype=bool)] for p in pieces]
+    surface = np.concatenate([p.positions[t] for p, t in zip(pieces, outside)]).reshape(-1, 3, 3)
     lo, hi = surface.reshape(-1, 3).min(0), surface.reshape(-1, 3).max(0)
     scale = 1.0 / max(float((hi - lo).max()), _TINY)
     centroids = np.array([p.centroid for p in pieces], dtype=np.float64).reshape(-1, 3)
-    return (surface - lo) * scale, (centroids - lo) * scale
+    exterior = np.array([triangle_areas(p.positions, t).sum() for p, t in zip(pieces, outside)])
+    volume = np.array([p.volume for p in pieces], dtype=np.float64)
+    contacts = fracture.contacts
+    return (surface - lo) * scale, ObjectPieces((centroids - lo) * scale, np.asarray(contacts.pairs).reshape(-1, 2),
+                                                np.asarray(contacts.area) * scale ** 2, volume * scale ** 3,
+                                                exterior * scale ** 2)
 
 
 def draw_impact(rng: np.random.Generator, triangles: np.ndarray,

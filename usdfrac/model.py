@@ -38,8 +38,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from .features import (FEATURE_NAMES, IMPACT_FEATURES, draw_impact, features_from_fracture, impact_features,
-                       object_frame)
+from .features import (FEATURE_NAMES, IMPACT_FEATURES, ObjectPieces, draw_impact, features_from_fracture,
+                       impact_features, object_frame)
 from .report import InputError, sha256_file
 
 log = logging.getLogger(__name__)
@@ -433,19 +433,19 @@ class Impacts:
 IMPACT_CANDIDATES = 16  # impacts a seed draws before keeping one by how likely each gives the K asked for
 
 
-def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, centroids: np.ndarray, pairs: np.ndarray, *,
+def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, pieces: ObjectPieces, *,
                  candidates: int = IMPACT_CANDIDATES) -> tuple[Impacts, np.ndarray]:
     """`candidates` impacts per seed for one cloud, seed after seed, from each seed's own stream (not the one its
     draws use), drawn as the ground truth draws them (usdfrac.features.draw_impact), and (S,) a uniform per seed
-    that picks one of them (`pick_impacts`); triangles (t, 3, 3) and centroids (n, 3) in the object's frame
+    that picks one of them (`pick_impacts`); triangles (t, 3, 3) and pieces in the object's frame
     (usdfrac.features.object_frame)."""
     features, struck, uniforms = [], [], []
     for seed in seeds:
         rng = np.random.default_rng([seed, IMPACT_STREAM])
         for _ in range(candidates):
             point, radius, step = draw_impact(rng, triangles)
-            features.append(impact_features(centroids, pairs, point, radius, step))
-            struck.append([int(np.argmin(np.linalg.norm(centroids - point, axis=1)))])
+            features.append(impact_features(pieces, point, radius, step))
+            struck.append([int(np.argmin(np.linalg.norm(pieces.centroids - point, axis=1)))])
         uniforms.append(rng.random())
     return Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64)), np.array(uniforms)
 
@@ -599,8 +599,7 @@ def group_probabilities(fracture, group_count: int, *, model: PointTransformerUN
         model.eval()
         impacts = None
         if model.config.impact_conditioning and seeds is not None:
-            triangles, centroids = object_frame(fracture)
-            impacts = seed_impacts(seeds, triangles, centroids, fracture.contacts.pairs)
+            impacts = seed_impacts(seeds, *object_frame(fracture))
         return predict(model, xyz, features, group_count, temperature=temperature, seeds=seeds, impacts=impacts)
     finally:
         torch.set_num_threads(previous)

@@ -272,8 +272,9 @@ def test_an_impact_conditioned_model_learns_each_impacts_labelling_and_runs_as_t
     config = T.CONFIGS["small"](T.FEATURE_SETS["all"], impact_conditioning=True)
     features, ks, levels, labels, impacts, (anywhere, counts) = T.draw_impact_batch(
         clouds, config, np.random.default_rng(0), batch=3, samples=2)
-    assert labels.shape == (2, len(features)) and impacts.features.shape == (2, len(features), 6)
-    assert anywhere.features.shape == (2, len(features), 6) and counts.shape == (2, 3)
+    width = len(T.M.IMPACT_FEATURES)
+    assert labels.shape == (2, len(features)) and impacts.features.shape == (2, len(features), width)
+    assert anywhere.features.shape == (2, len(features), width) and counts.shape == (2, 3)
     for b in range(3):  # both impacts of a cloud give labellings with its K, and strike one of its own pieces
         members = levels[0].batch == b
         assert all(int(labels[s][members].max()) + 1 == int(ks[b]) for s in range(2))

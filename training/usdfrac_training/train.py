@@ -31,7 +31,8 @@ import torch
 import torch.nn.functional as F
 
 from usdfrac import model as M
-from usdfrac.features import BASE_FEATURES, FEATURE_NAMES, impact_features, piece_features, unit_cube_frame
+from usdfrac.features import (BASE_FEATURES, FEATURE_NAMES, ObjectPieces, impact_features, piece_features,
+                              unit_cube_frame)
 from usdfrac_training.loss import batch_loss, cloud_losses
 from usdfrac_training.posterior import LabellingEncoder, kl_to_prior
 
@@ -61,10 +62,10 @@ class Cloud:
     contact_area: np.ndarray
     labellings: np.ndarray
     weights: np.ndarray
-    # For an impact-conditioned model (load_clouds(impacts=True)): the centroids in the object's frame (longest side
+    # For an impact-conditioned model (load_clouds(impacts=True)): the pieces in the object's frame (longest side
     # 1, where the impacts were drawn), every impact the physics drew on the shape (m, 5: point, radius, step) and
     # the row of `labellings` each one gives on these pieces (-1: none kept).
-    object_centroids: np.ndarray | None = None
+    object_pieces: ObjectPieces | None = None
     impacts: np.ndarray | None = None
     impact_labelling: np.ndarray | None = None
 
@@ -161,8 +162,8 @@ def _impact_inputs(cloud: Cloud, rows: np.ndarray, offset: int) -> tuple[np.ndar
     features, struck = [], []
     for row in rows:
         point, radius, step = cloud.impacts[row, :3], cloud.impacts[row, 3], cloud.impacts[row, 4]
-        features.append(impact_features(cloud.object_centroids, cloud.pairs, point, radius, step))
-        struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_centroids - point, axis=1))))
+        features.append(impact_features(cloud.object_pieces, point, radius, step))
+        struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_pieces.centroids - point, axis=1))))
     return np.stack(features), struck
 
 
@@ -498,7 +499,8 @@ def load_clouds(data_dirs: Path | Sequence[Path], *, impacts: bool = False) -> t
                                                                           drawn[:, 3:5]]))}
                 shape, rows = physics[example.shape_id]
                 labelling = impact_rows(example, shape)
-                extra = dict(object_centroids=c.centroid, impacts=rows, impact_labelling=labelling)
+                pieces = ObjectPieces(c.centroid, c.pairs, c.contact_area, c.volume, c.surface_area - c.cut_area)
+                extra = dict(object_pieces=pieces, impacts=rows, impact_labelling=labelling)
             clouds.append(Cloud(example.shape_id, example.family, example.split, unit_cube_frame(c.centroid),
                                 piece_features(c.volume, c.surface_area, c.cut_area, c.pairs, c.contact_area,
                                                c.centroid),
