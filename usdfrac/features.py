@@ -18,6 +18,7 @@ position and orientation:
                      eigensolver's arbitrary sign.
 
 A model's card lists the features it was trained with; the runtime computes exactly those (`features_from_fracture`).
+An impact-conditioned model also reads, per seed, an impact's features (`impact_features`, below).
 The requested group count is not a feature here: the model concatenates K / k_max itself (usdfrac.model).
 """
 from __future__ import annotations

@@ -14,7 +14,8 @@ Read top to bottom:
    after another (offsets), like Pointcept's point_transformer_seg.py.
 3. The blocks, named after the paper: PointTransformerLayer, PointTransformerBlock (residual), TransitionDown,
    TransitionUp, and the U-Net with a per-point head over `k_max` slots masked to the requested K (optionally
-   modulated by a random latent per sample, `ModelConfig.latent_dim`; the shipped weights have none).
+   modulated per sample by a random latent, `ModelConfig.latent_dim`, or by an impact, `impact_conditioning`,
+   whose count head picks each seed's impact among candidates; the shipped weights have neither).
    LayerNorm everywhere a BatchNorm sat in the reference: one small cloud per batch must work.
 4. Checkpoints: config + weights; `load_model` verifies the SHA-256 recorded in the model card (`model.json`) beside
    the weights and raises `ModelLoadError` on any mismatch, never falling back silently.
