@@ -7,7 +7,8 @@ torch held to one thread, median of several runs:
                    they used before (ARPACK shift-invert with SuperLU's default COLAMD ordering, dense below 800)
 - neighbourhoods:  FPS + k-d trees (numpy/scipy), forward: the shipped network
 - impact:          for an impact-conditioned model, one seed's impact: its candidates' features (a graph search
-                   each), the count head's pick and the head (the backbone runs once for all seeds)
+                   each), the count head's pick, the chosen one's load (one diffusion step's factorisation, as
+                   for a prim's first seed) and the head (the backbone runs once for all seeds)
 - sample + post:   one seed's draws, smoothing and group-count contract at K = 8 (usdfrac.cluster.neural_groupings)
                    on the shipped model's probabilities for that cloud, the median over seeds 0-9 (one seed's cost
                    varies tenfold: a draw with fewer than K groups needs cuts, an eigensolve for each group not
@@ -133,7 +134,7 @@ def time_config(config: M.ModelConfig, net: M.PointTransformerUNet, n: int, repe
         def impact_head():  # from scratch: the diffusion's factorisations too, as for a prim's first seed
             pieces = F.ObjectPieces(xyz, pairs, areas, volume, inputs[1] - inputs[2])
             with torch.no_grad():
-                chosen = M.pick_impacts(net, x, levels, *M.seed_impacts([0], hull, pieces), GROUPS)
+                chosen = M.pick_impacts(net, x, levels, M.seed_impacts([0], hull, pieces), GROUPS)
                 net.head_logits(x, torch.tensor([GROUPS]), levels, impacts=chosen)
 
         out["impact"] = median_seconds(impact_head, repeats)

@@ -198,12 +198,16 @@ def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follow
                                for kind in ("bias", "weight")]
     assert not unexpected
     seeds = [0, 1, 2, 0]
-    from usdfrac.features import IMPACT_FEATURES, ObjectPieces
+    from usdfrac.features import IMPACT_FEATURES, ObjectPieces, impact_features
 
     pieces = ObjectPieces(xyz, pairs, np.full(len(pairs), 0.01), np.full(40, 1e-3), np.full(40, 0.02))
     impacts = M.seed_impacts(seeds, box, pieces, candidates=3)
-    assert impacts[0].features.shape == (12, 40, len(IMPACT_FEATURES)) and impacts[0].struck.shape == (12, 1)
-    assert impacts[1].shape == (4,) and impacts[1][0] == impacts[1][3]
+    assert impacts.impacts.features.shape == (12, 40, len(IMPACT_FEATURES)) and impacts.drawn.shape == (12, 5)
+    assert impacts.impacts.struck.shape == (12, 1)
+    assert impacts.uniforms.shape == (4,) and impacts.uniforms[0] == impacts.uniforms[3]
+    load = [IMPACT_FEATURES.index("impact_load"), IMPACT_FEATURES.index("impact_log_load")]
+    assert torch.isnan(impacts.impacts.features[..., load]).all()  # the candidates' load is left to the chosen
+    assert not torch.isnan(impacts.impacts.features[..., :load[0]]).any()
     base = M.predict(net, xyz, feats, 5)
     per_seed = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)
     np.testing.assert_allclose(per_seed, np.broadcast_to(base, per_seed.shape), atol=1e-6)  # zero-initialised
@@ -223,9 +227,14 @@ def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follow
         head[2].weight[5, 0] = 40.0  # p(K = 5) rises steeply with the radius
     levels = M.pack([M.neighbourhoods(xyz, impact.config)])
     x = impact.backbone(torch.from_numpy(feats), torch.tensor([5]), levels)
-    picked = M.pick_impacts(impact, x, levels, *impacts, 5)
-    radius = impacts[0].features[:, 0, 4].reshape(4, 3)
+    picked = M.pick_impacts(impact, x, levels, impacts, 5)
+    radius = impacts.impacts.features[:, 0, 4].reshape(4, 3)
     assert torch.equal(picked.features[:, 0, 4], radius.max(dim=1).values)
+    # the chosen impacts carry their full features, load included
+    rows = 3 * np.arange(4) + radius.argmax(dim=1).numpy()
+    for features, (x0, y0, z0, r, h) in zip(picked.features.numpy(), impacts.drawn[rows]):
+        np.testing.assert_array_equal(features, impact_features(pieces, np.array([x0, y0, z0]), r, h))
+    assert np.isfinite(picked.features.numpy()).all()
     with pytest.raises(ValueError, match="not both"):
         M.ModelConfig(**{**CONFIG.to_dict(), "impact_conditioning": True, "latent_dim": 2})
 

@@ -185,6 +185,17 @@ class ObjectPieces:
     volume: np.ndarray
     exterior_area: np.ndarray
     _solvers: dict = field(default_factory=dict, repr=False)
+    _graph: sp.csr_matrix | None = field(default=None, repr=False)
+
+    def graph(self) -> sp.csr_matrix:
+        """The contact graph, each edge as long as its centroids are apart (built once: every impact searches it)."""
+        if self._graph is None:
+            pairs = np.asarray(self.pairs, np.int64).reshape(-1, 2)
+            centroids = np.asarray(self.centroids, np.float64)
+            length = np.maximum(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1), _TINY)
+            n = len(centroids)
+            self._graph = sp.coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
+        return self._graph
 
     def diffuse(self, load: np.ndarray, step: float) -> np.ndarray:
         """(n,) u with (M + hL) u = load: the ground truth's one implicit diffusion step, on the pieces."""
@@ -196,27 +207,29 @@ class ObjectPieces:
         return self._solvers[step].solve(load)
 
 
-def impact_features(pieces: ObjectPieces, point: np.ndarray, radius: float, step: float) -> np.ndarray:
+def impact_features(pieces: ObjectPieces, point: np.ndarray, radius: float, step: float, *,
+                    load: bool = True) -> np.ndarray:
     """(n, len(IMPACT_FEATURES)) float32 for one impact at `point` (3,) in the object's frame. d is each centroid's
     distance to the point, g its distance along the contact graph (edges as long as their centroids are apart) from
     the piece nearest the point, plus that piece's d: a mug's handle is near its wall in space but not through the
     material. exp(-(d/r)^2) and exp(-(g/r)^2) say what the load reaches. The load itself, the original surface of
     the struck piece and of every piece whose centroid lies within r, diffuses through the pieces as the ground
-    truth's does, (M + hL) u = f; u scaled to a peak of 1 and its log follow necks and walls as no distance can."""
+    truth's does, (M + hL) u = f; u scaled to a peak of 1 and its log follow necks and walls as no distance can.
+    Without `load` its two columns are NaN: the count head, which picks a seed's impact among candidates, does not
+    read them, and the diffusion is most of the cost."""
     from scipy.sparse.csgraph import dijkstra
 
     centroids = np.asarray(pieces.centroids, np.float64)
     n = len(centroids)
     d = np.linalg.norm(centroids - np.asarray(point, np.float64), axis=1)
     source = int(np.argmin(d))
-    pairs = np.asarray(pieces.pairs, np.int64).reshape(-1, 2)
-    length = np.maximum(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1), _TINY)
-    graph = sp.coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
-    g = np.minimum(dijkstra(graph, directed=False, indices=source) + d[source], _GRAPH_FAR)
-    reach = (d < radius).astype(np.float64)  # the ground truth loads the surface within the radius
-    reach[source] = 1.0
-    u = pieces.diffuse(np.asarray(pieces.exterior_area, np.float64) * reach, step)
-    u = np.clip(u / max(float(u.max()), _TINY), 0.0, 1.0)
+    g = np.minimum(dijkstra(pieces.graph(), directed=False, indices=source) + d[source], _GRAPH_FAR)
+    u = np.full(n, np.nan)
+    if load:
+        reach = (d < radius).astype(np.float64)  # the ground truth loads the surface within the radius
+        reach[source] = 1.0
+        u = pieces.diffuse(np.asarray(pieces.exterior_area, np.float64) * reach, step)
+        u = np.clip(u / max(float(u.max()), _TINY), 0.0, 1.0)
     columns = [np.exp(-(d / radius) ** 2), np.exp(-(g / radius) ** 2), d, g,
                np.full(n, np.log(radius / 0.05)), np.full(n, np.log(step / 0.05)), u, np.log(u + _LOAD_FLOOR)]
     return np.stack(columns, axis=1).astype(np.float32)

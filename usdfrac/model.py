@@ -434,36 +434,55 @@ class Impacts:
 IMPACT_CANDIDATES = 16  # impacts a seed draws before keeping one by how likely each gives the K asked for
 
 
+@dataclass(frozen=True)
+class ImpactCandidates:
+    """Each seed's candidate impacts for one cloud, seed after seed, and the uniform per seed that picks one
+    (`pick_impacts`). `impacts` holds what the count head reads: their features without the load (NaN there), and
+    struck (S * M, 1); `drawn` (S * M, 5) each one's point, radius and diffusion step, from which the chosen ones'
+    full features are computed on `pieces`."""
+
+    impacts: Impacts
+    drawn: np.ndarray
+    uniforms: np.ndarray
+    pieces: ObjectPieces
+
+    @classmethod
+    def of(cls, drawn: np.ndarray, uniforms: np.ndarray, pieces: ObjectPieces) -> "ImpactCandidates":
+        features = [impact_features(pieces, row[:3], row[3], row[4], load=False) for row in drawn]
+        struck = [[int(np.argmin(np.linalg.norm(pieces.centroids - row[:3], axis=1)))] for row in drawn]
+        return cls(Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64)),
+                   np.asarray(drawn, np.float64), np.asarray(uniforms, np.float64), pieces)
+
+
 def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, pieces: ObjectPieces, *,
-                 candidates: int = IMPACT_CANDIDATES) -> tuple[Impacts, np.ndarray]:
-    """`candidates` impacts per seed for one cloud, seed after seed, from each seed's own stream (not the one its
-    draws use), drawn as the ground truth draws them (usdfrac.features.draw_impact), and (S,) a uniform per seed
-    that picks one of them (`pick_impacts`); triangles (t, 3, 3) and pieces in the object's frame
-    (usdfrac.features.object_frame)."""
-    features, struck, uniforms = [], [], []
+                 candidates: int = IMPACT_CANDIDATES) -> ImpactCandidates:
+    """`candidates` impacts per seed for one cloud, from each seed's own stream (not the one its draws use), drawn
+    as the ground truth draws them (usdfrac.features.draw_impact); triangles (t, 3, 3) and pieces in the object's
+    frame (usdfrac.features.object_frame)."""
+    drawn, uniforms = [], []
     for seed in seeds:
         rng = np.random.default_rng([seed, IMPACT_STREAM])
         for _ in range(candidates):
             point, radius, step = draw_impact(rng, triangles)
-            features.append(impact_features(pieces, point, radius, step))
-            struck.append([int(np.argmin(np.linalg.norm(pieces.centroids - point, axis=1)))])
+            drawn.append([*point, radius, step])
         uniforms.append(rng.random())
-    return Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64)), np.array(uniforms)
+    return ImpactCandidates.of(np.array(drawn, np.float64), np.array(uniforms), pieces)
 
 
-def pick_impacts(model: PointTransformerUNet, x: torch.Tensor, levels: list[Level], candidates: Impacts,
-                 uniforms: np.ndarray, group_count: int) -> Impacts:
-    """Per seed, one of its candidate impacts (one cloud: candidates.struck (S * M, 1)), drawn with probability
-    ~ the model's p(K | impact): the impacts then follow p(impact | K), as the ground truth's impacts with K groups
-    do. A seed whose candidates all look unlikely to give K takes them alike."""
-    seeds = len(uniforms)
-    per_seed = len(candidates.struck) // seeds
-    p = model.count_logits(x, candidates, levels).softmax(dim=-1)[:, 0, group_count].detach().double().numpy()
-    p = p.reshape(seeds, per_seed) + 1e-12
+def pick_impacts(model: PointTransformerUNet, x: torch.Tensor, levels: list[Level], candidates: ImpactCandidates,
+                 group_count: int) -> Impacts:
+    """Per seed, one of its candidate impacts, drawn with probability ~ the model's p(K | impact): the impacts then
+    follow p(impact | K), as the ground truth's impacts with K groups do. A seed whose candidates all look unlikely
+    to give K takes them alike. Only the chosen ones' load is diffused."""
+    seeds = len(candidates.uniforms)
+    per_seed = len(candidates.drawn) // seeds
+    p = model.count_logits(x, candidates.impacts, levels).softmax(dim=-1)[:, 0, group_count].detach().double()
+    p = p.numpy().reshape(seeds, per_seed) + 1e-12
     cumulative = np.cumsum(p, axis=1)
-    chosen = np.minimum((cumulative < uniforms[:, None] * cumulative[:, -1:]).sum(axis=1), per_seed - 1)
-    rows = torch.from_numpy(np.arange(seeds) * per_seed + chosen)
-    return Impacts(candidates.features[rows], candidates.struck[rows])
+    chosen = np.minimum((cumulative < candidates.uniforms[:, None] * cumulative[:, -1:]).sum(axis=1), per_seed - 1)
+    rows = np.arange(seeds) * per_seed + chosen
+    features = [impact_features(candidates.pieces, d[:3], d[3], d[4]) for d in candidates.drawn[rows]]
+    return Impacts(torch.from_numpy(np.stack(features)), candidates.impacts.struck[torch.from_numpy(rows)])
 
 
 IMPACT_STREAM = 0x1A7F  # a seed's impacts come from numpy's SeedSequence([seed, IMPACT_STREAM])
@@ -479,11 +498,11 @@ LATENT_STREAM = 0x1A7E  # a seed's latent comes from numpy's SeedSequence([seed,
 
 def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, group_count: int, *,
             temperature: float | None = None, seeds: Sequence[int] | None = None,
-            impacts: tuple[Impacts, np.ndarray] | None = None) -> np.ndarray:
+            impacts: ImpactCandidates | None = None) -> np.ndarray:
     """(n, group_count) float64 probabilities softmax(logits / T) for one cloud: xyz (n, 3) unit-cube frame,
     features (n, F); T defaults to the model's calibrated sampling temperature. With `seeds`, (S, n, group_count):
     one distribution per seed, from the seed's latent (`seed_latent`) or, for an impact-conditioned model, its
-    impact (`impacts`: the seeds' candidates and uniforms from `seed_impacts`, required); a model with neither
+    impact (`impacts`: the seeds' candidates from `seed_impacts`, required); a model with neither
     gives every seed the same one."""
     temperature = model.temperature if temperature is None else temperature
     if not 1 <= group_count <= model.config.k_max:
@@ -499,7 +518,7 @@ def predict(model: PointTransformerUNet, xyz: np.ndarray, features: np.ndarray, 
         x = model.backbone(torch.from_numpy(np.asarray(features, dtype=np.float32)), k, levels)
         chosen = None
         if model.config.impact_conditioning and seeds is not None:
-            chosen = pick_impacts(model, x, levels, *impacts, group_count)
+            chosen = pick_impacts(model, x, levels, impacts, group_count)
         logits = model.head_logits(x, k, levels, latents, chosen)  # (n, k_max) or (S, n, k_max)
         probs = (logits[..., :group_count] / temperature).softmax(dim=-1)  # (n, K) or (S, n, K)
     probs = probs.double().numpy()

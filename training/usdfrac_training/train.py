@@ -156,13 +156,13 @@ def draw_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random.Genera
             torch.from_numpy(np.concatenate(labels)))
 
 
-def _impact_inputs(cloud: Cloud, rows: np.ndarray, offset: int) -> tuple[np.ndarray, list[int]]:
-    """(len(rows), n, F) the impact features of the cloud's drawn impacts `rows`, and their struck pieces' indices
-    in a batch where the cloud's points start at `offset`."""
+def _impact_inputs(cloud: Cloud, rows: np.ndarray, offset: int, *, load: bool = True) -> tuple[np.ndarray, list[int]]:
+    """(len(rows), n, F) the impact features of the cloud's drawn impacts `rows` (without the load: NaN there, for
+    the count head), and their struck pieces' indices in a batch where the cloud's points start at `offset`."""
     features, struck = [], []
     for row in rows:
         point, radius, step = cloud.impacts[row, :3], cloud.impacts[row, 3], cloud.impacts[row, 4]
-        features.append(impact_features(cloud.object_pieces, point, radius, step))
+        features.append(impact_features(cloud.object_pieces, point, radius, step, load=load))
         struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_pieces.centroids - point, axis=1))))
     return np.stack(features), struck
 
@@ -193,7 +193,7 @@ def draw_impact_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random
         inputs.append(features)
         struck.append(hit)
         anywhere = rng.integers(len(cloud.impacts), size=samples)
-        features, hit = _impact_inputs(cloud, anywhere, offset)
+        features, hit = _impact_inputs(cloud, anywhere, offset, load=False)
         count_inputs.append(features)
         count_struck.append(hit)
         labelling = cloud.impact_labelling[anywhere]
@@ -211,18 +211,15 @@ def draw_impact_batch(clouds: list[Cloud], config: M.ModelConfig, rng: np.random
             (packed(count_inputs, count_struck), torch.tensor(np.stack(counts, axis=1), dtype=torch.int64)))
 
 
-def cloud_impacts(cloud: Cloud, seeds: Sequence[int], *,
-                  candidates: int = M.IMPACT_CANDIDATES) -> tuple[M.Impacts, np.ndarray]:
-    """Each seed's candidate impacts for a held-out cloud and its uniform that picks one, as M.seed_impacts gives
-    them at runtime, drawn among the impacts the physics drew on its shape (the same distribution, on the tet
-    mesh's surface)."""
+def cloud_impacts(cloud: Cloud, seeds: Sequence[int], *, candidates: int = M.IMPACT_CANDIDATES) -> M.ImpactCandidates:
+    """Each seed's candidate impacts for a held-out cloud, as M.seed_impacts gives them at runtime, drawn among the
+    impacts the physics drew on its shape (the same distribution, on the tet mesh's surface)."""
     rows, uniforms = [], []
     for seed in seeds:
         rng = np.random.default_rng([seed, M.IMPACT_STREAM])
         rows.extend(rng.integers(len(cloud.impacts), size=candidates))
         uniforms.append(rng.random())
-    features, struck = _impact_inputs(cloud, np.array(rows), 0)
-    return M.Impacts(torch.from_numpy(features), torch.tensor(struck, dtype=torch.int64)[:, None]), np.array(uniforms)
+    return M.ImpactCandidates.of(cloud.impacts[np.array(rows), :5], np.array(uniforms), cloud.object_pieces)
 
 
 # ----------------------------------------------------------------------------------------------------------------
