@@ -203,7 +203,10 @@ class ObjectPieces:
             from .modes import dual_laplacian
 
             lap = dual_laplacian(self.volume, self.pairs, self.contact_area, self.centroids)
-            self._solvers[step] = splu((sp.diags(self.volume) + step * lap).tocsc())
+            # symmetric positive definite: a symmetric ordering and no pivoting, as smallest_eigenvectors (a
+            # quarter of COLAMD's time at 1,000 pieces)
+            self._solvers[step] = splu((sp.diags(self.volume) + step * lap).tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                       diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         return self._solvers[step].solve(load)
 
 
