@@ -21,7 +21,7 @@ torch held to one thread, median of several runs:
 Peak memory (max RSS) is measured in a fresh subprocess per configuration, so one configuration's peak does not hide
 the other's.
 
-    python benchmarks/cluster.py [--repeats 7]
+    python benchmarks/cluster.py [--repeats 7] [--model CANDIDATE/model.pt]
 """
 from __future__ import annotations
 
@@ -54,10 +54,13 @@ SEEDS = range(10)
 GROUPS = 8
 
 
-def configs() -> dict[str, tuple[M.ModelConfig, M.PointTransformerUNet]]:
+def configs(model_path: str | None = None) -> dict[str, tuple[M.ModelConfig, M.PointTransformerUNet]]:
+    """The shipped weights (or a candidate's, `--model`) and the paper's reference configuration beside them."""
     try:
-        shipped = M.shipped_model()
+        shipped = M.load_model(Path(model_path)) if model_path else M.shipped_model()
     except M.ModelLoadError:
+        if model_path:
+            raise
         torch.manual_seed(0)
         shipped = M.PointTransformerUNet(M.small_config(F.FEATURE_NAMES)).eval()
     torch.manual_seed(0)
@@ -170,9 +173,11 @@ def real_prop_line(net: M.PointTransformerUNet, repeats: int) -> str:
             f"{max(per_seed) * 1e3:.1f} ms)")
 
 
-def peak_memory_mib(name: str) -> dict[str, float]:
+def peak_memory_mib(name: str, model_path: str | None) -> dict[str, float]:
     """Max RSS of a fresh process that runs the config at the largest N, and its growth over the imports alone."""
-    out = subprocess.run([sys.executable, __file__, "--peak", name], capture_output=True, text=True, check=True)
+    model = ["--model", model_path] if model_path else []
+    out = subprocess.run([sys.executable, __file__, "--peak", name, *model], capture_output=True, text=True,
+                         check=True)
     return json.loads(out.stdout)
 
 
@@ -180,10 +185,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)))
+    parser.add_argument("--model", help="a candidate's model.pt (with its model.json) to time instead of the shipped one")
     parser.add_argument("--peak", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    cfgs = configs()
+    cfgs = configs(args.model)
     if args.peak:
         config, net = cfgs[args.peak]
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # python + torch + usdfrac imported
@@ -212,7 +218,7 @@ def main() -> None:
               f"{before * 1e3:7.1f} ({before / total['shipped']:4.2f}x)",
               flush=True)
     print(real_prop_line(cfgs["shipped"][1], args.repeats), flush=True)
-    mem = {k: peak_memory_mib(k) for k in cfgs}
+    mem = {k: peak_memory_mib(k, args.model) for k in cfgs}
     print(f"peak RSS at N = {max(SIZES)}: shipped {mem['shipped']['peak_mib']:.0f} MiB "
           f"(+{mem['shipped']['above_imports_mib']:.0f} over the imports), reference {mem['reference']['peak_mib']:.0f} "
           f"MiB (+{mem['reference']['above_imports_mib']:.0f})")

@@ -247,7 +247,8 @@ def object_frame(fracture) -> tuple[np.ndarray, ObjectPieces]:
     lo, hi = surface.reshape(-1, 3).min(0), surface.reshape(-1, 3).max(0)
     scale = 1.0 / max(float((hi - lo).max()), _TINY)
     centroids = np.array([p.centroid for p in pieces], dtype=np.float64).reshape(-1, 3)
-    exterior = np.array([triangle_areas(p.positions, t).sum() for p, t in zip(pieces, outside)])
+    owner = np.repeat(np.arange(len(pieces)), [len(t) for t in outside])  # each exterior triangle's piece
+    exterior = np.bincount(owner, weights=face_weights(surface) / 2, minlength=len(pieces))
     volume = np.array([p.volume for p in pieces], dtype=np.float64)
     contacts = fracture.contacts
     return (surface - lo) * scale, ObjectPieces((centroids - lo) * scale, np.asarray(contacts.pairs).reshape(-1, 2),
@@ -255,13 +256,19 @@ def object_frame(fracture) -> tuple[np.ndarray, ObjectPieces]:
                                                 exterior * scale ** 2)
 
 
+def face_weights(triangles: np.ndarray) -> np.ndarray:
+    """(t,) twice the areas of the (t, 3, 3) triangles: what an area-weighted draw on them weighs each by."""
+    return np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
+
+
 def draw_impact(rng: np.random.Generator, triangles: np.ndarray,
                 radius_range: tuple[float, float] = (0.02, 0.12),
-                steps: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3)) -> tuple[np.ndarray, float, float]:
+                steps: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3), *,
+                weights: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
     """(point (3,), radius, step) of one impact, drawn as the ground truth draws them (its ImpactConfig's ranges):
-    an area-weighted point on the (t, 3, 3) triangles, a uniform radius, one of the steps."""
-    edge = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-    area = np.linalg.norm(edge, axis=1)
-    face = rng.choice(len(area), p=area / area.sum())
+    an area-weighted point on the (t, 3, 3) triangles, a uniform radius, one of the steps. `weights`: the
+    triangles' face_weights, for a caller that draws many impacts on one surface."""
+    weights = face_weights(triangles) if weights is None else weights
+    face = rng.choice(len(weights), p=weights / weights.sum())
     point = rng.dirichlet(np.ones(3)) @ triangles[face]
     return point, float(rng.uniform(*radius_range)), float(steps[rng.integers(len(steps))])

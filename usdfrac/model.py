@@ -39,8 +39,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from .features import (FEATURE_NAMES, IMPACT_FEATURES, ObjectPieces, draw_impact, features_from_fracture,
-                       impact_features, object_frame)
+from .features import (FEATURE_NAMES, IMPACT_FEATURES, ObjectPieces, draw_impact, face_weights,
+                       features_from_fracture, impact_features, object_frame)
 from .report import InputError, sha256_file
 
 log = logging.getLogger(__name__)
@@ -459,11 +459,11 @@ def seed_impacts(seeds: Sequence[int], triangles: np.ndarray, pieces: ObjectPiec
     """`candidates` impacts per seed for one cloud, from each seed's own stream (not the one its draws use), drawn
     as the ground truth draws them (usdfrac.features.draw_impact); triangles (t, 3, 3) and pieces in the object's
     frame (usdfrac.features.object_frame)."""
-    drawn, uniforms = [], []
+    drawn, uniforms, weights = [], [], face_weights(triangles)
     for seed in seeds:
         rng = np.random.default_rng([seed, IMPACT_STREAM])
         for _ in range(candidates):
-            point, radius, step = draw_impact(rng, triangles)
+            point, radius, step = draw_impact(rng, triangles, weights=weights)
             drawn.append([*point, radius, step])
         uniforms.append(rng.random())
     return ImpactCandidates.of(np.array(drawn, np.float64), np.array(uniforms), pieces)
