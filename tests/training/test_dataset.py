@@ -67,6 +67,14 @@ def test_splits_are_by_shape():
     plans = [D.plan(i, config) for i in range(40)]
     assert len({p.shape_id for p in plans}) == 40
     assert {p.family for p in plans if p.split == "test"} == set(config.families)
+    meshes = ("/data/cow.obj", "/data/spot.obj")  # mesh files are held out unless the folder is made to train on
+    assert [D.plan(i, D.GeneratorConfig(meshes=meshes)).split for i in range(2)] == ["test", "test"]
+    trained = [D.plan(i, D.GeneratorConfig(meshes=meshes, mesh_split="train")) for i in range(2)]
+    assert [p.split for p in trained] == ["train", "train"] and trained[1].shape_id == "mesh_spot"
+    # a folder made before the option resumes as held out
+    old = D.GeneratorConfig(meshes=meshes).to_json()
+    del old["mesh_split"]
+    assert D.GeneratorConfig.from_json(old) == D.GeneratorConfig(meshes=meshes)
 
 
 def test_two_jobs_give_the_same_files_as_one(tmp_path, tiny_config, tiny_dataset):

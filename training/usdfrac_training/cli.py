@@ -53,20 +53,24 @@ def main(verbose: int) -> None:
               help="Comma-separated shape families (default: dataset v1's ten); also available: "
                    + ", ".join(f for f in FAMILIES if f not in GeneratorConfig.families) + ".")
 @click.option("--mesh", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=False),
-              help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all 'test').")
+              help="A closed mesh file (.obj, .stl, ...) to use instead of the families (repeatable; all in "
+                   "--mesh-split).")
+@click.option("--mesh-split", default=GeneratorConfig.mesh_split, show_default=True,
+              type=click.Choice(["train", "val", "test"]),
+              help="The split of every --mesh shape: 'test' holds them out; 'train' makes a folder to train on.")
 @click.option("--split", "only_split", type=click.Choice(["train", "val", "test"]), default=None,
               help="Make only the shapes of this split (the same files a full run makes for them).")
 @click.option("--target-tets", default=GeneratorConfig.target_tets, show_default=True, type=click.IntRange(min=100),
               help="Tets of each shape's volume mesh: more resolve thinner parts (legs ~1 voxel thick are lost).")
 def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, families: str,
-             meshes: tuple[str, ...], only_split: str | None, target_tets: int) -> None:
+             meshes: tuple[str, ...], mesh_split: str, only_split: str | None, target_tets: int) -> None:
     """Generate (or resume) a dataset: shapes -> fracture modes -> impacts -> labelled Voronoi pieces.
 
     A killed run continues where it stopped when started again with the same options.
     """
     config = GeneratorConfig(seed=seed, families=tuple(f.strip() for f in families.split(",") if f.strip()),
                              tessellations=tessellations, meshes=tuple(os.path.abspath(m) for m in meshes),
-                             target_tets=target_tets)
+                             mesh_split=mesh_split, target_tets=target_tets)
     start = time.perf_counter()
 
     def progress(done: int, total: int, summary: dict) -> None:

@@ -62,6 +62,7 @@ class GeneratorConfig:
     min_groups: int = 2
     max_groups: int = 20
     meshes: tuple[str, ...] = ()  # closed mesh files: when given, shape i is meshes[i] instead of a family member
+    mesh_split: str = "test"  # the split of every mesh file's shape: held out unless a folder is made to train on
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -96,10 +97,10 @@ def split_of(member: int) -> str:
 
 
 def plan(index: int, config: GeneratorConfig) -> ShapePlan:
-    if config.meshes:  # real meshes are for evaluation: all "test"
+    if config.meshes:  # real meshes are held out ("test") unless the folder is made for training
         seed = int(np.random.SeedSequence([config.seed, 1000, index]).generate_state(1)[0])
         path = config.meshes[index]
-        return ShapePlan(index, f"mesh_{Path(path).stem}", "mesh", index, seed, "test", str(path))
+        return ShapePlan(index, f"mesh_{Path(path).stem}", "mesh", index, seed, config.mesh_split, str(path))
     f = index % len(config.families)
     member = index // len(config.families)
     family = config.families[f]
