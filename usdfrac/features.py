@@ -197,6 +197,10 @@ class ObjectPieces:
             self._graph = sp.coo_matrix((length, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
         return self._graph
 
+    def nearest(self, point: np.ndarray) -> int:
+        """The piece whose centroid is nearest `point` (3,): the one an impact there strikes."""
+        return int(np.argmin(np.linalg.norm(np.asarray(self.centroids, np.float64) - point, axis=1)))
+
     def diffuse(self, load: np.ndarray, step: float) -> np.ndarray:
         """(n,) u with (M + hL) u = load: the ground truth's one implicit diffusion step, on the pieces."""
         if step not in self._solvers:

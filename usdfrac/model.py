@@ -449,7 +449,7 @@ class ImpactCandidates:
     @classmethod
     def of(cls, drawn: np.ndarray, uniforms: np.ndarray, pieces: ObjectPieces) -> "ImpactCandidates":
         features = [impact_features(pieces, row[:3], row[3], row[4], load=False) for row in drawn]
-        struck = [[int(np.argmin(np.linalg.norm(pieces.centroids - row[:3], axis=1)))] for row in drawn]
+        struck = [[pieces.nearest(row[:3])] for row in drawn]
         return cls(Impacts(torch.from_numpy(np.stack(features)), torch.tensor(struck, dtype=torch.int64)),
                    np.asarray(drawn, np.float64), np.asarray(uniforms, np.float64), pieces)
 

@@ -31,8 +31,8 @@ import torch
 import torch.nn.functional as F
 
 from usdfrac import model as M
-from usdfrac.features import (BASE_FEATURES, FEATURE_NAMES, ObjectPieces, impact_features, piece_features,
-                              unit_cube_frame)
+from usdfrac.features import (BASE_FEATURES, FEATURE_NAMES, ObjectPieces, face_weights, impact_features,
+                              piece_features, unit_cube_frame)
 from usdfrac_training.loss import batch_loss, cloud_losses
 from usdfrac_training.posterior import LabellingEncoder, kl_to_prior
 
@@ -163,7 +163,7 @@ def _impact_inputs(cloud: Cloud, rows: np.ndarray, offset: int, *, load: bool = 
     for row in rows:
         point, radius, step = cloud.impacts[row, :3], cloud.impacts[row, 3], cloud.impacts[row, 4]
         features.append(impact_features(cloud.object_pieces, point, radius, step, load=load))
-        struck.append(offset + int(np.argmin(np.linalg.norm(cloud.object_pieces.centroids - point, axis=1))))
+        struck.append(offset + cloud.object_pieces.nearest(point))
     return np.stack(features), struck
 
 
@@ -446,7 +446,7 @@ def on_surface(points: np.ndarray, solid) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     corners = solid.positions[solid.triangles]
-    area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    area = face_weights(corners)
     rng = np.random.default_rng(0)
     face = rng.choice(len(area), size=SURFACE_SAMPLES, p=area / area.sum())
     samples = np.einsum("ik,ikj->ij", rng.dirichlet(np.ones(3), size=SURFACE_SAMPLES), corners[face])
