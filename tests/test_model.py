@@ -218,7 +218,7 @@ def test_a_zero_impact_layer_leaves_the_model_as_it_was_and_a_trained_one_follow
     varied = M.predict(impact, xyz, feats, 5, seeds=seeds, impacts=impacts)
     np.testing.assert_allclose(varied.sum(axis=2), 1.0, atol=1e-6)
     assert np.abs(varied[0] - varied[1]).max() > 1e-2 and np.array_equal(varied[0], varied[3])  # from the seed
-    # a seed keeps the candidate its count head finds likely to give K: here the one whose load reaches most
+    # a seed keeps the candidate its count head finds likely to give K: here the one with the largest radius
     with torch.no_grad():
         head = impact.impact_count
         head[0].weight.zero_(), head[0].bias.zero_(), head[2].weight.zero_()
