@@ -1,4 +1,6 @@
 """Clustering baselines and the paper's post-processing on real fractures."""
+import dataclasses
+
 import numpy as np
 import pytest
 from manifold3d import Manifold
@@ -138,9 +140,9 @@ from types import SimpleNamespace  # noqa: E402
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
-from usdfrac.cluster import METHODS, cluster_groupings, hold_group_count, random_merges  # noqa: E402
+from usdfrac.cluster import METHODS, cluster_groupings, hold_group_count, random_merges, tet_impacts  # noqa: E402
 
-ALL_METHODS = ["neural", *METHODS]
+ALL_METHODS = ["neural", "physics", *METHODS]
 
 
 @st.composite
@@ -275,18 +277,19 @@ def test_random_merges_follow_contact_area():
     assert np.mean([d[2] == d[3] for d in draws]) > 0.8
 
 
-def test_hybrid_takes_even_seeds_from_the_network_and_odd_ones_from_the_impacts(bar):
+@pytest.mark.parametrize("method, even, odd", [("hybrid", "neural", "impacts"), ("physics", "tet-impacts", "impacts")])
+def test_a_mixture_takes_even_seeds_from_one_method_and_odd_ones_from_the_other(bar, method, even, odd):
     seeds = [0, 1, 2, 3, 5]
-    hybrid = cluster_groupings(bar, 4, method="hybrid", seeds=seeds)
-    neural = cluster_groupings(bar, 4, method="neural", seeds=[0, 2])
-    impacts = cluster_groupings(bar, 4, method="impacts", seeds=[1, 3, 5])
-    assert list(hybrid) == seeds
+    mixed = cluster_groupings(bar, 4, method=method, seeds=seeds)
+    evens = cluster_groupings(bar, 4, method=even, seeds=[0, 2])
+    odds = cluster_groupings(bar, 4, method=odd, seeds=[1, 3, 5])
+    assert list(mixed) == seeds
     for seed in seeds:
-        expected = (neural if seed % 2 == 0 else impacts)[seed]
-        assert np.array_equal(hybrid[seed].labels, expected.labels)
-        assert hybrid[seed].groups == 4 and groups_connected(hybrid[seed].labels, bar.contacts)
-    alone = cluster_groupings(bar, 4, method="hybrid", seeds=[3])  # a seed's variant does not depend on the others
-    assert np.array_equal(alone[3].labels, hybrid[3].labels)
+        expected = (evens if seed % 2 == 0 else odds)[seed]
+        assert np.array_equal(mixed[seed].labels, expected.labels)
+        assert mixed[seed].groups == 4 and groups_connected(mixed[seed].labels, bar.contacts)
+    alone = cluster_groupings(bar, 4, method=method, seeds=[3])  # a seed's variant does not depend on the others
+    assert np.array_equal(alone[3].labels, mixed[3].labels)
 
 
 def test_connected_parts_number_the_components_as_scipy_does():
@@ -323,6 +326,50 @@ def dumbbell_cut_on_bar(method):
     return cuts
 
 
-def test_impacts_break_a_dumbbell_at_its_neck():
-    assert all(dumbbell_cut_on_bar("impacts"))
+@pytest.mark.parametrize("method", ["impacts", "tet-impacts"])
+def test_impacts_break_a_dumbbell_at_its_neck(method):
+    assert all(dumbbell_cut_on_bar(method))
     assert sum(dumbbell_cut_on_bar("voronoi")) <= 5  # the check can tell
+
+
+def test_tet_impacts_are_deterministic_per_seed_and_vary_across_seeds(bar):
+    first = cluster_groupings(bar, 3, method="tet-impacts", seeds=range(6))
+    again = cluster_groupings(bar, 3, method="tet-impacts", seeds=[4, 0])
+    assert np.array_equal(first[4].labels, again[4].labels) and np.array_equal(first[0].labels, again[0].labels)
+    assert len({g.labels.tobytes() for g in first.values()}) > 1
+
+
+def test_tet_impacts_mesh_every_part_of_a_prop():
+    # Two blocks apart: the tets fill both, and every piece takes the fragment of a tet of its own block.
+    shape = Manifold.cube([1, 1, 1]) + Manifold.cube([1, 1, 1]).translate([2, 0, 0])
+    solid = Solid(*manifold_arrays(shape))
+    fr = fracture(solid, sample_sites(solid, 32, seed=0))
+    simulation = tet_impacts(fr)
+    centroids = np.array([p.centroid for p in fr.pieces])
+    tet_x = simulation.mesh.centroid[simulation.mesh.locate(centroids), 0]
+    assert ((tet_x > 1.5) == (centroids[:, 0] > 1.5)).all()
+    for grouping in cluster_groupings(fr, 4, method="tet-impacts", seeds=range(4)).values():
+        assert grouping.groups == 4 and groups_connected(grouping.labels, fr.contacts)
+        assert not set(grouping.labels[centroids[:, 0] < 1.5]) & set(grouping.labels[centroids[:, 0] > 1.5])
+
+
+def test_tet_impacts_fall_back_to_the_pieces_where_no_tet_fits():
+    # A plate thinner than any voxel of a 1,000-tet grid: the pieces' impacts instead, still K groups.
+    solid = Solid(*manifold_arrays(Manifold.cube([1, 1, 0.0005])))
+    fr = fracture(solid, sample_sites(solid, 24, seed=0))
+    assert tet_impacts(fr) is None
+    tets = cluster_groupings(fr, 3, method="tet-impacts", seeds=[0, 1])
+    pieces = cluster_groupings(fr, 3, method="impacts", seeds=[0, 1])
+    assert all(np.array_equal(tets[s].labels, pieces[s].labels) and tets[s].groups == 3 for s in (0, 1))
+
+
+def test_tet_impacts_need_the_fractured_solid(bar):
+    with pytest.raises(ValueError, match="needs the solid"):
+        cluster_groupings(dataclasses.replace(bar, solid=None), 3, method="tet-impacts", seeds=[0])
+
+
+def test_a_solid_is_meshed_with_tets_once_whatever_its_tessellation(bar):
+    again = fracture(bar.solid, sample_sites(bar.solid, 12, seed=5))
+    assert tet_impacts(again) is tet_impacts(bar)
+    other = Solid(*manifold_arrays(Manifold.cube([3, 1, 1])))
+    assert tet_impacts(fracture(other, sample_sites(other, 12, seed=5))) is not tet_impacts(bar)

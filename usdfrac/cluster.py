@@ -2,14 +2,17 @@
 
 Methods give raw labels per seed:
 - `neural`:  the Point Transformer gives P (n x K) once per prim; each seed samples k ~ P[i] (see below).
-- `impacts`: the ground truth's physics run on the pieces themselves (usdfrac.modes.PieceGraphImpacts, not
+- `impacts`: the ground truth's physics run on the pieces themselves (usdfrac.modes.CellImpacts, not
              learned): random impacts diffused through the piece graph, projected on its fracture modes and cut
              where the field jumps; a seed's is the first of its impacts giving exactly K fragments.
 - `modes`:   fracture modes on the piece contact graph (usdfrac.modes, not learned): the atoms of the shortest
              prefix of modes giving at least 2K of them, merged at random, an adjacent pair drawn by contact area.
 - `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
-- `hybrid`:  even seeds are `neural`'s, odd seeds `impacts`' (see `hybrid_groupings`).
+- `tet-impacts`: the same impacts on a tet mesh of the object (usdfrac.tetmesh, ~1,000 tets whatever the cell
+             count), as the ground truth simulates them; each piece takes the fragment of the tet at its centroid.
+- `physics`: even seeds are `tet-impacts`', odd seeds `impacts`' (see `mixed_groupings`).
+- `hybrid`:  even seeds are `neural`'s, odd seeds `impacts`' (see `mixed_groupings`).
 The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
 
 Every method's labels then go through `hold_group_count`, the group-count contract: groups are split into connected
@@ -23,7 +26,9 @@ probabilities. Labels are renumbered by first piece, so equal partitions give eq
 """
 from __future__ import annotations
 
+import hashlib
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Sequence
 
@@ -36,7 +41,8 @@ from .features import smallest_eigenvectors
 from .fracture import Contacts, Fracture
 
 if TYPE_CHECKING:
-    from .modes import PieceGraphModes
+    from .modes import CellImpacts, PieceGraphModes
+    from .tetmesh import TetMesh
 
 log = logging.getLogger(__name__)
 
@@ -274,33 +280,96 @@ IMPACTS_PER_SEED = 256
 
 def impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
                   graph: PieceGraphModes | None = None) -> dict[int, np.ndarray]:
-    """Per seed, the first of its impacts (usdfrac.modes.PieceGraphImpacts) whose fracture has exactly K connected
+    """Per seed, the first of its impacts (usdfrac.modes.CellImpacts) whose fracture has exactly K connected
     fragments; failing that, the one nearest above K (the contract merges it down), else nearest below. Each seed
     draws from its own stream, so its labels do not depend on the other seeds."""
     simulation = piece_graph_impacts(fracture, graph)
-    return {seed: _impact_labels(simulation, fracture.contacts, group_count, seed) for seed in seeds}
+    cells = np.arange(len(fracture.pieces))
+    return {seed: _impact_labels(simulation, cells, fracture.contacts, group_count, seed) for seed in seeds}
 
 
-def _impact_labels(simulation, contacts: Contacts, group_count: int, seed: int) -> np.ndarray:
+# The tet mesh of `tet-impacts`: as fine as the ground truth's (1,200 tets, usdfrac_training.dataset), but not the
+# same mesh, so that scoring against the ground truth does not compare a simulation with itself.
+TET_COUNT = 1000
+# Tet components kept: the prop's parts, or the two sides of a neck thinner than a voxel (free to come apart, as the
+# thinnest of necks would be first to break), not the crumbs that voxels make of thin features.
+TET_KEEP_SHARE = 0.05
+
+
+def tet_impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
+                      simulation: TetImpacts) -> dict[int, np.ndarray]:
+    """`impacts_seeds` with the impacts simulated on a tet mesh of the fractured solid (`simulation`, from
+    `tet_impacts(fracture)`): each piece takes the fragment of the tet at its centroid, as the ground truth's
+    labelling does, and a seed's is the first impact giving exactly K connected groups of pieces."""
+    centroids, _ = _piece_arrays(fracture)
+    cells = simulation.mesh.locate(centroids)
+    return {seed: _impact_labels(simulation.impacts, cells, fracture.contacts, group_count, seed) for seed in seeds}
+
+
+@dataclass(frozen=True)
+class TetImpacts:
+    """A tet mesh of a fracture's solid and the impact simulation on its modes."""
+
+    mesh: TetMesh
+    impacts: CellImpacts
+
+
+# The last few solids' tet simulations, by content: they depend on the solid alone, not on the cell count or the
+# seeds, and a scene often holds copies of one prop (a stack of crates) or is processed again with other settings.
+_TET_CACHE: OrderedDict[bytes, TetImpacts | None] = OrderedDict()
+TET_CACHE_SIZE = 8
+
+
+def tet_impacts(fracture: Fracture) -> TetImpacts | None:
+    """The impact simulation on a tet mesh of `fracture.solid` (TET_COUNT tets, its components of at least
+    TET_KEEP_SHARE of them), its 20 fracture modes solved as for the pieces; None when no tet fits in the solid.
+    ValueError when the fracture does not carry its solid."""
+    solid = fracture.solid
+    if solid is None:
+        raise ValueError("tet-impacts needs the solid that was fractured (Fracture.solid, set by usdfrac.fracture)")
+    key = hashlib.blake2b(np.ascontiguousarray(solid.positions, np.float64).tobytes()
+                          + np.ascontiguousarray(solid.triangles, np.int64).tobytes()).digest()
+    if key not in _TET_CACHE:
+        _TET_CACHE[key] = _tet_simulation(solid)
+        while len(_TET_CACHE) > TET_CACHE_SIZE:
+            _TET_CACHE.popitem(last=False)
+    _TET_CACHE.move_to_end(key)
+    return _TET_CACHE[key]
+
+
+def _tet_simulation(solid) -> TetImpacts | None:
+    from .modes import CellImpacts, PieceGraphModes
+    from .tetmesh import tetrahedralise
+
+    try:
+        mesh = tetrahedralise(solid, target_tets=TET_COUNT, keep_share=TET_KEEP_SHARE)
+    except ValueError:  # thinner than the voxel grid everywhere
+        return None
+    graph = PieceGraphModes(mesh.volume, mesh.pairs, mesh.face_area, mesh.centroid)
+    return TetImpacts(mesh, CellImpacts(graph, mesh.vertices[mesh.boundary], mesh.boundary_tet))
+
+
+def _impact_labels(simulation, cells: np.ndarray, contacts: Contacts, group_count: int, seed: int) -> np.ndarray:
+    """One seed's labels of the pieces, whose cells in `simulation` are `cells` (n,)."""
     fields, sigma = simulation.fields(np.random.default_rng(seed), IMPACTS_PER_SEED)
     best: tuple[tuple[int, int], np.ndarray] | None = None
     for i in range(IMPACTS_PER_SEED):
         fragments = simulation.fracture(fields[:, i], sigma[i])
         if fragments is None:
             continue
-        labels = split_disconnected(fragments, contacts)
+        labels = split_disconnected(fragments[cells], contacts)
         count = int(labels.max()) + 1
         if count == group_count:
             return labels
         rank = (0, count) if count > group_count else (1, -count)
         if best is None or rank < best[0]:
             best = (rank, labels)
-    return best[1] if best is not None else np.zeros(len(simulation.volume), dtype=np.int64)
+    return best[1] if best is not None else np.zeros(len(cells), dtype=np.int64)
 
 
 def piece_graph_impacts(fracture: Fracture, graph: PieceGraphModes | None = None):
-    """The impact simulation on a fracture's pieces (usdfrac.modes.PieceGraphImpacts), on `graph`'s modes."""
-    from .modes import PieceGraphImpacts
+    """The impact simulation on a fracture's pieces (usdfrac.modes.CellImpacts), on `graph`'s modes."""
+    from .modes import CellImpacts
 
     graph = piece_graph_modes(fracture) if graph is None else graph
     surface, owner = [], []
@@ -308,7 +377,7 @@ def piece_graph_impacts(fracture: Fracture, graph: PieceGraphModes | None = None
         outside = piece.triangles[~np.asarray(piece.interior, dtype=bool)]
         surface.append(piece.positions[outside])
         owner.append(np.full(len(outside), i))
-    return PieceGraphImpacts(graph, np.concatenate(surface).reshape(-1, 3, 3), np.concatenate(owner))
+    return CellImpacts(graph, np.concatenate(surface).reshape(-1, 3, 3), np.concatenate(owner))
 
 
 def piece_graph_modes(fracture: Fracture) -> PieceGraphModes:
@@ -608,49 +677,66 @@ METHODS: dict[str, Callable[..., dict[int, np.ndarray]]] = {
     "kmeans": _each_seed(kmeans_labels),
     "modes": modes_seeds,
     "impacts": impacts_seeds,
+    "tet-impacts": tet_impacts_seeds,
 }
 MIN_FRAGMENT_SIZE = 0.005  # the fallback of usdfrac:minFragmentSize: a fraction of the object's volume
 
 
 def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
                       min_fragment_size: float = MIN_FRAGMENT_SIZE, threads: int = 1, model=None,
-                      mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
+                      mode_graph: PieceGraphModes | None = None,
+                      tet_simulation: TetImpacts | None = None) -> dict[int, Grouping]:
     """Every seed's groups under the group-count contract (`hold_group_count`); the neural model (`model`, default
     the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
-    modes across calls for `modes`, `impacts` and `hybrid`."""
+    modes across calls for `modes`, `impacts`, `physics` and `hybrid`; `tet_simulation` (from
+    `tet_impacts(fracture)`) the tet mesh and its modes for `tet-impacts` and `physics`."""
     _, volumes = _piece_arrays(fracture)
-    if method == "hybrid":
-        return hybrid_groupings(fracture, group_count, seeds, min_fragment_size=min_fragment_size, threads=threads,
-                                model=model, mode_graph=mode_graph)
+    if method in ("physics", "hybrid"):
+        halves = ("tet-impacts", "impacts") if method == "physics" else ("neural", "impacts")
+        return mixed_groupings(fracture, group_count, seeds, halves, min_fragment_size=min_fragment_size,
+                               threads=threads, model=model, mode_graph=mode_graph, tet_simulation=tet_simulation)
     if method == "neural":
         probabilities = neural_probabilities(fracture, group_count, seeds, threads=threads, model=model)
         return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
     if method in ("modes", "impacts"):
         raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
+    elif method == "tet-impacts":
+        simulation = tet_impacts(fracture) if tet_simulation is None else tet_simulation
+        if simulation is None:
+            log.warning("no tet fits in the solid (thinner than a voxel of %d tets): its impacts on the pieces "
+                        "instead", TET_COUNT)
+            raw = impacts_seeds(fracture, group_count, seeds, graph=mode_graph)
+        else:
+            raw = tet_impacts_seeds(fracture, group_count, seeds, simulation=simulation)
     elif method in METHODS:
         raw = METHODS[method](fracture, group_count, seeds)
     else:
-        raise ValueError(f"unknown clustering method {method!r}; choose one of neural, hybrid, {', '.join(METHODS)}")
+        raise ValueError(f"unknown clustering method {method!r}; "
+                         f"choose one of physics, neural, hybrid, {', '.join(METHODS)}")
     min_volume = min_fragment_size * float(volumes.sum())
     return {seed: hold_group_count(labels, fracture.contacts, volumes, group_count, min_volume=min_volume)
             for seed, labels in raw.items()}
 
 
-# `hybrid` draws half its seeds from the network and half from the impacts on the piece graph. They find different
-# fractures of the physics: on the validation shapes the two together covered more of the ground truth than either
-# alone, and more than the network with the mode atoms, the default until 0.4 (training/EVAL.md, "Impacts on the
-# pieces"). The seed's parity decides, so a seed's variant does not depend on which other seeds are asked for.
-def hybrid_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], *, min_fragment_size: float,
-                     threads: int = 1, model=None, mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
-    """`hybrid`'s groups per seed: `neural`'s for even seeds, `impacts`' for odd ones."""
-    network, physics = [s for s in seeds if s % 2 == 0], [s for s in seeds if s % 2 == 1]
+# `physics` and `hybrid` draw half their seeds from one method and half from another, which find different
+# fractures of the physics, so that together they cover more of it than either alone.
+# - `physics`: the impacts on a tet mesh of the object (`tet-impacts`) and on the pieces (`impacts`). The tets follow
+#   the ground truth's fractures more closely (plausibility), the pieces add others; together they covered more
+#   of the validation shapes than any other method (training/EVAL.md, "Impacts on a tet mesh").
+# - `hybrid`: the network and `impacts` (training/EVAL.md, "Impacts on the pieces").
+# The seed's parity decides, so a seed's variant does not depend on which other seeds are asked for.
+def mixed_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], halves: tuple[str, str], *,
+                    min_fragment_size: float, threads: int = 1, model=None,
+                    mode_graph: PieceGraphModes | None = None,
+                    tet_simulation: TetImpacts | None = None) -> dict[int, Grouping]:
+    """The groups per seed of `halves[0]` for even seeds and `halves[1]` for odd ones."""
     made: dict[int, Grouping] = {}
-    if network:
-        made.update(cluster_groupings(fracture, group_count, method="neural", seeds=network,
-                                      min_fragment_size=min_fragment_size, threads=threads, model=model))
-    if physics:
-        made.update(cluster_groupings(fracture, group_count, method="impacts", seeds=physics,
-                                      min_fragment_size=min_fragment_size, mode_graph=mode_graph))
+    for parity, method in enumerate(halves):
+        chosen = [s for s in seeds if s % 2 == parity]
+        if chosen:
+            made.update(cluster_groupings(fracture, group_count, method=method, seeds=chosen,
+                                          min_fragment_size=min_fragment_size, threads=threads, model=model,
+                                          mode_graph=mode_graph, tet_simulation=tet_simulation))
     return {seed: made[seed] for seed in seeds}
 
 

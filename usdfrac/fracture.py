@@ -121,6 +121,8 @@ class Fracture:
               `authorable` (no triangle that float32 points would flatten)
     contacts: the contact graph between the pieces
 
+    solid:    the solid that was cut (the `tet-impacts` clustering meshes it); None for a Fracture made otherwise
+
     _cut and _partners are what `merge` needs: the pieces as cut (their shared faces match bit for bit, which
     `authorable` would spoil) and, per piece, (t,) int64 the piece across each of their triangles (-1 for exterior).
     """
@@ -130,6 +132,7 @@ class Fracture:
     contacts: Contacts
     _cut: list[Piece] = field(repr=False, compare=False)
     _partners: list[np.ndarray] = field(repr=False, compare=False)
+    solid: Solid | None = field(default=None, repr=False, compare=False)
 
     def merge(self, piece_indices: Sequence[int]) -> Piece:
         """Merge pieces that share faces into one closed manifold piece without the shared internal faces.
@@ -273,7 +276,7 @@ def fracture(solid: Solid, sites: np.ndarray, *, padding: float = 0.05) -> Fract
     partner = _partners(cuts, cells)
     return Fracture(sites=sites, pieces=[authorable(p) for p in pieces],
                     contacts=_contacts(cuts, partner, cells, solid.size), _cut=pieces,
-                    _partners=_per_piece(pieces, cuts, partner))
+                    _partners=_per_piece(pieces, cuts, partner), solid=solid)
 
 
 def _checked_sites(sites: np.ndarray, lo: np.ndarray, hi: np.ndarray, size: float) -> np.ndarray:

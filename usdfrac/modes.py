@@ -20,8 +20,9 @@ object's volume.
 
 The runtime's `modes` clustering (usdfrac.cluster) solves the same problem with the Voronoi pieces as cells and
 their contact areas as face weights (`PieceGraphModes`); usdfrac_training uses it on tetrahedra for the ground truth.
-The runtime's `impacts` clustering runs the ground truth's impacts on those piece-graph modes (`PieceGraphImpacts`),
-sharing the projection with usdfrac_training.impacts.
+The runtime's `impacts` clustering runs the ground truth's impacts on those piece-graph modes (`CellImpacts`),
+sharing the projection with usdfrac_training.impacts; `tet-impacts` runs them on the modes of a tet mesh of the
+object (usdfrac.tetmesh), as the ground truth does.
 """
 from __future__ import annotations
 
@@ -221,9 +222,10 @@ class ImpactKnobs:
 
 
 def mode_energy(modes: np.ndarray, pairs: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """(k,) E(u) of each mode, floored at 1e-9 of the largest (the constant mode has none), for energy^-p weights."""
+    """(k,) E(u) of each mode, floored at 1e-9 of the largest (the constant mode has none), for energy^-p weights;
+    all 1 when every mode is free (each one the indicator of a separate part)."""
     energy = np.abs(modes[:, pairs[:, 0]] - modes[:, pairs[:, 1]]) @ weight
-    return np.maximum(energy, 1e-9 * energy.max())
+    return np.maximum(energy, 1e-9 * energy.max()) if energy.max() > 0 else np.ones_like(energy)
 
 
 def modal_projection(field_: np.ndarray, modes: np.ndarray, energy: np.ndarray, volume: np.ndarray,
@@ -242,13 +244,13 @@ def scaled_to_unit(field_: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class PieceGraphImpacts:
-    """The ground truth's impact simulation (usdfrac_training.impacts.simulate) with the Voronoi pieces as its cells:
-    an impact is a point on the object's surface with a radius; its load on the surface within the radius diffuses
-    through the pieces ((M + hL) u = f), is projected on the piece graph's fracture modes and cut where the field,
-    constant per atom, jumps by more than sigma. Not learned; it needs every mode (20), where `modes` needs a prefix.
+class CellImpacts:
+    """The ground truth's impact simulation (usdfrac_training.impacts.simulate) on any cells: the Voronoi pieces
+    (`impacts`) or the tets of a tet mesh (`tet-impacts`). An impact is a point on the object's surface with a
+    radius; its load on the surface within the radius diffuses through the cells ((M + hL) u = f), is projected on
+    their fracture modes and cut where the field, constant per atom, jumps by more than sigma. Not learned; it needs every mode (20), where `modes` needs a prefix.
 
-    graph: the pieces' fracture modes;  surface: (t, 3, 3) the object's surface triangles;  owner: (t,) their pieces
+    graph: the cells' fracture modes;  surface: (t, 3, 3) the object's surface triangles;  owner: (t,) their cells
     All lengths are scaled to the unit-cube frame first, where the knobs hold."""
 
     graph: PieceGraphModes

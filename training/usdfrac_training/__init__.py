@@ -3,7 +3,7 @@
 The data flow, one module per stage:
 
     shapes     procedural families (and closed .obj meshes) -> Solid in the unit-cube frame
-    tetmesh    Solid -> coarse conforming tetrahedral mesh (voxel grid split into 5 tets per cube)
+    (usdfrac.tetmesh: Solid -> coarse conforming tetrahedral mesh, shared with the runtime)
     modes      tet mesh -> scalar fracture modes (L1 jump minimisation, one LP per iteration) and atoms
     impacts    atoms + an impact -> simulated fractures (one fragment label per tet)
     labelling  fractures + usdfrac Voronoi pieces -> ground-truth labellings of the pieces (the paper's "flip")

@@ -92,7 +92,7 @@ def gen_data(out: str, shapes: int, jobs: int, tessellations: int, seed: int, fa
               help="Dataset folder (from gen-data).")
 @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "val", "test", "all"]),
               help="Held-out split to score (by shape).")
-@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes,impacts,oracle",
+@click.option("--methods", "names", default="random,voronoi,kmeans,modes-graph,modes,impacts,physics,oracle",
               show_default=True, help="Comma-separated methods (add 'neural' or 'hybrid' to score the shipped model).")
 @click.option("--samples", default=10, show_default=True, type=click.IntRange(min=2), help="Seeds per cell.")
 @click.option("--ks-per-example", default=3, show_default=True, type=click.IntRange(min=1),

@@ -18,8 +18,9 @@ ground-truth labellings; each example contributes up to `ks_per_example` values 
 Methods are callables `(fracture, k, seed) -> (n,) labels` on a usdfrac Fracture, picked from `methods()`, a plain
 dict: usdfrac's runtime methods exactly as the pipeline calls them, group-count contract and default minimum
 fragment size included (`voronoi`, `kmeans`, `modes`: the fracture modes of the piece contact graph, atoms of the
-shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; `neural`; and
-`hybrid`: `neural` for even seeds, `modes` for odd ones),
+shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; `impacts`;
+`tet-impacts`: the ground truth's impacts on another tet mesh of the shape; `physics`: `tet-impacts` for even seeds,
+`impacts` for odd ones; `neural`; and `hybrid`: `neural` for even seeds, `impacts` for odd ones),
 random labels, and `modes-graph`: the shortest prefix of modes whose atoms number at least K, the smallest atom
 merged into its most-touching neighbour until K remain (deterministic). Every cell also records `exact_k`, the share
 of samples with exactly K groups.
@@ -32,7 +33,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from usdfrac.cluster import cluster_groupings, hold_group_count, piece_graph_modes
+from usdfrac.cluster import cluster_groupings, hold_group_count, piece_graph_modes, tet_impacts
 from usdfrac.fracture import Fracture, fracture, sample_sites
 
 from .dataset import Example, build_shape
@@ -201,11 +202,14 @@ def diversity_by_k(labellings: np.ndarray, weights: np.ndarray | None = None, *,
 SEED_BATCH = 10
 
 
+TET_METHODS = ("tet-impacts", "physics")  # the methods that mesh the solid with tets
+
+
 def runtime_method(name: str, *, model=None, graphs: dict | None = None) -> Method:
     """usdfrac's clustering `name` as the pipeline runs it (usdfrac.cluster.cluster_groupings). Seeds are made
     SEED_BATCH at a time and kept for the last fracture, so the network runs once per (fracture, K). The fracture
-    modes of the last fracture are kept in `graphs`, which methods may share, so each fracture's are computed once,
-    as far as the methods need them."""
+    modes of the last fracture (and its tet mesh's, for TET_METHODS) are kept in `graphs`, which methods may share,
+    so each fracture's are computed once, as far as the methods need them."""
     last: dict = {}
     graphs = {} if graphs is None else graphs
 
@@ -214,10 +218,13 @@ def runtime_method(name: str, *, model=None, graphs: dict | None = None) -> Meth
             last.clear()
             last.update(fracture=fr, labels={})
         if graphs.get("fracture") is not fr:
+            graphs.clear()
             graphs.update(fracture=fr, graph=piece_graph_modes(fr))
+        if name in TET_METHODS and "tets" not in graphs:
+            graphs["tets"] = tet_impacts(fr)
         if (k, seed) not in last["labels"]:
             made = cluster_groupings(fr, k, method=name, seeds=range(seed, seed + SEED_BATCH), model=model,
-                                     mode_graph=graphs["graph"])
+                                     mode_graph=graphs["graph"], tet_simulation=graphs.get("tets"))
             last["labels"].update({(k, s): grouping.labels for s, grouping in made.items()})
         return last["labels"][(k, seed)]
 
@@ -255,6 +262,8 @@ def methods(*, neural: bool = False, model=None) -> dict[str, Method]:
         "modes-graph": modes_graph_method(),
         "modes": runtime_method("modes", graphs=graphs),
         "impacts": runtime_method("impacts", graphs=graphs),
+        "tet-impacts": runtime_method("tet-impacts", graphs=graphs),
+        "physics": runtime_method("physics", graphs=graphs),
     }
     if neural:
         table["neural"] = runtime_method("neural", model=model)

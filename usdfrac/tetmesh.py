@@ -2,10 +2,14 @@
 
 Licence choice: this is our own code (Apache-2.0 like the rest of the project) on numpy and scipy. TetGen is AGPL
 and fTetWild's wrappers pull in large native builds; fracture modes only need a coarse (1-2k tet) volume mesh whose
-faces let the field jump, so a regular split is enough. Cubes alternate between the two mirror-image 5-tet splits
+faces let the field jump, so a regular split is enough. The ground truth (usdfrac_training) and the runtime's
+`tet-impacts` clustering (usdfrac.cluster) both mesh with it. Cubes alternate between the two mirror-image 5-tet splits
 by the parity of (i + j + k), which makes neighbouring cubes share their face diagonals: the mesh is conforming.
 A tet is kept when its centroid lies inside the solid (2D winding number on manifold3d slices), which resolves
-features down to about half a voxel; then only the largest face-connected component is kept.
+features down to about half a voxel; then only the largest face-connected component is kept (the ground truth's
+shapes are one part), or for the runtime every component holding a good share of the tets: the parts of a prop of
+several parts, or two halves the voxels part where a neck is thinner than a voxel, but not the crumbs of thin
+features.
 """
 from __future__ import annotations
 
@@ -129,9 +133,11 @@ def _faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return pairs, faces[single], owner[single]
 
 
-def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3) -> TetMesh:
+def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3,
+                   keep_share: float | None = None) -> TetMesh:
     """A conforming tet mesh of `solid` with about `target_tets` tets (within ~15% after `passes` refinements
-    of the voxel size)."""
+    of the voxel size): its largest face-connected component, or with `keep_share` every component holding at least
+    that share of the tets."""
     lo, hi = solid.bounds
     h = (abs(solid.volume) / (target_tets / 5)) ** (1 / 3)
     for _ in range(passes):
@@ -154,8 +160,10 @@ def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3) ->
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     count, comp = connected_components(graph, directed=False)
     if count > 1:
-        keep = comp == np.bincount(comp).argmax()
-        log.info("tet mesh: kept the largest of %d components (%.1f%% of the tets)", count, 100 * keep.mean())
+        size = np.bincount(comp)
+        kept = size == size.max() if keep_share is None else size >= min(keep_share * n, size.max())
+        keep = kept[comp]
+        log.info("tet mesh: kept %d of %d components (%.1f%% of the tets)", kept.sum(), count, 100 * keep.mean())
         used, tets = np.unique(tets[keep], return_inverse=True)
         vertices, tets = vertices[used], tets.reshape(-1, 4)
     return from_tets(vertices, tets)
