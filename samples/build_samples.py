@@ -87,8 +87,10 @@ def box_uvs(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return np.take_along_axis(corners, keep[:, None, :].repeat(3, axis=1), axis=2) / size
 
 
-def build_scene(path: Path, *, cell_count: int = 64, group_count: int = 8, seeds=(0, 1)) -> Path:
-    """Write all samples side by side under /World, each tagged with UsdFracFractureAPI."""
+def build_scene(path: Path, *, cell_count: int = 64, group_count: int = 8, seeds=(0, 1),
+                clustering: str | None = None) -> Path:
+    """Write all samples side by side under /World, each tagged with UsdFracFractureAPI (with `clustering`
+    authored when given, else the schema's fallback)."""
     import usdfrac  # noqa: F401  (registers the schema before the stage is created)
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
@@ -108,6 +110,8 @@ def build_scene(path: Path, *, cell_count: int = 64, group_count: int = 8, seeds
         prop.GetPrim().CreateAttribute("usdfrac:cellCount", Sdf.ValueTypeNames.Int).Set(cell_count)
         prop.GetPrim().CreateAttribute("usdfrac:groupCount", Sdf.ValueTypeNames.Int).Set(group_count)
         prop.GetPrim().CreateAttribute("usdfrac:seeds", Sdf.ValueTypeNames.IntArray).Set(Vt.IntArray(list(seeds)))
+        if clustering is not None:
+            prop.GetPrim().CreateAttribute("usdfrac:clustering", Sdf.ValueTypeNames.Token).Set(clustering)
         mesh = UsdGeom.Mesh.Define(stage, f"/World/{name}/Geom")
         # The mug is authored leftHanded with an offset, as real assets often are.
         left_handed = name == "Mug"

@@ -56,7 +56,7 @@ def processed(tmp_path_factory):
     from build_samples import build_scene
 
     folder = tmp_path_factory.mktemp("dcc")
-    scene = build_scene(folder / "props.usda", cell_count=16, group_count=3, seeds=(0, 1))
+    scene = build_scene(folder / "props.usda", cell_count=16, group_count=3, seeds=(0, 1), clustering="impacts")
     report = usdfrac.process(scene)
     assert report.exit_code == EXIT_OK, report.to_json()
     return folder, Usd.Stage.Open(str(folder / "props.fractured.usda"))

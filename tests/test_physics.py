@@ -28,7 +28,7 @@ def props(tmp_path_factory):
     from build_samples import build_scene
 
     folder = tmp_path_factory.mktemp("physics")
-    scene = build_scene(folder / "props.usda", cell_count=24, group_count=4, seeds=SEEDS)
+    scene = build_scene(folder / "props.usda", cell_count=24, group_count=4, seeds=SEEDS, clustering="impacts")
     report = usdfrac.process(scene, physics_scene=True)
     assert report.exit_code == EXIT_OK, report.to_json()
     return folder / "props.fractured.usda", report

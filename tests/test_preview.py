@@ -47,7 +47,7 @@ def rendered(tmp_path_factory):
     from build_samples import build_scene
 
     folder = tmp_path_factory.mktemp("preview")
-    scene = build_scene(folder / "props.usda", cell_count=16, group_count=3, seeds=(0, 1))
+    scene = build_scene(folder / "props.usda", cell_count=16, group_count=3, seeds=(0, 1), clustering="impacts")
     report = usdfrac.process(scene)
     assert report.exit_code == EXIT_OK
     return report, previews.preview(folder / "props.fractured.usda", out=folder / "previews")
@@ -120,7 +120,7 @@ def run_chromium(*args, profile):
 def test_html_report_in_headless_chromium(tmp_path):
     from build_samples import build_scene
 
-    scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0, 1))
+    scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0, 1), clustering="impacts")
     result = CliRunner().invoke(main, ["process", str(scene), "--report-html", str(tmp_path / "report.html")])
     assert result.exit_code == 0, result.output
     page = (tmp_path / "report.html").as_uri()

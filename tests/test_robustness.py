@@ -31,7 +31,7 @@ def build_props(folder, cells):
     from build_samples import build_scene
 
     folder.mkdir(parents=True, exist_ok=True)
-    return build_scene(folder / "props.usda", cell_count=cells, group_count=3, seeds=(0, 1))
+    return build_scene(folder / "props.usda", cell_count=cells, group_count=3, seeds=(0, 1), clustering="impacts")
 
 
 def run_cli(scene, *, kill_after=None, sig=signal.SIGTERM):

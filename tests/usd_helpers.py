@@ -64,7 +64,7 @@ def material_scene(tmp_path):
     creature's cut faces get the red one (usdfrac:interiorMaterial)."""
     from build_samples import build_scene
 
-    scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0,))
+    scene = build_scene(tmp_path / "props.usda", cell_count=8, group_count=2, seeds=(0,), clustering="impacts")
     stage = Usd.Stage.Open(str(scene))
     UsdGeom.Scope.Define(stage, "/World/Looks")
     red = UsdShade.Material.Define(stage, "/World/Looks/Red")

@@ -248,7 +248,8 @@ class CellImpacts:
     """The ground truth's impact simulation (usdfrac_training.impacts.simulate) on any cells: the Voronoi pieces
     (`impacts`) or the tets of a tet mesh (`tet-impacts`). An impact is a point on the object's surface with a
     radius; its load on the surface within the radius diffuses through the cells ((M + hL) u = f), is projected on
-    their fracture modes and cut where the field, constant per atom, jumps by more than sigma. Not learned; it needs every mode (20), where `modes` needs a prefix.
+    their fracture modes and cut where the field, constant per atom, jumps by more than sigma. Not learned; it needs
+    every mode (20), where `modes` needs a prefix.
 
     graph: the cells' fracture modes;  surface: (t, 3, 3) the object's surface triangles;  owner: (t,) their cells
     All lengths are scaled to the unit-cube frame first, where the knobs hold."""
