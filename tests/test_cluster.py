@@ -140,7 +140,8 @@ from types import SimpleNamespace  # noqa: E402
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
-from usdfrac.cluster import METHODS, cluster_groupings, hold_group_count, random_merges, tet_impacts  # noqa: E402
+from usdfrac.cluster import (METHODS, TET_MAX_MISSED, cluster_groupings, hold_group_count,  # noqa: E402
+                             random_merges, tet_impacts, tets_miss)
 
 ALL_METHODS = ["neural", "physics", *METHODS]
 
@@ -361,6 +362,16 @@ def test_tet_impacts_fall_back_to_the_pieces_where_no_tet_fits():
     tets = cluster_groupings(fr, 3, method="tet-impacts", seeds=[0, 1])
     pieces = cluster_groupings(fr, 3, method="impacts", seeds=[0, 1])
     assert all(np.array_equal(tets[s].labels, pieces[s].labels) and tets[s].groups == 3 for s in (0, 1))
+
+
+def test_tet_impacts_give_way_to_the_pieces_where_the_voxels_lose_a_thin_part(bar):
+    # A block with a fin a tenth of a voxel thick: the voxels lose the fin, where it would break.
+    shape = Manifold.cube([1, 1, 1]) + Manifold.cube([2, 1, 0.015]).translate([1, 0, 0.5])
+    solid = Solid(*manifold_arrays(shape))
+    fr = fracture(solid, sample_sites(solid, 24, seed=0))
+    assert tets_miss(tet_impacts(fr), fr) > TET_MAX_MISSED >= tets_miss(tet_impacts(bar), bar)
+    tets = cluster_groupings(fr, 2, method="tet-impacts", seeds=[0])
+    assert np.array_equal(tets[0].labels, cluster_groupings(fr, 2, method="impacts", seeds=[0])[0].labels)
 
 
 def test_tet_impacts_need_the_fractured_solid(bar):

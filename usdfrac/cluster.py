@@ -11,6 +11,7 @@ Methods give raw labels per seed:
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
 - `tet-impacts`: the same impacts on a tet mesh of the object (usdfrac.tetmesh, ~1,000 tets whatever the cell
              count), as the ground truth simulates them; each piece takes the fragment of the tet at its centroid.
+             Where the tets lose a part thinner than their voxels, the pieces' impacts instead.
 - `physics`: even seeds are `tet-impacts`', odd seeds `impacts`' (see `mixed_groupings`).
 - `hybrid`:  even seeds are `neural`'s, odd seeds `impacts`' (see `mixed_groupings`).
 The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
@@ -294,6 +295,10 @@ TET_COUNT = 1000
 # Tet components kept: the prop's parts, or the two sides of a neck thinner than a voxel (free to come apart, as the
 # thinnest of necks would be first to break), not the crumbs that voxels make of thin features.
 TET_KEEP_SHARE = 0.05
+# The most of the pieces' volume that may lie more than a voxel from every kept tet for `tet-impacts` to run on
+# them: beyond it the voxels have lost a thin part (a bottle's neck, a table's legs, a mug's handle), where the prop
+# should break first, and the pieces' own impacts see it better (training/EVAL.md, "Impacts on a tet mesh").
+TET_MAX_MISSED = 0.01
 
 
 def tet_impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
@@ -347,6 +352,15 @@ def _tet_simulation(solid) -> TetImpacts | None:
         return None
     graph = PieceGraphModes(mesh.volume, mesh.pairs, mesh.face_area, mesh.centroid)
     return TetImpacts(mesh, CellImpacts(graph, mesh.vertices[mesh.boundary], mesh.boundary_tet))
+
+
+def tets_miss(simulation: TetImpacts, fracture: Fracture) -> float:
+    """The share of the pieces' volume whose centroids lie more than a voxel from every tet of `simulation`: the
+    parts of the object its voxels lost."""
+    centroids, volumes = _piece_arrays(fracture)
+    voxel = (5 * simulation.mesh.volume.mean()) ** (1 / 3)  # 5 tets per voxel
+    distance, _ = cKDTree(simulation.mesh.centroid).query(centroids)
+    return float(volumes[distance > voxel].sum() / volumes.sum())
 
 
 def _impact_labels(simulation, cells: np.ndarray, contacts: Contacts, group_count: int, seed: int) -> np.ndarray:
@@ -702,9 +716,9 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
         raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
     elif method == "tet-impacts":
         simulation = tet_impacts(fracture) if tet_simulation is None else tet_simulation
-        if simulation is None:
-            log.warning("no tet fits in the solid (thinner than a voxel of %d tets): its impacts on the pieces "
-                        "instead", TET_COUNT)
+        if simulation is None or tets_miss(simulation, fracture) > TET_MAX_MISSED:
+            log.info("a %d-tet mesh misses parts of the solid thinner than its voxels: the impacts on the pieces "
+                     "instead", TET_COUNT)
             raw = impacts_seeds(fracture, group_count, seeds, graph=mode_graph)
         else:
             raw = tet_impacts_seeds(fracture, group_count, seeds, simulation=simulation)
