@@ -372,6 +372,7 @@ def test_tet_impacts_give_way_to_the_pieces_where_the_voxels_lose_a_thin_part(ba
     assert tets_miss(tet_impacts(fr), fr) > TET_MAX_MISSED >= tets_miss(tet_impacts(bar), bar)
     tets = cluster_groupings(fr, 2, method="tet-impacts", seeds=[0])
     assert np.array_equal(tets[0].labels, cluster_groupings(fr, 2, method="impacts", seeds=[0])[0].labels)
+    assert "impacts" not in vars(tet_impacts(fr))  # the tets' linear programs were never solved
 
 
 def test_tet_impacts_need_the_fractured_solid(bar):

@@ -31,6 +31,7 @@ import hashlib
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
@@ -311,12 +312,20 @@ def tet_impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int]
     return {seed: _impact_labels(simulation.impacts, cells, fracture.contacts, group_count, seed) for seed in seeds}
 
 
-@dataclass(frozen=True)
+@dataclass
 class TetImpacts:
-    """A tet mesh of a fracture's solid and the impact simulation on its modes."""
+    """A tet mesh of a fracture's solid and the impact simulation on its modes, whose linear programs are solved
+    on first use (not for a prim whose pieces the mesh misses, `tets_miss`)."""
 
     mesh: TetMesh
-    impacts: CellImpacts
+
+    @cached_property
+    def impacts(self) -> CellImpacts:
+        from .modes import CellImpacts, PieceGraphModes
+
+        mesh = self.mesh
+        graph = PieceGraphModes(mesh.volume, mesh.pairs, mesh.face_area, mesh.centroid)
+        return CellImpacts(graph, mesh.vertices[mesh.boundary], mesh.boundary_tet)
 
 
 # The last few solids' tet simulations, by content: they depend on the solid alone, not on the cell count or the
@@ -343,15 +352,12 @@ def tet_impacts(fracture: Fracture) -> TetImpacts | None:
 
 
 def _tet_simulation(solid) -> TetImpacts | None:
-    from .modes import CellImpacts, PieceGraphModes
     from .tetmesh import tetrahedralise
 
     try:
-        mesh = tetrahedralise(solid, target_tets=TET_COUNT, keep_share=TET_KEEP_SHARE)
+        return TetImpacts(tetrahedralise(solid, target_tets=TET_COUNT, keep_share=TET_KEEP_SHARE))
     except ValueError:  # thinner than the voxel grid everywhere
         return None
-    graph = PieceGraphModes(mesh.volume, mesh.pairs, mesh.face_area, mesh.centroid)
-    return TetImpacts(mesh, CellImpacts(graph, mesh.vertices[mesh.boundary], mesh.boundary_tet))
 
 
 def tets_miss(simulation: TetImpacts, fracture: Fracture) -> float:
