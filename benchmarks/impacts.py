@@ -3,7 +3,9 @@
 default cellCount), 256 and 1,000 cells, K = 8, 10 seeds, each method from a fresh fracture-mode graph and tet mesh,
 as the pipeline runs it once per prim. `impacts` solves all 20 fracture modes of the piece graph (one linear program
 each, a few iterations); `modes` only the prefix whose atoms reach 2K, so the ratio impacts / modes is mostly 20
-modes against that prefix; `physics` adds the 20 modes of a 1,000-tet mesh, whatever N. Peak memory (max RSS) of
+modes against that prefix; `physics` adds the 20 modes of a 1,000-tet mesh, whatever N, on props the tets resolve
+(the creature's legs are thinner than its voxels, so it goes to `impacts` after the tetrahedralisation alone; the
+sample hourglass pays 10-12 s, README "What it costs"). Peak memory (max RSS) of
 `impacts` and `physics` at the largest N is measured in a fresh subprocess each.
 
     python benchmarks/impacts.py [--sizes 64,256,1000] [--repeats 1]

@@ -321,7 +321,7 @@ def preview_prim(stage, item, folder: Path, *, up_axis: str, methods: Sequence[s
         groups[name] = len(np.unique(shape.group))
     pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
     rows = []
-    # `tet-impacts` is left out of the default rows: its tet mesh costs 10-15 s per prim, more than the rest together
+    # `tet-impacts` is left out of the default rows: its tet mesh costs 2-15 s per prim, more than the rest together
     for method in methods or ["neural", *(m for m in METHODS if m != "tet-impacts")]:
         try:
             labels = cluster_seeds(pieces, params.group_count, method=method, seeds=params.seeds)
