@@ -704,24 +704,23 @@ MIN_FRAGMENT_SIZE = 0.005  # the fallback of usdfrac:minFragmentSize: a fraction
 
 def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seeds: Sequence[int],
                       min_fragment_size: float = MIN_FRAGMENT_SIZE, threads: int = 1, model=None,
-                      mode_graph: PieceGraphModes | None = None,
-                      tet_simulation: TetImpacts | None = None) -> dict[int, Grouping]:
+                      mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
     """Every seed's groups under the group-count contract (`hold_group_count`); the neural model (`model`, default
     the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
-    modes across calls for `modes`, `impacts`, `physics` and `hybrid`; `tet_simulation` (from
-    `tet_impacts(fracture)`) the tet mesh and its modes for `tet-impacts` and `physics`."""
+    modes across calls for `modes`, `impacts`, `physics` and `hybrid`; the tet mesh of `tet-impacts` and `physics`
+    is reused by `tet_impacts`' cache of the solid."""
     _, volumes = _piece_arrays(fracture)
     if method in ("physics", "hybrid"):
         halves = ("tet-impacts", "impacts") if method == "physics" else ("neural", "impacts")
         return mixed_groupings(fracture, group_count, seeds, halves, min_fragment_size=min_fragment_size,
-                               threads=threads, model=model, mode_graph=mode_graph, tet_simulation=tet_simulation)
+                               threads=threads, model=model, mode_graph=mode_graph)
     if method == "neural":
         probabilities = neural_probabilities(fracture, group_count, seeds, threads=threads, model=model)
         return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
     if method in ("modes", "impacts"):
         raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
     elif method == "tet-impacts":
-        simulation = tet_impacts(fracture) if tet_simulation is None else tet_simulation
+        simulation = tet_impacts(fracture)
         if simulation is None or tets_miss(simulation, fracture) > TET_MAX_MISSED:
             log.info("a %d-tet mesh misses parts of the solid thinner than its voxels: the impacts on the pieces "
                      "instead", TET_COUNT)
@@ -747,8 +746,7 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
 # The seed's parity decides, so a seed's variant does not depend on which other seeds are asked for.
 def mixed_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], halves: tuple[str, str], *,
                     min_fragment_size: float, threads: int = 1, model=None,
-                    mode_graph: PieceGraphModes | None = None,
-                    tet_simulation: TetImpacts | None = None) -> dict[int, Grouping]:
+                    mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
     """The groups per seed of `halves[0]` for even seeds and `halves[1]` for odd ones."""
     made: dict[int, Grouping] = {}
     for parity, method in enumerate(halves):
@@ -756,7 +754,7 @@ def mixed_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], 
         if chosen:
             made.update(cluster_groupings(fracture, group_count, method=method, seeds=chosen,
                                           min_fragment_size=min_fragment_size, threads=threads, model=model,
-                                          mode_graph=mode_graph, tet_simulation=tet_simulation))
+                                          mode_graph=mode_graph))
     return {seed: made[seed] for seed in seeds}
 
 

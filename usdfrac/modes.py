@@ -38,6 +38,7 @@ from scipy.sparse.linalg import eigsh, splu
 from scipy.spatial import cKDTree
 
 from .cluster import connected_parts  # numpy: a scipy sparse matrix per impact costs more than the search
+from .features import face_weights
 
 log = logging.getLogger(__name__)
 
@@ -274,8 +275,7 @@ class CellImpacts:
         self.to_atoms = sp.csr_matrix((self.volume / np.bincount(self.atoms, self.volume, atom_count)[self.atoms],
                                        (self.atoms, np.arange(n))), shape=(atom_count, n))  # volume-weighted means
         self.triangles = (self.surface - lo) * scale
-        edge = np.cross(self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0])
-        self.triangle_area = np.linalg.norm(edge, axis=1) / 2
+        self.triangle_area = face_weights(self.triangles) / 2
         self._centres = cKDTree(self.triangles.mean(axis=1))
         self.load_of = sp.csr_matrix((self.triangle_area, (self.owner, np.arange(len(self.owner)))),
                                      shape=(n, len(self.owner)))  # triangle loads -> piece loads

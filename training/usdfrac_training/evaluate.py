@@ -33,7 +33,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from usdfrac.cluster import cluster_groupings, hold_group_count, piece_graph_modes, tet_impacts
+from usdfrac.cluster import cluster_groupings, hold_group_count, piece_graph_modes
 from usdfrac.fracture import Fracture, fracture, sample_sites
 
 from .dataset import Example, build_shape
@@ -202,14 +202,11 @@ def diversity_by_k(labellings: np.ndarray, weights: np.ndarray | None = None, *,
 SEED_BATCH = 10
 
 
-TET_METHODS = ("tet-impacts", "physics")  # the methods that mesh the solid with tets
-
-
 def runtime_method(name: str, *, model=None, graphs: dict | None = None) -> Method:
     """usdfrac's clustering `name` as the pipeline runs it (usdfrac.cluster.cluster_groupings). Seeds are made
     SEED_BATCH at a time and kept for the last fracture, so the network runs once per (fracture, K). The fracture
-    modes of the last fracture (and its tet mesh's, for TET_METHODS) are kept in `graphs`, which methods may share,
-    so each fracture's are computed once, as far as the methods need them."""
+    modes of the last fracture are kept in `graphs`, which methods may share, so each fracture's are computed once,
+    as far as the methods need them (a shape's tet mesh is cached by usdfrac.cluster.tet_impacts)."""
     last: dict = {}
     graphs = {} if graphs is None else graphs
 
@@ -218,13 +215,10 @@ def runtime_method(name: str, *, model=None, graphs: dict | None = None) -> Meth
             last.clear()
             last.update(fracture=fr, labels={})
         if graphs.get("fracture") is not fr:
-            graphs.clear()
             graphs.update(fracture=fr, graph=piece_graph_modes(fr))
-        if name in TET_METHODS and "tets" not in graphs:
-            graphs["tets"] = tet_impacts(fr)
         if (k, seed) not in last["labels"]:
             made = cluster_groupings(fr, k, method=name, seeds=range(seed, seed + SEED_BATCH), model=model,
-                                     mode_graph=graphs["graph"], tet_simulation=graphs.get("tets"))
+                                     mode_graph=graphs["graph"])
             last["labels"].update({(k, s): grouping.labels for s, grouping in made.items()})
         return last["labels"][(k, seed)]
 
