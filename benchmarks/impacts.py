@@ -1,5 +1,5 @@
 """What the physics costs per prim: `impacts` (and `hybrid`, half of whose seeds it makes) and `physics` (half
-`impacts`, half `tet-impacts`) against `modes` and `neural`, one core, on the sample creature cut into N = 64 (the
+`impacts`, half `volume-impacts`) against `modes` and `neural`, one core, on the sample creature cut into N = 64 (the
 default cellCount), 256 and 1,000 cells, K = 8, 10 seeds, each method from a fresh fracture-mode graph and tet mesh,
 as the pipeline runs it once per prim. `impacts` solves all 20 fracture modes of the piece graph (one linear program
 each, a few iterations); `modes` only the prefix whose atoms reach 2K, so the ratio impacts / modes is mostly 20
@@ -48,7 +48,7 @@ def creature_fracture(cells: int):
 def cluster_once(fr, method: str) -> None:
     """One prim's clustering, every seed, from a fresh mode graph and tet mesh (nothing computed before is
     reused)."""
-    cluster._TET_CACHE.clear()
+    cluster._VOLUME_CACHE.clear()
     cluster.cluster_groupings(fr, GROUPS, method=method, seeds=SEEDS, mode_graph=cluster.piece_graph_modes(fr))
 
 

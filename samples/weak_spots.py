@@ -25,7 +25,7 @@ more): counted as handle, it put the cup in the handle's group in every seed of 
 Each prop is cut as `usdfrac process` cuts it (sample cell count, usdfrac.pipeline.SITE_SEED) and, to see that a
 result is not one lucky tessellation, with other site seeds too. Prints one line per (prop, method):
 
-    python samples/weak_spots.py [--methods physics,tet-impacts,impacts,hybrid,neural,modes,kmeans,voronoi]
+    python samples/weak_spots.py [--methods physics,volume-impacts,impacts,hybrid,neural,modes,kmeans,voronoi]
         [--site-seeds 3] [--model model.pt] [--cells 64]
 """
 from __future__ import annotations
@@ -114,7 +114,7 @@ def pass_rate(prop: str, method: str, *, site_seed: int = SITE_SEED, seeds=range
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--methods", default="physics,tet-impacts,impacts,hybrid,neural,modes,kmeans,voronoi")
+    parser.add_argument("--methods", default="physics,volume-impacts,impacts,hybrid,neural,modes,kmeans,voronoi")
     parser.add_argument("--props", default=",".join(CHECKS), help="Comma-separated props to check.")
     parser.add_argument("--site-seeds", type=int, default=3, help="Tessellations per prop (the first is SITE_SEED).")
     parser.add_argument("--model", type=Path, help="model.pt (with its model.json) to score instead of the shipped one")

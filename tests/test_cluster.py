@@ -140,8 +140,8 @@ from types import SimpleNamespace  # noqa: E402
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
-from usdfrac.cluster import (METHODS, TET_MAX_MISSED, cluster_groupings, hold_group_count,  # noqa: E402
-                             random_merges, tet_impacts, tets_miss)
+from usdfrac.cluster import (METHODS, VOLUME_MAX_MISSED, cluster_groupings, hold_group_count,  # noqa: E402
+                             random_merges, volume_impacts, volume_miss)
 
 ALL_METHODS = ["neural", "physics", *METHODS]
 
@@ -278,7 +278,7 @@ def test_random_merges_follow_contact_area():
     assert np.mean([d[2] == d[3] for d in draws]) > 0.8
 
 
-@pytest.mark.parametrize("method, even, odd", [("hybrid", "neural", "impacts"), ("physics", "tet-impacts", "impacts")])
+@pytest.mark.parametrize("method, even, odd", [("hybrid", "neural", "impacts"), ("physics", "volume-impacts", "impacts")])
 def test_a_mixture_takes_even_seeds_from_one_method_and_odd_ones_from_the_other(bar, method, even, odd):
     seeds = [0, 1, 2, 3, 5]
     mixed = cluster_groupings(bar, 4, method=method, seeds=seeds)
@@ -327,61 +327,61 @@ def dumbbell_cut_on_bar(method):
     return cuts
 
 
-@pytest.mark.parametrize("method", ["impacts", "tet-impacts"])
+@pytest.mark.parametrize("method", ["impacts", "volume-impacts"])
 def test_impacts_break_a_dumbbell_at_its_neck(method):
     assert all(dumbbell_cut_on_bar(method))
     assert sum(dumbbell_cut_on_bar("voronoi")) <= 5  # the check can tell
 
 
-def test_tet_impacts_are_deterministic_per_seed_and_vary_across_seeds(bar):
-    first = cluster_groupings(bar, 3, method="tet-impacts", seeds=range(6))
-    again = cluster_groupings(bar, 3, method="tet-impacts", seeds=[4, 0])
+def test_volume_impacts_are_deterministic_per_seed_and_vary_across_seeds(bar):
+    first = cluster_groupings(bar, 3, method="volume-impacts", seeds=range(6))
+    again = cluster_groupings(bar, 3, method="volume-impacts", seeds=[4, 0])
     assert np.array_equal(first[4].labels, again[4].labels) and np.array_equal(first[0].labels, again[0].labels)
     assert len({g.labels.tobytes() for g in first.values()}) > 1
 
 
-def test_tet_impacts_mesh_every_part_of_a_prop():
-    # Two blocks apart: the tets fill both, and every piece takes the fragment of a tet of its own block.
+def test_volume_impacts_mesh_every_part_of_a_prop():
+    # Two blocks apart: the cells fill both, and every piece takes the fragment of a cell of its own block.
     shape = Manifold.cube([1, 1, 1]) + Manifold.cube([1, 1, 1]).translate([2, 0, 0])
     solid = Solid(*manifold_arrays(shape))
     fr = fracture(solid, sample_sites(solid, 32, seed=0))
-    simulation = tet_impacts(fr)
+    simulation = volume_impacts(fr)
     centroids = np.array([p.centroid for p in fr.pieces])
-    tet_x = simulation.mesh.centroid[simulation.mesh.locate(centroids), 0]
-    assert ((tet_x > 1.5) == (centroids[:, 0] > 1.5)).all()
-    for grouping in cluster_groupings(fr, 4, method="tet-impacts", seeds=range(4)).values():
+    cell_x = simulation.mesh.centroid[simulation.mesh.locate(centroids), 0]
+    assert ((cell_x > 1.5) == (centroids[:, 0] > 1.5)).all()
+    for grouping in cluster_groupings(fr, 4, method="volume-impacts", seeds=range(4)).values():
         assert grouping.groups == 4 and groups_connected(grouping.labels, fr.contacts)
         assert not set(grouping.labels[centroids[:, 0] < 1.5]) & set(grouping.labels[centroids[:, 0] > 1.5])
 
 
-def test_tet_impacts_fall_back_to_the_pieces_where_no_tet_fits():
-    # A plate thinner than any voxel of a 1,000-tet grid: the pieces' impacts instead, still K groups.
+def test_volume_impacts_fall_back_to_the_pieces_where_no_cell_fits():
+    # A plate thinner than any sub-cube of a 1,000-cell grid: the pieces' impacts instead, still K groups.
     solid = Solid(*manifold_arrays(Manifold.cube([1, 1, 0.0005])))
     fr = fracture(solid, sample_sites(solid, 24, seed=0))
-    assert tet_impacts(fr) is None
-    tets = cluster_groupings(fr, 3, method="tet-impacts", seeds=[0, 1])
+    assert volume_impacts(fr) is None
+    cells = cluster_groupings(fr, 3, method="volume-impacts", seeds=[0, 1])
     pieces = cluster_groupings(fr, 3, method="impacts", seeds=[0, 1])
-    assert all(np.array_equal(tets[s].labels, pieces[s].labels) and tets[s].groups == 3 for s in (0, 1))
+    assert all(np.array_equal(cells[s].labels, pieces[s].labels) and cells[s].groups == 3 for s in (0, 1))
 
 
-def test_tet_impacts_give_way_to_the_pieces_where_the_voxels_lose_a_thin_part(bar):
-    # A block with a fin a tenth of a voxel thick: the voxels lose the fin, where it would break.
+def test_volume_impacts_give_way_to_the_pieces_where_the_cells_lose_a_thin_part(bar):
+    # A block with a fin a third of a sub-cube thick: the cells lose the fin, where it would break.
     shape = Manifold.cube([1, 1, 1]) + Manifold.cube([2, 1, 0.015]).translate([1, 0, 0.5])
     solid = Solid(*manifold_arrays(shape))
     fr = fracture(solid, sample_sites(solid, 24, seed=0))
-    assert tets_miss(tet_impacts(fr), fr) > TET_MAX_MISSED >= tets_miss(tet_impacts(bar), bar)
-    tets = cluster_groupings(fr, 2, method="tet-impacts", seeds=[0])
-    assert np.array_equal(tets[0].labels, cluster_groupings(fr, 2, method="impacts", seeds=[0])[0].labels)
-    assert "impacts" not in vars(tet_impacts(fr))  # the tets' linear programs were never solved
+    assert volume_miss(volume_impacts(fr), fr) > VOLUME_MAX_MISSED >= volume_miss(volume_impacts(bar), bar)
+    cells = cluster_groupings(fr, 2, method="volume-impacts", seeds=[0])
+    assert np.array_equal(cells[0].labels, cluster_groupings(fr, 2, method="impacts", seeds=[0])[0].labels)
+    assert "impacts" not in vars(volume_impacts(fr))  # the cells' linear programs were never solved
 
 
-def test_tet_impacts_need_the_fractured_solid(bar):
+def test_volume_impacts_need_the_fractured_solid(bar):
     with pytest.raises(ValueError, match="needs the solid"):
-        cluster_groupings(dataclasses.replace(bar, solid=None), 3, method="tet-impacts", seeds=[0])
+        cluster_groupings(dataclasses.replace(bar, solid=None), 3, method="volume-impacts", seeds=[0])
 
 
-def test_a_solid_is_meshed_with_tets_once_whatever_its_tessellation(bar):
+def test_a_solid_is_meshed_once_whatever_its_tessellation(bar):
     again = fracture(bar.solid, sample_sites(bar.solid, 12, seed=5))
-    assert tet_impacts(again) is tet_impacts(bar)
+    assert volume_impacts(again) is volume_impacts(bar)
     other = Solid(*manifold_arrays(Manifold.cube([3, 1, 1])))
-    assert tet_impacts(fracture(other, sample_sites(other, 12, seed=5))) is not tet_impacts(bar)
+    assert volume_impacts(fracture(other, sample_sites(other, 12, seed=5))) is not volume_impacts(bar)

@@ -9,10 +9,10 @@ Methods give raw labels per seed:
              prefix of modes giving at least 2K of them, merged at random, an adjacent pair drawn by contact area.
 - `kmeans`:  Unreal-style auto-cluster: seeded k-means on piece centroids, connectivity enforced.
 - `voronoi`: the paper's "Voronoi only" baseline: K coarse sites, each piece joins the nearest.
-- `tet-impacts`: the same impacts on a tet mesh of the object (usdfrac.tetmesh, ~1,000 tets whatever the cell
-             count), as the ground truth simulates them; each piece takes the fragment of the tet at its centroid.
-             Where the tets lose a part thinner than their voxels, the pieces' impacts instead.
-- `physics`: even seeds are `tet-impacts`', odd seeds `impacts`' (see `mixed_groupings`).
+- `volume-impacts`: the same impacts on a volume mesh of the object (usdfrac.voxels, ~1,000 adaptive voxel cells
+             whatever the cell count), as the ground truth simulates them on tets; each piece takes the fragment of
+             the cell at its centroid. Where the cells still lose a part of the pieces, the pieces' impacts instead.
+- `physics`: even seeds are `volume-impacts`', odd seeds `impacts`' (see `mixed_groupings`).
 - `hybrid`:  even seeds are `neural`'s, odd seeds `impacts`' (see `mixed_groupings`).
 The non-learned ones are picked from a plain dict (`METHODS`), like trimesh picks a boolean backend.
 
@@ -44,7 +44,7 @@ from .fracture import Contacts, Fracture
 
 if TYPE_CHECKING:
     from .modes import CellImpacts, PieceGraphModes
-    from .tetmesh import TetMesh
+    from .voxels import VoxelMesh
 
 log = logging.getLogger(__name__)
 
@@ -290,34 +290,36 @@ def impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
     return {seed: _impact_labels(simulation, cells, fracture.contacts, group_count, seed) for seed in seeds}
 
 
-# The tet mesh of `tet-impacts`: as fine as the ground truth's (1,200 tets, usdfrac_training.dataset), but not the
-# same mesh, so that scoring against the ground truth does not compare a simulation with itself.
-TET_COUNT = 1000
-# Tet components kept: the prop's parts, or the two sides of a neck thinner than a voxel (free to come apart, as the
-# thinnest of necks would be first to break), not the crumbs that voxels make of thin features.
-TET_KEEP_SHARE = 0.05
-# The most of the pieces' volume that may lie more than a voxel from every kept tet for `tet-impacts` to run on
-# them: beyond it the voxels have lost a thin part (a bottle's neck, a table's legs, a mug's handle), where the prop
-# should break first, and the pieces' own impacts see it better (training/EVAL.md, "Impacts on a tet mesh").
-TET_MAX_MISSED = 0.01
+# The volume mesh of `volume-impacts`: about as fine as the ground truth's 1,200 tets (usdfrac_training.dataset), but
+# cubes split where the surface crosses them (usdfrac.voxels), so thin parts the tets lose stay; and not the ground
+# truth's mesh, so that scoring against it does not compare a simulation with itself.
+VOLUME_CELLS = 1000
+VOLUME_REFINE = 2
+# Components kept: the prop's parts, or the two sides of a neck thinner than a sub-cube (free to come apart, as the
+# thinnest of necks would be first to break), not crumbs.
+VOLUME_KEEP_SHARE = 0.05
+# The most of the pieces' volume that may lie more than a coarse cube from every kept cell for `volume-impacts` to
+# run on them: beyond it the cells have lost a part of the prop (thinner than half a sub-cube), where it should break
+# first, and the pieces' own impacts see it better (training/EVAL.md, "Impacts on a volume mesh").
+VOLUME_MAX_MISSED = 0.01
 
 
-def tet_impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
-                      simulation: TetImpacts) -> dict[int, np.ndarray]:
-    """`impacts_seeds` with the impacts simulated on a tet mesh of the fractured solid (`simulation`, from
-    `tet_impacts(fracture)`): each piece takes the fragment of the tet at its centroid, as the ground truth's
-    labelling does, and a seed's is the first impact giving exactly K connected groups of pieces."""
+def volume_impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
+                         simulation: VolumeImpacts) -> dict[int, np.ndarray]:
+    """`impacts_seeds` with the impacts simulated on a volume mesh of the fractured solid (`simulation`, from
+    `volume_impacts(fracture)`): each piece takes the fragment of the cell at its centroid, as the ground truth's
+    labelling does with its tets, and a seed's is the first impact giving exactly K connected groups of pieces."""
     centroids, _ = _piece_arrays(fracture)
     cells = simulation.mesh.locate(centroids)
     return {seed: _impact_labels(simulation.impacts, cells, fracture.contacts, group_count, seed) for seed in seeds}
 
 
 @dataclass
-class TetImpacts:
-    """A tet mesh of a fracture's solid and the impact simulation on its modes, whose linear programs are solved
-    on first use (not for a prim whose pieces the mesh misses, `tets_miss`)."""
+class VolumeImpacts:
+    """A volume mesh of a fracture's solid and the impact simulation on its modes, whose linear programs are solved
+    on first use (not for a prim whose pieces the mesh misses, `volume_miss`)."""
 
-    mesh: TetMesh
+    mesh: VoxelMesh
 
     @cached_property
     def impacts(self) -> CellImpacts:
@@ -325,48 +327,48 @@ class TetImpacts:
 
         mesh = self.mesh
         graph = PieceGraphModes(mesh.volume, mesh.pairs, mesh.face_area, mesh.centroid)
-        return CellImpacts(graph, mesh.vertices[mesh.boundary], mesh.boundary_tet)
+        return CellImpacts(graph, mesh.surface, mesh.surface_cell)
 
 
-# The last few solids' tet simulations, by content: they depend on the solid alone, not on the cell count or the
+# The last few solids' volume simulations, by content: they depend on the solid alone, not on the cell count or the
 # seeds, and a scene often holds copies of one prop (a stack of crates) or is processed again with other settings.
-_TET_CACHE: OrderedDict[bytes, TetImpacts | None] = OrderedDict()
-TET_CACHE_SIZE = 8
+_VOLUME_CACHE: OrderedDict[bytes, VolumeImpacts | None] = OrderedDict()
+VOLUME_CACHE_SIZE = 8
 
 
-def tet_impacts(fracture: Fracture) -> TetImpacts | None:
-    """The impact simulation on a tet mesh of `fracture.solid` (TET_COUNT tets, its components of at least
-    TET_KEEP_SHARE of them), its 20 fracture modes solved as for the pieces; None when no tet fits in the solid.
-    ValueError when the fracture does not carry its solid."""
+def volume_impacts(fracture: Fracture) -> VolumeImpacts | None:
+    """The impact simulation on a volume mesh of `fracture.solid` (VOLUME_CELLS cells, its components of at least
+    VOLUME_KEEP_SHARE of the volume), its 20 fracture modes solved as for the pieces; None when no cell fits in the
+    solid. ValueError when the fracture does not carry its solid."""
     solid = fracture.solid
     if solid is None:
-        raise ValueError("tet-impacts needs the solid that was fractured (Fracture.solid, set by usdfrac.fracture)")
+        raise ValueError("volume-impacts needs the solid that was fractured (Fracture.solid, set by usdfrac.fracture)")
     key = hashlib.blake2b(np.ascontiguousarray(solid.positions, np.float64).tobytes()
                           + np.ascontiguousarray(solid.triangles, np.int64).tobytes()).digest()
-    if key not in _TET_CACHE:
-        _TET_CACHE[key] = _tet_simulation(solid)
-        while len(_TET_CACHE) > TET_CACHE_SIZE:
-            _TET_CACHE.popitem(last=False)
-    _TET_CACHE.move_to_end(key)
-    return _TET_CACHE[key]
+    if key not in _VOLUME_CACHE:
+        _VOLUME_CACHE[key] = _volume_simulation(solid)
+        while len(_VOLUME_CACHE) > VOLUME_CACHE_SIZE:
+            _VOLUME_CACHE.popitem(last=False)
+    _VOLUME_CACHE.move_to_end(key)
+    return _VOLUME_CACHE[key]
 
 
-def _tet_simulation(solid) -> TetImpacts | None:
-    from .tetmesh import tetrahedralise
+def _volume_simulation(solid) -> VolumeImpacts | None:
+    from .voxels import voxelise
 
     try:
-        return TetImpacts(tetrahedralise(solid, target_tets=TET_COUNT, keep_share=TET_KEEP_SHARE))
-    except ValueError:  # thinner than the voxel grid everywhere
+        return VolumeImpacts(voxelise(solid, target_cells=VOLUME_CELLS, refine=VOLUME_REFINE,
+                                      keep_share=VOLUME_KEEP_SHARE))
+    except ValueError:  # thinner than the sub-cubes everywhere
         return None
 
 
-def tets_miss(simulation: TetImpacts, fracture: Fracture) -> float:
-    """The share of the pieces' volume whose centroids lie more than a voxel from every tet of `simulation`: the
-    parts of the object its voxels lost."""
+def volume_miss(simulation: VolumeImpacts, fracture: Fracture) -> float:
+    """The share of the pieces' volume whose centroids lie more than a coarse cube from every cell of `simulation`:
+    the parts of the object its cells lost."""
     centroids, volumes = _piece_arrays(fracture)
-    voxel = (5 * simulation.mesh.volume.mean()) ** (1 / 3)  # 5 tets per voxel
     distance, _ = cKDTree(simulation.mesh.centroid).query(centroids)
-    return float(volumes[distance > voxel].sum() / volumes.sum())
+    return float(volumes[distance > simulation.mesh.voxel].sum() / volumes.sum())
 
 
 def _impact_labels(simulation, cells: np.ndarray, contacts: Contacts, group_count: int, seed: int) -> np.ndarray:
@@ -697,7 +699,7 @@ METHODS: dict[str, Callable[..., dict[int, np.ndarray]]] = {
     "kmeans": _each_seed(kmeans_labels),
     "modes": modes_seeds,
     "impacts": impacts_seeds,
-    "tet-impacts": tet_impacts_seeds,
+    "volume-impacts": volume_impacts_seeds,
 }
 MIN_FRAGMENT_SIZE = 0.005  # the fallback of usdfrac:minFragmentSize: a fraction of the object's volume
 
@@ -707,11 +709,11 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
                       mode_graph: PieceGraphModes | None = None) -> dict[int, Grouping]:
     """Every seed's groups under the group-count contract (`hold_group_count`); the neural model (`model`, default
     the shipped one) runs once for all seeds. `mode_graph` (from `piece_graph_modes(fracture)`) reuses the fracture
-    modes across calls for `modes`, `impacts`, `physics` and `hybrid`; the tet mesh of `tet-impacts` and `physics`
-    is reused by `tet_impacts`' cache of the solid."""
+    modes across calls for `modes`, `impacts`, `physics` and `hybrid`; the volume mesh of `volume-impacts` and
+    `physics` is reused by `volume_impacts`' cache of the solid."""
     _, volumes = _piece_arrays(fracture)
     if method in ("physics", "hybrid"):
-        halves = ("tet-impacts", "impacts") if method == "physics" else ("neural", "impacts")
+        halves = ("volume-impacts", "impacts") if method == "physics" else ("neural", "impacts")
         return mixed_groupings(fracture, group_count, seeds, halves, min_fragment_size=min_fragment_size,
                                threads=threads, model=model, mode_graph=mode_graph)
     if method == "neural":
@@ -719,14 +721,14 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
         return neural_groupings(probabilities, fracture.contacts, volumes, seeds, min_fragment_size=min_fragment_size)
     if method in ("modes", "impacts"):
         raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
-    elif method == "tet-impacts":
-        simulation = tet_impacts(fracture)
-        if simulation is None or tets_miss(simulation, fracture) > TET_MAX_MISSED:
-            log.info("a %d-tet mesh misses parts of the solid thinner than its voxels: the impacts on the pieces "
-                     "instead", TET_COUNT)
+    elif method == "volume-impacts":
+        simulation = volume_impacts(fracture)
+        if simulation is None or volume_miss(simulation, fracture) > VOLUME_MAX_MISSED:
+            log.info("a %d-cell volume mesh misses parts of the solid thinner than its cells: the impacts on the "
+                     "pieces instead", VOLUME_CELLS)
             raw = impacts_seeds(fracture, group_count, seeds, graph=mode_graph)
         else:
-            raw = tet_impacts_seeds(fracture, group_count, seeds, simulation=simulation)
+            raw = volume_impacts_seeds(fracture, group_count, seeds, simulation=simulation)
     elif method in METHODS:
         raw = METHODS[method](fracture, group_count, seeds)
     else:
@@ -739,9 +741,9 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
 
 # `physics` and `hybrid` draw half their seeds from one method and half from another, which find different
 # fractures of the physics, so that together they cover more of it than either alone.
-# - `physics`: the impacts on a tet mesh of the object (`tet-impacts`) and on the pieces (`impacts`). The tets follow
-#   the ground truth's fractures more closely (plausibility), the pieces add others; together they covered more
-#   of the validation shapes than any other method (training/EVAL.md, "Impacts on a tet mesh").
+# - `physics`: the impacts on a volume mesh of the object (`volume-impacts`) and on the pieces (`impacts`). The
+#   volume mesh follows the ground truth's fractures more closely (plausibility), the pieces add others; together
+#   they covered more of the validation shapes than any other method (training/EVAL.md, "Impacts on a volume mesh").
 # - `hybrid`: the network and `impacts` (training/EVAL.md, "Impacts on the pieces").
 # The seed's parity decides, so a seed's variant does not depend on which other seeds are asked for.
 def mixed_groupings(fracture: Fracture, group_count: int, seeds: Sequence[int], halves: tuple[str, str], *,

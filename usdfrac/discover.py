@@ -420,8 +420,8 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
 
 # Seconds per prim at 1,000 cells on one core for the clusterings that solve fracture-mode LPs on the piece graph
 # (benchmarks/impacts.py: 20 modes for impacts, hybrid and physics, a prefix for modes), and the cell count above
-# which a run says how long they will take. The LPs grow with about the square of the cell count; the tet mesh's
-# (tet-impacts, physics) take 2-15 s whatever the cell count.
+# which a run says how long they will take. The LPs grow with about the square of the cell count; the volume
+# mesh's (volume-impacts, physics) take 2-20 s whatever the cell count.
 LP_SECONDS_AT_1000_CELLS = {"impacts": 45.0, "hybrid": 45.0, "physics": 45.0, "modes": 13.0}
 SLOW_CELLS = 1024
 

@@ -121,7 +121,7 @@ class Fracture:
               `authorable` (no triangle that float32 points would flatten)
     contacts: the contact graph between the pieces
 
-    solid:    the solid that was cut (the `tet-impacts` clustering meshes it); None for a Fracture made otherwise
+    solid:    the solid that was cut (the `volume-impacts` clustering meshes it); None for a Fracture made otherwise
 
     _cut and _partners are what `merge` needs: the pieces as cut (their shared faces match bit for bit, which
     `authorable` would spoil) and, per piece, (t,) int64 the piece across each of their triangles (-1 for exterior).

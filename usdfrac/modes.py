@@ -1,6 +1,6 @@
 """Scalar fracture modes (Breaking Good, Sellán et al. 2023) as linear programs, and the atoms they define.
 
-Cells (tets, or Voronoi pieces for the piece-graph baseline) carry one value each, so the field may jump across
+Cells (tets, voxels, or Voronoi pieces for the piece-graph baseline) carry one value each, so the field may jump across
 every shared face. Mode k minimises the total jump weighted by face area,
 
     E(u) = sum_f A_f |u_p - u_q|        subject to  u^T M u_j = 0 (j < k),  u^T M c = 1,
@@ -21,8 +21,8 @@ object's volume.
 The runtime's `modes` clustering (usdfrac.cluster) solves the same problem with the Voronoi pieces as cells and
 their contact areas as face weights (`PieceGraphModes`); usdfrac_training uses it on tetrahedra for the ground truth.
 The runtime's `impacts` clustering runs the ground truth's impacts on those piece-graph modes (`CellImpacts`),
-sharing the projection with usdfrac_training.impacts; `tet-impacts` runs them on the modes of a tet mesh of the
-object (usdfrac.tetmesh), as the ground truth does.
+sharing the projection with usdfrac_training.impacts; `volume-impacts` runs them on the modes of adaptive voxel
+cells of the object (usdfrac.voxels), as the ground truth does on tets.
 """
 from __future__ import annotations
 
@@ -247,7 +247,7 @@ def scaled_to_unit(field_: np.ndarray) -> np.ndarray:
 @dataclass
 class CellImpacts:
     """The ground truth's impact simulation (usdfrac_training.impacts.simulate) on any cells: the Voronoi pieces
-    (`impacts`) or the tets of a tet mesh (`tet-impacts`). An impact is a point on the object's surface with a
+    (`impacts`) or the cells of a volume mesh (`volume-impacts`). An impact is a point on the object's surface with a
     radius; its load on the surface within the radius diffuses through the cells ((M + hL) u = f), is projected on
     their fracture modes and cut where the field, constant per atom, jumps by more than sigma. Not learned; it needs
     every mode (20), where `modes` needs a prefix.

@@ -6,7 +6,7 @@ import pytest
 from usdfrac_training.impacts import ImpactConfig, simulate
 from usdfrac.modes import fracture_modes, segment
 from usdfrac_training.shapes import make_shape
-from usdfrac.tetmesh import tetrahedralise
+from usdfrac_training.tetmesh import tetrahedralise
 
 
 @pytest.fixture(scope="session")

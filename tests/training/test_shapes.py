@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from usdfrac import tetmesh
+from usdfrac_training import tetmesh
 from usdfrac_training.dataset import FAMILIES_INDEX, GeneratorConfig, plan
 from usdfrac_training.shapes import FAMILIES, V1_FAMILIES, make_shape
 

@@ -3,7 +3,7 @@
 The data flow, one module per stage:
 
     shapes     procedural families (and closed .obj meshes) -> Solid in the unit-cube frame
-    (usdfrac.tetmesh: Solid -> coarse conforming tetrahedral mesh, shared with the runtime)
+    tetmesh    Solid -> coarse conforming tetrahedral mesh (inside-tests from usdfrac.voxels)
     modes      tet mesh -> scalar fracture modes (L1 jump minimisation, one LP per iteration) and atoms
     impacts    atoms + an impact -> simulated fractures (one fragment label per tet)
     labelling  fractures + usdfrac Voronoi pieces -> ground-truth labellings of the pieces (the paper's "flip")

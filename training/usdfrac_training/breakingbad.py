@@ -25,7 +25,7 @@ from . import GENERATOR_VERSION
 from .dataset import DatasetError, save_example, split_of
 from .labelling import PieceCloud, distinct_labellings, tessellate
 from .shapes import load_mesh, normalise, solid_from_manifold
-from usdfrac.tetmesh import inside
+from usdfrac.voxels import inside
 
 log = logging.getLogger(__name__)
 

@@ -37,7 +37,7 @@ from .impacts import Fractures, ImpactConfig, simulate
 from .labelling import Labellings, PieceCloud, label_pieces, tessellate
 from usdfrac.modes import fracture_modes, segment
 from .shapes import FAMILIES, V1_FAMILIES, Shape, load_mesh, make_shape
-from usdfrac.tetmesh import TetMesh, from_tets, tetrahedralise
+from .tetmesh import TetMesh, from_tets, tetrahedralise
 
 log = logging.getLogger(__name__)
 

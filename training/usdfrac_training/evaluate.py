@@ -19,8 +19,8 @@ Methods are callables `(fracture, k, seed) -> (n,) labels` on a usdfrac Fracture
 dict: usdfrac's runtime methods exactly as the pipeline calls them, group-count contract and default minimum
 fragment size included (`voronoi`, `kmeans`, `modes`: the fracture modes of the piece contact graph, atoms of the
 shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; `impacts`;
-`tet-impacts`: the ground truth's impacts on another tet mesh of the shape; `physics`: `tet-impacts` for even seeds,
-`impacts` for odd ones; `neural`; and `hybrid`: `neural` for even seeds, `impacts` for odd ones),
+`volume-impacts`: the ground truth's impacts on adaptive voxel cells of the shape (usdfrac.voxels), not its tets;
+`physics`: `volume-impacts` for even seeds, `impacts` for odd ones; `neural`; and `hybrid`: `neural` for even seeds, `impacts` for odd ones),
 random labels, and `modes-graph`: the shortest prefix of modes whose atoms number at least K, the smallest atom
 merged into its most-touching neighbour until K remain (deterministic). Every cell also records `exact_k`, the share
 of samples with exactly K groups.
@@ -206,7 +206,7 @@ def runtime_method(name: str, *, model=None, graphs: dict | None = None) -> Meth
     """usdfrac's clustering `name` as the pipeline runs it (usdfrac.cluster.cluster_groupings). Seeds are made
     SEED_BATCH at a time and kept for the last fracture, so the network runs once per (fracture, K). The fracture
     modes of the last fracture are kept in `graphs`, which methods may share, so each fracture's are computed once,
-    as far as the methods need them (a shape's tet mesh is cached by usdfrac.cluster.tet_impacts)."""
+    as far as the methods need them (a shape's volume mesh is cached by usdfrac.cluster.volume_impacts)."""
     last: dict = {}
     graphs = {} if graphs is None else graphs
 
@@ -256,7 +256,7 @@ def methods(*, neural: bool = False, model=None) -> dict[str, Method]:
         "modes-graph": modes_graph_method(),
         "modes": runtime_method("modes", graphs=graphs),
         "impacts": runtime_method("impacts", graphs=graphs),
-        "tet-impacts": runtime_method("tet-impacts", graphs=graphs),
+        "volume-impacts": runtime_method("volume-impacts", graphs=graphs),
         "physics": runtime_method("physics", graphs=graphs),
     }
     if neural:

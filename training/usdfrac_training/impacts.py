@@ -24,7 +24,7 @@ from scipy.sparse.linalg import splu
 
 from usdfrac.cluster import connected_parts
 from usdfrac.modes import dual_laplacian, modal_projection, mode_energy, scaled_to_unit, segment
-from usdfrac.tetmesh import TetMesh
+from .tetmesh import TetMesh
 
 log = logging.getLogger(__name__)
 

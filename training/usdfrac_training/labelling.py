@@ -20,7 +20,7 @@ from usdfrac.fracture import Fracture, fracture, sample_sites
 from usdfrac.solid import Solid
 
 from .impacts import canonical
-from usdfrac.tetmesh import TetMesh
+from .tetmesh import TetMesh
 
 log = logging.getLogger(__name__)
 

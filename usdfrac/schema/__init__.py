@@ -41,7 +41,7 @@ def uses_model(clustering: str) -> bool:
 
 
 ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
-    "usdfrac:clustering": ("impacts", "physics", "tet-impacts", "neural", "hybrid", "modes", "kmeans", "voronoi"),
+    "usdfrac:clustering": ("impacts", "physics", "volume-impacts", "neural", "hybrid", "modes", "kmeans", "voronoi"),
     "usdfrac:siteDistribution": ("uniform",),
     "usdfrac:collisionApproximation": (
         "convexHull",

@@ -2,27 +2,25 @@
 
 Licence choice: this is our own code (Apache-2.0 like the rest of the project) on numpy and scipy. TetGen is AGPL
 and fTetWild's wrappers pull in large native builds; fracture modes only need a coarse (1-2k tet) volume mesh whose
-faces let the field jump, so a regular split is enough. The ground truth (usdfrac_training) and the runtime's
-`tet-impacts` clustering (usdfrac.cluster) both mesh with it. Cubes alternate between the two mirror-image 5-tet splits
-by the parity of (i + j + k), which makes neighbouring cubes share their face diagonals: the mesh is conforming.
-A tet is kept when its centroid lies inside the solid (2D winding number on manifold3d slices), which resolves
-features down to about half a voxel; then only the largest face-connected component is kept (the ground truth's
-shapes are one part), or for the runtime every component holding a good share of the tets: the parts of a prop of
-several parts, or two halves the voxels part where a neck is thinner than a voxel, but not the crumbs of thin
-features.
+faces let the field jump, so a regular split is enough. The ground truth simulates on it (the runtime's
+`volume-impacts` uses adaptive voxel cells instead, usdfrac.voxels, which keep thin parts these tets lose). Cubes
+alternate between the two mirror-image 5-tet splits by the parity of (i + j + k), which makes neighbouring cubes
+share their face diagonals: the mesh is conforming. A tet is kept when its centroid lies inside the solid
+(usdfrac.voxels.inside), which resolves features down to about half a voxel; then only the largest face-connected
+component is kept (the ground truth's shapes are one part).
 """
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
 
-import manifold3d as m3d
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from usdfrac.solid import Solid
+from usdfrac.voxels import inside
 
 log = logging.getLogger(__name__)
 
@@ -72,31 +70,6 @@ class TetMesh:
         return near[np.arange(len(points)), best]
 
 
-def inside(points: np.ndarray, solid: Solid) -> np.ndarray:
-    """(p,) bool: which (p, 3) points lie inside the closed `solid`.
-
-    Points are grouped by height; each height's manifold3d cross-section is tested with the 2D winding number
-    (angles summed over its polygon edges), which is robust for points on the axis of a revolved profile where
-    ray parity is not. Tet centroids take only a few distinct heights per voxel layer, so this stays cheap.
-    """
-    manifold = m3d.Manifold(m3d.Mesh(solid.positions.astype(np.float32), solid.triangles.astype(np.uint32)))
-    heights, group = np.unique(np.round(points[:, 2], 12), return_inverse=True)
-    out = np.zeros(len(points), bool)
-    for g, z in enumerate(heights):
-        polygons = manifold.slice(float(z)).to_polygons()
-        if not polygons:
-            continue
-        a = np.concatenate(polygons)
-        b = np.concatenate([np.roll(p, -1, axis=0) for p in polygons])
-        sel = np.flatnonzero(group.ravel() == g)
-        da = a[None] - points[sel, None, :2]  # (p, e, 2)
-        db = b[None] - points[sel, None, :2]
-        cross = da[..., 0] * db[..., 1] - da[..., 1] * db[..., 0]
-        dot = (da * db).sum(-1)
-        out[sel] = np.abs(np.arctan2(cross, dot).sum(1)) > np.pi  # winding number 1 <=> angle sum 2 pi
-    return out
-
-
 def _grid_tets(lo: np.ndarray, h: float, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All tets of the (dims) cube grid: (vertices (v, 3), tets (5 * cubes, 4)) with grid-corner vertex ids."""
     ijk = np.stack(np.meshgrid(*[np.arange(d) for d in dims], indexing="ij"), -1).reshape(-1, 3)
@@ -133,11 +106,9 @@ def _faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return pairs, faces[single], owner[single]
 
 
-def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3,
-                   keep_share: float | None = None) -> TetMesh:
+def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3) -> TetMesh:
     """A conforming tet mesh of `solid` with about `target_tets` tets (within ~15% after `passes` refinements
-    of the voxel size): its largest face-connected component, or with `keep_share` every component holding at least
-    that share of the tets."""
+    of the voxel size): its largest face-connected component."""
     lo, hi = solid.bounds
     h = (abs(solid.volume) / (target_tets / 5)) ** (1 / 3)
     for _ in range(passes):
@@ -161,9 +132,8 @@ def tetrahedralise(solid: Solid, *, target_tets: int = 1500, passes: int = 3,
     count, comp = connected_components(graph, directed=False)
     if count > 1:
         size = np.bincount(comp)
-        kept = size == size.max() if keep_share is None else size >= min(keep_share * n, size.max())
-        keep = kept[comp]
-        log.info("tet mesh: kept %d of %d components (%.1f%% of the tets)", kept.sum(), count, 100 * keep.mean())
+        keep = (size == size.max())[comp]
+        log.info("tet mesh: kept the largest of %d components (%.1f%% of the tets)", count, 100 * keep.mean())
         used, tets = np.unique(tets[keep], return_inverse=True)
         vertices, tets = vertices[used], tets.reshape(-1, 4)
     return from_tets(vertices, tets)
