@@ -8,6 +8,7 @@ from scipy.sparse.csgraph import connected_components
 
 from usd_helpers import manifold_arrays
 from usdfrac.solid import Solid
+from usdfrac import voxels
 from usdfrac.voxels import voxelise
 
 
@@ -69,3 +70,21 @@ def test_separate_parts_are_kept_and_crumbs_dropped():
 def test_a_solid_thinner_than_the_sub_cubes_has_no_cells():
     with pytest.raises(ValueError, match="thinner than the voxel grid"):
         voxelise(Solid(*manifold_arrays(Manifold.cube([1, 1, 0.0005]))))
+
+
+@pytest.mark.parametrize("refine", [1, 2])
+def test_only_the_cubes_the_surface_crosses_are_tested_one_sub_cube_at_a_time(refine):
+    # A hollow ball holding a loose block in its cavity, and a ring beside it: regions of untested cubes outside,
+    # in the cavity and inside the walls. Testing one centre per region gives what testing every sub-cube gives.
+    shell = Manifold.sphere(2.0, 32) - Manifold.sphere(1.4, 32)
+    ring = Manifold.cylinder(0.5, 1.5, 1.5, 32) - Manifold.cylinder(0.5, 1.0, 1.0, 32)
+    shape = shell + Manifold.cube([0.6, 0.6, 0.6], center=True) + ring.translate([4.0, 0, 0])
+    solid = Solid(*manifold_arrays(shape))
+    lo, hi = solid.bounds
+    size = 0.25
+    dims = np.ceil((hi - lo) / size).astype(int) + 2
+    origin = (lo + hi) / 2 - dims * size / 2
+    sub = np.stack(np.meshgrid(*[np.arange(d * refine) for d in dims], indexing="ij"), -1).reshape(-1, 3)
+    every = voxels.inside(origin + (sub + 0.5) * size / refine, solid).reshape(tuple(dims * refine))
+    assert np.array_equal(voxels._sub_cubes_inside(solid, origin, size, dims, refine), every)
+    assert every.any() and not every.all()

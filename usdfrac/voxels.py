@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import manifold3d as m3d
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -34,10 +35,13 @@ def inside(points: np.ndarray, solid: Solid) -> np.ndarray:
 
     Points are grouped by height; each height's manifold3d cross-section is tested with the 2D winding number
     (angles summed over its polygon edges), which is robust for points on the axis of a revolved profile where
-    ray parity is not. Tet centroids take only a few distinct heights per voxel layer, so this stays cheap.
+    ray parity is not. Grid points take one height per layer, so this stays cheap; points go through in chunks of
+    about WINDING_CHUNK (point, edge) pairs, so memory stays bounded on a detailed mesh's cross-sections.
     """
     manifold = m3d.Manifold(m3d.Mesh(solid.positions.astype(np.float32), solid.triangles.astype(np.uint32)))
     heights, group = np.unique(np.round(points[:, 2], 12), return_inverse=True)
+    order = np.argsort(group.ravel(), kind="stable")
+    starts = np.searchsorted(group.ravel()[order], np.arange(len(heights) + 1))
     out = np.zeros(len(points), bool)
     for g, z in enumerate(heights):
         polygons = manifold.slice(float(z)).to_polygons()
@@ -45,14 +49,19 @@ def inside(points: np.ndarray, solid: Solid) -> np.ndarray:
             continue
         a = np.concatenate(polygons)
         b = np.concatenate([np.roll(p, -1, axis=0) for p in polygons])
-        sel = np.flatnonzero(group.ravel() == g)
-        da = a[None] - points[sel, None, :2]  # (p, e, 2)
-        db = b[None] - points[sel, None, :2]
-        cross = da[..., 0] * db[..., 1] - da[..., 1] * db[..., 0]
-        dot = (da * db).sum(-1)
-        out[sel] = np.abs(np.arctan2(cross, dot).sum(1)) > np.pi  # winding number 1 <=> angle sum 2 pi
+        at_height = order[starts[g]:starts[g + 1]]
+        step = max(1, WINDING_CHUNK // len(a))
+        for first in range(0, len(at_height), step):
+            sel = at_height[first:first + step]
+            da = a[None] - points[sel, None, :2]  # (p, e, 2)
+            db = b[None] - points[sel, None, :2]
+            cross = da[..., 0] * db[..., 1] - da[..., 1] * db[..., 0]
+            dot = (da * db).sum(-1)
+            out[sel] = np.abs(np.arctan2(cross, dot).sum(1)) > np.pi  # winding number 1 <=> angle sum 2 pi
     return out
 
+
+WINDING_CHUNK = 1 << 21
 
 
 @dataclass(frozen=True)
@@ -95,6 +104,40 @@ class VoxelMesh:
         return cells
 
 
+def _sub_cubes_inside(solid: Solid, origin: np.ndarray, size: float, dims: np.ndarray, refine: int) -> np.ndarray:
+    """(dims * refine) bool: which sub-cube centres lie inside `solid`. Only the sub-cubes of the coarse cubes a
+    surface triangle's bounding box touches are tested one by one: every other cube lies wholly on one side, as
+    does each face-connected region of them, so one centre per region is tested. On sparse shapes (a wire frame
+    fills a thousandth of its box) that is a few percent of the sub-cubes."""
+    triangles = solid.positions[solid.triangles]
+    low = np.clip(np.floor((triangles.min(1) - origin) / size).astype(np.int64), 0, dims - 1)
+    high = np.clip(np.floor((triangles.max(1) - origin) / size).astype(np.int64), 0, dims - 1)
+    crossed = np.zeros(tuple(dims), bool)
+    small = ((high - low) <= 1).all(1)  # most triangles of a fine mesh: at most 2 x 2 x 2 cubes
+    for offset in _block(2):
+        cube = np.minimum(low[small] + offset, high[small])
+        crossed[tuple(cube.T)] = True
+    for a, b in zip(low[~small], high[~small]):
+        crossed[a[0]:b[0] + 1, a[1]:b[1] + 1, a[2]:b[2] + 1] = True
+    regions, count = ndimage.label(~crossed)  # 6-connected, numbered from 1; the crossed cubes are 0
+    label, first = np.unique(regions.ravel(), return_index=True)
+    first = first[label > 0]
+    region_inside = np.zeros(count + 1, bool)
+    region_inside[label[label > 0]] = inside(origin + (np.stack(np.unravel_index(first, tuple(dims)), 1) + 0.5)
+                                             * size, solid)
+    coarse_inside = region_inside[regions]
+    sub_inside = coarse_inside.repeat(refine, 0).repeat(refine, 1).repeat(refine, 2)
+    step = size / refine
+    sub = (np.argwhere(crossed)[:, None, :] * refine + _block(refine)[None]).reshape(-1, 3)
+    sub_inside[tuple(sub.T)] = inside(origin + (sub + 0.5) * step, solid)
+    return sub_inside
+
+
+def _block(refine: int) -> np.ndarray:
+    """(refine^3, 3) the offsets of the sub-cubes of one cube."""
+    return np.stack(np.meshgrid(*[np.arange(refine)] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+
 def _cells(sub_inside: np.ndarray, refine: int) -> tuple[np.ndarray, int]:
     """The cell of each sub-cube (-1 outside) and the cell count: a coarse cube wholly inside is one cell, each
     inside sub-cube of the others one cell."""
@@ -124,8 +167,7 @@ def voxelise(solid: Solid, *, target_cells: int = 1000, refine: int = 2, passes:
         dims = np.ceil((hi - lo) / size).astype(int) + 2  # a cube of margin all round
         origin = (lo + hi) / 2 - dims * size / 2
         step = size / refine
-        sub = np.stack(np.meshgrid(*[np.arange(d * refine) for d in dims], indexing="ij"), -1).reshape(-1, 3)
-        sub_inside = inside(origin + (sub + 0.5) * step, solid).reshape(tuple(dims * refine))
+        sub_inside = _sub_cubes_inside(solid, origin, size, dims, refine)
         cell_of, count = _cells(sub_inside, refine)
         if best is None or abs(count - target_cells) < abs(best[3] - target_cells):
             best = (origin, step, cell_of, count)
