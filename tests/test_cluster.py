@@ -381,7 +381,9 @@ def test_volume_impacts_need_the_fractured_solid(bar):
 
 
 def test_a_solid_is_meshed_once_whatever_its_tessellation(bar):
-    again = fracture(bar.solid, sample_sites(bar.solid, 12, seed=5))
-    assert volume_impacts(again) is volume_impacts(bar)
+    again = fracture(bar.solid, sample_sites(bar.solid, 24, seed=5))
+    assert len(again.pieces) == len(bar.pieces) and volume_impacts(again) is volume_impacts(bar)
+    fewer = fracture(bar.solid, sample_sites(bar.solid, 12, seed=5))  # 16 cells per piece below 63 pieces
+    assert len(volume_impacts(fewer).mesh.volume) < len(volume_impacts(bar).mesh.volume)
     other = Solid(*manifold_arrays(Manifold.cube([3, 1, 1])))
     assert volume_impacts(fracture(other, sample_sites(other, 12, seed=5))) is not volume_impacts(bar)

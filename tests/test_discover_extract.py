@@ -135,7 +135,7 @@ def test_bad_parameters_name_the_attribute_and_range(cube_arrays):
     assert not tagged and [i.code for i in issues] == ["bad-parameter"]
     message = issues[0].message
     for expected in ("/World/Prop.usdfrac:cellCount = 0 is outside 1..4096", "has duplicates",
-                     "'magic' is not one of impacts, physics, volume-impacts, neural, hybrid, modes, kmeans, voronoi",
+                     "'magic' is not one of physics, impacts, volume-impacts, neural, hybrid, modes, kmeans, voronoi",
                      "usdfrac:density"):
         assert expected in message
     assert "is more than" not in message  # the out-of-range cellCount gets one message, not a second one

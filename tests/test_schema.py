@@ -63,4 +63,4 @@ def test_tag_reads_without_registration():
     fallbacks come from Python."""
     run = subprocess.run([sys.executable, "-c", UNREGISTERED], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
-    assert run.stdout.split() == ["False", "12", "8", "[0]", "impacts"]
+    assert run.stdout.split() == ["False", "12", "8", "[0]", "physics"]

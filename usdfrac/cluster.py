@@ -295,6 +295,9 @@ def impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
 # truth's mesh, so that scoring against it does not compare a simulation with itself.
 VOLUME_CELLS = 1000
 VOLUME_REFINE = 2
+# Fewer for a prim of few pieces, each of which takes one cell's fragment anyway: 16 cells per piece, at least 128
+# (the most from 63 pieces on, so at the default 64 cells and in every measured set it is VOLUME_CELLS).
+VOLUME_CELLS_PER_PIECE, VOLUME_CELLS_MIN = 16, 128
 # Components kept: the prop's parts, or the two sides of a neck thinner than a sub-cube (free to come apart, as the
 # thinnest of necks would be first to break), not crumbs.
 VOLUME_KEEP_SHARE = 0.05
@@ -330,34 +333,41 @@ class VolumeImpacts:
         return CellImpacts(graph, mesh.surface, mesh.surface_cell)
 
 
-# The last few solids' volume simulations, by content: they depend on the solid alone, not on the cell count or the
-# seeds, and a scene often holds copies of one prop (a stack of crates) or is processed again with other settings.
+# The last few solids' volume simulations, by content: they depend on the solid alone (and, below 63 pieces, on
+# their count), not on the tessellation or the seeds, and a scene often holds copies of one prop (a stack of crates) or is processed again with other settings.
 _VOLUME_CACHE: OrderedDict[bytes, VolumeImpacts | None] = OrderedDict()
 VOLUME_CACHE_SIZE = 8
 
 
 def volume_impacts(fracture: Fracture) -> VolumeImpacts | None:
-    """The impact simulation on a volume mesh of `fracture.solid` (VOLUME_CELLS cells, its components of at least
-    VOLUME_KEEP_SHARE of the volume), its 20 fracture modes solved as for the pieces; None when no cell fits in the
-    solid. ValueError when the fracture does not carry its solid."""
+    """The impact simulation on a volume mesh of `fracture.solid` (`volume_cells` cells, its components of at
+    least VOLUME_KEEP_SHARE of the volume), its 20 fracture modes solved as for the pieces; None when no cell fits in
+    the solid. ValueError when the fracture does not carry its solid."""
     solid = fracture.solid
     if solid is None:
         raise ValueError("volume-impacts needs the solid that was fractured (Fracture.solid, set by usdfrac.fracture)")
+    cells = volume_cells(len(fracture.pieces))
     key = hashlib.blake2b(np.ascontiguousarray(solid.positions, np.float64).tobytes()
-                          + np.ascontiguousarray(solid.triangles, np.int64).tobytes()).digest()
+                          + np.ascontiguousarray(solid.triangles, np.int64).tobytes() + cells.to_bytes(4, "little")
+                          ).digest()
     if key not in _VOLUME_CACHE:
-        _VOLUME_CACHE[key] = _volume_simulation(solid)
+        _VOLUME_CACHE[key] = _volume_simulation(solid, cells)
         while len(_VOLUME_CACHE) > VOLUME_CACHE_SIZE:
             _VOLUME_CACHE.popitem(last=False)
     _VOLUME_CACHE.move_to_end(key)
     return _VOLUME_CACHE[key]
 
 
-def _volume_simulation(solid) -> VolumeImpacts | None:
+def volume_cells(pieces: int) -> int:
+    """The volume mesh's cell count for a prim of `pieces` pieces."""
+    return min(VOLUME_CELLS, max(VOLUME_CELLS_MIN, VOLUME_CELLS_PER_PIECE * pieces))
+
+
+def _volume_simulation(solid, cells: int) -> VolumeImpacts | None:
     from .voxels import voxelise
 
     try:
-        return VolumeImpacts(voxelise(solid, target_cells=VOLUME_CELLS, refine=VOLUME_REFINE,
+        return VolumeImpacts(voxelise(solid, target_cells=cells, refine=VOLUME_REFINE,
                                       keep_share=VOLUME_KEEP_SHARE))
     except ValueError:  # thinner than the sub-cubes everywhere
         return None
@@ -725,7 +735,7 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
         simulation = volume_impacts(fracture)
         if simulation is None or volume_miss(simulation, fracture) > VOLUME_MAX_MISSED:
             log.info("a %d-cell volume mesh misses parts of the solid thinner than its cells: the impacts on the "
-                     "pieces instead", VOLUME_CELLS)
+                     "pieces instead", volume_cells(len(fracture.pieces)))
             raw = impacts_seeds(fracture, group_count, seeds, graph=mode_graph)
         else:
             raw = volume_impacts_seeds(fracture, group_count, seeds, simulation=simulation)

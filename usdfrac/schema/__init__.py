@@ -23,7 +23,7 @@ FALLBACKS: dict[str, object] = {
     "usdfrac:cellCount": 64,
     "usdfrac:groupCount": 8,
     "usdfrac:seeds": [0],
-    "usdfrac:clustering": "impacts",
+    "usdfrac:clustering": "physics",
     "usdfrac:siteDistribution": "uniform",
     "usdfrac:density": 1000.0,
     "usdfrac:strength": 1.0e6,
@@ -41,7 +41,7 @@ def uses_model(clustering: str) -> bool:
 
 
 ALLOWED_TOKENS: dict[str, tuple[str, ...]] = {
-    "usdfrac:clustering": ("impacts", "physics", "volume-impacts", "neural", "hybrid", "modes", "kmeans", "voronoi"),
+    "usdfrac:clustering": ("physics", "impacts", "volume-impacts", "neural", "hybrid", "modes", "kmeans", "voronoi"),
     "usdfrac:siteDistribution": ("uniform",),
     "usdfrac:collisionApproximation": (
         "convexHull",
