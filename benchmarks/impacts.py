@@ -1,12 +1,10 @@
-"""What the physics costs per prim: `impacts` (and `hybrid`, half of whose seeds it makes) and `physics` (half
-`impacts`, half `volume-impacts`) against `modes` and `neural`, one core, on the sample creature cut into N = 64 (the
-default cellCount), 256 and 1,000 cells, K = 8, 10 seeds, each method from a fresh fracture-mode graph and tet mesh,
-as the pipeline runs it once per prim. `impacts` solves all 20 fracture modes of the piece graph (one linear program
-each, a few iterations); `modes` only the prefix whose atoms reach 2K, so the ratio impacts / modes is mostly 20
-modes against that prefix; `physics` adds the 20 modes of a 1,000-tet mesh, whatever N, on props the tets resolve
-(the creature's legs are thinner than its voxels, so it goes to `impacts` after the tetrahedralisation alone; the
-sample hourglass pays 10-12 s, README "What it costs"). Peak memory (max RSS) of
-`impacts` and `physics` at the largest N is measured in a fresh subprocess each.
+"""What the physics costs per prim: `impacts` (and `hybrid`, half of whose seeds it makes) and `physics` (the default:
+half `impacts`, half `volume-impacts`) against `modes` and `neural`, one core, on the sample creature cut into N = 64
+(the default cellCount), 256 and 1,000 cells, K = 8, 10 seeds, each method from a fresh fracture-mode graph and
+volume mesh, as the pipeline runs it once per prim. `impacts` solves all 20 fracture modes of the piece graph (one
+linear program each, a few iterations); `modes` only the prefix whose atoms reach 2K, so the ratio impacts / modes is
+mostly 20 modes against that prefix; `physics` adds the 20 modes of ~1,000 adaptive voxel cells (usdfrac.voxels),
+whatever N. Peak memory (max RSS) of `impacts` and `physics` at the largest N is measured in a fresh subprocess each.
 
     python benchmarks/impacts.py [--sizes 64,256,1000] [--repeats 1]
 """
@@ -46,7 +44,7 @@ def creature_fracture(cells: int):
 
 
 def cluster_once(fr, method: str) -> None:
-    """One prim's clustering, every seed, from a fresh mode graph and tet mesh (nothing computed before is
+    """One prim's clustering, every seed, from a fresh mode graph and volume mesh (nothing computed before is
     reused)."""
     cluster._VOLUME_CACHE.clear()
     cluster.cluster_groupings(fr, GROUPS, method=method, seeds=SEEDS, mode_graph=cluster.piece_graph_modes(fr))

@@ -23,7 +23,7 @@ SEEDS = (0, 1)
 @pytest.fixture(scope="module")
 def fractured(tmp_path_factory):
     """The sample props as `make demo` builds them, fractured with seeds 0 and 1 and a PhysicsScene, grouped by
-    the default clustering (`impacts`)."""
+    the default clustering (`physics`: seed 0 from `volume-impacts`, seed 1 from `impacts`)."""
     import usdfrac
     from build_samples import build_scene
 
@@ -66,17 +66,17 @@ def variants(known: dict[tuple[str, int], str]) -> list:
 
 # Open (README, "Measured in Newton"): a creature whose legs break mid-shaft hangs its feet on chains of two joints,
 # and the whole prop slides at a steady speed proportional to the step (XPBD leaves the feet a residual slip each
-# step). Over seeds 0-5 of the four props (samples/rest_survey.py) it is the only one of 24 `impacts` variants.
-AT_REST_KNOWN = {("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.13 mm in 1 s"}
+# step). Over seeds 0-5 of the four props (samples/rest_survey.py) it is the only one of 24 `impacts` variants; with
+# `physics` the creature's seed_0 (`volume-impacts`: a hind leg in three, the foot on two joints) creeps too.
+AT_REST_KNOWN = {("Creature", 0): "XPBD joint chains: the creature's seed_0 creeps 1.99 mm in 1 s",
+                 ("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.13 mm in 1 s"}
 # The bonds are a tree whose joints hold whole cuts (collection.joint_tree), so a hit breaks one only where the load
 # across a whole cut passes its limit (before 0.5.0 a joint per bond broke small bonds in cycles, which took a
-# cycle's strain whatever their area). Over seeds 0-5 of the four props the ball breaks 18 of 24 variants from
-# above and 18 from the side, 19 from one or the other; the hourglass's seeds 0 and 2 and the mug's 0-2 hold.
-BALL_ABOVE_KNOWN = {("Hourglass", 0): "from above the ball loads the hourglass's neck in compression: peak 0.43",
-                    ("Mug", 0): "the mug's seed_0 keeps 0.62 of its mass in one fragment: peak load 0.43",
+# cycle's strain whatever their area). Over seeds 0-5 of the four props the ball breaks 20 of 24 `physics` variants
+# from above and 19 from the side, 21 from one or the other; the hourglass's seeds 0 and 4 and the mug's seed 1 hold.
+BALL_ABOVE_KNOWN = {("Hourglass", 0): "from above the ball loads the hourglass's neck in compression: peak 0.53",
                     ("Mug", 1): "the mug's seed_1 keeps 0.83 of its mass in one fragment: peak load 0.23"}
-BALL_SIDE_KNOWN = {("Hourglass", 0): "from the side the hourglass's seed_0 neck reaches 0.90 of its limit",
-                   ("Mug", 0): "the ball knocks the mug's seed_0 (0.62 of it one fragment) away whole",
+BALL_SIDE_KNOWN = {("Hourglass", 0): "from the side the hourglass's seed_0 neck reaches 0.97 of its limit",
                    ("Mug", 1): "the ball knocks the mug's seed_1 (0.83 of it one fragment) away whole"}
 
 
