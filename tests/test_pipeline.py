@@ -14,7 +14,10 @@ from usd_helpers import DATA, add_mesh, new_stage, tag_prim
 def build_props(tmp_path, *, cells=16, groups=3, seeds=(0, 1)):
     from build_samples import build_scene
 
-    return build_scene(tmp_path / "props.usda", cell_count=cells, group_count=groups, seeds=seeds)
+    # `impacts`, not the default `physics`: these tests are about the pipeline, and the default's volume mesh would
+    # cost them seconds per prop (tests/test_sim.py and tests/test_batch.py run the default)
+    return build_scene(tmp_path / "props.usda", cell_count=cells, group_count=groups, seeds=seeds,
+                       clustering="impacts")
 
 
 def validation_messages(stage):
