@@ -86,7 +86,11 @@ def _solve(objective, a_eq, b_eq, n) -> np.ndarray | None:
         res = linprog(objective, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method=method)
         if res.status == 0:
             return res.x[:n]
-        log.warning("fracture-mode LP failed with %s (status %d: %s)", method, res.status, res.message)
+        # dual simplex now and then reports a numerical failure that interior point then solves: not the user's
+        # business; both failing is (the caller keeps the previous iterate or drops the guess)
+        log.debug("fracture-mode LP failed with %s (status %d: %s)", method, res.status, res.message)
+    log.warning("fracture-mode LP failed with dual simplex and interior point (status %d: %s)", res.status,
+                res.message)
     return None
 
 
