@@ -373,6 +373,10 @@ def test_volume_impacts_give_way_to_the_pieces_where_the_cells_lose_a_thin_part(
     cells = cluster_groupings(fr, 2, method="volume-impacts", seeds=[0])
     assert np.array_equal(cells[0].labels, cluster_groupings(fr, 2, method="impacts", seeds=[0])[0].labels)
     assert "impacts" not in vars(volume_impacts(fr))  # the cells' linear programs were never solved
+    assert "volume mesh misses" in cells[0].fallback and "impacts on the pieces" in cells[0].fallback
+    mixed = cluster_groupings(fr, 2, method="physics", seeds=[0, 1])  # the even seed says so, the odd one is impacts
+    assert mixed[0].fallback == cells[0].fallback and mixed[1].fallback == ""
+    assert not any(g.fallback for g in cluster_groupings(bar, 2, method="physics", seeds=[0, 1]).values())
 
 
 def test_volume_impacts_need_the_fractured_solid(bar):

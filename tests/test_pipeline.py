@@ -193,8 +193,10 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
         reports[variant] = usdfrac.process(tmp_path / f"{variant}.usda", strict=variant == "Utah")
     fancy, utah = reports["Fancy"], reports["Utah"]
     assert fancy.exit_code == EXIT_OK and fancy.prims[0].status == "done", fancy.to_json()
-    # The lid overlaps the body; the textures are missing from the asset.
-    assert {i.code for i in fancy.all_issues} <= {"subdivision-refined", "unioned-shells", "missing-texture"}
+    # The lid overlaps the body; the textures are missing from the asset; its walls are thinner than half a sub-cube
+    # of the default's volume mesh (a hollow vessel filling 5 % of its box), so its seed comes from impacts.
+    assert {i.code for i in fancy.all_issues} <= {"subdivision-refined", "unioned-shells", "missing-texture",
+                                                  "volume-mesh"}
     assert utah.exit_code == EXIT_PRIM_FAILED
     (error,) = [i for i in utah.all_issues if i.severity == "error"]
     assert error.prim == "/Teapot" and error.code == "open-boundary"
@@ -225,3 +227,26 @@ def test_group_count_shortfall_is_a_warning_with_the_counts(tmp_path, cube_array
     assert again.prims[0].status == "cached"
     assert [(i.code, i.message) for i in again.prims[0].issues] == [(i.code, i.message) for i in result.issues]
     assert again.prims[0].dust == result.dust
+
+
+def test_a_volume_mesh_that_loses_a_thin_part_is_a_warning_naming_the_seeds(tmp_path):
+    """The default `physics` on a block with a fin thinner than half a sub-cube of its volume mesh: done, its even
+    seeds from `impacts`, and a volume-mesh warning naming the prim and those seeds, also from the cache."""
+    from manifold3d import Manifold
+
+    from usd_helpers import manifold_arrays
+
+    points, triangles = manifold_arrays(Manifold.cube([1, 1, 1]) + Manifold.cube([2, 1, 0.015]).translate([1, 0, 0.5]))
+    stage = new_stage(tmp_path / "scene.usda")
+    prop = UsdGeom.Xform.Define(stage, "/World/Finned").GetPrim()
+    tag_prim(prop, cellCount=24, groupCount=2, seeds=[0, 1, 2])
+    add_mesh(stage, "/World/Finned/Geom", points, triangles)
+    stage.Save()
+    first = usdfrac.process(tmp_path / "scene.usda")
+    (result,) = first.prims
+    assert result.status == "done" and first.exit_code == EXIT_OK and result.parameters["clustering"] == "physics"
+    (issue,) = [i for i in result.issues if i.code == "volume-mesh"]
+    assert issue.prim == "/World/Finned" and issue.severity == "warning"
+    assert issue.message.startswith("seed_0, seed_2: its ") and "misses" in issue.message
+    again = usdfrac.process(tmp_path / "scene.usda")
+    assert again.prims[0].status == "cached" and issue in again.prims[0].issues

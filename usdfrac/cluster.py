@@ -30,7 +30,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import TYPE_CHECKING, Callable, Sequence
 
@@ -448,11 +448,13 @@ def random_merges(labels: np.ndarray, contacts: Contacts, group_count: int, *,
 @dataclass(frozen=True)
 class Grouping:
     """One seed's result: labels (n,) int, groups numbered by first piece; merged_groups: groups under the minimum
-    fragment size merged into a neighbour; shortfall: why the group count differs from the one asked ("" if not)."""
+    fragment size merged into a neighbour; shortfall: why the group count differs from the one asked ("" if not);
+    fallback: why the labels come from `impacts` instead of the volume mesh asked for ("" if not)."""
 
     labels: np.ndarray
     merged_groups: int = 0
     shortfall: str = ""
+    fallback: str = ""
 
     @property
     def groups(self) -> int:
@@ -733,12 +735,15 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
         raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
     elif method == "volume-impacts":
         simulation = volume_impacts(fracture)
-        if simulation is None or volume_miss(simulation, fracture) > VOLUME_MAX_MISSED:
-            log.info("a %d-cell volume mesh misses parts of the solid thinner than its cells: the impacts on the "
-                     "pieces instead", volume_cells(len(fracture.pieces)))
-            raw = impacts_seeds(fracture, group_count, seeds, graph=mode_graph)
-        else:
-            raw = volume_impacts_seeds(fracture, group_count, seeds, simulation=simulation)
+        missed = 1.0 if simulation is None else volume_miss(simulation, fracture)
+        if missed > VOLUME_MAX_MISSED:
+            fallback = (f"its {volume_cells(len(fracture.pieces))}-cell volume mesh misses {missed:.0%} of the "
+                        f"pieces' volume (parts thinner than half a sub-cube): these seeds are impacts on the pieces")
+            log.info(fallback)
+            groupings = cluster_groupings(fracture, group_count, method="impacts", seeds=seeds,
+                                          min_fragment_size=min_fragment_size, mode_graph=mode_graph)
+            return {seed: replace(g, fallback=fallback) for seed, g in groupings.items()}
+        raw = volume_impacts_seeds(fracture, group_count, seeds, simulation=simulation)
     elif method in METHODS:
         raw = METHODS[method](fracture, group_count, seeds)
     else:

@@ -672,6 +672,10 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
             got = ", ".join(f"seed_{seed} has {count}" for seed, count in short.items())
             result.issues.append(Issue(WARNING, "group-count", prim.path,
                                        f"asked for {params.group_count} groups, {got}: {reason}"))
+        fallen = [seed for seed, grouping in groupings.items() if grouping.fallback]
+        if fallen:  # `volume-impacts` (or `physics`' even seeds) could not use its volume mesh
+            result.issues.append(Issue(WARNING, "volume-mesh", prim.path, ", ".join(f"seed_{s}" for s in fallen)
+                                       + f": {groupings[fallen[0]].fallback}"))
         timings["collection"] = clock.perf_counter() - started
         result.pieces = len(pieces.pieces)
         result.status = "done"
