@@ -433,6 +433,7 @@ def test_cli_usage_errors_exit_2_before_any_work(tmp_path, cube_arrays):
 # ----------------------------------------------------------------------------------------------------- Dask
 
 
+@pytest.mark.slow  # ~35 s, most of it two worker processes starting and importing usdfrac; CI runs it (-m slow)
 def test_dask_cluster_writes_the_same_bytes(library, serial_bytes):
     """A local Dask cluster (two worker processes) started here, behind the same scheduler."""
     distributed = pytest.importorskip("distributed")
