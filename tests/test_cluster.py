@@ -278,7 +278,8 @@ def test_random_merges_follow_contact_area():
     assert np.mean([d[2] == d[3] for d in draws]) > 0.8
 
 
-@pytest.mark.parametrize("method, even, odd", [("hybrid", "neural", "impacts"), ("physics", "volume-impacts", "impacts")])
+@pytest.mark.parametrize("method, even, odd", [("hybrid", "neural", "impacts"),
+                                               ("physics", "volume-impacts", "impacts")])
 def test_a_mixture_takes_even_seeds_from_one_method_and_odd_ones_from_the_other(bar, method, even, odd):
     seeds = [0, 1, 2, 3, 5]
     mixed = cluster_groupings(bar, 4, method=method, seeds=seeds)

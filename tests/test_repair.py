@@ -288,7 +288,8 @@ def test_teapot_processes_under_both_model_variants(tmp_path, variant, repairs):
     report = usdfrac.process(teapot_scene(tmp_path, variant))
     assert report.exit_code == EXIT_OK and report.prims[0].status == "done", report.to_json()
     codes = {i.code for i in report.all_issues}
-    # (volume-mesh: the Fancy teapot's walls are thinner than the default's volume mesh resolves, tests/test_pipeline.py)
+    # (volume-mesh: the Fancy teapot's walls are thinner than the default's volume mesh resolves;
+    # tests/test_pipeline.py)
     assert codes - {"subdivision-refined", "missing-texture", "volume-mesh"} == repairs
     textures = [i.message for i in report.all_issues if i.code == "missing-texture"]
     assert any("cardTexture" in m and "does not resolve" in m for m in textures), textures

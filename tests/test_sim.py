@@ -30,7 +30,8 @@ def fractured(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sim")
     scene = build_scene(folder / "props.usda", seeds=SEEDS)
     output = folder / "props.fractured.usda"
-    report = usdfrac.process(str(scene), output=str(output), physics_scene=True, jobs=2)  # the bytes do not depend on it
+    # two jobs: the bytes do not depend on them
+    report = usdfrac.process(str(scene), output=str(output), physics_scene=True, jobs=2)
     assert report.exit_code == 0, [(p.prim, p.issues) for p in report.prims]
     return output
 

@@ -334,7 +334,8 @@ class VolumeImpacts:
 
 
 # The last few solids' volume simulations, by content: they depend on the solid alone (and, below 63 pieces, on
-# their count), not on the tessellation or the seeds, and a scene often holds copies of one prop (a stack of crates) or is processed again with other settings.
+# their count), not on the tessellation or the seeds, and a scene often holds copies of one prop (a stack of
+# crates) or is processed again with other settings.
 _VOLUME_CACHE: OrderedDict[bytes, VolumeImpacts | None] = OrderedDict()
 VOLUME_CACHE_SIZE = 8
 

@@ -321,7 +321,8 @@ def preview_prim(stage, item, folder: Path, *, up_axis: str, methods: Sequence[s
         groups[name] = len(np.unique(shape.group))
     pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
     rows = []
-    # `volume-impacts` is left out of the default rows: its volume mesh costs 2-20 s per prim, more than the rest together
+    # `volume-impacts` is left out of the default rows: its volume mesh costs 2-20 s per prim, more than the rest
+    # together
     for method in methods or ["neural", *(m for m in METHODS if m != "volume-impacts")]:
         try:
             labels = cluster_seeds(pieces, params.group_count, method=method, seeds=params.seeds)

@@ -125,12 +125,16 @@ def _sub_cubes_inside(solid: Solid, origin: np.ndarray, size: float, dims: np.nd
     region_inside = np.zeros(count + 1, bool)
     region_inside[label[label > 0]] = inside(origin + (np.stack(np.unravel_index(first, tuple(dims)), 1) + 0.5)
                                              * size, solid)
-    coarse_inside = region_inside[regions]
-    sub_inside = coarse_inside.repeat(refine, 0).repeat(refine, 1).repeat(refine, 2)
+    sub_inside = _spread(region_inside[regions], refine)
     step = size / refine
     sub = (np.argwhere(crossed)[:, None, :] * refine + _block(refine)[None]).reshape(-1, 3)
     sub_inside[tuple(sub.T)] = inside(origin + (sub + 0.5) * step, solid)
     return sub_inside
+
+
+def _spread(coarse: np.ndarray, refine: int) -> np.ndarray:
+    """A per-cube array repeated onto the cube's `refine`^3 sub-cubes."""
+    return coarse.repeat(refine, 0).repeat(refine, 1).repeat(refine, 2)
 
 
 def _block(refine: int) -> np.ndarray:
@@ -143,13 +147,9 @@ def _cells(sub_inside: np.ndarray, refine: int) -> tuple[np.ndarray, int]:
     inside sub-cube of the others one cell."""
     dims = np.array(sub_inside.shape) // refine
     whole = sub_inside.reshape(dims[0], refine, dims[1], refine, dims[2], refine).all(axis=(1, 3, 5))
-
-    def spread(coarse: np.ndarray) -> np.ndarray:
-        return coarse.repeat(refine, 0).repeat(refine, 1).repeat(refine, 2)
-
     coarse_id = np.full(whole.shape, -1, np.int64)
     coarse_id[whole] = np.arange(int(whole.sum()))
-    cell_of = spread(coarse_id)
+    cell_of = _spread(coarse_id, refine)
     alone = sub_inside & (cell_of < 0)
     cell_of[alone] = int(whole.sum()) + np.arange(int(alone.sum()))
     return cell_of, int(whole.sum() + alone.sum())
@@ -187,9 +187,10 @@ def voxelise(solid: Solid, *, target_cells: int = 1000, refine: int = 2, passes:
                                                   shape=(count, count)), directed=False)
     if parts > 1:
         share = np.bincount(part, volume) / volume.sum()
-        keep = (share >= min(keep_share, share.max()))[part]
-        log.info("voxel cells: kept %d of %d components (%.1f%% of the volume)", (share >= min(keep_share,
-                 share.max())).sum(), parts, 100 * volume[keep].sum() / volume.sum())
+        kept_parts = share >= min(keep_share, share.max())
+        keep = kept_parts[part]
+        log.info("voxel cells: kept %d of %d components (%.1f%% of the volume)", kept_parts.sum(), parts,
+                 100 * volume[keep].sum() / volume.sum())
         renumber = np.where(keep, np.cumsum(keep) - 1, -1)
         joint = keep[pairs[:, 0]] & keep[pairs[:, 1]]
         pairs, face_area = renumber[pairs[joint]], face_area[joint]

@@ -20,7 +20,8 @@ dict: usdfrac's runtime methods exactly as the pipeline calls them, group-count 
 fragment size included (`voronoi`, `kmeans`, `modes`: the fracture modes of the piece contact graph, atoms of the
 shortest prefix with at least 2K of them merged at random, adjacent pairs drawn by contact area; `impacts`;
 `volume-impacts`: the ground truth's impacts on adaptive voxel cells of the shape (usdfrac.voxels), not its tets;
-`physics`: `volume-impacts` for even seeds, `impacts` for odd ones; `neural`; and `hybrid`: `neural` for even seeds, `impacts` for odd ones),
+`physics`: `volume-impacts` for even seeds, `impacts` for odd ones; `neural`; and `hybrid`: `neural` for even
+seeds, `impacts` for odd ones),
 random labels, and `modes-graph`: the shortest prefix of modes whose atoms number at least K, the smallest atom
 merged into its most-touching neighbour until K remain (deterministic). Every cell also records `exact_k`, the share
 of samples with exactly K groups.
