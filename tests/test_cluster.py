@@ -140,8 +140,8 @@ from types import SimpleNamespace  # noqa: E402
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
-from usdfrac.cluster import (METHODS, VOLUME_MAX_MISSED, cluster_groupings, hold_group_count,  # noqa: E402
-                             random_merges, volume_impacts, volume_miss)
+from usdfrac.cluster import (METHODS, VOLUME_MAX_MISSED, cluster_groupings, fitting_volume_impacts,  # noqa: E402
+                             hold_group_count, random_merges, volume_cells, volume_impacts, volume_miss)
 
 ALL_METHODS = ["neural", "physics", *METHODS]
 
@@ -378,6 +378,20 @@ def test_volume_impacts_give_way_to_the_pieces_where_the_cells_lose_a_thin_part(
     mixed = cluster_groupings(fr, 2, method="physics", seeds=[0, 1])  # the even seed says so, the odd one is impacts
     assert mixed[0].fallback == cells[0].fallback and mixed[1].fallback == ""
     assert not any(g.fallback for g in cluster_groupings(bar, 2, method="physics", seeds=[0, 1]).values())
+
+
+def test_a_finer_volume_mesh_is_tried_before_giving_way_to_the_pieces():
+    # An open cup whose wall (0.1) the 384 cells of its 24 pieces lose in places: 1.5 x the cells keep it, and
+    # the seeds come from them, with no fallback.
+    cup = Manifold.cylinder(2, 1, 1, 48) - Manifold.cylinder(2, 0.9, 0.9, 48).translate([0, 0, 0.1])
+    solid = Solid(*manifold_arrays(cup))
+    fr = fracture(solid, sample_sites(solid, 24, seed=0))
+    assert volume_miss(volume_impacts(fr, volume_cells(len(fr.pieces))), fr) > VOLUME_MAX_MISSED
+    simulation, missed, cells = fitting_volume_impacts(fr)
+    assert missed <= VOLUME_MAX_MISSED and cells == round(1.5 * volume_cells(len(fr.pieces)))
+    assert simulation is volume_impacts(fr, cells)
+    (grouping,) = cluster_groupings(fr, 3, method="volume-impacts", seeds=[0]).values()
+    assert grouping.fallback == "" and grouping.groups == 3
 
 
 def test_volume_impacts_need_the_fractured_solid(bar):

@@ -193,8 +193,9 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
         reports[variant] = usdfrac.process(tmp_path / f"{variant}.usda", strict=variant == "Utah")
     fancy, utah = reports["Fancy"], reports["Utah"]
     assert fancy.exit_code == EXIT_OK and fancy.prims[0].status == "done", fancy.to_json()
-    # The lid overlaps the body; the textures are missing from the asset; its walls are thinner than half a sub-cube
-    # of the default's volume mesh (a hollow vessel filling 5 % of its box), so its seed comes from impacts.
+    # The lid overlaps the body; the textures are missing from the asset; at 24 cells its walls are thinner than
+    # half a sub-cube of the default's volume mesh, even of 2 x its 416 cells (a hollow vessel filling 5 % of its
+    # box), so its seed comes from impacts (at the default 64 cells a 1,554-cell mesh keeps them).
     assert {i.code for i in fancy.all_issues} <= {"subdivision-refined", "unioned-shells", "missing-texture",
                                                   "volume-mesh"}
     assert utah.exit_code == EXIT_PRIM_FAILED
@@ -203,6 +204,22 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
     assert "holes" in error.message and "/Teapot/" in error.message
     report = json.loads(utah.to_json())
     assert report["exit_code"] == 1 and report["inputs"] and all(len(i["sha256"]) == 64 for i in report["inputs"])
+
+
+@pytest.mark.slow  # ~25 s: the linear programs of a 1,554-cell volume mesh; CI runs it (-m slow)
+def test_the_teapot_at_the_default_cells_keeps_its_walls_in_a_finer_volume_mesh(tmp_path):
+    """At 64 cells the Fancy teapot's 1,000-cell volume mesh loses its handle, and the 1,500-cell one tried next
+    keeps it: seed_0 is `volume-impacts`, with no volume-mesh warning."""
+    shutil.copytree(DATA / "Teapot", tmp_path / "Teapot")
+    layer = Sdf.Layer.CreateNew(str(tmp_path / "Fancy.usda"))
+    layer.subLayerPaths.append("./Teapot/Teapot.usd")
+    layer.defaultPrim = "Teapot"
+    Sdf.CreatePrimInLayer(layer, "/Teapot").variantSelections["modelVariant"] = "Fancy"
+    layer.Save()
+    usdfrac.tag(str(tmp_path / "Fancy.usda"), "/Teapot", cell_count=64, group_count=4, seeds=[0])
+    report = usdfrac.process(tmp_path / "Fancy.usda", cache=False)
+    assert report.exit_code == EXIT_OK and report.prims[0].status == "done", report.to_json()
+    assert "volume-mesh" not in {i.code for i in report.all_issues}
 
 
 def test_group_count_shortfall_is_a_warning_with_the_counts(tmp_path, cube_arrays):

@@ -3,6 +3,7 @@ they keep thin parts a uniform grid of the same cell count loses."""
 import numpy as np
 import pytest
 from manifold3d import Manifold
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -88,3 +89,19 @@ def test_only_the_cubes_the_surface_crosses_are_tested_one_sub_cube_at_a_time(re
     every = voxels.inside(origin + (sub + 0.5) * size / refine, solid).reshape(tuple(dims * refine))
     assert np.array_equal(voxels._sub_cubes_inside(solid, origin, size, dims, refine), every)
     assert every.any() and not every.all()
+
+
+def test_a_sloped_wall_thinner_than_a_sub_cube_stays_one_piece_and_a_thick_one_gets_no_steps():
+    # A thin shell sloped every way to the grid (the USD Teapot's body is one): its sub-cubes meet at edges and
+    # corners, which hold it together; on their faces alone it falls apart into strips.
+    shell = Manifold.sphere(1.0, 48) - Manifold.sphere(0.95, 48)
+    mesh = voxelise(Solid(*manifold_arrays(shell)), target_cells=1000, keep_share=0.0)
+    assert mesh.step > 0.05 * 1.5  # the wall is thinner than a sub-cube
+    n = len(mesh.volume)
+    graph = coo_matrix((np.ones(len(mesh.pairs)), tuple(mesh.pairs.T)), shape=(n, n))
+    assert connected_components(graph, directed=False)[0] == 1
+    assert ndimage.label(mesh.cell_of >= 0)[1] > 100  # face-connected strips
+    steps = voxels._diagonal_pairs(mesh.cell_of)
+    assert len(steps) and set(map(tuple, np.sort(steps, 1))) <= set(map(tuple, mesh.pairs))
+    ball = voxelise(Solid(*manifold_arrays(Manifold.sphere(1.0, 48) + Manifold.cube([1.5, 0.3, 0.3]))))
+    assert len(voxels._diagonal_pairs(ball.cell_of)) == 0

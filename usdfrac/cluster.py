@@ -305,6 +305,9 @@ VOLUME_KEEP_SHARE = 0.05
 # run on them: beyond it the cells have lost a part of the prop (thinner than half a sub-cube), where it should break
 # first, and the pieces' own impacts see it better (training/EVAL.md, "Impacts on a volume mesh").
 VOLUME_MAX_MISSED = 0.01
+# Where it does, a finer mesh is tried before giving way: thin walls (a teapot's) need a finer grid than the
+# cell count from the volume gives, and 1.5 x the cells keeps the USD Teapot's handle, which 1,000 lose.
+VOLUME_RETRY_GROWTH = (1.5, 2.0)
 
 
 def volume_impacts_seeds(fracture: Fracture, group_count: int, seeds: Sequence[int], *,
@@ -340,14 +343,14 @@ _VOLUME_CACHE: OrderedDict[bytes, VolumeImpacts | None] = OrderedDict()
 VOLUME_CACHE_SIZE = 8
 
 
-def volume_impacts(fracture: Fracture) -> VolumeImpacts | None:
-    """The impact simulation on a volume mesh of `fracture.solid` (`volume_cells` cells, its components of at
-    least VOLUME_KEEP_SHARE of the volume), its 20 fracture modes solved as for the pieces; None when no cell fits in
-    the solid. ValueError when the fracture does not carry its solid."""
+def volume_impacts(fracture: Fracture, cells: int | None = None) -> VolumeImpacts | None:
+    """The impact simulation on a volume mesh of `fracture.solid` (`cells` cells, default `volume_cells`, its
+    components of at least VOLUME_KEEP_SHARE of the volume), its 20 fracture modes solved as for the pieces; None
+    when no cell fits in the solid. ValueError when the fracture does not carry its solid."""
     solid = fracture.solid
     if solid is None:
         raise ValueError("volume-impacts needs the solid that was fractured (Fracture.solid, set by usdfrac.fracture)")
-    cells = volume_cells(len(fracture.pieces))
+    cells = volume_cells(len(fracture.pieces)) if cells is None else cells
     key = hashlib.blake2b(np.ascontiguousarray(solid.positions, np.float64).tobytes()
                           + np.ascontiguousarray(solid.triangles, np.int64).tobytes() + cells.to_bytes(4, "little")
                           ).digest()
@@ -357,6 +360,18 @@ def volume_impacts(fracture: Fracture) -> VolumeImpacts | None:
             _VOLUME_CACHE.popitem(last=False)
     _VOLUME_CACHE.move_to_end(key)
     return _VOLUME_CACHE[key]
+
+
+def fitting_volume_impacts(fracture: Fracture) -> tuple[VolumeImpacts | None, float, int]:
+    """The first of the volume meshes of `volume_cells` cells and VOLUME_RETRY_GROWTH times as many that misses at
+    most VOLUME_MAX_MISSED of the pieces' volume, else the last: (its simulation, the share missed, its cells)."""
+    base = volume_cells(len(fracture.pieces))
+    for cells in (base, *(round(base * growth) for growth in VOLUME_RETRY_GROWTH)):
+        simulation = volume_impacts(fracture, cells)
+        missed = 1.0 if simulation is None else volume_miss(simulation, fracture)
+        if missed <= VOLUME_MAX_MISSED:
+            break
+    return simulation, missed, cells
 
 
 def volume_cells(pieces: int) -> int:
@@ -735,11 +750,10 @@ def cluster_groupings(fracture: Fracture, group_count: int, *, method: str, seed
     if method in ("modes", "impacts"):
         raw = METHODS[method](fracture, group_count, seeds, graph=mode_graph)
     elif method == "volume-impacts":
-        simulation = volume_impacts(fracture)
-        missed = 1.0 if simulation is None else volume_miss(simulation, fracture)
+        simulation, missed, cells = fitting_volume_impacts(fracture)
         if missed > VOLUME_MAX_MISSED:
-            fallback = (f"its {volume_cells(len(fracture.pieces))}-cell volume mesh misses {missed:.0%} of the "
-                        f"pieces' volume (parts thinner than half a sub-cube): these seeds are impacts on the pieces")
+            fallback = (f"its {cells}-cell volume mesh misses {missed:.0%} of the pieces' volume (parts thinner "
+                        f"than half a sub-cube): these seeds are impacts on the pieces")
             log.info(fallback)
             groupings = cluster_groupings(fracture, group_count, method="impacts", seeds=seeds,
                                           min_fragment_size=min_fragment_size, mode_graph=mode_graph)

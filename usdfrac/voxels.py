@@ -5,8 +5,9 @@ surface crosses it, its inside sub-cubes kept one by one. Insideness is tested a
 survives down to about half a sub-cube: a bottle's neck, a table's legs or a mug's handle, which a uniform grid of
 the same cell count loses (1,000 of the ground truth's tets, usdfrac_training.tetmesh, drop 15 % of the sample
 table: its legs). The impact simulation (usdfrac.modes.CellImpacts) only needs the dual graph, so the coarse and
-fine cells need not conform: two cells touch with the area of the sub-cube faces between them. Its surface is the
-cells' outer sub-cube faces.
+fine cells need not conform: two cells touch with the area of the sub-cube faces between them, or of one face where
+their sub-cubes meet only at an edge or a corner (a thin sloped wall's staircase). Its surface is the cells' outer
+sub-cube faces.
 """
 from __future__ import annotations
 
@@ -221,5 +222,35 @@ def _faces(cell_of: np.ndarray, origin: np.ndarray, step: float):
             quad = origin + (corner[:, None, :] + _FACE[axis][None]) * step  # (q, 4, 3)
             surface += [quad[:, [0, 1, 2]], quad[:, [0, 2, 3]]]
             surface_cell += [own[outer], own[outer]]
+    pairs.append(_diagonal_pairs(cell_of))
     pairs, shared = np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0, return_counts=True)
     return pairs.reshape(-1, 2), shared * step ** 2, np.concatenate(surface), np.concatenate(surface_cell)
+
+
+# Sub-cube offsets to the neighbours across an edge or a corner, one of each opposite two.
+_DIAGONALS = np.array([d for d in _block(3).reshape(-1, 3) - 1
+                       if (d != 0).sum() >= 2 and d[np.flatnonzero(d)[0]] > 0])
+
+
+def _diagonal_pairs(cell_of: np.ndarray) -> np.ndarray:
+    """Cells whose sub-cubes touch only at an edge or a corner, every sub-cube between them (of their 2 x 2 or
+    2 x 2 x 2 block) outside: a wall thinner than a sub-cube, sloped to the grid, voxelises as a staircase of such
+    steps, and without them falls apart into face-connected strips (the USD Teapot's body into 227). Each step
+    shares one sub-cube face's area, as the strips' faces do: the wall is no weaker at its steps. Inside a thicker
+    part some sub-cube between always lies inside, so it gets none."""
+    padded = np.pad(cell_of, 1, constant_values=-1)
+
+    def at(offset) -> np.ndarray:  # the cell of the sub-cube at `offset` from each sub-cube
+        return padded[tuple(slice(1 + o, n - 1 + o) for o, n in zip(offset, padded.shape))]
+
+    pairs = []
+    for d in _DIAGONALS:
+        axes = np.flatnonzero(d)
+        between = [np.where(np.isin(np.arange(3), axes[list(keep)]), d, 0)
+                   for keep in ([0], [1]) + (([2], [0, 1], [0, 2], [1, 2]) if len(axes) == 3 else ())]
+        there = at(d)
+        step = (cell_of >= 0) & (there >= 0) & (cell_of != there)
+        for offset in between:
+            step &= at(offset) < 0
+        pairs.append(np.stack([cell_of[step], there[step]], 1))
+    return np.concatenate(pairs)
