@@ -87,7 +87,9 @@ def test_big_fragments_show_every_group_colour(rendered):
 def test_contact_sheet_has_a_row_per_method_and_a_column_per_seed(rendered):
     _, items = rendered
     width, height = previews.CELL_SIZE
-    rows = 1 + len([m for m in METHODS if m != "volume-impacts"])  # neural and the baselines; the tets when asked
+    # The authored variants (by the prim's `impacts`) first, then neural and the other baselines; not the volume
+    # mesh's methods (physics, volume-impacts), which cost more than the rest together.
+    rows = 1 + 1 + len([m for m in METHODS if m not in ("volume-impacts", "impacts")])
     for item in items:
         sheet = np.asarray(Image.open(item.files["sheet"]).convert("RGB"))
         assert sheet.shape == (previews.LABEL_HEIGHT + rows * (height + previews.LABEL_HEIGHT), 2 * width, 3)

@@ -316,14 +316,19 @@ def preview_prim(stage, item, folder: Path, *, up_axis: str, methods: Sequence[s
     stem = file_stem(item.path)
     files, groups = {}, {}
     files["intact"] = _save(render(solid_shape(solid), up_axis=up_axis), folder / f"{stem}.intact.png")
-    for name, shape in variant_shapes(stage, item.path).items():
+    authored = variant_shapes(stage, item.path)
+    for name, shape in authored.items():
         files[name] = _save(render(shape, up_axis=up_axis), folder / f"{stem}.{name}.png")
         groups[name] = len(np.unique(shape.group))
     pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
+    # The first row is what was authored, by the prim's own method (the default `physics` included); the others
+    # are computed here. `physics` and `volume-impacts` are left out of those: their volume mesh costs 2-20 s per
+    # prim, more than the rest together.
     rows = []
-    # `volume-impacts` is left out of the default rows: its volume mesh costs 2-20 s per prim, more than the rest
-    # together
-    for method in methods or ["neural", *(m for m in METHODS if m != "volume-impacts")]:
+    if all(f"seed_{seed}" in authored for seed in params.seeds):
+        rows.append((f"{params.clustering} (authored)", [(seed, authored[f"seed_{seed}"]) for seed in params.seeds]))
+    default = [m for m in ("neural", *METHODS) if m not in ("physics", "volume-impacts", params.clustering)]
+    for method in methods or default:
         try:
             labels = cluster_seeds(pieces, params.group_count, method=method, seeds=params.seeds)
         except (InputError, ValueError) as error:  # e.g. unusable model weights: the other rows still show
