@@ -141,7 +141,8 @@ from types import SimpleNamespace  # noqa: E402
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
 from usdfrac.cluster import (METHODS, VOLUME_MAX_MISSED, cluster_groupings, fitting_volume_impacts,  # noqa: E402
-                             hold_group_count, random_merges, volume_cells, volume_impacts, volume_miss)
+                             hold_group_count, random_merges, volume_cells, volume_impacts, volume_miss,
+                             weakest_cut)
 
 ALL_METHODS = ["neural", "physics", *METHODS]
 
@@ -197,6 +198,23 @@ def test_the_contract_cuts_along_the_weakest_cut_and_counts_merges():
     assert grouping.merged_groups == 1  # piece 8 joined the block it touches
     assert grouping.labels.tolist() == [0, 0, 0, 0, 1, 1, 1, 1, 1]  # cut at the thin contact
     assert grouping.shortfall == ""
+
+
+def test_a_symmetric_prop_whose_sweeps_fall_apart_into_crumbs_is_still_cut():
+    # A spine of 10 pieces with two leaves at each end (a bull's horns and legs), each leaf under the minimum size:
+    # the eigenvectors order a pair of leaves first, whose sweep side is two crumbs that merge back. The contract
+    # still reaches K through sweeps grown from the extremes, whose sides are connected (before: 1 of K = 3).
+    spine = [[i, i + 1] for i in range(9)]
+    pairs = np.array(spine + [[0, 10], [0, 11], [9, 12], [9, 13]])
+    contacts = SimpleNamespace(pairs=pairs, area=np.r_[np.ones(9), np.full(4, 0.01)])
+    volumes = np.r_[np.full(10, 0.1), np.full(4, 0.003)]
+    members = np.arange(14)
+    vectors = np.r_[np.linspace(-1, 1, 10), -1.1, -1.1, 1.1, 1.1][:, None]  # the leaves pair up at the ends
+    side = weakest_cut(members, pairs, contacts.area, volumes, 0.005, vectors)
+    assert side is not None and volumes[side].sum() >= 0.005 and groups_connected(side.astype(int), contacts)
+    for k in (2, 3, 5):
+        grouping = hold_group_count(np.zeros(14, int), contacts, volumes, k, min_volume=0.005)
+        assert grouping.groups == k and grouping.shortfall == "" and groups_connected(grouping.labels, contacts)
 
 
 def test_the_rest_of_a_cut_group_reuses_its_eigenvectors(monkeypatch):

@@ -28,6 +28,7 @@ probabilities. Labels are renumbered by first piece, so equal partitions give eq
 from __future__ import annotations
 
 import hashlib
+import heapq
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass, replace
@@ -683,25 +684,16 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
     n = len(members)
     i, j, w = _group_edges(members, pairs, weight, len(volumes))
     volume = volumes[members]
-    candidates = []  # (score, side) of each vector's best sweep cut
+    candidates = []  # (score, index, side) of each vector's best sweep cut
     for vector in vectors.T:
-        order = np.argsort(vector, kind="stable")
-        position = np.empty(n, dtype=np.int64)
-        position[order] = np.arange(n)
-        lo, hi = np.minimum(position[i], position[j]), np.maximum(position[i], position[j])
-        # the prefix of the first p pieces (p = 1 .. n-1) is crossed by every edge with lo < p <= hi
-        crossing = np.cumsum(np.bincount(lo + 1, w, n + 1) - np.bincount(hi + 1, w, n + 1))[1:n]
-        first = np.cumsum(volume[order])[:-1]
-        smaller = np.minimum(first, volume.sum() - first)
-        score = np.where(smaller >= min_volume, crossing / np.maximum(smaller, 1e-300) ** CUT_SIZE_EXPONENT, np.inf)
-        p = int(np.argmin(score))
-        if np.isfinite(score[p]):
-            side = np.zeros(n, dtype=bool)
-            side[order[:p + 1]] = True
-            candidates.append((float(score[p]), len(candidates), side if first[p] <= smaller[p] else ~side))
+        best = _best_prefix(np.argsort(vector, kind="stable"), i, j, w, volume, min_volume)
+        if best is not None:
+            score, prefix = best
+            smaller = prefix if volume[prefix].sum() <= volume.sum() / 2 else ~prefix
+            candidates.append((score, len(candidates), smaller))
     # The smaller side may fall apart (a vector's extremes can lie in several places): keep its largest connected
     # part, if that is still at least the minimum size, so that the cut makes one more group rather than crumbs
-    # that merge back. Failing that, the whole side: the caller's clean-up sorts its parts out.
+    # that merge back.
     candidates.sort(key=lambda c: c[:2])
     for _, _, side in candidates:
         same = side[i] & side[j]
@@ -710,7 +702,57 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
         largest = int(np.argmax(part_volume))
         if part_volume[largest] >= min_volume:
             return side & (part == largest)
-    return candidates[0][2] if candidates else None
+    # Every side fell apart into crumbs, as on a symmetric prop whose vectors' extremes pair up (a bull's two horns,
+    # two legs): sweep again in orders grown from each vector's extremes through touching pieces, so that every
+    # prefix is connected, and keep the weakest such prefix that is the smaller side (the rest is what stays whole).
+    grown = [best for vector in vectors.T for signed in (vector, -vector)
+             if (best := _best_prefix(_grown_order(signed, i, j, n), i, j, w, volume, min_volume,
+                                      smaller_only=True)) is not None]
+    return min(grown, key=lambda c: c[0])[1] if grown else None
+
+
+def _best_prefix(order: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray, volume: np.ndarray,
+                 min_volume: float, *, smaller_only: bool = False) -> tuple[float, np.ndarray] | None:
+    """(score, prefix mask) of the weakest of the prefixes of `order` with both sides at least `min_volume`
+    (`weakest_cut`'s score), only among those no larger than the rest if `smaller_only`, or None."""
+    n = len(order)
+    position = np.empty(n, dtype=np.int64)
+    position[order] = np.arange(n)
+    lo, hi = np.minimum(position[i], position[j]), np.maximum(position[i], position[j])
+    # the prefix of the first p pieces (p = 1 .. n-1) is crossed by every edge with lo < p <= hi
+    crossing = np.cumsum(np.bincount(lo + 1, w, n + 1) - np.bincount(hi + 1, w, n + 1))[1:n]
+    first = np.cumsum(volume[order])[:-1]
+    smaller = np.minimum(first, volume.sum() - first)
+    allowed = (smaller >= min_volume) & ((first <= smaller) if smaller_only else True)
+    score = np.where(allowed, crossing / np.maximum(smaller, 1e-300) ** CUT_SIZE_EXPONENT, np.inf)
+    p = int(np.argmin(score))
+    if not np.isfinite(score[p]):
+        return None
+    prefix = np.zeros(n, dtype=bool)
+    prefix[order[:p + 1]] = True
+    return float(score[p]), prefix
+
+
+def _grown_order(vector: np.ndarray, i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    """The n pieces of a connected group in the order a region grows from the one with the least `vector` value,
+    taking next the touching piece with the least value: every prefix is connected."""
+    neighbours = [[] for _ in range(n)]
+    for a, b in zip(i.tolist(), j.tolist()):
+        neighbours[a].append(b)
+        neighbours[b].append(a)
+    start = int(np.argmin(vector))
+    order, taken, frontier = [], np.zeros(n, dtype=bool), [(float(vector[start]), start)]
+    while frontier:
+        _, piece = heapq.heappop(frontier)
+        if taken[piece]:
+            continue
+        taken[piece] = True
+        order.append(piece)
+        for other in neighbours[piece]:
+            if not taken[other]:
+                heapq.heappush(frontier, (float(vector[other]), other))
+    order += np.flatnonzero(~taken).tolist()  # not reached (the group is connected): kept last
+    return np.array(order, dtype=np.int64)
 
 
 # ------------------------------------------------------------------------------------------------ entry points
