@@ -28,7 +28,6 @@ probabilities. Labels are renumbered by first piece, so equal partitions give eq
 from __future__ import annotations
 
 import hashlib
-import heapq
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass, replace
@@ -38,6 +37,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from .features import smallest_eigenvectors
@@ -734,25 +734,13 @@ def _best_prefix(order: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray,
 
 
 def _grown_order(vector: np.ndarray, i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
-    """The n pieces of a connected group in the order a region grows from the one with the least `vector` value,
-    taking next the touching piece with the least value: every prefix is connected."""
-    neighbours = [[] for _ in range(n)]
-    for a, b in zip(i.tolist(), j.tolist()):
-        neighbours[a].append(b)
-        neighbours[b].append(a)
-    start = int(np.argmin(vector))
-    order, taken, frontier = [], np.zeros(n, dtype=bool), [(float(vector[start]), start)]
-    while frontier:
-        _, piece = heapq.heappop(frontier)
-        if taken[piece]:
-            continue
-        taken[piece] = True
-        order.append(piece)
-        for other in neighbours[piece]:
-            if not taken[other]:
-                heapq.heappush(frontier, (float(vector[other]), other))
-    order += np.flatnonzero(~taken).tolist()  # not reached (the group is connected): kept last
-    return np.array(order, dtype=np.int64)
+    """The n pieces of a connected group by their distance from the one with the least `vector` value, along
+    touching pieces with |the vector's change| (plus a hair, so that every piece lies strictly farther than the one
+    it is reached from) as length: every prefix is connected, and it follows the vector out of the extreme."""
+    length = np.abs(vector[i] - vector[j]) + 1e-9 * (np.ptp(vector) + 1e-300)
+    graph = sp.coo_matrix((length, (i, j)), shape=(n, n)).tocsr()
+    distance = dijkstra(graph, directed=False, indices=int(np.argmin(vector)))
+    return np.argsort(distance, kind="stable")  # a piece not reached (none: the group is connected) comes last
 
 
 # ------------------------------------------------------------------------------------------------ entry points
