@@ -1,6 +1,5 @@
 """End to end: usdfrac.process on real USD scenes, output layout, determinism, caching, bad input."""
 import json
-import shutil
 
 import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation
@@ -8,7 +7,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation
 import usdfrac
 from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED
 
-from usd_helpers import DATA, add_mesh, new_stage, tag_prim
+from usd_helpers import add_mesh, new_stage, tag_prim, teapot_scene
 
 
 def build_props(tmp_path, *, cells=16, groups=3, seeds=(0, 1)):
@@ -179,18 +178,11 @@ def test_existing_variant_sets_are_kept_and_open_stage_accepted(tmp_path, cube_a
 
 def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
     """The USD working group's Teapot: a payload, modelVariants, missing textures."""
-    shutil.copytree(DATA / "Teapot", tmp_path / "Teapot")
     reports = {}
     for variant in ("Fancy", "Utah"):
-        layer = Sdf.Layer.CreateNew(str(tmp_path / f"{variant}.usda"))
-        layer.subLayerPaths.append("./Teapot/Teapot.usd")
-        layer.defaultPrim = "Teapot"
-        spec = Sdf.CreatePrimInLayer(layer, "/Teapot")
-        spec.variantSelections["modelVariant"] = variant
-        layer.Save()
-        usdfrac.tag(str(tmp_path / f"{variant}.usda"), "/Teapot", cell_count=24, group_count=4, seeds=[0])
+        scene = teapot_scene(tmp_path, variant, cell_count=24, group_count=4)
         # Strict: the Utah teapot's holes are repaired by default (tests/test_repair.py).
-        reports[variant] = usdfrac.process(tmp_path / f"{variant}.usda", strict=variant == "Utah")
+        reports[variant] = usdfrac.process(scene, strict=variant == "Utah")
     fancy, utah = reports["Fancy"], reports["Utah"]
     assert fancy.exit_code == EXIT_OK and fancy.prims[0].status == "done", fancy.to_json()
     # The lid overlaps the body; the textures are missing from the asset; at 24 cells its walls are thinner than
@@ -210,14 +202,7 @@ def test_teapot_fancy_processes_and_utah_fails_precisely(tmp_path):
 def test_the_teapot_at_the_default_cells_keeps_its_walls_in_a_finer_volume_mesh(tmp_path):
     """At 64 cells the Fancy teapot's 1,000-cell volume mesh loses its handle, and the 1,500-cell one tried next
     keeps it: seed_0 is `volume-impacts`, with no volume-mesh warning."""
-    shutil.copytree(DATA / "Teapot", tmp_path / "Teapot")
-    layer = Sdf.Layer.CreateNew(str(tmp_path / "Fancy.usda"))
-    layer.subLayerPaths.append("./Teapot/Teapot.usd")
-    layer.defaultPrim = "Teapot"
-    Sdf.CreatePrimInLayer(layer, "/Teapot").variantSelections["modelVariant"] = "Fancy"
-    layer.Save()
-    usdfrac.tag(str(tmp_path / "Fancy.usda"), "/Teapot", cell_count=64, group_count=4, seeds=[0])
-    report = usdfrac.process(tmp_path / "Fancy.usda", cache=False)
+    report = usdfrac.process(teapot_scene(tmp_path, "Fancy", cell_count=64, group_count=4), cache=False)
     assert report.exit_code == EXIT_OK and report.prims[0].status == "done", report.to_json()
     assert "volume-mesh" not in {i.code for i in report.all_issues}
 

@@ -1,7 +1,6 @@
 """Repair of almost-solid meshes: each repair on a small synthetic case (and the strict refusal of the
 same mesh), the refusals beyond safe repair, strict mode from the schema and the CLI, and the real
 meshes of the common 3D test models collection and the USD working group's Teapot."""
-import shutil
 
 import manifold3d
 import numpy as np
@@ -17,7 +16,7 @@ from usdfrac.extract import extract
 from usdfrac.fracture import fracture, piece_to_manifold, sample_sites
 from usdfrac.report import EXIT_OK, EXIT_PRIM_FAILED, PrimError
 
-from usd_helpers import DATA, add_mesh, manifold_arrays, new_stage, tag_prim
+from usd_helpers import add_mesh, manifold_arrays, new_stage, tag_prim, teapot_scene
 from objfile import mesh_file, read_obj
 
 
@@ -267,18 +266,6 @@ def test_real_meshes_refused_precisely(name):
     code, words = REFUSED[name]
     issue = refused([real_mesh(name)])
     assert issue.code == code and words in issue.message and f"/Prop/{name}" in issue.message, issue.message
-
-
-def teapot_scene(tmp_path, variant):
-    if not (tmp_path / "Teapot").exists():
-        shutil.copytree(DATA / "Teapot", tmp_path / "Teapot")
-    layer = Sdf.Layer.CreateNew(str(tmp_path / f"{variant}.usda"))
-    layer.subLayerPaths.append("./Teapot/Teapot.usd")
-    layer.defaultPrim = "Teapot"
-    Sdf.CreatePrimInLayer(layer, "/Teapot").variantSelections["modelVariant"] = variant
-    layer.Save()
-    usdfrac.tag(str(tmp_path / f"{variant}.usda"), "/Teapot", cell_count=12, group_count=3, seeds=[0])
-    return tmp_path / f"{variant}.usda"
 
 
 @pytest.mark.parametrize("variant, repairs", [("Utah", {"closed-holes", "unioned-shells"}),

@@ -3,6 +3,7 @@
 A module of its own (not conftest) so that test files can import it by a unique name."""
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -57,6 +58,21 @@ def new_stage(path: Path | None = None):
     world = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(world.GetPrim())
     return stage
+
+
+def teapot_scene(tmp_path, variant, *, cell_count=12, group_count=3):
+    """The USD working group's Teapot (copied into tmp_path) under `variant` of its modelVariant, tagged with one
+    seed: a layer that sublayers it, its path returned."""
+    if not (tmp_path / "Teapot").exists():
+        shutil.copytree(DATA / "Teapot", tmp_path / "Teapot")
+    layer = Sdf.Layer.CreateNew(str(tmp_path / f"{variant}.usda"))
+    layer.subLayerPaths.append("./Teapot/Teapot.usd")
+    layer.defaultPrim = "Teapot"
+    Sdf.CreatePrimInLayer(layer, "/Teapot").variantSelections["modelVariant"] = variant
+    layer.Save()
+    usdfrac.tag(str(tmp_path / f"{variant}.usda"), "/Teapot", cell_count=cell_count, group_count=group_count,
+                seeds=[0])
+    return tmp_path / f"{variant}.usda"
 
 
 def material_scene(tmp_path):

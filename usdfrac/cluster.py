@@ -688,9 +688,7 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
     for vector in vectors.T:
         best = _best_prefix(np.argsort(vector, kind="stable"), i, j, w, volume, min_volume)
         if best is not None:
-            score, prefix = best
-            smaller = prefix if volume[prefix].sum() <= volume.sum() / 2 else ~prefix
-            candidates.append((score, len(candidates), smaller))
+            candidates.append((best[0], len(candidates), best[1]))
     # The smaller side may fall apart (a vector's extremes can lie in several places): keep its largest connected
     # part, if that is still at least the minimum size, so that the cut makes one more group rather than crumbs
     # that merge back.
@@ -713,8 +711,8 @@ def weakest_cut(members: np.ndarray, pairs: np.ndarray, weight: np.ndarray, volu
 
 def _best_prefix(order: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray, volume: np.ndarray,
                  min_volume: float, *, smaller_only: bool = False) -> tuple[float, np.ndarray] | None:
-    """(score, prefix mask) of the weakest of the prefixes of `order` with both sides at least `min_volume`
-    (`weakest_cut`'s score), only among those no larger than the rest if `smaller_only`, or None."""
+    """(score, the smaller side's mask) of the weakest of the prefixes of `order` with both sides at least
+    `min_volume` (`weakest_cut`'s score), only among those no larger than the rest if `smaller_only`, or None."""
     n = len(order)
     position = np.empty(n, dtype=np.int64)
     position[order] = np.arange(n)
@@ -730,7 +728,7 @@ def _best_prefix(order: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray,
         return None
     prefix = np.zeros(n, dtype=bool)
     prefix[order[:p + 1]] = True
-    return float(score[p]), prefix
+    return float(score[p]), prefix if first[p] <= smaller[p] else ~prefix
 
 
 def _grown_order(vector: np.ndarray, i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:

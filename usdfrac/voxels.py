@@ -245,12 +245,11 @@ def _diagonal_pairs(cell_of: np.ndarray) -> np.ndarray:
 
     pairs = []
     for d in _DIAGONALS:
-        axes = np.flatnonzero(d)
-        between = [np.where(np.isin(np.arange(3), axes[list(keep)]), d, 0)
-                   for keep in ([0], [1]) + (([2], [0, 1], [0, 2], [1, 2]) if len(axes) == 3 else ())]
+        # the sub-cubes between: every offset taking some of d's nonzero steps, not none or all
+        between = {tuple(d * corner) for corner in _block(2)} - {(0, 0, 0), tuple(d)}
         there = at(d)
         step = (cell_of >= 0) & (there >= 0) & (cell_of != there)
-        for offset in between:
+        for offset in sorted(between):
             step &= at(offset) < 0
         pairs.append(np.stack([cell_of[step], there[step]], 1))
     return np.concatenate(pairs)
