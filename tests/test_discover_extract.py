@@ -3,9 +3,9 @@ precise errors for meshes that are not solids)."""
 import numpy as np
 import pytest
 from manifold3d import Manifold
-from pxr import UsdGeom
+from pxr import Usd, UsdGeom
 
-from usdfrac.discover import SourceMesh, discover, find_tagged_prims
+from usdfrac.discover import SourceMesh, discover, find_tagged_prims, untaggable
 from usdfrac.extract import extract_solid, triangulate
 from usdfrac.report import PrimError
 
@@ -123,6 +123,21 @@ def test_tagged_mesh_and_instance_proxy_get_instructions(tmp_path, cube_arrays):
     assert codes == {"/World/Lone": "tagged-mesh", "/World/Holder/Inner": "tagged-instance-proxy"}
     message = next(i.message for i in issues if i.code == "tagged-instance-proxy")
     assert "/World/Holder" in message and "instanceable = false" in message
+    assert "tag its parent Xform (/World)" in next(i.message for i in issues if i.code == "tagged-mesh")
+
+
+def test_a_mesh_under_a_typeless_prim_is_told_how_to_make_it_taggable(cube_arrays):
+    """Warp's nonuniform.usd holds its only mesh under a typeless /root: neither can be tagged, and the messages say
+    what to change instead of pointing from one to the other."""
+    stage = Usd.Stage.CreateInMemory()
+    stage.DefinePrim("/root")
+    mesh = add_mesh(stage, "/root/nonuniform", *cube_arrays).GetPrim()
+    assert untaggable(stage.GetPrimAtPath("/root")) == (
+        "tagged-not-xformable", "is a typeless prim (def without a type); make it an Xform (def Xform) or tag an "
+        "Xformable prim (an Xform or a component model's root)")
+    code, message = untaggable(mesh)
+    assert code == "tagged-mesh" and "under /root, a typeless prim that cannot be tagged either" in message
+    assert "def Xform rather than def" in message
 
 
 def test_bad_parameters_name_the_attribute_and_range(cube_arrays):

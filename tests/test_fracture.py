@@ -322,3 +322,38 @@ def assert_valid_merge(merged, parts):
     assert merged.volume == pytest.approx(sum(p.volume for p in parts), rel=1e-9)
     assert face_areas(merged, interior=False) == pytest.approx(sum(face_areas(p, interior=False) for p in parts),
                                                               rel=1e-9)
+
+
+def test_a_drone_of_many_shells_merges_whole_across_every_shared_face():
+    """NVIDIA Newton's crazyflie (in its package, Apache-2.0): 39 shells, some touching. manifold3d leaves a sliver
+    cut face of 1e-13 of its area on one side of a ridge only, which once paired with the piece across made every
+    merge through it drop the sliver and fail as 'not manifold'; and a flat face along a crease of its frame could
+    not be flipped. Each connected part of the contact graph now merges into a closed authorable mesh, of the
+    volume of its pieces."""
+    from pathlib import Path
+
+    from pxr import Usd
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from usdfrac.cache import SITE_SEED
+    from usdfrac.discover import discover
+    from usdfrac.extract import extract
+    from usdfrac.solid import mesh_defects
+
+    newton = pytest.importorskip("newton")
+    stage = Usd.Stage.Open(str(Path(newton.__file__).parent / "examples/assets/crazyflie.usd"))
+    stage.GetPrimAtPath("/root/body").ApplyAPI("UsdFracFractureAPI")  # in memory only
+    (prim,), _ = discover(stage)
+    solid, _ = extract(prim.meshes, prim=prim.path)
+    result = fracture(solid, sample_sites(solid, prim.params.cell_count, seed=SITE_SEED))
+    n = len(result.pieces)
+    pairs = result.contacts.pairs
+    parts, label = connected_components(coo_matrix((np.ones(len(pairs)), tuple(pairs.T)), shape=(n, n)),
+                                        directed=False)
+    assert parts < n / 4  # the shells are cut into pieces bonded across their seams
+    for part in range(parts):
+        members = np.flatnonzero(label == part)
+        merged = result.merge(members)
+        volume = sum(result.pieces[i].volume for i in members)
+        assert mesh_defects(merged.positions, merged.triangles, volume=volume) == [], members

@@ -263,7 +263,14 @@ def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
 def untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
     """(issue code, message) when a tag on `prim` cannot be fractured, else None."""
     if prim.IsA(UsdGeom.Mesh):
-        return ("tagged-mesh", f"is a Mesh; tag its parent Xform ({prim.GetParent().GetPath()}) "
+        parent = prim.GetParent()
+        if parent.IsPseudoRoot() or not parent.IsA(UsdGeom.Xformable):
+            # Warp's nonuniform.usd: its only mesh sits under a typeless /root, so nothing in it can be tagged.
+            under = "the stage's root" if parent.IsPseudoRoot() else \
+                f"{parent.GetPath()}, a {parent.GetTypeName() or 'typeless prim'} that cannot be tagged either"
+            return ("tagged-mesh", f"is a Mesh directly under {under}; put it under an Xform (or make its parent "
+                    "one: def Xform rather than def) and tag that, so its fragments have a transform to live under")
+        return ("tagged-mesh", f"is a Mesh; tag its parent Xform ({parent.GetPath()}) "
                 "or the model root instead, so all its meshes fracture as one solid")
     if prim.IsInstanceProxy():
         root = prim.GetParent()
@@ -276,8 +283,11 @@ def untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
         return ("tagged-instance", "is instanceable, so its meshes cannot be hidden per variant; set "
                 "instanceable = false on it or tag the root prim inside the referenced asset")
     if not prim.IsA(UsdGeom.Xformable):
-        return ("tagged-not-xformable", f"is a {prim.GetTypeName() or 'typeless prim'}; tag an Xformable "
-                "prim (an Xform or a component model's root)")
+        if not prim.GetTypeName():
+            return ("tagged-not-xformable", "is a typeless prim (def without a type); make it an Xform (def Xform) "
+                    "or tag an Xformable prim (an Xform or a component model's root)")
+        return ("tagged-not-xformable", f"is a {prim.GetTypeName()}; tag an Xformable prim (an Xform or a component "
+                "model's root)")
     ancestor = prim.GetParent()
     while ancestor and not ancestor.IsPseudoRoot():
         if is_tagged(ancestor):

@@ -63,6 +63,8 @@ _CONTACT_AREA_TOLERANCE = 1e-12
 _WELD_TOLERANCE = 1e-9
 # Islands of less volume than this (times the solid's size cubed) are numerical debris, not pieces.
 _MIN_VOLUME = 1e-12
+# A cut triangle farther than this (times the solid's size) from every face of the piece across its ridge faces none.
+_PARTNER_TOLERANCE = 1e-6
 _MAX_SAMPLING_ROUNDS = 64
 # More flat triangles than this in one piece are not fixed one by one (a mesh far from its origin, where float32
 # holds no detail): the validation before authoring reports them with a hint instead.
@@ -273,7 +275,7 @@ def fracture(solid: Solid, sites: np.ndarray, *, padding: float = 0.05) -> Fract
     pieces = [parts[i] for i in order]
     cuts = _CutFaces.concatenate(cut_faces, offsets)
     cuts = replace(cuts, piece=rank[cuts.piece])
-    partner = _partners(cuts, cells)
+    partner = _partners(cuts, cells, solid.size)
     return Fracture(sites=sites, pieces=[authorable(p) for p in pieces],
                     contacts=_contacts(cuts, partner, cells, solid.size), _cut=pieces,
                     _partners=_per_piece(pieces, cuts, partner), solid=solid)
@@ -725,15 +727,19 @@ def _volumes(corners: np.ndarray, labels: np.ndarray, count: int) -> tuple[np.nd
 # Contacts
 
 
-def _partners(cuts: _CutFaces, cells: _Cells) -> np.ndarray:
-    """(t,) int64 the piece across each cut triangle, -1 where the other side of its ridge holds none.
+def _partners(cuts: _CutFaces, cells: _Cells, size: float) -> np.ndarray:
+    """(t,) int64 the piece across each cut triangle, -1 where the other side of its ridge holds none near it.
 
     The other side's only piece; where it holds several islands, the one whose triangle (most nearly) contains the
-    cut triangle's centroid in the ridge plane.
+    cut triangle's centroid in the ridge plane. A triangle whose centroid lies farther than the tolerance from every
+    face of the piece so found faces none: where a ridge meets the surface manifold3d can leave a sliver on one side
+    only (1e-13 of the area of NVIDIA Newton's crazyflie drone), and pairing it would make a merge drop it with
+    nothing to weld to, leaving a hole.
     """
     ridge, side = cuts.ridge_side // 2, cuts.ridge_side % 2
     count = cuts.piece.max() + 1 if len(cuts.piece) else 1
-    key = np.unique(cuts.ridge_side * count + cuts.piece)  # the distinct (ridge, side, piece)
+    # The distinct (ridge, side, piece), and each triangle's.
+    key, key_of = np.unique(cuts.ridge_side * count + cuts.piece, return_inverse=True)
     key_ridge, key_side, key_piece = key // count // 2, key // count % 2, key % count
     pieces_on = np.zeros((len(cells.ridge_sites), 2), dtype=np.int64)
     np.add.at(pieces_on, (key_ridge, key_side), 1)
@@ -747,7 +753,57 @@ def _partners(cuts: _CutFaces, cells: _Cells) -> np.ndarray:
         flat_mine, flat_theirs = (np.einsum("tcj,kj->tck", cuts.corners[m], cells.ridge_tangents[r])
                                   for m in (mine, theirs))
         partner[mine] = cuts.piece[theirs][_covering(flat_mine.mean(axis=1), flat_theirs)]
+    paired = np.flatnonzero(partner >= 0)
+    facing = np.searchsorted(key, (cuts.ridge_side[paired] ^ 1) * count + partner[paired])
+    # Both sides of a ridge are nearly always triangulated alike: a triangle with a twin across (the same centroid,
+    # found with each group lifted apart along a fourth axis) faces it; only the others are measured.
+    centroid, lift = cuts.corners.mean(axis=1), 4 * size
+    twin = np.isfinite(cKDTree(np.column_stack([centroid, lift * key_of])).query(
+        np.column_stack([centroid[paired], lift * facing]), distance_upper_bound=_WELD_TOLERANCE * size)[0])
+    unsure = paired[~twin]
+    far = _distance_to_faces(cuts, cells, unsure, key_of, facing[~twin]) > _PARTNER_TOLERANCE * size
+    partner[unsure[far]] = -1
     return partner
+
+
+def _distance_to_faces(cuts: _CutFaces, cells: _Cells, queries: np.ndarray, key_of: np.ndarray, facing: np.ndarray,
+                       chunk: int = 1 << 20) -> np.ndarray:
+    """(q,) distance in its ridge plane from the centroid of each cut triangle `queries` (q,) to the nearest triangle
+    of the group `facing` (q,) (groups as numbered by `key_of` (t,)); in chunks of about `chunk` point-triangle
+    tests."""
+    order = np.argsort(key_of, kind="stable")
+    group_size = np.bincount(key_of)
+    group_start = np.concatenate([[0], np.cumsum(group_size)[:-1]])
+    tests = group_size[facing]
+    distance = np.empty(len(queries))
+    bounds = np.searchsorted(np.cumsum(tests), np.arange(chunk, tests.sum() + chunk, chunk), side="right")
+    for begin, end in zip(np.concatenate([[0], bounds[:-1]]), bounds):
+        n = tests[begin:end]
+        if not len(n):
+            continue
+        first = np.cumsum(n) - n
+        query = np.repeat(queries[begin:end], n)
+        other = order[np.repeat(group_start[facing[begin:end]] - first, n) + np.arange(n.sum())]
+        tangents = cells.ridge_tangents[cuts.ridge_side[query] // 2]
+        point = np.einsum("pj,pkj->pk", cuts.corners[query].mean(axis=1), tangents)
+        triangle = np.einsum("pcj,pkj->pck", cuts.corners[other], tangents)
+        distance[begin:end] = np.minimum.reduceat(_distance_2d(point, triangle), first)
+    return distance
+
+
+def _distance_2d(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(m,) distance of each 2D point (m, 2) from its triangle (m, 3, 2): 0 inside."""
+    edges = [(triangles[:, k], triangles[:, (k + 1) % 3]) for k in range(3)]
+    nearest = np.full(len(points), np.inf)
+    crossings = np.zeros(len(points), dtype=np.int64)
+    for a, b in edges:
+        ab, ap = b - a, points - a
+        t = np.clip(np.einsum("ij,ij->i", ap, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), np.finfo(float).tiny),
+                    0.0, 1.0)
+        nearest = np.minimum(nearest, np.linalg.norm(ap - t[:, None] * ab, axis=1))
+        cross = ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0]
+        crossings += np.sign(cross).astype(np.int64)
+    return np.where(np.abs(crossings) == 3, 0.0, nearest)  # same side of all three edges: inside
 
 
 def _contacts(cuts: _CutFaces, partner: np.ndarray, cells: _Cells, size: float) -> Contacts:
@@ -971,8 +1027,8 @@ class _EditableMesh:
         return True
 
     def flip(self, f: int, k: int) -> bool:
-        """Flip edge k (corner k to k + 1) of face f with the face across it, when both have the same material and
-        attributes along it and the new faces keep the orientation."""
+        """Flip edge k (corner k to k + 1) of flat face f with the face across it, when both have the same material
+        and the new faces keep the orientation."""
         t = np.roll(self.triangles[f], -k)
         a, b, c = (int(x) for x in t)
         across = (self.faces(a) & self.faces(b)) - {f}
@@ -992,11 +1048,18 @@ class _EditableMesh:
         for values in (self.uvs, self.normals):
             if values is None:
                 continue
-            if not (np.allclose(values[f, corner_f[a]], values[g, corner_g[a]])
-                    and np.allclose(values[f, corner_f[b]], values[g, corner_g[b]])):
-                return False  # a seam along the edge: flipping would smear it
-            values[f], values[g] = (np.stack([values[f, corner_f[c]], values[f, corner_f[a]], values[g, corner_g[d]]]),
-                                    np.stack([values[f, corner_f[c]], values[g, corner_g[d]], values[g, corner_g[b]]]))
+            at_a, at_b, at_d = values[g, corner_g[a]], values[g, corner_g[b]], values[g, corner_g[d]]
+            if np.allclose(values[f, corner_f[a]], at_a) and np.allclose(values[f, corner_f[b]], at_b):
+                at_c, at_a = values[f, corner_f[c]], values[f, corner_f[a]]
+            else:
+                # A seam along the edge (a crease's normals, a UV cut): f, flat, vanishes, and the new faces lie in
+                # g's plane, so c takes g's values at its place along a-b.
+                ab = self.positions[b] - self.positions[a]
+                along = np.clip(np.dot(self.positions[c] - self.positions[a], ab) / np.dot(ab, ab), 0.0, 1.0)
+                at_c = (1 - along) * at_a + along * at_b
+                if values is self.normals:
+                    at_c = at_c / max(np.linalg.norm(at_c), np.finfo(float).tiny)
+            values[f], values[g] = np.stack([at_c, at_a, at_d]), np.stack([at_c, at_d, at_b])
         self.triangles[f], self.triangles[g] = new_f, new_g
         for v, face in ((d, f), (c, g)):
             self._added.setdefault(v, set()).add(face)
