@@ -32,7 +32,10 @@ def untagged_scene(tmp_path, cube_arrays):
 
 def test_tag_inspect_process_report(tmp_path, cube_arrays):
     scene = untagged_scene(tmp_path, cube_arrays)
-    assert "no tagged prims" in run("inspect", scene).output
+    output = run("inspect", scene).output
+    # A scene nobody tagged: where to tag it
+    assert "no tagged prims; these prims hold visible geometry" in output
+    assert "/World/Crate  (1 mesh, 12 faces)" in output
     before = scene.read_bytes()
     result = run("tag", scene, "/World/Crate", "--cells", 6, "--groups", 2, "--seeds", "4,5",
                  "-o", tmp_path / "tagged.usda")

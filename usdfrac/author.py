@@ -460,6 +460,7 @@ class PrimOutput:
     exterior_material: str | None  # the material bound to the source meshes
     interior_material: str | None
     intact: Path | None = None  # the intact payload (rigid body and colliders of the whole object)
+    display_color: tuple[float, float, float] | None = None  # the source's displayColor, for want of a material
 
 
 PHYSICS_SCENE = "/PhysicsScene"
@@ -556,8 +557,9 @@ def _material_opinions(layer: Sdf.Layer, stage: Usd.Stage, looks: Sdf.Path, item
     """Make the payload's materials the prim's own: each references its source material (the
     exterior's bound material, usdfrac:interiorMaterial) so that DCCs that can read it use it. A
     source whose surface cannot be read (missing, MDL or MaterialX only) keeps the payload's
-    UsdPreviewSurface connected; one that can be read replaces it. Without an interior material,
-    Interior becomes a darker, rougher tint of the exterior's UsdPreviewSurface colour."""
+    UsdPreviewSurface connected; one that can be read replaces it. Without an exterior material, Exterior takes
+    the source's displayColor, if it has one. Without an interior material, Interior becomes a darker, rougher
+    tint of the exterior's UsdPreviewSurface colour."""
     exterior_look = None
     for name, source in ((EXTERIOR, item.exterior_material), (INTERIOR, item.interior_material)):
         if not source:
@@ -574,6 +576,11 @@ def _material_opinions(layer: Sdf.Layer, stage: Usd.Stage, looks: Sdf.Path, item
             Sdf.CreatePrimInLayer(layer, material_path.AppendChild(SURFACE)).active = False
         if name == EXTERIOR and surface is not None:
             exterior_look = _preview_look(surface)
+    if not item.exterior_material and item.display_color:  # no material: the fragments look as the source shows
+        exterior_look = item.display_color, NEUTRAL_ROUGHNESS
+        shader = Sdf.CreatePrimInLayer(layer, looks.AppendChild(EXTERIOR).AppendChild(SURFACE))
+        Sdf.AttributeSpec(shader, "inputs:diffuseColor", Sdf.ValueTypeNames.Color3f).default = \
+            Gf.Vec3f(*item.display_color)
     if exterior_look and not item.interior_material:
         shader = Sdf.CreatePrimInLayer(layer, looks.AppendChild(INTERIOR).AppendChild(SURFACE))
         color, roughness = interior_look(*exterior_look)

@@ -23,6 +23,7 @@ from .schema import ALLOWED_TOKENS
 from .workers import STOPS_RECEIVED, Interrupted, raise_interrupted
 
 INTERRUPTED = "the input is untouched and no file is half-written; run again to finish"
+_LISTED_CANDIDATES = 20  # prims `inspect` suggests tagging in an untagged scene
 
 
 def _seed_list(ctx, param, value):
@@ -247,7 +248,17 @@ def inspect(scene, as_json):
         click.echo(json.dumps(entries, indent=2, sort_keys=True))
         return
     if not entries:
-        click.echo("no tagged prims")
+        candidates = discover.tag_candidates(scene)
+        click.echo("no tagged prims" + (f"; these prims hold visible geometry (tag one: usdfrac tag {scene} PRIM_PATH)"
+                                        if candidates else ""))
+        for candidate in candidates[:_LISTED_CANDIDATES]:
+            held = [f"{candidate['meshes']} {'mesh' if candidate['meshes'] == 1 else 'meshes'}, "
+                    f"{candidate['faces']:,} faces"] if candidate["meshes"] else []
+            if candidate["shapes"]:
+                held.append(f"{candidate['shapes']} implicit {'shape' if candidate['shapes'] == 1 else 'shapes'}")
+            click.echo(f"  {candidate['prim']}  ({', '.join(held)})")
+        if len(candidates) > _LISTED_CANDIDATES:
+            click.echo(f"  and {len(candidates) - _LISTED_CANDIDATES} more")
     for entry in entries:
         click.echo(entry["prim"])
         if entry.get("problem"):

@@ -19,6 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Callable
 
+import manifold3d
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils
 
@@ -32,6 +33,8 @@ MAX_CELLS = 4096  # above this the contact graph and authoring dominate and memo
 MAX_SEEDS = 64
 MAX_SEED = 2**31 - 1  # seeds are stored as USD int (32-bit)
 RENDERED_PURPOSES = (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
+SOLID_SHAPES = (UsdGeom.Cube, UsdGeom.Sphere, UsdGeom.Cylinder, UsdGeom.Capsule, UsdGeom.Cone)
+SHAPE_SEGMENTS = 48  # around a sphere, cylinder, capsule or cone: its faces within 0.6 % of the radius
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,7 @@ class SourceMesh:
     left_handed:  the effective winding (authored orientation, flipped by a mirroring transform)
     uvs:          (c, 2) float64 per face corner (any interpolation expanded), or None
     normals:      (c, 3) float64 per face corner, in the tagged frame, or None
+    implicit:     an implicit solid's tessellation (a Cube, Sphere, ...: `shape_manifold`), closed by construction
     """
 
     path: str
@@ -88,6 +92,7 @@ class SourceMesh:
     subdivision_scheme: str
     uvs: np.ndarray | None = None
     normals: np.ndarray | None = None
+    implicit: bool = False
 
 
 @dataclass(frozen=True)
@@ -96,6 +101,7 @@ class TaggedPrim:
     params: FractureParams
     meshes: tuple[SourceMesh, ...]
     exterior_material: str | None = None  # the material bound to the source meshes, if one
+    display_color: tuple[float, float, float] | None = None  # their primvars:displayColor (mean), if any
 
 
 @dataclass(frozen=True)
@@ -262,15 +268,16 @@ def find_tagged_prims(stage: Usd.Stage) -> tuple[list[Usd.Prim], list[Issue]]:
 
 def untaggable(prim: Usd.Prim) -> tuple[str, str] | None:
     """(issue code, message) when a tag on `prim` cannot be fractured, else None."""
-    if prim.IsA(UsdGeom.Mesh):
+    if prim.IsA(UsdGeom.Gprim):
         parent = prim.GetParent()
         if parent.IsPseudoRoot() or not parent.IsA(UsdGeom.Xformable):
             # Warp's nonuniform.usd: its only mesh sits under a typeless /root, so nothing in it can be tagged.
             under = "the stage's root" if parent.IsPseudoRoot() else \
                 f"{parent.GetPath()}, a {parent.GetTypeName() or 'typeless prim'} that cannot be tagged either"
-            return ("tagged-mesh", f"is a Mesh directly under {under}; put it under an Xform (or make its parent "
-                    "one: def Xform rather than def) and tag that, so its fragments have a transform to live under")
-        return ("tagged-mesh", f"is a Mesh; tag its parent Xform ({parent.GetPath()}) "
+            return ("tagged-mesh", f"is a {prim.GetTypeName()} directly under {under}; put it under an Xform (or "
+                    "make its parent one: def Xform rather than def) and tag that, so its fragments have a transform "
+                    "to live under")
+        return ("tagged-mesh", f"is a {prim.GetTypeName()}; tag its parent Xform ({parent.GetPath()}) "
                 "or the model root instead, so all its meshes fracture as one solid")
     if prim.IsInstanceProxy():
         root = prim.GetParent()
@@ -453,15 +460,63 @@ def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
     meshes = []
     predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
     for child in Usd.PrimRange(prim, predicate):
-        if not child.IsA(UsdGeom.Mesh):
+        if not is_geometry(child):
             continue
         imageable = UsdGeom.Imageable(child)
         if imageable.ComputePurpose() not in RENDERED_PURPOSES:
             continue
         if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
             continue
-        meshes.append(_read_mesh(UsdGeom.Mesh(child), prim, cache, time))
+        if child.IsA(UsdGeom.Mesh):
+            meshes.append(_read_mesh(UsdGeom.Mesh(child), prim, cache, time))
+        else:
+            meshes.append(_read_shape(child, prim, cache, time))
     return meshes
+
+
+def is_geometry(prim: Usd.Prim) -> bool:
+    """A Mesh, or an implicit solid (Cube, Sphere, Cylinder, Capsule, Cone: the crates and rocks of physics scenes)."""
+    return prim.IsA(UsdGeom.Mesh) or any(prim.IsA(shape) for shape in SOLID_SHAPES)
+
+
+def _relative_matrix(prim: Usd.Prim, root: Usd.Prim, cache: UsdGeom.XformCache) -> np.ndarray:
+    """(4, 4) prim's frame to root's; Gf matrices act on row vectors: p' = p @ M."""
+    if prim == root:
+        return np.eye(4)
+    relative, _ = cache.ComputeRelativeTransform(prim, root)
+    return np.array(relative, dtype=np.float64)
+
+
+def _read_shape(prim: Usd.Prim, root: Usd.Prim, cache: UsdGeom.XformCache, time) -> SourceMesh:
+    """An implicit solid tessellated as renderers draw it (SHAPE_SEGMENTS around), in root's frame. Its normals are
+    left to the authoring, which shades it smooth across edges flatter than its crease angle."""
+    manifold = shape_manifold(prim, time)
+    mesh = manifold.to_mesh64()
+    points = np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3]
+    triangles = np.asarray(mesh.tri_verts, dtype=np.int64)
+    matrix = _relative_matrix(prim, root, cache)
+    linear = matrix[:3, :3]
+    return SourceMesh(str(prim.GetPath()), points @ linear + matrix[3, :3], np.full(len(triangles), 3, np.int64),
+                      triangles.ravel(), bool(np.linalg.det(linear) < 0), "none", implicit=True)
+
+
+def shape_manifold(prim: Usd.Prim, time) -> manifold3d.Manifold:
+    """The solid of an implicit shape prim (UsdGeom's Cube, Sphere, Cylinder, Capsule or Cone), about its origin."""
+    value = lambda name: float(prim.GetAttribute(name).Get(time))  # noqa: E731 (schema fallbacks apply)
+    if prim.IsA(UsdGeom.Cube):
+        return manifold3d.Manifold.cube([value("size")] * 3, center=True)
+    if prim.IsA(UsdGeom.Sphere):
+        return manifold3d.Manifold.sphere(value("radius"), SHAPE_SEGMENTS)
+    radius, height = value("radius"), value("height")
+    if prim.IsA(UsdGeom.Capsule):  # height is the cylinder's between the two hemispheres' centres
+        ends = [manifold3d.Manifold.sphere(radius, SHAPE_SEGMENTS).translate([0, 0, z]) for z in (-height / 2, height / 2)]
+        along_z = manifold3d.Manifold.batch_hull(ends)
+    else:  # Cylinder, or a Cone with its apex at +height / 2
+        top = 0.0 if prim.IsA(UsdGeom.Cone) else radius
+        along_z = manifold3d.Manifold.cylinder(height, radius, top, SHAPE_SEGMENTS, center=True)
+    # A cyclic permutation of the axes (a rotation) turns the shape's Z axis into its authored axis.
+    order = {"X": [2, 0, 1], "Y": [1, 2, 0], "Z": [0, 1, 2]}[str(prim.GetAttribute("axis").Get(time))]
+    return along_z.transform(np.eye(4)[order][:3]) if order != [0, 1, 2] else along_z
 
 
 def _read_mesh(mesh: UsdGeom.Mesh, root: Usd.Prim, cache: UsdGeom.XformCache, time) -> SourceMesh:
@@ -469,12 +524,7 @@ def _read_mesh(mesh: UsdGeom.Mesh, root: Usd.Prim, cache: UsdGeom.XformCache, ti
     points = np.asarray(mesh.GetPointsAttr().Get(time) or [], dtype=np.float64).reshape(-1, 3)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], dtype=np.int64)
     indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], dtype=np.int64)
-    if mesh.GetPrim() == root:
-        matrix = np.eye(4)
-    else:
-        # Gf matrices act on row vectors: p' = p @ M.
-        relative, _ = cache.ComputeRelativeTransform(mesh.GetPrim(), root)
-        matrix = np.array(relative, dtype=np.float64)
+    matrix = _relative_matrix(mesh.GetPrim(), root, cache)
     linear = matrix[:3, :3]
     world_points = points @ linear + matrix[3, :3]
     mirrored = np.linalg.det(linear) < 0
@@ -555,8 +605,9 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
                                 "choose another"))
         meshes = source_meshes(prim, time=prim_time)
         if not meshes:
-            issues.append(Issue(ERROR, "no-meshes", path, "has no visible render or default purpose Mesh "
-                                "under it; tag the prim that holds the object's meshes"))
+            issues.append(Issue(ERROR, "no-meshes", path, "has no visible render or default purpose Mesh (or "
+                                "Cube, Sphere, Cylinder, Capsule, Cone) under it; tag the prim that holds the "
+                                "object's meshes"))
             continue
         material, material_issue = _exterior_material(stage, meshes, path)
         if material_issue:
@@ -564,7 +615,7 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         if material:
             issues += _unreadable_material(material, path, composition)
         issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
-        tagged.append(TaggedPrim(path, params, tuple(meshes), material))
+        tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time)))
     return tagged, issues
 
 
@@ -642,6 +693,33 @@ def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:
 
 
 
+def tag_candidates(scene: str) -> list[dict]:
+    """Where a scene nobody tagged could be tagged: per visible rendered Mesh or implicit solid, its outermost
+    taggable ancestor of kind component, else its nearest taggable ancestor; with the meshes, their faces and the
+    shapes under it, in stage order."""
+    stage = open_stage(scene)
+    found: dict[str, dict] = {}
+    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
+        if not is_geometry(prim) or UsdGeom.Imageable(prim).ComputePurpose() not in RENDERED_PURPOSES \
+                or UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
+            continue
+        holder, ancestor = None, prim.GetParent()
+        while not ancestor.IsPseudoRoot():
+            if untaggable(ancestor) is None and (holder is None or Usd.ModelAPI(ancestor).GetKind() == "component"):
+                holder = ancestor
+            ancestor = ancestor.GetParent()
+        if holder is None:
+            continue
+        entry = found.setdefault(str(holder.GetPath()), {"prim": str(holder.GetPath()), "meshes": 0, "faces": 0,
+                                                         "shapes": 0})
+        if prim.IsA(UsdGeom.Mesh):
+            entry["meshes"] += 1
+            entry["faces"] += len(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or [])
+        else:
+            entry["shapes"] += 1
+    return list(found.values())
+
+
 def inspect(scene: str) -> list[dict]:
     """Tagged prims with resolved parameters (or the problem) and existing fracture variants."""
     stage = open_stage(scene)
@@ -659,6 +737,18 @@ def inspect(scene: str) -> list[dict]:
             entry["selection"] = variant_set.GetVariantSelection()
         entries.append(entry)
     return sorted(entries, key=lambda e: e["prim"])
+
+
+def _display_color(stage: Usd.Stage, meshes: list[SourceMesh], time: Usd.TimeCode) -> tuple[float, ...] | None:
+    """The mean of the source geometry's primvars:displayColor values, or None where none has one: the look of
+    prims without a material (NVIDIA Newton's red crates), which the fragments' Exterior material then takes."""
+    colors = []
+    for mesh in meshes:
+        primvar = UsdGeom.Gprim(stage.GetPrimAtPath(mesh.path)).GetDisplayColorPrimvar()
+        values = primvar.ComputeFlattened(time) if primvar and primvar.HasValue() else None
+        if values is not None and len(values):
+            colors.append(np.asarray(values, dtype=np.float64).reshape(-1, 3).mean(axis=0))
+    return tuple(float(c) for c in np.mean(colors, axis=0)) if colors else None
 
 
 def _exterior_material(stage: Usd.Stage, meshes: list[SourceMesh], prim: str) -> tuple[str | None, Issue | None]:

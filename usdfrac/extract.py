@@ -11,6 +11,7 @@ import logging
 from dataclasses import replace
 from typing import Sequence
 
+import manifold3d
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse import coo_matrix
@@ -20,7 +21,7 @@ from .discover import SourceMesh
 from .repair import (EdgeCensus, Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface,
                      signed_volumes, unique_rows, unite)
 from .report import PrimError
-from .solid import NotAManifold, Solid
+from .solid import NotAManifold, Solid, manifold_of
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +191,7 @@ def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True, sub
     are safe to fix are fixed (see usdfrac.repair) and listed; the others raise PrimError."""
     for mesh in meshes:
         _validate(mesh, prim)
+    meshes = _unite_shapes(meshes)
     meshes, notes = _subdivide(meshes, subdivision)
     parts = [_mesh_triangles(mesh) for mesh in meshes]
     offsets = np.cumsum([0] + [len(m.points) for m in meshes])
@@ -230,6 +232,24 @@ def extract(meshes: Sequence[SourceMesh], *, prim: str, repair: bool = True, sub
     solid = Solid(surface.positions[used], triangles.astype(np.int64), surface.uvs, surface.normals)
     _check_volume_and_overlaps(solid, census, prim, names)
     return solid, repairs
+
+
+def _unite_shapes(meshes: Sequence[SourceMesh]) -> list[SourceMesh]:
+    """The implicit solids among `meshes` as one, united exactly with manifold3d and named by the first, in its place.
+
+    Physics scenes build bodies from overlapping shapes (NVIDIA Newton's ant: a sphere and four capsules whose ends
+    meet at its centre); their tessellations then share faces exactly, which repair would report as 1,152 repeated
+    faces and 96 non-manifold edges of geometry nobody authored."""
+    shapes = [m for m in meshes if m.implicit]
+    if len(shapes) < 2:
+        return list(meshes)
+    solids = [manifold_of(manifold3d.Mesh64(np.ascontiguousarray(m.points), np.ascontiguousarray(
+        _mesh_triangles(m)[0].astype(np.uint64)))) for m in shapes]
+    united = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).to_mesh64()
+    triangles = np.asarray(united.tri_verts, dtype=np.int64)
+    one = SourceMesh(shapes[0].path, np.asarray(united.vert_properties, dtype=np.float64)[:, :3],
+                     np.full(len(triangles), 3, np.int64), triangles.ravel(), False, "none", implicit=True)
+    return [one if m is shapes[0] else m for m in meshes if not m.implicit or m is shapes[0]]
 
 
 def _join_corner_attribute(values, sizes, width):

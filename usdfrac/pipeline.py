@@ -761,7 +761,7 @@ def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings
         payloads = payload_files(plan, first)
         output = author.PrimOutput(first.path, [(seed, payloads[seed]) for seed in first.params.seeds],
                                    [mesh.path for mesh in first.meshes], first.exterior_material,
-                                   first.params.interior_material, payloads[None])
+                                   first.params.interior_material, payloads[None], first.display_color)
     for member in plan.same[first.path]:
         member_result, member_output = _share(result, output, first, member)
         member_result.issues = plan.owned.get(member.path, []) + member_result.issues
@@ -833,7 +833,7 @@ def _share(result: PrimResult, output, first, member):
     if output is None:
         return shared, None
     return shared, replace(output, prim=member.path, hidden=[mesh.path for mesh in member.meshes],
-                           exterior_material=member.exterior_material,
+                           exterior_material=member.exterior_material, display_color=member.display_color,
                            interior_material=member.params.interior_material)
 
 

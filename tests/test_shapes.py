@@ -1,0 +1,125 @@
+"""Implicit solids (UsdGeom Cube, Sphere, Cylinder, Capsule, Cone), which physics scenes build bodies from: they are
+tessellated, united exactly, fractured like meshes, and the fragments take their displayColor when no material is
+bound. NVIDIA Newton's palletizer (crates of one Cube each, coloured by displayColor) is the real scene."""
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Gf, Usd, UsdGeom, UsdShade
+
+import usdfrac
+from usdfrac.discover import discover, source_meshes, tag_candidates
+from usdfrac.extract import extract
+from usdfrac.report import EXIT_OK
+
+from usd_helpers import new_stage, tag_prim
+
+# A tessellation's faces lie within 0.6 % of the radius inside the true surface at SHAPE_SEGMENTS = 48 (manifold3d's
+# sphere: its face centres), so its volume falls short by less than three times that.
+CURVED_SHORTFALL = 0.018
+
+
+def shape_body(stage, path):
+    """An Xform holding one of each shape, apart from each other, with axes, a scale and a rotation."""
+    body = UsdGeom.Xform.Define(stage, path)
+    cube = UsdGeom.Cube.Define(stage, f"{path}/Box")
+    cube.CreateSizeAttr(2.0)
+    cube.AddScaleOp().Set(Gf.Vec3f(0.5, 1.0, 0.25))  # 1 x 2 x 0.5
+    sphere = UsdGeom.Sphere.Define(stage, f"{path}/Ball")
+    sphere.CreateRadiusAttr(0.5)
+    sphere.AddTranslateOp().Set(Gf.Vec3d(3, 0, 0))
+    capsule = UsdGeom.Capsule.Define(stage, f"{path}/Pill")
+    capsule.CreateRadiusAttr(0.25)
+    capsule.CreateHeightAttr(1.0)
+    capsule.CreateAxisAttr("X")
+    capsule.AddTranslateOp().Set(Gf.Vec3d(0, 3, 0))
+    cylinder = UsdGeom.Cylinder.Define(stage, f"{path}/Can")
+    cylinder.CreateRadiusAttr(0.5)
+    cylinder.CreateHeightAttr(1.0)
+    cylinder.CreateAxisAttr("Y")
+    cylinder.AddTranslateOp().Set(Gf.Vec3d(0, 0, 3))
+    cylinder.AddRotateZOp().Set(90.0)  # its Y axis now along -X
+    cone = UsdGeom.Cone.Define(stage, f"{path}/Cone")
+    cone.CreateRadiusAttr(0.5)
+    cone.CreateHeightAttr(1.5)
+    cone.AddTranslateOp().Set(Gf.Vec3d(-3, 0, 0))
+    return body
+
+
+def test_each_shape_is_tessellated_to_its_own_volume_and_axis():
+    stage = new_stage()
+    body = shape_body(stage, "/World/Shapes")
+    meshes = {Path(m.path).name: m for m in source_meshes(body.GetPrim(), time=Usd.TimeCode.Default())}
+    assert set(meshes) == {"Box", "Ball", "Pill", "Can", "Cone"} and all(m.implicit for m in meshes.values())
+    expected = {"Box": 1.0, "Ball": 4 / 3 * math.pi * 0.5 ** 3, "Pill": math.pi * 0.25 ** 2 * (1.0 + 4 / 3 * 0.25),
+                "Can": math.pi * 0.5 ** 2 * 1.0, "Cone": math.pi * 0.5 ** 2 * 1.5 / 3}
+    for name, mesh in meshes.items():
+        solid, repairs = extract([mesh], prim="/World/Shapes")
+        assert repairs == [], name
+        assert expected[name] * (1 - CURVED_SHORTFALL) <= solid.volume <= expected[name] * (1 + 1e-9), name
+    extent = {name: np.ptp(m.points, axis=0) for name, m in meshes.items()}
+    np.testing.assert_allclose(extent["Box"], [1.0, 2.0, 0.5], atol=1e-9)
+    assert np.argmax(extent["Pill"]) == 0 and extent["Pill"][0] == pytest.approx(1.5)  # axis X: 1 + two radii
+    assert np.argmax(extent["Can"]) == 0 and extent["Can"][0] == pytest.approx(1.0)  # axis Y, turned onto X
+    assert np.argmax(extent["Cone"]) == 2 and extent["Cone"][2] == pytest.approx(1.5)  # the default axis Z
+    apex = meshes["Cone"].points[np.argmax(meshes["Cone"].points[:, 2])]
+    np.testing.assert_allclose(apex, [-3, 0, 0.75], atol=1e-9)  # the apex at +height / 2
+
+
+def test_overlapping_shapes_are_united_without_repairs():
+    """Newton's ant torso: a sphere and four capsules whose ends meet at its centre. Their tessellations share
+    faces exactly; united before repair, nothing is reported and one shell of the union's volume remains."""
+    stage = new_stage()
+    body = UsdGeom.Xform.Define(stage, "/World/Torso")
+    UsdGeom.Sphere.Define(stage, "/World/Torso/Core").CreateRadiusAttr(0.25)
+    for k in range(4):
+        leg = UsdGeom.Capsule.Define(stage, f"/World/Torso/Leg{k}")
+        leg.CreateAxisAttr("X")
+        leg.CreateRadiusAttr(0.08)
+        leg.CreateHeightAttr(0.4)
+        leg.AddRotateZOp().Set(90.0 * k)
+        leg.AddTranslateOp().Set(Gf.Vec3d(0.2, 0, 0))  # one end at the centre, in the leg's own frame
+    meshes = source_meshes(body.GetPrim(), time=Usd.TimeCode.Default())
+    solid, repairs = extract(meshes, prim="/World/Torso")
+    assert repairs == []
+    separate = sum(extract([m], prim="/World/Torso")[0].volume for m in meshes)
+    core = 4 / 3 * math.pi * 0.25 ** 3
+    assert core < solid.volume < separate
+
+
+def test_a_body_of_shapes_fractures_and_its_fragments_take_its_display_color(tmp_path):
+    stage = new_stage(tmp_path / "scene.usda")
+    body = shape_body(stage, "/World/Shapes")
+    for shape in body.GetPrim().GetChildren():
+        UsdGeom.Gprim(shape).CreateDisplayColorAttr([(0.85, 0.35, 0.3)])
+    tag_prim(body.GetPrim(), cellCount=24, groupCount=5, seeds=[0], clustering="impacts")
+    stage.Save()
+    report = usdfrac.process(tmp_path / "scene.usda", cache=False)
+    assert report.exit_code == EXIT_OK and report.prims[0].status == "done", report.to_json()
+    # Five apart shapes are five solids: no group spans two, and nothing was repaired.
+    assert {i.code for i in report.all_issues} <= {"group-count"}
+    output = Usd.Stage.Open(str(tmp_path / "scene.fractured.usda"))
+    prim = output.GetPrimAtPath("/World/Shapes")
+    prim.GetVariantSets().GetVariantSet("fracture").SetVariantSelection("seed_0")
+    looks = "/World/Shapes/Fracture/Looks"
+    colors = {name: UsdShade.Shader(output.GetPrimAtPath(f"{looks}/{name}/DefaultSurface")).GetInput(
+        "diffuseColor").Get() for name in ("Exterior", "Interior")}
+    assert colors["Exterior"] == pytest.approx(Gf.Vec3f(0.85, 0.35, 0.3))
+    assert colors["Interior"] == pytest.approx(Gf.Vec3f(0.425, 0.175, 0.15))  # its darker tint
+    for name in ("Box", "Ball", "Pill", "Can", "Cone"):  # the shapes give way to the fragments
+        assert not output.GetPrimAtPath(f"/World/Shapes/{name}").IsActive()
+
+
+def test_newtons_palletizer_crate_is_a_candidate_and_fractures():
+    newton = pytest.importorskip("newton")
+    scene = Path(newton.__file__).parent / "examples/assets/palletizer_scene.usda"
+    candidates = {c["prim"]: c for c in tag_candidates(str(scene))}
+    assert candidates["/pick_scene/PickBoxes/crate_0"] == {"prim": "/pick_scene/PickBoxes/crate_0", "meshes": 0,
+                                                            "faces": 0, "shapes": 1}
+    stage = Usd.Stage.Open(str(scene))
+    tag_prim(stage.GetPrimAtPath("/pick_scene/PickBoxes/crate_0"), cellCount=12, groupCount=3)  # in memory only
+    (crate,), issues = discover(stage)
+    assert crate.display_color == pytest.approx((0.85, 0.35, 0.3)) and not crate.exterior_material
+    solid, repairs = extract(crate.meshes, prim=crate.path)
+    assert repairs == [] and solid.volume == pytest.approx(0.484 * 0.332 * 0.274)  # the Cube of size 2, scaled
