@@ -305,3 +305,32 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
             UsdPhysics.Joint(stage.GetPrimAtPath(bond.path)).GetExcludeFromArticulationAttr().Set(False)
     with pytest.raises(ValueError, match="Reversed joints are not supported"):
         newton.ModelBuilder().add_usd(stage, apply_up_axis_from_stage=True)
+
+
+def test_newtons_own_palletizer_crate_rests_whole_and_as_fragments(tmp_path):
+    """NVIDIA Newton's palletizer scene, as shipped in its package: crate_0 is a rigid body of 12 kg holding one
+    collider Cube. Tagged, fractured and loaded back into Newton with the rest of the scene, its fragments weigh the
+    12 kg together and stand whole at rest beside the still (kinematic, disabled) empty body of the crate itself;
+    before, that body fell through the ground at 9.8 m/s in the seed variant."""
+    from pathlib import Path
+
+    import newton
+    import usdfrac
+    from usdfrac.author import tag
+
+    scene = Path(newton.__file__).parent / "examples/assets/palletizer_scene.usda"
+    tagged = tmp_path / "palletizer.usda"
+    prim = "/pick_scene/PickBoxes/crate_0"
+    tag(str(scene), [prim], output=str(tagged), cell_count=16, group_count=4, seeds=[0], clustering="impacts")
+    output = tmp_path / "palletizer.fractured.usda"
+    report = usdfrac.process(str(tagged), output=str(output), physics_scene=True, cache=False)
+    assert report.exit_code == 0 and {i.code for i in report.all_issues} == {"source-rigid-body"}, report.to_json()
+    for variant in ("intact", "seed_0"):
+        prop, state = sim_helpers.load_prop(sim_helpers.open_variant(str(output), prim, variant), prim)
+        masses = prop.model.body_mass.numpy()
+        fragments = [b for b in prop.bodies if "/Fracture/Group_" in prop.model.body_label[b]]
+        assert len(fragments) == (4 if variant == "seed_0" else 0)
+        assert masses[fragments or prop.bodies].sum() == pytest.approx(12.0, rel=1e-5)
+        run = sim_helpers.simulate(prop, state, REST_SECONDS)
+        print(f"palletizer crate_0 {variant}: max displacement {run.max_displacement * 1e3:.3f} mm")
+        assert run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken

@@ -28,6 +28,11 @@ if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
     from .discover import FractureParams, StageInfo
     from .fracture import Contacts, Fracture, Piece
 
+# What a seed variant sets on a tagged prim that the source makes a rigid body, so that only its fragments simulate:
+# disabled is UsdPhysics' own word for it, but NVIDIA Newton 1.8 imports disabled bodies too (by default), where
+# kinematic keeps the empty body still instead of falling forever.
+STILL_BODY = {"physics:rigidBodyEnabled": False, "physics:kinematicEnabled": True}
+
 VARIANT_SET = "fracture"
 INTACT = "intact"
 FRACTURE_PRIM = "Fracture"
@@ -461,6 +466,7 @@ class PrimOutput:
     interior_material: str | None
     intact: Path | None = None  # the intact payload (rigid body and colliders of the whole object)
     display_color: tuple[float, float, float] | None = None  # the source's displayColor, for want of a material
+    rigid_body: bool = False  # the source makes the prim a rigid body: the seed variants keep it still
 
 
 PHYSICS_SCENE = "/PhysicsScene"
@@ -502,6 +508,10 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
             fracture_spec.typeName = "Xform"
             fracture_spec.payloadList.prependedItems.append(Sdf.Payload(_relative(str(payload_path), output.parent)))
             _deactivate(layer, variant, prim_path, source_geometry)
+            if item.rigid_body:
+                body = Sdf.CreatePrimInLayer(layer, variant)
+                for name, value in STILL_BODY.items():
+                    Sdf.AttributeSpec(body, name, Sdf.ValueTypeNames.Bool).default = value
             _material_opinions(layer, stage, variant.AppendChild(FRACTURE_PRIM).AppendChild(LOOKS), item)
     # The sha256 of every payload as written: the cache reuses a payload only if its bytes still match.
     hashes = {asset: sha256_file(output.parent / asset) for asset in sorted(layer.GetCompositionAssetDependencies())

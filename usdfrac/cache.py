@@ -87,7 +87,7 @@ def source_hash(prim) -> str:
     digest.update(json.dumps(params, sort_keys=True).encode())
     for mesh in prim.meshes:
         digest.update(json.dumps([mesh.left_handed, mesh.subdivision_scheme, len(mesh.points),
-                                  len(mesh.face_counts)]).encode())
+                                  len(mesh.face_counts), mesh.implicit]).encode())
         for array in (mesh.points, mesh.face_counts, mesh.face_indices, mesh.uvs, mesh.normals):
             digest.update(b"-" if array is None else np.ascontiguousarray(array).tobytes())
     return digest.hexdigest()

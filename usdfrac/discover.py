@@ -21,7 +21,7 @@ from typing import Callable
 
 import manifold3d
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils
+from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, UsdUtils
 
 from . import files
 from .report import ERROR, WARNING, InputError, Issue, PrimError
@@ -52,6 +52,7 @@ class FractureParams:
     subdivision: str = "refined"  # catmullClark meshes: "refined" one level, or the "cage" as authored
     strength: float = 1.0e6  # Pa: a bond breaks under strength x contact area
     min_fragment_size: float = 0.005  # fraction of the object's volume below which a group is merged
+    mass: float | None = None  # kg the fragments add up to: the prim's own physics:mass, unless usdfrac:density is set
 
     def as_dict(self) -> dict:
         return {
@@ -68,6 +69,7 @@ class FractureParams:
             "subdivision": self.subdivision,
             "strength": self.strength,
             "minFragmentSize": self.min_fragment_size,
+            "mass": self.mass,
         }
 
 
@@ -102,6 +104,7 @@ class TaggedPrim:
     meshes: tuple[SourceMesh, ...]
     exterior_material: str | None = None  # the material bound to the source meshes, if one
     display_color: tuple[float, float, float] | None = None  # their primvars:displayColor (mean), if any
+    rigid_body: bool = False  # the source applies PhysicsRigidBodyAPI to the prim itself
 
 
 @dataclass(frozen=True)
@@ -430,9 +433,29 @@ def read_params(prim: Usd.Prim, *, seeds: tuple[int, ...] | None = None) -> Frac
             interior_material = str(targets[0])
     if problems:
         raise PrimError("bad-parameter", path, "; ".join(problems))
+    mass = None
+    if not prim.GetAttribute("usdfrac:density").HasAuthoredValue():
+        density, mass = _source_mass(prim, density)
     return FractureParams(cell_count, group_count, tuple(seeds), clustering, site_distribution,
                           density, levels, collision, interior_material, repair, subdivision,
-                          strength, min_fragment_size)
+                          strength, min_fragment_size, mass)
+
+
+def _source_mass(prim: Usd.Prim, density: float) -> tuple[float, float | None]:
+    """(density in kg/m^3, mass in kg or None) from the prim's own PhysicsMassAPI: a positive physics:mass is what
+    the fragments must weigh together (UsdPhysics: mass wins over density), else a positive physics:density is
+    theirs; else `density` (usdfrac's fallback) and None. Physics-ready assets carry these (Newton's crates)."""
+    if not prim.HasAPI(UsdPhysics.MassAPI):
+        return density, None
+    api = UsdPhysics.MassAPI(prim)
+    stage = prim.GetStage()
+    kilograms, meters = UsdPhysics.GetStageKilogramsPerUnit(stage), UsdGeom.GetStageMetersPerUnit(stage)
+    mass, source_density = api.GetMassAttr().Get(), api.GetDensityAttr().Get()
+    if mass and math.isfinite(mass) and mass > 0:
+        return density, float(mass) * kilograms
+    if source_density and math.isfinite(source_density) and source_density > 0:
+        return float(source_density) * kilograms / meters ** 3, None
+    return density, None
 
 
 # Seconds per prim at 1,000 cells on one core for the clusterings that solve fracture-mode LPs on the piece graph
@@ -615,8 +638,33 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         if material:
             issues += _unreadable_material(material, path, composition)
         issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
-        tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time)))
+        rigid_body = prim.HasAPI(UsdPhysics.RigidBodyAPI)
+        if rigid_body:
+            issues.append(_source_rigid_body(stage, prim, params))
+        tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time),
+                                 rigid_body))
     return tagged, issues
+
+
+def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams) -> Issue:
+    """The warning for a tagged prim that is a rigid body in the source (physics-ready assets: Newton's crates)."""
+    from .author import STILL_BODY
+
+    path = str(prim.GetPath())
+    weight = f", and its fragments weigh its physics:mass of {params.mass:g} kg together" if params.mass else ""
+    local = {layer.identifier for layer in stage.GetLayerStack()}
+    # An opinion on the prim itself in the scene's own layers is stronger than any variant's.
+    stuck = [name for name in STILL_BODY
+             if any(spec.layer.identifier in local and spec.path.GetPrimPath() == prim.GetPath()
+                    for spec in prim.GetAttribute(name).GetPropertyStack(Usd.TimeCode.Default()))]
+    if stuck:
+        return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI) and "
+                     f"authors {' and '.join(stuck)} itself, which the seed variants cannot override: remove "
+                     "PhysicsRigidBodyAPI from it (the intact variant makes it one), or engines simulate it beside "
+                     f"its fragments{weight}")
+    settings = ", ".join(f"{name} = {str(value).lower()}" for name, value in STILL_BODY.items())
+    return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI): its seed "
+                 f"variants set {settings} on it so that only its fragments simulate{weight}")
 
 
 _LAYER_PROBLEMS = {"ErrorInvalidSublayerPath": "missing-sublayer", "ErrorInvalidAssetPath": "unreadable-layer"}

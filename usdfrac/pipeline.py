@@ -659,7 +659,10 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         started = clock.perf_counter()
         colliders = piece_colliders(pieces)  # shared by every seed and the intact body
         units = {"meters_per_unit": info.meters_per_unit, "kilograms_per_unit": info.kilograms_per_unit}
-        collections = {seed: build_collection(pieces, labels[seed], seed=seed, density=params.density,
+        # The prim's own physics:mass, where it has one, shared by its fragments in proportion to their volume.
+        density = params.density if params.mass is None else \
+            params.mass / (sum(piece.volume for piece in pieces.pieces) * info.meters_per_unit ** 3)
+        collections = {seed: build_collection(pieces, labels[seed], seed=seed, density=density,
                                               levels=params.levels, strength=params.strength,
                                               min_fragment_size=params.min_fragment_size, colliders=colliders,
                                               **units)
@@ -679,7 +682,7 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         timings["collection"] = clock.perf_counter() - started
         result.pieces = len(pieces.pieces)
         result.status = "done"
-        return Computed(result, pieces, collections, intact_body(pieces, colliders, density=params.density, **units),
+        return Computed(result, pieces, collections, intact_body(pieces, colliders, density=density, **units),
                         {seed: grouping.merged_groups for seed, grouping in groupings.items()})
     except PrimError as error:
         result.status = "failed"
@@ -761,7 +764,8 @@ def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings
         payloads = payload_files(plan, first)
         output = author.PrimOutput(first.path, [(seed, payloads[seed]) for seed in first.params.seeds],
                                    [mesh.path for mesh in first.meshes], first.exterior_material,
-                                   first.params.interior_material, payloads[None], first.display_color)
+                                   first.params.interior_material, payloads[None], first.display_color,
+                                   first.rigid_body)
     for member in plan.same[first.path]:
         member_result, member_output = _share(result, output, first, member)
         member_result.issues = plan.owned.get(member.path, []) + member_result.issues
@@ -834,6 +838,7 @@ def _share(result: PrimResult, output, first, member):
         return shared, None
     return shared, replace(output, prim=member.path, hidden=[mesh.path for mesh in member.meshes],
                            exterior_material=member.exterior_material, display_color=member.display_color,
+                           rigid_body=member.rigid_body,
                            interior_material=member.params.interior_material)
 
 

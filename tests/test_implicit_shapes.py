@@ -123,3 +123,54 @@ def test_newtons_palletizer_crate_is_a_candidate_and_fractures():
     assert crate.display_color == pytest.approx((0.85, 0.35, 0.3)) and not crate.exterior_material
     solid, repairs = extract(crate.meshes, prim=crate.path)
     assert repairs == [] and solid.volume == pytest.approx(0.484 * 0.332 * 0.274)  # the Cube of size 2, scaled
+
+
+def physics_crate(tmp_path, *, local_enabled=False, kilograms_per_unit=1.0):
+    """A physics-ready crate as Newton's palletizer has them: an Xform rigid body of 12 (mass units) holding a
+    collider Cube, in a stage of `kilograms_per_unit`."""
+    from pxr import UsdPhysics
+
+    stage = new_stage(tmp_path / "crate.usda")
+    UsdPhysics.SetStageKilogramsPerUnit(stage, kilograms_per_unit)
+    crate = UsdGeom.Xform.Define(stage, "/World/Crate").GetPrim()
+    UsdPhysics.RigidBodyAPI.Apply(crate)
+    UsdPhysics.MassAPI.Apply(crate).CreateMassAttr(12.0)
+    if local_enabled:
+        UsdPhysics.RigidBodyAPI(crate).CreateRigidBodyEnabledAttr(True)
+    cube = UsdGeom.Cube.Define(stage, "/World/Crate/collision")
+    cube.AddScaleOp().Set(Gf.Vec3f(0.242, 0.166, 0.137))
+    UsdPhysics.CollisionAPI.Apply(cube.GetPrim())
+    tag_prim(crate, cellCount=12, groupCount=3, seeds=[0], clustering="impacts")
+    stage.Save()
+    return tmp_path / "crate.usda"
+
+
+def test_a_source_rigid_body_is_kept_still_in_the_seed_variants_and_its_mass_shared(tmp_path):
+    from pxr import UsdPhysics
+
+    report = usdfrac.process(physics_crate(tmp_path, kilograms_per_unit=0.5), cache=False)
+    assert report.exit_code == EXIT_OK, report.to_json()
+    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
+    assert note.prim == "/World/Crate" and "physics:mass of 6 kg" in note.message  # 12 units of 0.5 kg
+    assert report.prims[0].parameters["mass"] == 6.0
+    stage = Usd.Stage.Open(str(tmp_path / "crate.fractured.usda"))
+    crate = stage.GetPrimAtPath("/World/Crate")
+    body = UsdPhysics.RigidBodyAPI(crate)
+    assert body.GetRigidBodyEnabledAttr().Get() and not body.GetKinematicEnabledAttr().Get()  # intact: as authored
+    crate.GetVariantSets().SetSelection("fracture", "seed_0")
+    assert not body.GetRigidBodyEnabledAttr().Get() and body.GetKinematicEnabledAttr().Get()
+    groups = [g for g in stage.GetPrimAtPath("/World/Crate/Fracture").GetChildren() if g.HasAPI(UsdPhysics.MassAPI)]
+    assert len(groups) == 3
+    assert sum(UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in groups) == pytest.approx(12.0, rel=1e-5)
+    # UsdPhysics' own parser (what Newton's importer reads): the fragments are bodies of their own.
+    parsed = UsdPhysics.UsdPhysicsLoadStageFromPrimRange(stage, ["/World"])
+    bodies = {str(path): desc for kind, (paths, descs) in parsed.items()
+              if kind == UsdPhysics.ObjectType.RigidBody for path, desc in zip(paths, descs)}
+    assert not bodies["/World/Crate"].rigidBodyEnabled and bodies["/World/Crate"].kinematicBody
+    assert sum(path.startswith("/World/Crate/Fracture/Group_") for path in bodies) == 3
+
+
+def test_a_source_rigid_body_enabled_on_the_prim_itself_is_reported_as_beyond_the_variants(tmp_path):
+    report = usdfrac.process(physics_crate(tmp_path, local_enabled=True), cache=False)
+    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
+    assert "authors physics:rigidBodyEnabled itself, which the seed variants cannot override" in note.message
