@@ -174,3 +174,21 @@ def test_a_source_rigid_body_enabled_on_the_prim_itself_is_reported_as_beyond_th
     report = usdfrac.process(physics_crate(tmp_path, local_enabled=True), cache=False)
     (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
     assert "authors physics:rigidBodyEnabled itself, which the seed variants cannot override" in note.message
+
+
+def test_a_prim_sharing_anothers_payloads_reports_its_discovery_issues_once(tmp_path):
+    """Newton's boxes_fourbar: four boxes of two sizes, each a rigid body. The copies share the payloads of the
+    first of their size, and each reported its source-rigid-body warning twice (its own and the first's, rebased)."""
+    from pxr import UsdPhysics
+
+    stage = new_stage(tmp_path / "boxes.usda")
+    for name in ("First", "Copy"):
+        box = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
+        UsdPhysics.RigidBodyAPI.Apply(box)
+        UsdGeom.Cube.Define(stage, f"/World/{name}/Geom")
+        tag_prim(box, cellCount=6, groupCount=2, seeds=[0], clustering="impacts")
+    stage.Save()
+    report = usdfrac.process(tmp_path / "boxes.usda", cache=False)
+    assert {r.prim: r.status for r in report.prims} == {"/World/Copy": "shared", "/World/First": "done"}
+    for result in report.prims:
+        assert [(i.code, i.prim) for i in result.issues] == [("source-rigid-body", result.prim)]

@@ -766,8 +766,9 @@ def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings
                                    [mesh.path for mesh in first.meshes], first.exterior_material,
                                    first.params.interior_material, payloads[None], first.display_color,
                                    first.rigid_body)
-    for member in plan.same[first.path]:
-        member_result, member_output = _share(result, output, first, member)
+    members = plan.same[first.path]
+    # All shares from the first's own result, before each gets its discovery issues: a member took the first's too.
+    for member, (member_result, member_output) in zip(members, [_share(result, output, first, m) for m in members]):
         member_result.issues = plan.owned.get(member.path, []) + member_result.issues
         if member_output is not None:
             plan.outputs.append(member_output)
