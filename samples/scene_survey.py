@@ -52,7 +52,7 @@ def survey(source: Path, folder: Path) -> dict:
     work.mkdir(parents=True)
     scene = work / source.name
     shutil.copy(source, scene)
-    paths = [c["prim"] for c in tag_candidates(str(scene))]
+    paths = [c["prim"] for c in tag_candidates(str(scene)) if "problem" not in c]
     paths = [p for p in paths if not any(q.startswith(p + "/") for q in paths)]  # the deepest
     entry = {"scene": f"{source.parent.parent.parent.name}/{source.name}", "tagged": paths}
     if not paths:

@@ -30,6 +30,17 @@ def untagged_scene(tmp_path, cube_arrays):
     return tmp_path / "scene.usda"
 
 
+def test_inspect_says_what_to_change_where_nothing_can_be_tagged(tmp_path, cube_arrays):
+    """Warp's nonuniform.usd and Newton's unisex_shirt.usd: their only mesh sits under a typeless /root."""
+    stage = Usd.Stage.CreateNew(str(tmp_path / "scene.usda"))
+    stage.DefinePrim("/root")
+    add_mesh(stage, "/root/shirt", *cube_arrays)
+    stage.Save()
+    output = run("inspect", tmp_path / "scene.usda").output
+    assert output.splitlines()[0] == "no tagged prims"
+    assert "/root/shirt cannot be tagged: it is a Mesh directly under /root, a typeless prim" in output
+
+
 def test_tag_inspect_process_report(tmp_path, cube_arrays):
     scene = untagged_scene(tmp_path, cube_arrays)
     output = run("inspect", scene).output

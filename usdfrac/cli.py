@@ -248,7 +248,8 @@ def inspect(scene, as_json):
         click.echo(json.dumps(entries, indent=2, sort_keys=True))
         return
     if not entries:
-        candidates = discover.tag_candidates(scene)
+        found = discover.tag_candidates(scene)
+        candidates = [c for c in found if "problem" not in c]
         click.echo("no tagged prims" + (f"; these prims hold visible geometry (tag one: usdfrac tag {scene} PRIM_PATH)"
                                         if candidates else ""))
         for candidate in candidates[:_LISTED_CANDIDATES]:
@@ -259,6 +260,8 @@ def inspect(scene, as_json):
             click.echo(f"  {candidate['prim']}  ({', '.join(held)})")
         if len(candidates) > _LISTED_CANDIDATES:
             click.echo(f"  and {len(candidates) - _LISTED_CANDIDATES} more")
+        for blocked in [c for c in found if "problem" in c][:_LISTED_CANDIDATES]:
+            click.echo(f"  {blocked['prim']} cannot be tagged: it {blocked['problem']}")
     for entry in entries:
         click.echo(entry["prim"])
         if entry.get("problem"):

@@ -744,9 +744,11 @@ def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:
 def tag_candidates(scene: str) -> list[dict]:
     """Where a scene nobody tagged could be tagged: per visible rendered Mesh or implicit solid, its outermost
     taggable ancestor of kind component, else its nearest taggable ancestor; with the meshes, their faces and the
-    shapes under it, in stage order."""
+    shapes under it, in stage order. Geometry with no taggable ancestor comes last, each with the `problem` that
+    keeps it from being tagged and what to change."""
     stage = open_stage(scene)
     found: dict[str, dict] = {}
+    blocked = []
     for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         if not is_geometry(prim) or UsdGeom.Imageable(prim).ComputePurpose() not in RENDERED_PURPOSES \
                 or UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
@@ -757,6 +759,7 @@ def tag_candidates(scene: str) -> list[dict]:
                 holder = ancestor
             ancestor = ancestor.GetParent()
         if holder is None:
+            blocked.append({"prim": str(prim.GetPath()), "problem": untaggable(prim)[1]})
             continue
         entry = found.setdefault(str(holder.GetPath()), {"prim": str(holder.GetPath()), "meshes": 0, "faces": 0,
                                                          "shapes": 0})
@@ -765,7 +768,7 @@ def tag_candidates(scene: str) -> list[dict]:
             entry["faces"] += len(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or [])
         else:
             entry["shapes"] += 1
-    return list(found.values())
+    return list(found.values()) + blocked
 
 
 def inspect(scene: str) -> list[dict]:
