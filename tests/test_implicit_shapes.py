@@ -192,3 +192,17 @@ def test_a_prim_sharing_anothers_payloads_reports_its_discovery_issues_once(tmp_
     assert {r.prim: r.status for r in report.prims} == {"/World/Copy": "shared", "/World/First": "done"}
     for result in report.prims:
         assert [(i.code, i.prim) for i in result.issues] == [("source-rigid-body", result.prim)]
+
+
+def test_a_processed_scene_processed_again_has_no_source_physics_of_usdfrac_s_own(tmp_path):
+    """The intact variant's payload makes the tagged prim a rigid body with a mass: that is usdfrac's, not the
+    source's, so fracturing the output again neither warns nor takes that mass."""
+    stage = new_stage(tmp_path / "box.usda")
+    box = UsdGeom.Xform.Define(stage, "/World/Box").GetPrim()
+    UsdGeom.Cube.Define(stage, "/World/Box/Geom")
+    tag_prim(box, cellCount=6, groupCount=2, seeds=[0], clustering="impacts")
+    stage.Save()
+    assert usdfrac.process(tmp_path / "box.usda", cache=False).exit_code == EXIT_OK
+    again = usdfrac.process(tmp_path / "box.fractured.usda", output=tmp_path / "again.usda", cache=False)
+    assert again.exit_code == EXIT_OK and again.all_issues == [], again.to_json()
+    assert again.prims[0].parameters["mass"] is None

@@ -445,17 +445,40 @@ def _source_mass(prim: Usd.Prim, density: float) -> tuple[float, float | None]:
     """(density in kg/m^3, mass in kg or None) from the prim's own PhysicsMassAPI: a positive physics:mass is what
     the fragments must weigh together (UsdPhysics: mass wins over density), else a positive physics:density is
     theirs; else `density` (usdfrac's fallback) and None. Physics-ready assets carry these (Newton's crates)."""
-    if not prim.HasAPI(UsdPhysics.MassAPI):
+    if not source_applies(prim, "PhysicsMassAPI"):
         return density, None
-    api = UsdPhysics.MassAPI(prim)
     stage = prim.GetStage()
     kilograms, meters = UsdPhysics.GetStageKilogramsPerUnit(stage), UsdGeom.GetStageMetersPerUnit(stage)
-    mass, source_density = api.GetMassAttr().Get(), api.GetDensityAttr().Get()
+    mass, source_density = (_source_value(prim.GetAttribute(name)) for name in ("physics:mass", "physics:density"))
     if mass and math.isfinite(mass) and mass > 0:
         return density, float(mass) * kilograms
     if source_density and math.isfinite(source_density) and source_density > 0:
         return float(source_density) * kilograms / meters ** 3, None
     return density, None
+
+
+def _ours(layer: Sdf.Layer) -> bool:
+    """A layer usdfrac wrote (an output layer or a payload): a processed scene processed again is read without them."""
+    return "usdfrac" in layer.customLayerData
+
+
+def source_applies(prim: Usd.Prim, schema: str) -> bool:
+    """Whether a layer of the source, not usdfrac's own (the intact variant's payload applies PhysicsRigidBodyAPI and
+    PhysicsMassAPI), applies the API schema to the prim."""
+    for spec in prim.GetPrimStack():
+        listed = spec.GetInfo("apiSchemas")
+        if not _ours(spec.layer) and schema in (*listed.explicitItems, *listed.prependedItems,
+                                                 *listed.appendedItems, *listed.addedItems):
+            return True
+    return False
+
+
+def _source_value(attribute: Usd.Attribute):
+    """The strongest default value the source's layers (not usdfrac's own) give the attribute, or None."""
+    for spec in attribute.GetPropertyStack(Usd.TimeCode.Default()) if attribute else []:
+        if not _ours(spec.layer) and spec.default is not None:
+            return spec.default
+    return None
 
 
 # Seconds per prim at 1,000 cells on one core for the clusterings that solve fracture-mode LPs on the piece graph
@@ -638,7 +661,7 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         if material:
             issues += _unreadable_material(material, path, composition)
         issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
-        rigid_body = prim.HasAPI(UsdPhysics.RigidBodyAPI)
+        rigid_body = source_applies(prim, "PhysicsRigidBodyAPI")
         if rigid_body:
             issues.append(_source_rigid_body(stage, prim, params))
         tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time),
