@@ -206,3 +206,17 @@ def test_a_processed_scene_processed_again_has_no_source_physics_of_usdfrac_s_ow
     again = usdfrac.process(tmp_path / "box.fractured.usda", output=tmp_path / "again.usda", cache=False)
     assert again.exit_code == EXIT_OK and again.all_issues == [], again.to_json()
     assert again.prims[0].parameters["mass"] is None
+
+
+def test_a_source_rigid_body_that_joints_name_says_they_hold_the_still_body(tmp_path):
+    """A robot's link (Newton's ant: four joints name its torso): the joints are not carried onto the fragments."""
+    from pxr import UsdPhysics
+
+    scene = physics_crate(tmp_path)
+    stage = Usd.Stage.Open(str(scene))
+    hinge = UsdPhysics.RevoluteJoint.Define(stage, "/World/Hinge")
+    hinge.CreateBody1Rel().SetTargets(["/World/Crate"])
+    stage.Save()
+    report = usdfrac.process(scene, cache=False)
+    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
+    assert "; 1 joint names it (/World/Hinge), holding the still body in the seed variants" in note.message

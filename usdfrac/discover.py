@@ -634,6 +634,7 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
     composition = composition_issues(stage)
     issues = composition + issues
     tagged = []
+    joints = None  # joint paths by the bodies they name, found once where a tagged prim is a rigid body
     for prim in prims:
         path = str(prim.GetPath())
         try:
@@ -663,18 +664,33 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
         rigid_body = source_applies(prim, "PhysicsRigidBodyAPI")
         if rigid_body:
-            issues.append(_source_rigid_body(stage, prim, params))
+            if joints is None:
+                joints = _joints_by_body(stage)
+            issues.append(_source_rigid_body(stage, prim, params, joints.get(prim.GetPath(), [])))
         tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time),
                                  rigid_body))
     return tagged, issues
 
 
-def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams) -> Issue:
+def _joints_by_body(stage: Usd.Stage) -> dict[Sdf.Path, list[str]]:
+    found: dict[Sdf.Path, list[str]] = {}
+    for prim in stage.Traverse():
+        if prim.IsA(UsdPhysics.Joint):
+            joint = UsdPhysics.Joint(prim)
+            for body in (*joint.GetBody0Rel().GetTargets(), *joint.GetBody1Rel().GetTargets()):
+                found.setdefault(body, []).append(str(prim.GetPath()))
+    return found
+
+
+def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams, joints: list[str]) -> Issue:
     """The warning for a tagged prim that is a rigid body in the source (physics-ready assets: Newton's crates)."""
     from .author import STILL_BODY
 
     path = str(prim.GetPath())
     weight = f", and its fragments weigh its physics:mass of {params.mass:g} kg together" if params.mass else ""
+    if joints:  # a robot's link (Newton's ant): the joints are not carried onto the fragments
+        weight += (f"; {len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({joints[0]}), "
+                   "holding the still body in the seed variants, not its fragments")
     local = {layer.identifier for layer in stage.GetLayerStack()}
     # An opinion on the prim itself in the scene's own layers is stronger than any variant's.
     stuck = [name for name in STILL_BODY
