@@ -334,3 +334,24 @@ def test_newtons_own_palletizer_crate_rests_whole_and_as_fragments(tmp_path):
         run = sim_helpers.simulate(prop, state, REST_SECONDS)
         print(f"palletizer crate_0 {variant}: max displacement {run.max_displacement * 1e3:.3f} mm")
         assert run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
+
+
+@pytest.mark.slow  # ~30 s: the drone's fracture at the default 64 cells, and 1 s of XPBD
+@pytest.mark.xfail(strict=True, reason="open: the crazyflie's four motors are shells of their own, 9e-5 m (8.4e-4 of "
+                   "its size) from the frame, inside the fusing gap, but fused-shells finds no face of either wholly "
+                   "within it (long motor faces), so no bond holds them; their hulls overlap the frame's and the "
+                   "seed variant flies apart at rest (58-211 mm per fragment in 1 s), where the intact one rests")
+def test_newtons_crazyflie_stands_whole_at_rest(tmp_path):
+    from pathlib import Path
+
+    import newton
+    import usdfrac
+    from usdfrac.author import tag
+
+    scene = Path(newton.__file__).parent / "examples/assets/crazyflie.usd"
+    tagged, output, prim = tmp_path / "crazyflie.usda", tmp_path / "crazyflie.fractured.usda", "/root/body"
+    tag(str(scene), [prim], output=str(tagged), seeds=[0])
+    assert usdfrac.process(str(tagged), output=str(output), physics_scene=True, cache=False).exit_code == 0
+    prop, state = sim_helpers.load_prop(sim_helpers.open_variant(str(output), prim, "seed_0"), prim)
+    run = sim_helpers.simulate(prop, state, REST_SECONDS)
+    assert run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
