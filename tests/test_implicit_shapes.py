@@ -220,3 +220,26 @@ def test_a_source_rigid_body_that_joints_name_says_they_hold_the_still_body(tmp_
     report = usdfrac.process(scene, cache=False)
     (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
     assert "; 1 joint names it (/World/Hinge), holding the still body in the seed variants" in note.message
+
+
+def test_shapes_of_no_size_fail_their_prim_alone_naming_the_attribute(tmp_path):
+    """A Sphere of radius 0, a Cube of size -1 and a Cylinder of NaN height stopped the whole run (manifold3d
+    refuses such parameters with an exception): each tagged prim now fails with the attribute, the others go on."""
+    stage = new_stage(tmp_path / "scene.usda")
+    shapes = (("Zero", UsdGeom.Sphere, "radius", 0.0), ("Negative", UsdGeom.Cube, "size", -1.0),
+              ("Nan", UsdGeom.Cylinder, "height", float("nan")))
+    for name, define, attribute, value in shapes:
+        prop = UsdGeom.Xform.Define(stage, f"/World/{name}").GetPrim()
+        define.Define(stage, f"/World/{name}/Geom").GetPrim().GetAttribute(attribute).Set(value)
+        tag_prim(prop, cellCount=6, groupCount=2, seeds=[0], clustering="impacts")
+    UsdGeom.Capsule.Define(stage, "/World/Good/Geom")
+    tag_prim(UsdGeom.Xform.Define(stage, "/World/Good").GetPrim(), cellCount=6, groupCount=2, seeds=[0],
+             clustering="impacts")
+    stage.Save()
+    report = usdfrac.process(tmp_path / "scene.usda", cache=False)
+    assert {r.prim: r.status for r in report.prims} == {"/World/Good": "done", "/World/Zero": "failed",
+                                                        "/World/Negative": "failed", "/World/Nan": "failed"}
+    messages = {i.prim: i.message for i in report.all_issues if i.code == "zero-volume"}
+    assert messages["/World/Zero"].startswith("/World/Zero/Geom.radius = 0 encloses no volume")
+    assert messages["/World/Negative"].startswith("/World/Negative/Geom.size = -1 encloses no volume")
+    assert messages["/World/Nan"].startswith("/World/Nan/Geom.height = nan encloses no volume")

@@ -547,15 +547,23 @@ def _read_shape(prim: Usd.Prim, root: Usd.Prim, cache: UsdGeom.XformCache, time)
 
 
 def shape_manifold(prim: Usd.Prim, time) -> manifold3d.Manifold:
-    """The solid of an implicit shape prim (UsdGeom's Cube, Sphere, Cylinder, Capsule or Cone), about its origin."""
-    value = lambda name: float(prim.GetAttribute(name).Get(time))  # noqa: E731 (schema fallbacks apply)
+    """The solid of an implicit shape prim (UsdGeom's Cube, Sphere, Cylinder, Capsule or Cone), about its origin;
+    PrimError (zero-volume) naming the attribute where a size is not a positive number."""
+    names = ("size",) if prim.IsA(UsdGeom.Cube) else ("radius",) if prim.IsA(UsdGeom.Sphere) else ("radius", "height")
+    values = {name: float(prim.GetAttribute(name).Get(time)) for name in names}  # schema fallbacks apply
+    wrong = [f"{prim.GetPath()}.{name} = {value:g}" for name, value in values.items()
+             if not (math.isfinite(value) and value > 0)]
+    if wrong:
+        raise PrimError("zero-volume", str(prim.GetPath()), f"{', '.join(wrong)} encloses no volume; "
+                        f"a {prim.GetTypeName()}'s {' and '.join(names)} must be positive")
     if prim.IsA(UsdGeom.Cube):
-        return manifold3d.Manifold.cube([value("size")] * 3, center=True)
+        return manifold3d.Manifold.cube([values["size"]] * 3, center=True)
     if prim.IsA(UsdGeom.Sphere):
-        return manifold3d.Manifold.sphere(value("radius"), SHAPE_SEGMENTS)
-    radius, height = value("radius"), value("height")
+        return manifold3d.Manifold.sphere(values["radius"], SHAPE_SEGMENTS)
+    radius, height = values["radius"], values["height"]
     if prim.IsA(UsdGeom.Capsule):  # height is the cylinder's between the two hemispheres' centres
-        ends = [manifold3d.Manifold.sphere(radius, SHAPE_SEGMENTS).translate([0, 0, z]) for z in (-height / 2, height / 2)]
+        ends = [manifold3d.Manifold.sphere(radius, SHAPE_SEGMENTS).translate([0, 0, z])
+                for z in (-height / 2, height / 2)]
         along_z = manifold3d.Manifold.batch_hull(ends)
     else:  # Cylinder, or a Cone with its apex at +height / 2
         top = 0.0 if prim.IsA(UsdGeom.Cone) else radius
@@ -650,7 +658,11 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
             issues.append(Issue(WARNING, "animated-points", path, "its mesh points are time-sampled with no default "
                                 f"value: used time {prim_time.GetValue():g}, the first sample; pass --time to "
                                 "choose another"))
-        meshes = source_meshes(prim, time=prim_time)
+        try:
+            meshes = source_meshes(prim, time=prim_time)
+        except PrimError as error:  # an implicit shape of no size: the tagged prim fails, naming it
+            issues.append(Issue(ERROR, error.issue.code, path, error.issue.message))
+            continue
         if not meshes:
             issues.append(Issue(ERROR, "no-meshes", path, "has no visible render or default purpose Mesh (or "
                                 "Cube, Sphere, Cylinder, Capsule, Cone) under it; tag the prim that holds the "
