@@ -117,6 +117,8 @@ def test_newtons_palletizer_crate_is_a_candidate_and_fractures():
     candidates = {c["prim"]: c for c in tag_candidates(str(scene))}
     assert candidates["/pick_scene/PickBoxes/crate_0"] == {"prim": "/pick_scene/PickBoxes/crate_0", "meshes": 0,
                                                             "faces": 0, "shapes": 1}
+    # Tagging the scene's root would fracture all of it: its 2 pallet Cubes (under a Scope) and the 7 boxes.
+    assert candidates["/pick_scene"]["shapes"] == 9
     stage = Usd.Stage.Open(str(scene))
     tag_prim(stage.GetPrimAtPath("/pick_scene/PickBoxes/crate_0"), cellCount=12, groupCount=3)  # in memory only
     (crate,), issues = discover(stage)

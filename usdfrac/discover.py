@@ -794,11 +794,12 @@ def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:
 
 def tag_candidates(scene: str) -> list[dict]:
     """Where a scene nobody tagged could be tagged: per visible rendered Mesh or implicit solid, its outermost
-    taggable ancestor of kind component, else its nearest taggable ancestor; with the meshes, their faces and the
-    shapes under it, in stage order. Geometry with no taggable ancestor comes last, each with the `problem` that
-    keeps it from being tagged and what to change."""
+    taggable ancestor of kind component, else its nearest taggable ancestor; with all the meshes, their faces and
+    the shapes under it (what tagging it would fracture), in stage order. Geometry with no taggable ancestor comes
+    last, each with the `problem` that keeps it from being tagged and what to change."""
     stage = open_stage(scene)
-    found: dict[str, dict] = {}
+    holders: list[str] = []
+    geometry: list[tuple[str, int | None]] = []  # (path, faces; None for an implicit shape)
     blocked = []
     for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         if not is_geometry(prim) or UsdGeom.Imageable(prim).ComputePurpose() not in RENDERED_PURPOSES \
@@ -812,14 +813,16 @@ def tag_candidates(scene: str) -> list[dict]:
         if holder is None:
             blocked.append({"prim": str(prim.GetPath()), "problem": untaggable(prim)[1]})
             continue
-        entry = found.setdefault(str(holder.GetPath()), {"prim": str(holder.GetPath()), "meshes": 0, "faces": 0,
-                                                         "shapes": 0})
-        if prim.IsA(UsdGeom.Mesh):
-            entry["meshes"] += 1
-            entry["faces"] += len(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or [])
-        else:
-            entry["shapes"] += 1
-    return list(found.values()) + blocked
+        if str(holder.GetPath()) not in holders:
+            holders.append(str(holder.GetPath()))
+        geometry.append((str(prim.GetPath()), len(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or [])
+                         if prim.IsA(UsdGeom.Mesh) else None))
+    found = []
+    for holder in holders:  # a prim holding another's geometry too (Newton's /pick_scene) would fracture it all
+        under = [faces for path, faces in geometry if path.startswith(holder + "/")]
+        meshes = [faces for faces in under if faces is not None]
+        found.append({"prim": holder, "meshes": len(meshes), "faces": sum(meshes), "shapes": len(under) - len(meshes)})
+    return found + blocked
 
 
 def inspect(scene: str) -> list[dict]:
