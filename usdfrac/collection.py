@@ -26,6 +26,7 @@ import numpy as np
 
 from .cluster import connected_parts, merge_small_groups as merge_by_weight, renumber
 from .fracture import Contacts, Fracture, Piece, concatenate_pieces, piece_to_manifold
+from .solid import mesh_arrays
 
 # A group bond smaller than this times the object's volume^(2/3) (its size squared) is dust, not a
 # bond: 1e-4 is a 1 % x 1 % patch of a cube's face. Such slivers come from cells that graze each other
@@ -342,7 +343,7 @@ def piece_colliders(fracture: Fracture, *, max_excess: float = 0.1, max_vertices
     becomes the hull of that many of them, spread by farthest-point sampling: it lies inside the full
     hull, so it can only shrink (by 0.03 % of the volume at most on the sample props), never reach further.
     """
-    return [[Hull(index, *_mesh_arrays(hull), hull.volume())
+    return [[Hull(index, *mesh_arrays(hull), hull.volume())
              for hull in (_fewer_vertices(h, max_vertices)
                           for h in _convex_parts(piece_to_manifold(piece), max_excess, max_depth))]
             for index, piece in enumerate(fracture.pieces)]
@@ -351,7 +352,7 @@ def piece_colliders(fracture: Fracture, *, max_excess: float = 0.1, max_vertices
 def _fewer_vertices(hull: manifold3d.Manifold, count: int) -> manifold3d.Manifold:
     if hull.num_vert() <= count:
         return hull
-    points = _mesh_arrays(hull)[0]
+    points = mesh_arrays(hull)[0]
     chosen = [int(np.argmax(np.sum((points - points.mean(axis=0)) ** 2, axis=1)))]
     distance = np.sum((points - points[chosen[0]]) ** 2, axis=1)
     while len(chosen) < count:
@@ -364,7 +365,7 @@ def _convex_parts(part: manifold3d.Manifold, max_excess: float, depth: int) -> l
     hull, volume = part.hull(), part.volume()
     if depth == 0 or hull.volume() <= (1 + max_excess) * volume:
         return [hull]
-    positions = _mesh_arrays(part)[0]
+    positions = mesh_arrays(part)[0]
     axes = np.linalg.svd(positions - positions.mean(axis=0), full_matrices=False)[2]
     axes *= np.where(axes[np.arange(3), np.abs(axes).argmax(axis=1)] < 0, -1.0, 1.0)[:, None]  # sign-free
     best, best_volume = None, np.inf
@@ -380,6 +381,3 @@ def _convex_parts(part: manifold3d.Manifold, max_excess: float, depth: int) -> l
     return [h for p in best for h in _convex_parts(p, max_excess, depth - 1)]
 
 
-def _mesh_arrays(manifold: manifold3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
-    mesh = manifold.to_mesh64()
-    return np.asarray(mesh.vert_properties)[:, :3].astype(np.float64), np.asarray(mesh.tri_verts, dtype=np.int64)

@@ -26,6 +26,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdShade, UsdUtils
 from . import files
 from .report import ERROR, WARNING, InputError, Issue, PrimError
 from .schema import ALLOWED_TOKENS, FALLBACKS, INTERIOR_MATERIAL_REL, SCHEMA_NAME, uses_model
+from .solid import mesh_arrays
 
 log = logging.getLogger(__name__)
 
@@ -506,12 +507,7 @@ def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
     meshes = []
     predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
     for child in Usd.PrimRange(prim, predicate):
-        if not is_geometry(child):
-            continue
-        imageable = UsdGeom.Imageable(child)
-        if imageable.ComputePurpose() not in RENDERED_PURPOSES:
-            continue
-        if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
+        if not is_rendered_geometry(child, time):
             continue
         if child.IsA(UsdGeom.Mesh):
             meshes.append(_read_mesh(UsdGeom.Mesh(child), prim, cache, time))
@@ -520,9 +516,14 @@ def source_meshes(prim: Usd.Prim, *, time: Usd.TimeCode) -> list[SourceMesh]:
     return meshes
 
 
-def is_geometry(prim: Usd.Prim) -> bool:
-    """A Mesh, or an implicit solid (Cube, Sphere, Cylinder, Capsule, Cone: the crates and rocks of physics scenes)."""
-    return prim.IsA(UsdGeom.Mesh) or any(prim.IsA(shape) for shape in SOLID_SHAPES)
+def is_rendered_geometry(prim: Usd.Prim, time: Usd.TimeCode) -> bool:
+    """A visible render or default purpose Mesh, or implicit solid (Cube, Sphere, Cylinder, Capsule, Cone: the
+    crates and rocks of physics scenes)."""
+    if not (prim.IsA(UsdGeom.Mesh) or any(prim.IsA(shape) for shape in SOLID_SHAPES)):
+        return False
+    imageable = UsdGeom.Imageable(prim)
+    return imageable.ComputePurpose() in RENDERED_PURPOSES and \
+        imageable.ComputeVisibility(time) != UsdGeom.Tokens.invisible
 
 
 def _relative_matrix(prim: Usd.Prim, root: Usd.Prim, cache: UsdGeom.XformCache) -> np.ndarray:
@@ -536,10 +537,7 @@ def _relative_matrix(prim: Usd.Prim, root: Usd.Prim, cache: UsdGeom.XformCache) 
 def _read_shape(prim: Usd.Prim, root: Usd.Prim, cache: UsdGeom.XformCache, time) -> SourceMesh:
     """An implicit solid tessellated as renderers draw it (SHAPE_SEGMENTS around), in root's frame. Its normals are
     left to the authoring, which shades it smooth across edges flatter than its crease angle."""
-    manifold = shape_manifold(prim, time)
-    mesh = manifold.to_mesh64()
-    points = np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3]
-    triangles = np.asarray(mesh.tri_verts, dtype=np.int64)
+    points, triangles = mesh_arrays(shape_manifold(prim, time))
     matrix = _relative_matrix(prim, root, cache)
     linear = matrix[:3, :3]
     return SourceMesh(str(prim.GetPath()), points @ linear + matrix[3, :3], np.full(len(triangles), 3, np.int64),
@@ -699,9 +697,9 @@ def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams,
     from .author import STILL_BODY
 
     path = str(prim.GetPath())
-    weight = f", and its fragments weigh its physics:mass of {params.mass:g} kg together" if params.mass else ""
+    more = f", and its fragments weigh its physics:mass of {params.mass:g} kg together" if params.mass else ""
     if joints:  # a robot's link (Newton's ant): the joints are not carried onto the fragments
-        weight += (f"; {len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({joints[0]}), "
+        more += (f"; {len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({joints[0]}), "
                    "holding the still body in the seed variants, not its fragments")
     local = {layer.identifier for layer in stage.GetLayerStack()}
     # An opinion on the prim itself in the scene's own layers is stronger than any variant's.
@@ -712,10 +710,10 @@ def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams,
         return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI) and "
                      f"authors {' and '.join(stuck)} itself, which the seed variants cannot override: remove "
                      "PhysicsRigidBodyAPI from it (the intact variant makes it one), or engines simulate it beside "
-                     f"its fragments{weight}")
+                     f"its fragments{more}")
     settings = ", ".join(f"{name} = {str(value).lower()}" for name, value in STILL_BODY.items())
     return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI): its seed "
-                 f"variants set {settings} on it so that only its fragments simulate{weight}")
+                 f"variants set {settings} on it so that only its fragments simulate{more}")
 
 
 _LAYER_PROBLEMS = {"ErrorInvalidSublayerPath": "missing-sublayer", "ErrorInvalidAssetPath": "unreadable-layer"}
@@ -802,8 +800,7 @@ def tag_candidates(scene: str) -> list[dict]:
     geometry: list[tuple[str, int | None]] = []  # (path, faces; None for an implicit shape)
     blocked = []
     for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
-        if not is_geometry(prim) or UsdGeom.Imageable(prim).ComputePurpose() not in RENDERED_PURPOSES \
-                or UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
+        if not is_rendered_geometry(prim, Usd.TimeCode.Default()):
             continue
         holder, ancestor = None, prim.GetParent()
         while not ancestor.IsPseudoRoot():

@@ -21,7 +21,7 @@ from .discover import SourceMesh
 from .repair import (EdgeCensus, Repair, RepairLimits, Surface, drop_collapsed, edge_census, repair_surface,
                      signed_volumes, unique_rows, unite)
 from .report import PrimError
-from .solid import NotAManifold, Solid, manifold_of
+from .solid import NotAManifold, Solid, manifold_of, mesh_arrays
 
 log = logging.getLogger(__name__)
 
@@ -245,10 +245,9 @@ def _unite_shapes(meshes: Sequence[SourceMesh]) -> list[SourceMesh]:
         return list(meshes)
     solids = [manifold_of(manifold3d.Mesh64(np.ascontiguousarray(m.points), np.ascontiguousarray(
         _mesh_triangles(m)[0].astype(np.uint64)))) for m in shapes]
-    united = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).to_mesh64()
-    triangles = np.asarray(united.tri_verts, dtype=np.int64)
-    one = SourceMesh(shapes[0].path, np.asarray(united.vert_properties, dtype=np.float64)[:, :3],
-                     np.full(len(triangles), 3, np.int64), triangles.ravel(), False, "none", implicit=True)
+    points, triangles = mesh_arrays(manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add))
+    one = SourceMesh(shapes[0].path, points, np.full(len(triangles), 3, np.int64), triangles.ravel(), False, "none",
+                     implicit=True)
     return [one if m is shapes[0] else m for m in meshes if not m.implicit or m is shapes[0]]
 
 

@@ -632,7 +632,7 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
     plain arrays in, plain arrays out, no USD). A dry run stops after extract. Never raises but
     InputError (unusable model weights: the whole run stops with exit code 2)."""
     from .cluster import cluster_groupings, group_count_shortfall
-    from .collection import build_collection, intact_body, piece_colliders
+    from .collection import build_collection, intact_body, object_volume, piece_colliders
     from .extract import extract
     from .fracture import fracture, sample_sites
 
@@ -661,7 +661,7 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         units = {"meters_per_unit": info.meters_per_unit, "kilograms_per_unit": info.kilograms_per_unit}
         # The prim's own physics:mass, where it has one, shared by its fragments in proportion to their volume.
         density = params.density if params.mass is None else \
-            params.mass / (sum(piece.volume for piece in pieces.pieces) * info.meters_per_unit ** 3)
+            params.mass / (object_volume(pieces) * info.meters_per_unit ** 3)
         collections = {seed: build_collection(pieces, labels[seed], seed=seed, density=density,
                                               levels=params.levels, strength=params.strength,
                                               min_fragment_size=params.min_fragment_size, colliders=colliders,

@@ -22,6 +22,12 @@ class NotAManifold(ValueError):
     """manifold3d would not build a Manifold of a mesh (open, non-manifold, ...); the message is manifold3d's."""
 
 
+def mesh_arrays(manifold: manifold3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
+    """(v, 3) float64 positions and (t, 3) int64 triangles of a Manifold."""
+    mesh = manifold.to_mesh64()
+    return np.asarray(mesh.vert_properties)[:, :3].astype(np.float64), np.asarray(mesh.tri_verts, dtype=np.int64)
+
+
 def manifold_of(mesh: manifold3d.Mesh | manifold3d.Mesh64) -> manifold3d.Manifold:
     """manifold3d's Manifold of a mesh, or NotAManifold where manifold3d rejects it: manifold3d 4 raises its
     ManifoldError for that, where 3 returned a Manifold whose status() named the fault."""
