@@ -115,12 +115,18 @@ def _shell(manifold):
     return np.asarray(mesh.vert_properties)[:, :3].copy(), np.full(len(triangles), 3), triangles.ravel()
 
 
-@pytest.mark.parametrize("contact", ["curved", "hexagonal", "annular", "nested rings"])
-def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
+@pytest.mark.parametrize("contact", ["curved", "long faces", "crossing outlines", "hexagonal", "annular",
+                                     "nested rings"])
+def test_touching_shells_fuse_across_curved_and_holed_contacts(contact, monkeypatch):
     """A rod through a sleeve (their curved walls 1e-3 apart: the slab follows the faces; the rod's sides are
-    refined so that faces lie wholly within the contact), a hexagonal peg in a hexagonal sleeve (six flat contacts
-    in one: not welded at one face of them), a tube stacked on an equal tube (rings of contact matching vertex for
-    vertex: merged) and on a wider one (a ring inside a ring: the band between has four outlines)."""
+    refined so that faces lie wholly within the contact), a tapered rod unrefined (the gap widens from 1e-3 past
+    the tolerance halfway up the sleeve, so no face of either lies wholly within the contact, as Newton's
+    crazyflie's motors sit in their mounts: bridged by pillars on the parts of the faces within it), a triangular
+    prism on an octagon it overhangs (their caps' outlines cross: no face of either lies wholly within the
+    contact; pillars again), a hexagonal peg in a hexagonal sleeve
+    (six flat contacts in one: not welded at one face of them), a tube stacked on an equal tube (rings of contact
+    matching vertex for vertex: merged) and on a wider one (a ring inside a ring: the band between has four
+    outlines)."""
     from manifold3d import Manifold
 
     def tube(outer, inner, height, lift=0.0):
@@ -129,6 +135,11 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
 
     if contact == "curved":
         parts, seams = [Manifold.cylinder(4, 1, 1, 96).refine(4), tube(1.6, 1.001, 3, lift=0.5)], []
+    elif contact == "long faces":
+        parts, seams = [Manifold.cylinder(4, 1, 0.99, 96), tube(1.6, 1.001, 3, lift=0.5)], []  # a taper
+    elif contact == "crossing outlines":
+        prism = Manifold.cylinder(1, 1.4, 1.4, 3).translate([0, 0, 1.001])
+        parts, seams = [Manifold.cylinder(1, 1, 1, 8), prism], [1.0]
     elif contact == "hexagonal":
         sleeve = (Manifold.cylinder(3, 1.6, 1.6, 6) - Manifold.cylinder(5, 1 + 1e-3 / np.cos(np.pi / 6),
                                                                           1 + 1e-3 / np.cos(np.pi / 6), 6)
@@ -138,15 +149,23 @@ def test_touching_shells_fuse_across_curved_and_holed_contacts(contact):
         parts, seams = [tube(1.5, 0.8, 2), tube(1.5, 0.8, 2, lift=2.001)], [2.0]
     else:
         parts, seams = [tube(1.5, 0.8, 2), tube(1.3, 1.0, 2, lift=2.001)], [2.0]
+    import usdfrac.repair
+
+    bridged = []
+    pillars = usdfrac.repair._pillars
+    monkeypatch.setattr(usdfrac.repair, "_pillars", lambda *a, **k: bridged.append(pillars(*a, **k)) or bridged[-1])
     meshes = [SourceMesh(f"/Prop/Part_{k}", *_shell(p.rotate([-90, 0, 0])), False, "none")
               for k, p in enumerate(parts)]
     solid, repairs = one_solid(meshes, "/Prop")
+    assert any(b is not None for b in bridged) == (contact in ("long faces", "crossing outlines"))
     assert repairs["fused-shells"].count == 2 and "1 contact" in repairs["fused-shells"].message
     census = edge_census(solid.triangles)
     assert (census.uses == 2).all() and (census.forward == 1).all()  # closed, manifold, consistently wound
+    assert not mesh_defects(solid.positions, solid.triangles)
     separate = sum(abs(extract([m], prim="/Prop")[0].volume) for m in meshes)
     assert solid.volume == pytest.approx(separate, rel=2e-3)
-    how = "by slabs across the gaps" if contact in ("curved", "hexagonal") else "welded at their flat contacts"
+    slabs = contact in ("curved", "long faces", "crossing outlines", "hexagonal")
+    how = "by slabs across the gaps" if slabs else "welded at their flat contacts"
     assert how in repairs["fused-shells"].message
     if seams:
         assert_cut_across(solid, seams)
@@ -228,7 +247,8 @@ def test_random_stacks_weld_into_one_closed_solid(seed):
     """Random stacks of 2-4 prisms (3 to 64 sides, random radii and turns, 1e-5 to 1e-3 apart, each cap inside the one
     it meets or equal to it), the whole stack turned any way and sometimes far from the origin: welded into one
     closed, consistently wound solid with no float32 slivers, holding the parts' volume and the gaps'. (Outlines that
-    cross, a triangle on a disc it overhangs, are beyond the weld and the slabs alike.)"""
+    cross, a triangle on a disc it overhangs, are beyond the weld: pillars bridge them,
+    test_touching_shells_fuse_across_curved_and_holed_contacts.)"""
     from manifold3d import Manifold
 
     rng = np.random.default_rng(seed)
@@ -256,3 +276,37 @@ def test_random_stacks_weld_into_one_closed_solid(seed):
     assert not mesh_defects(solid.positions, solid.triangles)
     separate = sum(abs(extract([m], prim="/Stack")[0].volume) for m in meshes)
     assert solid.volume == pytest.approx(separate, rel=2e-3)
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_random_crossing_caps_fuse_into_one_solid(seed):
+    """A coarse prism (3 or 4 sides) on another (4 to 8 sides), 1e-5 to 1e-3 apart, turned so that their caps'
+    outlines cross (the upper's corners overhang the lower, the lower's corners stick out past the upper's sides): no
+    face of either lies wholly within the contact (pillars bridge it) unless the lower cap's triangulation puts one
+    inside the upper (a slab). One closed solid of the parts' volume and the gap's, whose fracture merges whole into
+    one authorable mesh; sometimes 100 units from the origin (at 1,000 a gap of 1e-5 is below float32's step)."""
+    from manifold3d import Manifold
+
+    rng = np.random.default_rng(seed)
+    upper = int(rng.integers(3, 5))
+    lower = int(rng.integers(upper + 1, 9))
+    r1 = rng.uniform(0.5, 2.0)
+    # Crossing: r2 > r1 puts the upper's corners past the lower's; r2 cos(pi / upper) < r1 cos(pi / lower) brings its
+    # sides inside the lower's corners.
+    r2 = r1 * rng.uniform(1.05, 0.95 * np.cos(np.pi / lower) / np.cos(np.pi / upper))
+    gap = rng.choice([1e-5, 1e-4, 1e-3])
+    base = Manifold.cylinder(rng.uniform(0.3, 2.0), r1, r1, lower)
+    top = Manifold.cylinder(rng.uniform(0.3, 2.0), r2, r2, upper).rotate([0, 0, rng.uniform(0, 360)])
+    parts = [base, top.translate([0, 0, base.bounding_box()[5] + gap])]
+    place = rng.uniform(0, 360, 3), rng.uniform(-100, 100, 3) * (rng.random() < 0.3)
+    meshes = [SourceMesh(f"/Stack/Part_{k}", *_shell(p.rotate(list(place[0])).translate(list(place[1]))), False,
+                         "none") for k, p in enumerate(parts)]
+    solid, repairs = one_solid(meshes, "/Stack")
+    assert "by slabs across the gaps" in repairs["fused-shells"].message
+    census = edge_census(solid.triangles)
+    assert (census.uses == 2).all() and (census.forward == 1).all()
+    separate = sum(abs(extract([m], prim="/Stack")[0].volume) for m in meshes)
+    assert solid.volume == pytest.approx(separate, rel=2e-3)
+    result = fracture(solid, sample_sites(solid, 16, seed=0))
+    whole = result.merge(np.arange(len(result.pieces)))
+    assert mesh_defects(whole.positions, whole.triangles, volume=solid.volume) == []

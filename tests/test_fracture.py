@@ -351,7 +351,7 @@ def test_a_drone_of_many_shells_merges_whole_across_every_shared_face():
     pairs = result.contacts.pairs
     parts, label = connected_components(coo_matrix((np.ones(len(pairs)), tuple(pairs.T)), shape=(n, n)),
                                         directed=False)
-    assert parts < n / 4  # the shells are cut into pieces bonded across their seams
+    assert parts == 1  # the shells are fused (the motors by pillars across their gaps) and cut across the seams
     for part in range(parts):
         members = np.flatnonzero(label == part)
         merged = result.merge(members)

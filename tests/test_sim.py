@@ -336,12 +336,12 @@ def test_newtons_own_palletizer_crate_rests_whole_and_as_fragments(tmp_path):
         assert run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
 
 
-@pytest.mark.slow  # ~30 s: the drone's fracture at the default 64 cells, and 1 s of XPBD
-@pytest.mark.xfail(strict=True, reason="open: the crazyflie's four motors are shells of their own, 9e-5 m (8.4e-4 of "
-                   "its size) from the frame, inside the fusing gap, but fused-shells finds no face of either wholly "
-                   "within it (long motor faces), so no bond holds them; their hulls overlap the frame's and the "
-                   "seed variant flies apart at rest (58-211 mm per fragment in 1 s), where the intact one rests")
+@pytest.mark.slow  # ~70 s: the drone's fracture at the default 64 cells, and 1 s of XPBD for 8 bodies
 def test_newtons_crazyflie_stands_whole_at_rest(tmp_path):
+    """NVIDIA Newton's crazyflie, its body tagged: its four motors are shells of their own 9e-5 m (8.4e-4 of its
+    size) from the frame, where no face of either lies wholly within the gap (the motors' long sides run past their
+    mounts). Unbonded, their hulls overlapped the frame's and the seed variant flew apart at rest (58-211 mm per
+    fragment in 1 s); bridged by pillars (`usdfrac.repair._pillars`), the drone is one solid and rests."""
     from pathlib import Path
 
     import newton

@@ -21,7 +21,8 @@ a warning); a problem beyond safe repair raises PrimError with the numbers and a
       (flat contacts, a cap inside or matching the other:
       welded, the larger cap triangulated anew around the
       smaller one's rim; any other: a slab across the gap,
-      then the union)
+      then the union; where no face lies wholly within the
+      gap, pillars on the parts of faces that do)
     otherwise turn inside-out top-level shells outward         flipped-shells
 
 Sizes are relative to the object: `size` is its bounding-box diagonal. Corner attributes (UVs,
@@ -40,7 +41,7 @@ import manifold3d
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, shortest_path
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .report import PrimError
 from .solid import NotAManifold, corner_fans, manifold_of
@@ -589,8 +590,7 @@ def plan_shells(surface: Surface, label: np.ndarray, count: int, *, prim: str, s
             fused = weld_flat_contacts(outward, planes, size=size, limits=limits)
         touching = np.array([c.shells for c in contacts], dtype=np.int64).reshape(-1, 2)
     if contacts and fused is None:
-        slabs = [_slab(outward.positions, outward.triangles[c.facing], c.facing, c.distance[0],
-                       limits.overlap * size) for c in contacts]
+        slabs = [c.slab(outward.positions, outward.triangles, limits.overlap * size) for c in contacts]
         valid = [slab is not None and slab.volume() > 0 for slab in slabs]
         contacts = [c for c, ok in zip(contacts, valid) if ok]
         bridged = unite(surface.positions, surface.triangles, label, sign, prim=prim,
@@ -649,12 +649,21 @@ class Contact:
     distance: (v,) for each side, own's vertices near the contact, then other's: their distance to the other
               shell's faces (NaN where not measured)
     widest:   the widest gap across the facing faces
+    pillars:  where no face lies wholly within the gap (a motor's long sides in its mount): the solid that bridges
+              it, one prism across the gap per face on the part of it that lies within (`_pillars`); else None
     """
 
     shells: tuple[int, int]
     facing: np.ndarray
     distance: tuple[np.ndarray, np.ndarray]
     widest: float
+    pillars: manifold3d.Manifold | None = None
+
+    def slab(self, positions: np.ndarray, triangles: np.ndarray, overlap: float) -> manifold3d.Manifold | None:
+        """The solid that bridges the gap: the facing faces' `_slab`, or the pillars."""
+        if self.pillars is not None:
+            return self.pillars
+        return _slab(positions, triangles[self.facing], self.facing, self.distance[0], overlap)
 
 
 @dataclass(frozen=True)
@@ -695,12 +704,19 @@ def touching_shells(outward: Surface, near: NearPairs, boxes: tuple[np.ndarray, 
                 for f, _ in sides]
         side = int(np.argmax(area))
         facing = sides[side][0]
-        if len(facing) == 0:
-            continue
         own, other = (shells[i], shells[j]) if side == 0 else (shells[j], shells[i])
         distance = (sides[side][1], sides[1 - side][1])
-        widest = float(distance[0][np.unique(outward.triangles[facing])].max())
-        contacts.append(Contact((int(own), int(other)), facing, distance, widest))
+        if len(facing):
+            widest = float(distance[0][np.unique(outward.triangles[facing])].max())
+            contacts.append(Contact((int(own), int(other)), facing, distance, widest))
+            continue
+        found = [_pillars(outward, boxes, faces[a], (lo[a], hi[a]), faces[b], tolerance)
+                 for a, b in ((i, j), (j, i))]
+        side = int(np.argmax([0.0 if f is None else f[0].volume() for f in found]))
+        if found[side] is not None:
+            pillars, parents, widest = found[side]
+            own, other = (shells[i], shells[j]) if side == 0 else (shells[j], shells[i])
+            contacts.append(Contact((int(own), int(other)), parents, distance, widest, pillars))
     return contacts
 
 
@@ -746,6 +762,103 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
         their = _unit(_face_normals(positions, other[nearest]))
         opposed[doubtful] = np.einsum("kj,kj->k", normal[doubtful], their) < -0.5
     return faces[opposed], gap
+
+
+# Midpoint subdivisions of the faces near another shell where none lies wholly within the gap: 64 parts of each,
+# so that a contact band an eighth of a face long holds whole parts. At most _REFINED_FACES parts in all.
+_CONTACT_LEVELS = 3
+_REFINED_FACES = 200_000
+# A pillar's outline: the hull of a face's parts within the gap, shrunk about its centre, so that it stays off the
+# face's edges (where its walls would cut the faces beside it a rounding error apart: triangles float32 flattens).
+_PILLAR_SHRINK = 0.8
+
+
+def _pillars(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.ndarray,
+             own_box: tuple[np.ndarray, np.ndarray], other: np.ndarray,
+             tolerance: float) -> tuple[manifold3d.Manifold, np.ndarray, float] | None:
+    """For a contact that covers only part of each face near it (a cylinder in a sleeve of long side faces), where
+    `_facing_faces` finds no face: the faces of `own` subdivided (`_subdivide`) and, per face, the hull of its parts
+    that lie within `tolerance` of `other` and face it, as a prism along the face's normal reaching half the widest
+    gap into either shell (so that its caps lie well inside them and only its walls cross their surfaces).
+    (the prisms' union, face IDs their faces; the faces; the widest gap), or None."""
+    positions, triangles = outward.positions, outward.triangles
+    face_lo, face_hi = boxes
+    other = other[_boxes_meet(face_lo[other], face_hi[other], own_box[0] - tolerance, own_box[1] + tolerance)]
+    if len(other) == 0:
+        return None
+    own = own[_boxes_meet(face_lo[own], face_hi[own], face_lo[other].min(axis=0) - tolerance,
+                          face_hi[other].max(axis=0) + tolerance)]
+    if len(own) == 0:
+        return None
+    their = np.ascontiguousarray(triangles[other])
+    # A face can come within the tolerance only if its centre does within the tolerance and its reach.
+    corners = positions[triangles[own]]
+    centre = corners.mean(axis=1)
+    reach = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+    own = own[np.sqrt(igl.point_mesh_squared_distance(centre, positions, their)[0]) <= tolerance + reach]
+    levels = _CONTACT_LEVELS
+    while levels and len(own) * 4 ** levels > _REFINED_FACES:
+        levels -= 1
+    if len(own) == 0 or levels == 0:
+        return None
+    points, parts, parent = _subdivide(positions, triangles[own], levels)
+    squared, nearest, _ = igl.point_mesh_squared_distance(points, positions, their)
+    gap = np.sqrt(squared)
+    normal = _unit(_face_normals(positions, triangles[own]))
+    their_normal = _unit(_face_normals(positions, their))
+    near = (gap[parts] <= tolerance).all(axis=1)
+    near &= np.einsum("kj,kcj->kc", normal[parent], their_normal[nearest[parts]]).max(axis=1) < -0.5
+    if not near.any():
+        return None
+    parts, parent = parts[near], parent[near]
+    widest = float(gap[parts].max())
+    pillars = [(_pillar(points[np.unique(parts[parent == f])], normal[f], widest, own[f]), own[f])
+               for f in np.unique(parent)]
+    pillars = [(pillar, face) for pillar, face in pillars if pillar is not None]
+    if not pillars:
+        return None
+    union = manifold3d.Manifold.batch_boolean([pillar for pillar, _ in pillars], manifold3d.OpType.Add)
+    return union, np.array([face for _, face in pillars]), widest
+
+
+def _pillar(points: np.ndarray, normal: np.ndarray, gap: float, face: int) -> manifold3d.Manifold | None:
+    """The prism on the hull of `points` (on one face, whose unit normal is `normal`), shrunk by `_PILLAR_SHRINK`
+    about its centre, from half the gap inside the face to half the gap past the gap; face ID `face`. None where
+    the points span no area."""
+    u = _unit(np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])[None])[0]
+    v = np.cross(normal, u)  # (u, v, normal) right-handed: the hull runs counter-clockwise seen from outside
+    origin = points.mean(axis=0)
+    flat = np.stack([(points - origin) @ u, (points - origin) @ v], axis=1)
+    try:
+        loop = flat[ConvexHull(flat).vertices]
+    except QhullError:
+        return None
+    loop = loop.mean(axis=0) + _PILLAR_SHRINK * (loop - loop.mean(axis=0))
+    base = origin + loop[:, :1] * u + loop[:, 1:] * v
+    n = len(loop)
+    caps = np.stack([np.zeros(n - 2, dtype=np.int64), np.arange(1, n - 1), np.arange(2, n)], axis=1)
+    rim = np.stack([np.arange(n), np.roll(np.arange(n), -1)], axis=1)
+    return _extrusion(base - normal * gap / 2, base + normal * gap * 1.5, caps, rim,
+                      np.full(2 * len(caps), face), np.full(n, face))
+
+
+def _subdivide(positions: np.ndarray, triangles: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray,
+                                                                                  np.ndarray]:
+    """The triangles split `levels` times into four at their edge midpoints, shared where faces share an edge:
+    (p, 3) points, (4^levels t, 3) triangles into them, and each one's row in `triangles`."""
+    used, local = np.unique(triangles, return_inverse=True)
+    points, faces = positions[used], local.reshape(-1, 3)
+    parent = np.arange(len(faces))
+    for _ in range(levels):
+        edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+        keys, middle = np.unique(edges, axis=0, return_inverse=True)
+        middle = middle.reshape(-1, 3) + len(points)  # the midpoint of edges (a, b), (b, c), (c, a)
+        points = np.vstack([points, points[keys].mean(axis=1)])
+        a, b, c = faces.T
+        ab, bc, ca = middle.T
+        faces = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+        parent = np.tile(parent, 4)
+    return points, faces, parent
 
 
 @dataclass(frozen=True)
@@ -832,6 +945,8 @@ def plane_of(outward: Surface, label: np.ndarray, contact: Contact, *, size: flo
              limits: RepairLimits) -> FlatContact | None:
     """The flat contact a measured contact is, when its facing faces lie on one plane: the caps are each shell's
     faces that face the other on that plane (the other's within the gap of it)."""
+    if contact.pillars is not None:
+        return None  # the contact covers parts of faces: no cap of whole faces to weld
     positions, triangles = outward.positions, outward.triangles
     flat = limits.overlap * size / 4
     patch = triangles[contact.facing]
