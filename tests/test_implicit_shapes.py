@@ -178,6 +178,79 @@ def test_a_source_rigid_body_enabled_on_the_prim_itself_is_reported_as_beyond_th
     assert "authors physics:rigidBodyEnabled itself, which the seed variants cannot override" in note.message
 
 
+def physics_material(stage, path, density):
+    from pxr import UsdPhysics
+
+    material = UsdShade.Material.Define(stage, path)
+    UsdPhysics.MaterialAPI.Apply(material.GetPrim()).CreateDensityAttr(density)
+    return material
+
+
+def bind_for_physics(prim, material):
+    UsdShade.MaterialBindingAPI.Apply(prim).Bind(material, materialPurpose="physics")
+
+
+def test_the_physics_material_bound_to_the_geometry_gives_the_fragments_density(tmp_path):
+    """Newton's and Isaac's assets give a body's density through a PhysicsMaterialAPI material bound for physics
+    (`material:binding:physics`) on its colliders, which UsdPhysics uses where the body has no physics:mass or
+    physics:density: the fragments weighed usdfrac's 1,000 kg/m^3 instead (Newton's cube_cylinder: its plastic
+    bottle of 1.2 kg became 1.5 kg, intact and fractured)."""
+    from pxr import UsdPhysics
+
+    stage = new_stage(tmp_path / "bottle.usda")
+    UsdPhysics.SetStageKilogramsPerUnit(stage, 0.5)
+    body = UsdGeom.Xform.Define(stage, "/World/Bottle").GetPrim()
+    UsdPhysics.RigidBodyAPI.Apply(body)
+    cube = UsdGeom.Cube.Define(stage, "/World/Bottle/Geom")
+    UsdPhysics.CollisionAPI.Apply(cube.GetPrim())
+    bind_for_physics(cube.GetPrim(), physics_material(stage, "/World/Looks/Plastic", 1600.0))  # 800 kg/m^3
+    tag_prim(body, cellCount=8, groupCount=2, seeds=[0], clustering="impacts")
+    stage.Save()
+    report = usdfrac.process(tmp_path / "bottle.usda", cache=False)
+    assert report.exit_code == EXIT_OK and report.prims[0].parameters["density"] == 800.0
+    assert report.prims[0].parameters["mass"] is None
+    fractured = Usd.Stage.Open(str(tmp_path / "bottle.fractured.usda"))
+    bottle = fractured.GetPrimAtPath("/World/Bottle")
+    assert UsdPhysics.MassAPI(bottle).GetMassAttr().Get() == pytest.approx(8 * 800.0 * 2, rel=1e-6)  # 2 units/kg
+    bottle.GetVariantSets().SetSelection("fracture", "seed_0")
+    groups = fractured.GetPrimAtPath("/World/Bottle/Fracture").GetChildren()
+    masses = [UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in groups if g.HasAPI(UsdPhysics.MassAPI)]
+    assert len(masses) == 2 and sum(masses) == pytest.approx(8 * 1600.0, rel=1e-5)
+
+
+def test_mixed_collider_densities_and_masses_give_the_fragments_their_sum(tmp_path):
+    """Per collider as UsdPhysics ranks them: its own physics:mass, else its own physics:density, else the body's,
+    else its physics material's. One density for all is the fragments' density; several give their total mass.
+    Without any, the parameters are usdfrac's own."""
+    from pxr import UsdPhysics
+
+    stage = new_stage(tmp_path / "kit.usda")
+    body = UsdGeom.Xform.Define(stage, "/World/Kit").GetPrim()
+    wood = physics_material(stage, "/World/Looks/Wood", 500.0)
+    parts = []
+    for k in range(4):  # cubes of 2 units (8 units^3), apart
+        cube = UsdGeom.Cube.Define(stage, f"/World/Kit/Part_{k}")
+        cube.AddTranslateOp().Set(Gf.Vec3d(3.0 * k, 0, 0))
+        bind_for_physics(cube.GetPrim(), wood)
+        parts.append(cube.GetPrim())
+    tag_prim(body, cellCount=8, groupCount=2, seeds=[0])
+
+    def fragments():
+        (prim,), _ = discover(stage)
+        return prim.params.density, prim.params.mass
+
+    assert fragments() == (500.0, None)  # one material for all
+    UsdPhysics.MassAPI.Apply(parts[1]).CreateDensityAttr(2000.0)  # beats the material
+    UsdPhysics.MassAPI.Apply(parts[2]).CreateMassAttr(3.0)  # beats any density
+    assert fragments()[1] == pytest.approx(8 * (500 + 2000 + 500) + 3.0)
+    UsdPhysics.MassAPI.Apply(body).CreateDensityAttr(100.0)  # the body's: beats the materials, not part 1's own
+    assert fragments()[1] == pytest.approx(8 * (100 + 2000 + 100) + 3.0)
+    UsdPhysics.MassAPI(body).CreateMassAttr(7.0)  # the body's mass beats everything
+    assert fragments()[1] == 7.0
+    body.GetAttribute("usdfrac:density").Set(900.0)  # usdfrac's own, authored: beats the source
+    assert fragments() == (900.0, None)
+
+
 def test_a_prim_sharing_anothers_payloads_reports_its_discovery_issues_once(tmp_path):
     """Newton's boxes_fourbar: four boxes of two sizes, each a rigid body. The copies share the payloads of the
     first of their size, and each reported its source-rigid-body warning twice (its own and the first's, rebased)."""

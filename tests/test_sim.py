@@ -355,3 +355,28 @@ def test_newtons_crazyflie_stands_whole_at_rest(tmp_path):
     prop, state = sim_helpers.load_prop(sim_helpers.open_variant(str(output), prim, "seed_0"), prim)
     run = sim_helpers.simulate(prop, state, REST_SECONDS)
     assert run.max_displacement < MAX_REST_DISPLACEMENT and run.max_speed < MAX_REST_SPEED and not run.broken
+
+
+def test_newtons_cube_cylinder_bottle_weighs_what_newton_gives_its_source(tmp_path):
+    """Newton's own test asset cube_cylinder: a bottle whose density (800 kg/m^3) is its collider's bound physics
+    material's. Newton gives the source body 1.2 kg; the intact variant and the fragments weighed 1.5 kg
+    (usdfrac's 1,000 kg/m^3) until the material's density was read."""
+    from pathlib import Path
+
+    import newton
+    import usdfrac
+    from pxr import Usd
+    from usdfrac.author import tag
+
+    scene = Path(newton.__file__).parent / "tests/assets/cube_cylinder.usda"
+    tagged, output, prim = tmp_path / "cube_cylinder.usda", tmp_path / "fractured.usda", "/World/Cylinder_dynamic"
+    source, _ = sim_helpers.load_prop(Usd.Stage.Open(str(scene)), prim)
+    expected = float(source.model.body_mass.numpy()[source.bodies].sum())
+    assert expected == pytest.approx(1.2, rel=1e-3)
+    tag(str(scene), [prim], output=str(tagged), seeds=[0], cell_count=12, group_count=3, clustering="impacts")
+    assert usdfrac.process(str(tagged), output=str(output), cache=False).exit_code == 0
+    for variant in ("intact", "seed_0"):
+        prop, _ = sim_helpers.load_prop(sim_helpers.open_variant(str(output), prim, variant), prim)
+        masses = prop.model.body_mass.numpy()[prop.bodies]
+        assert len(prop.bodies) == (1 if variant == "intact" else 4)  # seed_0: the still body and 3 fragments
+        assert masses.sum() == pytest.approx(expected, rel=1e-5)

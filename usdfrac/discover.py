@@ -14,7 +14,7 @@ import math
 import os
 import re
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Callable
@@ -450,12 +450,60 @@ def _source_mass(prim: Usd.Prim, density: float) -> tuple[float, float | None]:
         return density, None
     stage = prim.GetStage()
     kilograms, meters = UsdPhysics.GetStageKilogramsPerUnit(stage), UsdGeom.GetStageMetersPerUnit(stage)
-    mass, source_density = (_source_value(prim.GetAttribute(name)) for name in ("physics:mass", "physics:density"))
-    if mass and math.isfinite(mass) and mass > 0:
-        return density, float(mass) * kilograms
-    if source_density and math.isfinite(source_density) and source_density > 0:
-        return float(source_density) * kilograms / meters ** 3, None
+    mass, source_density = (_positive(_source_value(prim.GetAttribute(name)))
+                            for name in ("physics:mass", "physics:density"))
+    if mass:
+        return density, mass * kilograms
+    if source_density:
+        return source_density * kilograms / meters ** 3, None
     return density, None
+
+
+def _collider_mass(prim: Usd.Prim, meshes: list[SourceMesh], params: FractureParams) -> FractureParams:
+    """The fragments' density or total mass as UsdPhysics gives a body without physics:mass of its own: per piece of
+    geometry, its own physics:mass (PhysicsMassAPI), else its volume times the first positive density of its own
+    PhysicsMassAPI, the tagged prim's, or the PhysicsMaterialAPI bound to it for physics
+    (`material:binding:physics`; Newton's and Isaac's assets carry these), else `params.density` (usdfrac's). One
+    density for all of it is the fragments' density; else their mass is the sum (colliders that overlap count
+    twice, as in UsdPhysics). `params` unchanged where the geometry names none."""
+    stage = prim.GetStage()
+    kilograms, meters = UsdPhysics.GetStageKilogramsPerUnit(stage), UsdGeom.GetStageMetersPerUnit(stage)
+    body = _positive(_source_value(prim.GetAttribute("physics:density"))) if source_applies(
+        prim, "PhysicsMassAPI") else None
+    masses, densities = [], []
+    for mesh in meshes:
+        collider = stage.GetPrimAtPath(mesh.path)
+        own = source_applies(collider, "PhysicsMassAPI")
+        masses.append(_positive(_source_value(collider.GetAttribute("physics:mass"))) if own else None)
+        density = _positive(_source_value(collider.GetAttribute("physics:density"))) if own else None
+        densities.append(density or body or _material_density(collider))
+    if not any(masses) and not any(densities):
+        return params
+    densities = [density * kilograms / meters ** 3 if density else params.density for density in densities]
+    if not any(masses) and len(set(densities)) == 1:
+        return replace(params, density=densities[0])
+    return replace(params, mass=sum(mass * kilograms if mass else _mesh_volume(mesh) * meters ** 3 * density
+                                    for mesh, mass, density in zip(meshes, masses, densities)))
+
+
+def _positive(value) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) and value > 0 else None
+
+
+def _material_density(prim: Usd.Prim) -> float | None:
+    """The positive physics:density of the PhysicsMaterialAPI material bound to the prim for physics, or None."""
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial("physics")
+    if not material or not material.GetPrim().HasAPI(UsdPhysics.MaterialAPI):
+        return None
+    return _positive(UsdPhysics.MaterialAPI(material.GetPrim()).GetDensityAttr().Get())
+
+
+def _mesh_volume(mesh: SourceMesh) -> float:
+    """The volume a mesh's faces enclose, in the tagged prim's units cubed."""
+    from .extract import triangulate  # extract reads SourceMesh from here
+
+    a, b, c = np.moveaxis(mesh.points[triangulate(mesh.face_counts, mesh.face_indices)[0]], 1, 0)
+    return abs(float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6)
 
 
 def _ours(layer: Sdf.Layer) -> bool:
@@ -666,6 +714,8 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
                                 "Cube, Sphere, Cylinder, Capsule, Cone) under it; tag the prim that holds the "
                                 "object's meshes"))
             continue
+        if params.mass is None and not prim.GetAttribute("usdfrac:density").HasAuthoredValue():
+            params = _collider_mass(prim, meshes, params)
         material, material_issue = _exterior_material(stage, meshes, path)
         if material_issue:
             issues.append(material_issue)
