@@ -41,6 +41,20 @@ def test_inspect_says_what_to_change_where_nothing_can_be_tagged(tmp_path, cube_
     assert "/root/shirt cannot be tagged: it is a Mesh directly under /root, a typeless prim" in output
 
 
+def test_inspect_lists_no_holder_of_placeholder_meshes_only(tmp_path, cube_arrays):
+    """The asset validator's examples: Mesh prims with no faces (placeholders) under /Chair/Legs. Listed, tagging
+    them failed with empty-mesh; the chair's seat, a real mesh, is listed alone."""
+    stage = Usd.Stage.CreateNew(str(tmp_path / "scene.usda"))
+    UsdGeom.Xform.Define(stage, "/Chair")
+    UsdGeom.Xform.Define(stage, "/Chair/Legs")
+    UsdGeom.Mesh.Define(stage, "/Chair/Legs/FrontLeftLeg")
+    UsdGeom.Xform.Define(stage, "/Chair/Seat")
+    add_mesh(stage, "/Chair/Seat/Cushion", *cube_arrays)
+    stage.Save()
+    output = run("inspect", tmp_path / "scene.usda").output
+    assert "  /Chair/Seat  (1 mesh, 12 faces)" in output.splitlines() and "/Chair/Legs" not in output
+
+
 def test_tag_inspect_process_report(tmp_path, cube_arrays):
     scene = untagged_scene(tmp_path, cube_arrays)
     output = run("inspect", scene).output

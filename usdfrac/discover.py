@@ -841,9 +841,9 @@ def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:
 
 
 def tag_candidates(scene: str) -> list[dict]:
-    """Where a scene nobody tagged could be tagged: per visible rendered Mesh or implicit solid, its outermost
-    taggable ancestor of kind component, else its nearest taggable ancestor; with all the meshes, their faces and
-    the shapes under it (what tagging it would fracture), in stage order. Geometry with no taggable ancestor comes
+    """Where a scene nobody tagged could be tagged: per visible rendered Mesh (with faces) or implicit solid, its
+    outermost taggable ancestor of kind component, else its nearest taggable ancestor; with all the meshes, their
+    faces and the shapes under it (what tagging it would fracture), in stage order. Geometry with no taggable ancestor comes
     last, each with the `problem` that keeps it from being tagged and what to change."""
     stage = open_stage(scene)
     holders: list[str] = []
@@ -851,6 +851,9 @@ def tag_candidates(scene: str) -> list[dict]:
     blocked = []
     for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         if not is_rendered_geometry(prim, Usd.TimeCode.Default()):
+            continue
+        faces = len(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or []) if prim.IsA(UsdGeom.Mesh) else None
+        if faces == 0:  # a placeholder (the asset validator's examples have them): nothing to fracture
             continue
         holder, ancestor = None, prim.GetParent()
         while not ancestor.IsPseudoRoot():
@@ -862,8 +865,7 @@ def tag_candidates(scene: str) -> list[dict]:
             continue
         if str(holder.GetPath()) not in holders:
             holders.append(str(holder.GetPath()))
-        geometry.append((str(prim.GetPath()), len(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or [])
-                         if prim.IsA(UsdGeom.Mesh) else None))
+        geometry.append((str(prim.GetPath()), faces))
     found = []
     for holder in holders:  # a prim holding another's geometry too (Newton's /pick_scene) would fracture it all
         under = [faces for path, faces in geometry if path.startswith(holder + "/")]
