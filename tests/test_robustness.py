@@ -119,6 +119,20 @@ def test_corrupt_root_layer_is_an_input_error(tmp_path):
     (tmp_path / "scene.usda").write_text("#usda 1.0\ndef Xform \"X\" { nope }\n")
     result = CliRunner().invoke(main, ["process", str(tmp_path / "scene.usda")])
     assert result.exit_code == 2 and "cannot open" in result.output
+
+
+@pytest.mark.parametrize("text, said", [
+    # The asset validator's examples: an elided array, and a comment above the header.
+    ('#usda 1.0\ndef Mesh "Cube" {\n    int[] faceVertexIndices = [0, 1, 2, 3, ...]\n}\n',
+     "line 3, column 45: parse error at '..]' in </Cube.faceVertexIndices>"),
+    ('# Invalid: a cube\n#usda 1.0\ndef Mesh "Cube" {\n}\n',
+     "not a USD layer: it begins '# Invalid: a cube', where a text layer begins '#usda 1.0'"),
+])
+def test_an_unreadable_layer_is_named_with_where_and_why_not_usds_internals(tmp_path, text, said):
+    (tmp_path / "scene.usda").write_text(text)
+    result = CliRunner().invoke(main, ["inspect", str(tmp_path / "scene.usda")])
+    assert result.exit_code == 2 and f"scene.usda: {said}" in result.output, result.output
+    assert "pxrInternal" not in result.output and "Error in" not in result.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.usda"]
 
 

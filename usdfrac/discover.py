@@ -115,6 +115,21 @@ class StageInfo:
     up_axis: str
 
 
+def _unrecognised(path: str) -> str | None:
+    """Why USD took a file for no layer at all, when its first bytes say (a text layer must begin `#usda`)."""
+    try:
+        with open(path, "rb") as file:
+            head = file.read(64)
+    except OSError:
+        return None
+    if head.startswith((b"#usda", b"#sdf", b"PXR-USDC", b"PK")):
+        return None
+    if not head.strip():
+        return "not a USD layer: it is empty"
+    first = head.split(b"\n")[0].decode("utf-8", "replace").strip()
+    return f"not a USD layer: it begins {first[:40]!r}, where a text layer begins '#usda 1.0'"
+
+
 def open_stage(path: str) -> Usd.Stage:
     """Open a stage, turning USD's errors into an InputError that names the file. Layers that are not
     regular files (a FIFO, a device: USD would block or read forever) are refused before USD opens them.
@@ -126,7 +141,11 @@ def open_stage(path: str) -> Usd.Stage:
         try:
             stage = Usd.Stage.Open(str(path))
         except Exception as error:  # Tf.ErrorException carries USD's own message
-            raise InputError(f"cannot open {path}: {str(error).strip()}") from error
+            reasons = files.usd_reasons(error)
+            if len(reasons) > 1:  # the last is USD's "Failed to open layer @...@", which this message says
+                reasons = [r for r in reasons if not r.startswith("Failed to open layer")]
+            why = _unrecognised(path) or "; ".join(reasons)
+            raise InputError(f"cannot open {path}: {why}") from error
     del held
     if stage is None:
         raise InputError(f"cannot open {path}: not a USD layer")

@@ -221,16 +221,29 @@ def prepare_folder(path: Path, what: str) -> None:
         raise InputError(f"cannot write the {what} {path}: its folder {folder} is not writable")
 
 
+def usd_reasons(error: BaseException) -> list[str]:
+    """What went wrong, from USD's Tf.ErrorException: its messages without the C++ frames around them, a text
+    layer's parse error as its line, column, what was found and where (not the grammar rule's template name)."""
+    text = " ".join(str(error).split())
+    # "Error in 'Function' at line N in file F : 'what went wrong'", once per level of USD's call stack
+    reasons = []
+    for reason in dict.fromkeys(r.strip() for r in re.findall(r" : '(.*?)'(?= Error in |$)", text)) or [text]:
+        parse = re.fullmatch(r".*?:(\d+):(\d+): (.*?) at ('.*') in (<[^>]*>)", reason)
+        if parse:
+            line, column, what, found, where = parse.groups()
+            what = "parse error" if what.startswith("parse error matching") else what
+            reason = f"line {line}, column {column}: {what} at {found} in {where}"
+        reasons.append(re.sub(r"pxrInternal_v\d+_\d+__pxrReserved__::", "", reason))
+    return reasons
+
+
 def write_error(path: Path, error: BaseException) -> OSError:
     """An OSError for a failed write, whatever raised it (USD raises its own Tf.ErrorException)."""
     if isinstance(error, OSError):
         return error
-    text = " ".join(str(error).split())
-    # "Error in 'Function' at line N in file F : 'what went wrong'", once per level of USD's call stack
-    reasons = list(dict.fromkeys(re.findall(r" : '(.*?)'(?= Error in |$)", text))) or [text]
-    lowered = text.lower()
+    lowered = str(error).lower()
     code = errno.ENOSPC if "space" in lowered else errno.EFBIG if "too large" in lowered else errno.EIO
-    return OSError(code, f"USD could not write it: {'; '.join(reasons[:2])}", str(path))
+    return OSError(code, f"USD could not write it: {'; '.join(usd_reasons(error)[:2])}", str(path))
 
 
 # --------------------------------------------------------------------------------------------------------------------
