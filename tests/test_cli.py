@@ -55,6 +55,17 @@ def test_inspect_lists_no_holder_of_placeholder_meshes_only(tmp_path, cube_array
     assert "  /Chair/Seat  (1 mesh, 12 faces)" in output.splitlines() and "/Chair/Legs" not in output
 
 
+def test_inspect_says_which_layers_did_not_load(tmp_path):
+    """Newton's ant_multi copied without the ant.usda its 64 robots reference: inspect listed nothing, silently."""
+    stage = Usd.Stage.CreateNew(str(tmp_path / "scene.usda"))
+    for k in range(3):
+        stage.DefinePrim(f"/World/env_{k}/Robot").GetReferences().AddReference("./ant.usda")
+    stage.Save()
+    output = run("inspect", tmp_path / "scene.usda").output
+    (line,) = [line for line in output.splitlines() if "not loaded" in line]
+    assert "ant.usda@ for reference" in line and "(and 2 more prims)" in line
+
+
 def test_tag_inspect_process_report(tmp_path, cube_arrays):
     scene = untagged_scene(tmp_path, cube_arrays)
     output = run("inspect", scene).output

@@ -10,6 +10,7 @@ import contextlib
 import json
 import logging
 import os
+import re
 import signal
 import sys
 import traceback
@@ -262,6 +263,14 @@ def inspect(scene, as_json):
             click.echo(f"  and {len(candidates) - _LISTED_CANDIDATES} more")
         for blocked in [c for c in found if "problem" in c][:_LISTED_CANDIDATES]:
             click.echo(f"  {blocked['prim']} cannot be tagged: it {blocked['problem']}")
+        # What did not load is missing from the lists (Newton's ant_multi copied without the ant.usda it references).
+        unloaded = {}  # per layer (its @path@), the messages naming it
+        for issue in discover.composition_issues(discover.open_stage(scene)):
+            layer = re.search(r"@[^@]*@", issue.message)
+            unloaded.setdefault(layer.group(0) if layer else issue.message, []).append(issue.message)
+        for messages in list(unloaded.values())[:_LISTED_CANDIDATES]:
+            more = f" (and {len(messages) - 1} more prims)" if len(messages) > 1 else ""
+            click.echo(f"  not loaded, so missing here: {messages[0]}{more}")
     for entry in entries:
         click.echo(entry["prim"])
         if entry.get("problem"):
