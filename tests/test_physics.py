@@ -1,10 +1,11 @@
 """Simulation-ready output: colliders that follow the shape and do not interpenetrate, breakable joints
 from the strength model, the intact variant as one rigid body, no dust, units and the physics scene."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
-from manifold3d import Manifold
+from manifold3d import Manifold, Mesh64
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 import usdfrac
@@ -88,6 +89,24 @@ def test_hulls_cover_concave_pieces_and_stay_in_their_cell():
         for other_cell, b in flat[i + 1:]:
             if other_cell != cell:
                 assert (a ^ b).volume() < 1e-9 * tube.volume()
+
+
+def test_hulls_have_no_triangle_float32_flattens():
+    """A hull vertex a hair off another's edge (2.5e-10 m on a 3 mm piece of Newton's crazyflie, tests/data) makes a
+    triangle of no area once USD stores the points as float32 (omniverse-asset-validator's ZeroAreaFaceChecker named
+    20 of the crazyflie's hulls). Such vertices are dropped: the hull loses less than the tolerance."""
+    from usdfrac.collection import _without_slivers
+    from usdfrac.solid import mesh_defects, triangle_heights
+
+    rows = np.loadtxt(Path(__file__).parent / "data" / "sliver_hull.txt")  # 3 mm across, 2 cm from the origin
+    hull = Manifold(Mesh64(np.ascontiguousarray(rows[:17]), np.ascontiguousarray(rows[17:], dtype=np.uint64)))
+    positions, triangles = manifold_arrays(hull)
+    stored = positions.astype(np.float32).astype(np.float64)
+    assert (triangle_heights(stored, triangles) == 0).any()  # the problem, as authored before
+    clean = _without_slivers(hull)
+    positions, triangles = manifold_arrays(clean)
+    assert mesh_defects(positions, triangles) == [] and len(positions) < 17
+    assert clean.volume() == pytest.approx(hull.volume(), rel=1e-6)
 
 
 def _union(hulls) -> Manifold:

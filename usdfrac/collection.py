@@ -26,7 +26,7 @@ import numpy as np
 
 from .cluster import connected_parts, merge_small_groups as merge_by_weight, renumber
 from .fracture import Contacts, Fracture, Piece, concatenate_pieces, piece_to_manifold
-from .solid import mesh_arrays
+from .solid import AUTHORED_STEPS, authored_step, mesh_arrays, triangle_heights
 
 # A group bond smaller than this times the object's volume^(2/3) (its size squared) is dust, not a
 # bond: 1e-4 is a 1 % x 1 % patch of a cube's face. Such slivers come from cells that graze each other
@@ -344,9 +344,31 @@ def piece_colliders(fracture: Fracture, *, max_excess: float = 0.1, max_vertices
     hull, so it can only shrink (by 0.03 % of the volume at most on the sample props), never reach further.
     """
     return [[Hull(index, *mesh_arrays(hull), hull.volume())
-             for hull in (_fewer_vertices(h, max_vertices)
+             for hull in (_without_slivers(_fewer_vertices(h, max_vertices))
                           for h in _convex_parts(piece_to_manifold(piece), max_excess, max_depth))]
             for index, piece in enumerate(fracture.pieces)]
+
+
+def _without_slivers(hull: manifold3d.Manifold, rounds: int = 8) -> manifold3d.Manifold:
+    """The hull without the vertices that lie on one of its edges, or on another vertex, to within `AUTHORED_STEPS`
+    float32 steps: their triangles have no area once USD stores them (omniverse-asset-validator's
+    ZeroAreaFaceChecker named 20 of the crazyflie's hulls). Each round drops the vertex opposite the longest edge
+    of every such triangle and takes the hull of the rest, which moves it by less than that tolerance."""
+    points, triangles = mesh_arrays(hull)
+    for _ in range(rounds):
+        stored = points.astype(np.float32).astype(np.float64)
+        flat = np.flatnonzero(triangle_heights(stored, triangles) < AUTHORED_STEPS * authored_step(stored))
+        if len(flat) == 0:
+            break
+        corners = stored[triangles[flat]]
+        longest = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2).argmax(axis=1)  # edge k: corner k to k+1
+        keep = np.ones(len(points), dtype=bool)
+        keep[triangles[flat, (longest + 2) % 3]] = False
+        if keep.sum() < 4:
+            break
+        hull = manifold3d.Manifold.hull_points(points[keep])
+        points, triangles = mesh_arrays(hull)
+    return hull
 
 
 def _fewer_vertices(hull: manifold3d.Manifold, count: int) -> manifold3d.Manifold:

@@ -48,7 +48,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import QhullError, Voronoi, cKDTree
 
-from usdfrac.solid import AUTHORED_STEPS, NotAManifold, Solid, authored_step, manifold_of
+from usdfrac.solid import AUTHORED_STEPS, NotAManifold, Solid, authored_step, manifold_of, triangle_heights
 
 log = logging.getLogger(__name__)
 
@@ -941,12 +941,12 @@ def authorable(piece: Piece) -> Piece:
     is left. The piece itself when nothing is that small (the common case)."""
     positions = piece.positions
     tolerance = AUTHORED_STEPS * authored_step(positions)
-    flat = int((_heights(positions, piece.triangles) < tolerance).sum())
+    flat = int((triangle_heights(positions, piece.triangles) < tolerance).sum())
     if flat == 0 or flat > _MAX_AUTHORED_FIXES:  # too many to fix one by one: mesh_defects reports them
         return piece
     mesh = _EditableMesh(positions, piece.triangles.copy(), piece)
     for _ in range(4):  # a fix can leave a neighbour flat: a few rounds settle it
-        flat = np.flatnonzero(mesh.alive & (_heights(positions, mesh.triangles) < tolerance))
+        flat = np.flatnonzero(mesh.alive & (triangle_heights(positions, mesh.triangles) < tolerance))
         if not flat.size or not sum(mesh.fix(f, tolerance) for f in flat.tolist()):
             break
     alive = mesh.alive
@@ -956,14 +956,6 @@ def authorable(piece: Piece) -> Piece:
     return replace(piece, positions=positions[used], triangles=triangles.reshape(-1, 3), interior=mesh.interior[alive],
                    corner_uvs=None if mesh.uvs is None else mesh.uvs[alive],
                    corner_normals=None if mesh.normals is None else mesh.normals[alive])
-
-
-def _heights(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(t,) each triangle's smallest height (twice its area over its longest edge); 0 for a repeated vertex."""
-    corners = positions[triangles]
-    longest = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2).max(axis=1)
-    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    return np.divide(area2, longest, out=np.zeros_like(area2), where=longest > 0)
 
 
 class _EditableMesh:

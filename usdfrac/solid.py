@@ -104,6 +104,14 @@ def authored_step(positions: np.ndarray) -> float:
     return float(np.spacing(np.float32(scale)))
 
 
+def triangle_heights(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(t,) each triangle's smallest height (twice its area over its longest edge); 0 for a repeated vertex."""
+    corners = positions[triangles]
+    longest = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2).max(axis=1)
+    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    return np.divide(area2, longest, out=np.zeros_like(area2), where=longest > 0)
+
+
 def mesh_defects(positions: np.ndarray, triangles: np.ndarray, *, volume: float | None = None) -> list[str]:
     """What keeps a triangle mesh, as USD stores it (float32 points), from being a closed, oriented 2-manifold with
     no degenerate faces, one phrase with its count per problem; [] for a valid mesh. `volume`, when given, is what
