@@ -266,16 +266,23 @@ def test_random_stacks_weld_into_one_closed_solid(seed):
         top, sides = rng.uniform(0.5, 2.0), n
         parts.append(Manifold.cylinder(height, bottom, top, n).rotate([0, 0, turn]).translate([0, 0, z]))
         z += height + rng.choice([1e-5, 1e-4, 1e-3])
-    place = rng.uniform(0, 360, 3), rng.uniform(-1000, 1000, 3) * (rng.random() < 0.3)
+    solid, repairs = placed_stack(parts, rng, far=1000)
+    assert "welded at their flat contacts" in repairs["fused-shells"].message
+    assert not mesh_defects(solid.positions, solid.triangles)
+
+
+def placed_stack(parts, rng, *, far):
+    """The parts turned any way and, 3 times in 10, moved up to `far` from the origin, as one prim's shells: its
+    solid (one closed, consistently wound shell of the parts' volume and the gaps') and repairs."""
+    place = rng.uniform(0, 360, 3), rng.uniform(-far, far, 3) * (rng.random() < 0.3)
     meshes = [SourceMesh(f"/Stack/Part_{k}", *_shell(p.rotate(list(place[0])).translate(list(place[1]))), False,
                          "none") for k, p in enumerate(parts)]
     solid, repairs = one_solid(meshes, "/Stack")
-    assert "welded at their flat contacts" in repairs["fused-shells"].message
     census = edge_census(solid.triangles)
     assert (census.uses == 2).all() and (census.forward == 1).all()
-    assert not mesh_defects(solid.positions, solid.triangles)
     separate = sum(abs(extract([m], prim="/Stack")[0].volume) for m in meshes)
     assert solid.volume == pytest.approx(separate, rel=2e-3)
+    return solid, repairs
 
 
 @pytest.mark.parametrize("seed", range(16))
@@ -298,15 +305,8 @@ def test_random_crossing_caps_fuse_into_one_solid(seed):
     base = Manifold.cylinder(rng.uniform(0.3, 2.0), r1, r1, lower)
     top = Manifold.cylinder(rng.uniform(0.3, 2.0), r2, r2, upper).rotate([0, 0, rng.uniform(0, 360)])
     parts = [base, top.translate([0, 0, base.bounding_box()[5] + gap])]
-    place = rng.uniform(0, 360, 3), rng.uniform(-100, 100, 3) * (rng.random() < 0.3)
-    meshes = [SourceMesh(f"/Stack/Part_{k}", *_shell(p.rotate(list(place[0])).translate(list(place[1]))), False,
-                         "none") for k, p in enumerate(parts)]
-    solid, repairs = one_solid(meshes, "/Stack")
+    solid, repairs = placed_stack(parts, rng, far=100)
     assert "by slabs across the gaps" in repairs["fused-shells"].message
-    census = edge_census(solid.triangles)
-    assert (census.uses == 2).all() and (census.forward == 1).all()
-    separate = sum(abs(extract([m], prim="/Stack")[0].volume) for m in meshes)
-    assert solid.volume == pytest.approx(separate, rel=2e-3)
     result = fracture(solid, sample_sites(solid, 16, seed=0))
     whole = result.merge(np.arange(len(result.pieces)))
     assert mesh_defects(whole.positions, whole.triangles, volume=solid.volume) == []
