@@ -812,8 +812,10 @@ def _pillars(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.nda
         return None
     parts, parent = parts[near], parent[near]
     widest = float(gap[parts].max())
-    pillars = [(_pillar(points[np.unique(parts[parent == f])], normal[f], widest, own[f]), own[f])
-               for f in np.unique(parent)]
+    order = np.argsort(parent, kind="stable")
+    faces, starts = np.unique(parent[order], return_index=True)
+    pillars = [(_pillar(points[np.unique(on_face)], normal[f], widest, own[f]), own[f])
+               for f, on_face in zip(faces, np.split(parts[order], starts[1:]))]
     pillars = [(pillar, face) for pillar, face in pillars if pillar is not None]
     if not pillars:
         return None
