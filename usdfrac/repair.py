@@ -764,8 +764,8 @@ def _facing_faces(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: n
     return faces[opposed], gap
 
 
-# Midpoint subdivisions of the faces near another shell where none lies wholly within the gap: 64 parts of each,
-# so that a contact band an eighth of a face long holds whole parts. At most _REFINED_FACES parts in all.
+# Midpoint subdivisions of the faces near another shell where none lies wholly within the gap: down to 1/64 of a
+# face, so that a contact band an eighth of a face long holds whole parts. At most _REFINED_FACES parts at a level.
 _CONTACT_LEVELS = 3
 _REFINED_FACES = 200_000
 # A pillar's outline: the hull of a face's parts within the gap, shrunk about its centre, so that it stays off the
@@ -777,9 +777,9 @@ def _pillars(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.nda
              own_box: tuple[np.ndarray, np.ndarray], other: np.ndarray,
              tolerance: float) -> tuple[manifold3d.Manifold, np.ndarray, float] | None:
     """For a contact that covers only part of each face near it (a cylinder in a sleeve of long side faces), where
-    `_facing_faces` finds no face: the faces of `own` subdivided (`_subdivide`) and, per face, the hull of its parts
-    that lie within `tolerance` of `other` and face it, as a prism along the face's normal reaching half the widest
-    gap into either shell (so that its caps lie well inside them and only its walls cross their surfaces).
+    `_facing_faces` finds no face: the faces of `own` subdivided near `other` (`_split`) and, per face, the hull of
+    its parts that lie within `tolerance` of `other` and face it, as a prism along the face's normal reaching half the
+    widest gap into either shell (so that its caps lie well inside them and only its walls cross their surfaces).
     (the prisms' union, face IDs their faces; the faces; the widest gap), or None."""
     positions, triangles = outward.positions, outward.triangles
     face_lo, face_hi = boxes
@@ -791,31 +791,33 @@ def _pillars(outward: Surface, boxes: tuple[np.ndarray, np.ndarray], own: np.nda
     if len(own) == 0:
         return None
     their = np.ascontiguousarray(triangles[other])
-    # A face can come within the tolerance only if its centre does within the tolerance and its reach.
-    corners = positions[triangles[own]]
-    centre = corners.mean(axis=1)
-    reach = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
-    own = own[np.sqrt(igl.point_mesh_squared_distance(centre, positions, their)[0]) <= tolerance + reach]
-    levels = _CONTACT_LEVELS
-    while levels and len(own) * 4 ** levels > _REFINED_FACES:
-        levels -= 1
-    if len(own) == 0 or levels == 0:
+    corners, parent = positions[triangles[own]], np.arange(len(own))
+    # A triangle can come within the tolerance only if its centre does within the tolerance and its reach: each level
+    # keeps those and splits them in four at their edge midpoints, so only the faces' parts near the contact multiply.
+    for level in range(_CONTACT_LEVELS + 1):
+        centre = corners.mean(axis=1)
+        reach = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+        close = np.sqrt(igl.point_mesh_squared_distance(centre, positions, their)[0]) <= tolerance + reach
+        corners, parent = corners[close], parent[close]
+        if len(corners) == 0 or level == _CONTACT_LEVELS or 4 * len(corners) > _REFINED_FACES:
+            break
+        corners, parent = _split(corners), np.tile(parent, 4)
+    if len(corners) == 0:
         return None
-    points, parts, parent = _subdivide(positions, triangles[own], levels)
-    squared, nearest, _ = igl.point_mesh_squared_distance(points, positions, their)
-    gap = np.sqrt(squared)
+    squared, nearest, _ = igl.point_mesh_squared_distance(corners.reshape(-1, 3), positions, their)
+    gap, nearest = np.sqrt(squared).reshape(-1, 3), nearest.reshape(-1, 3)
     normal = _unit(_face_normals(positions, triangles[own]))
     their_normal = _unit(_face_normals(positions, their))
-    near = (gap[parts] <= tolerance).all(axis=1)
-    near &= np.einsum("kj,kcj->kc", normal[parent], their_normal[nearest[parts]]).max(axis=1) < -0.5
+    near = (gap <= tolerance).all(axis=1)
+    near &= np.einsum("kj,kcj->kc", normal[parent], their_normal[nearest]).max(axis=1) < -0.5
     if not near.any():
         return None
-    parts, parent = parts[near], parent[near]
-    widest = float(gap[parts].max())
+    corners, parent = corners[near], parent[near]
+    widest = float(gap[near].max())
     order = np.argsort(parent, kind="stable")
     faces, starts = np.unique(parent[order], return_index=True)
-    pillars = [(_pillar(points[np.unique(on_face)], normal[f], widest, own[f]), own[f])
-               for f, on_face in zip(faces, np.split(parts[order], starts[1:]))]
+    pillars = [(_pillar(np.unique(on_face.reshape(-1, 3), axis=0), normal[f], widest, own[f]), own[f])
+               for f, on_face in zip(faces, np.split(corners[order], starts[1:]))]
     pillars = [(pillar, face) for pillar, face in pillars if pillar is not None]
     if not pillars:
         return None
@@ -844,23 +846,11 @@ def _pillar(points: np.ndarray, normal: np.ndarray, gap: float, face: int) -> ma
                       np.full(2 * len(caps), face), np.full(n, face))
 
 
-def _subdivide(positions: np.ndarray, triangles: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray,
-                                                                                  np.ndarray]:
-    """The triangles split `levels` times into four at their edge midpoints, shared where faces share an edge:
-    (p, 3) points, (4^levels t, 3) triangles into them, and each one's row in `triangles`."""
-    used, local = np.unique(triangles, return_inverse=True)
-    points, faces = positions[used], local.reshape(-1, 3)
-    parent = np.arange(len(faces))
-    for _ in range(levels):
-        edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-        keys, middle = np.unique(edges, axis=0, return_inverse=True)
-        middle = middle.reshape(-1, 3) + len(points)  # the midpoint of edges (a, b), (b, c), (c, a)
-        points = np.vstack([points, points[keys].mean(axis=1)])
-        a, b, c = faces.T
-        ab, bc, ca = middle.T
-        faces = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
-        parent = np.tile(parent, 4)
-    return points, faces, parent
+def _split(corners: np.ndarray) -> np.ndarray:
+    """(4k, 3, 3) the triangles (k, 3, 3) split in four at their edge midpoints, each kind of child in a block."""
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+    return np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
 
 
 @dataclass(frozen=True)
