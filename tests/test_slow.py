@@ -1,5 +1,6 @@
 """Slow checks, run in CI by `make test-slow`: a large fracture's invariants, the benchmarks' smoke runs,
-and every closed real mesh of the shared asset collection through `usdfrac process`."""
+every closed real mesh of the shared asset collection through `usdfrac process`, and the installed packages' own
+USD test assets through inspect, tag and process."""
 import subprocess
 import sys
 
@@ -103,3 +104,19 @@ def test_the_bottle_and_cup_checks_tell_the_weak_spot_from_elsewhere():
     height = np.array([p.centroid[1] for p in cup.pieces])
     assert W.handle_off_the_cup(cup, np.where(outside, 2, (height > 6).astype(int)))
     assert not W.handle_off_the_cup(cup, (height > 6).astype(int))  # each half of the handle stays with the wall
+
+
+def test_the_installed_packages_test_assets_get_an_answer_never_a_traceback(tmp_path):
+    """Newton's, Warp's and the asset validator's own 248 USD test assets (malformed layers, placeholder meshes,
+    negative scales, tet meshes, articulations), as samples/test_asset_survey.py runs them (~6 min on 2 cores):
+    inspect, tag and process give every file an exit code and a message; none hits an internal error (exit 3) or
+    prints a traceback, and some fracture."""
+    import json
+
+    pytest.importorskip("newton")
+    pytest.importorskip("omni.capabilities")
+    run = subprocess.run([sys.executable, str(ROOT / "samples" / "test_asset_survey.py"), str(tmp_path)],
+                         capture_output=True, text=True, timeout=1800, cwd=ROOT / "samples")
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert run.returncode == 0 and summary["internal errors or tracebacks"] == 0, run.stdout[-3000:]
+    assert summary["files"] > 200 and summary["fractured"] > 30
