@@ -249,7 +249,8 @@ def inspect(scene, as_json):
         click.echo(json.dumps(entries, indent=2, sort_keys=True))
         return
     if not entries:
-        found = discover.tag_candidates(scene)
+        stage = discover.open_stage(scene)  # once, for the candidates and what did not load
+        found = discover.tag_candidates(stage)
         candidates = [c for c in found if "problem" not in c]
         click.echo("no tagged prims" + (f"; these prims hold visible geometry (tag one: usdfrac tag {scene} PRIM_PATH)"
                                         if candidates else ""))
@@ -265,7 +266,7 @@ def inspect(scene, as_json):
             click.echo(f"  {blocked['prim']} cannot be tagged: it {blocked['problem']}")
         # What did not load is missing from the lists (Newton's ant_multi copied without the ant.usda it references).
         unloaded = {}  # per layer (its @path@), the messages naming it
-        for issue in discover.composition_issues(discover.open_stage(scene)):
+        for issue in discover.composition_issues(stage):
             layer = re.search(r"@[^@]*@", issue.message)
             unloaded.setdefault(layer.group(0) if layer else issue.message, []).append(issue.message)
         for messages in list(unloaded.values())[:_LISTED_CANDIDATES]:

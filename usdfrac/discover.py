@@ -465,12 +465,9 @@ def _source_mass(prim: Usd.Prim, density: float) -> tuple[float, float | None]:
     """(density in kg/m^3, mass in kg or None) from the prim's own PhysicsMassAPI: a positive physics:mass is what
     the fragments must weigh together (UsdPhysics: mass wins over density), else a positive physics:density is
     theirs; else `density` (usdfrac's fallback) and None. Physics-ready assets carry these (Newton's crates)."""
-    if not source_applies(prim, "PhysicsMassAPI"):
-        return density, None
     stage = prim.GetStage()
     kilograms, meters = UsdPhysics.GetStageKilogramsPerUnit(stage), UsdGeom.GetStageMetersPerUnit(stage)
-    mass, source_density = (_positive(_source_value(prim.GetAttribute(name)))
-                            for name in ("physics:mass", "physics:density"))
+    mass, source_density = _mass_api_value(prim, "physics:mass"), _mass_api_value(prim, "physics:density")
     if mass:
         return density, mass * kilograms
     if source_density:
@@ -487,15 +484,12 @@ def _collider_mass(prim: Usd.Prim, meshes: list[SourceMesh], params: FracturePar
     twice, as in UsdPhysics). `params` unchanged where the geometry names none."""
     stage = prim.GetStage()
     kilograms, meters = UsdPhysics.GetStageKilogramsPerUnit(stage), UsdGeom.GetStageMetersPerUnit(stage)
-    body = _positive(_source_value(prim.GetAttribute("physics:density"))) if source_applies(
-        prim, "PhysicsMassAPI") else None
+    body = _mass_api_value(prim, "physics:density")
     masses, densities = [], []
     for mesh in meshes:
         collider = stage.GetPrimAtPath(mesh.path)
-        own = source_applies(collider, "PhysicsMassAPI")
-        masses.append(_positive(_source_value(collider.GetAttribute("physics:mass"))) if own else None)
-        density = _positive(_source_value(collider.GetAttribute("physics:density"))) if own else None
-        densities.append(density or body or _material_density(collider))
+        masses.append(_mass_api_value(collider, "physics:mass"))
+        densities.append(_mass_api_value(collider, "physics:density") or body or _material_density(collider))
     if not any(masses) and not any(densities):
         return params
     densities = [density * kilograms / meters ** 3 if density else params.density for density in densities]
@@ -503,6 +497,11 @@ def _collider_mass(prim: Usd.Prim, meshes: list[SourceMesh], params: FracturePar
         return replace(params, density=densities[0])
     return replace(params, mass=sum(mass * kilograms if mass else _mesh_volume(mesh) * meters ** 3 * density
                                     for mesh, mass, density in zip(meshes, masses, densities)))
+
+
+def _mass_api_value(prim: Usd.Prim, name: str) -> float | None:
+    """The positive physics:mass or physics:density the source's PhysicsMassAPI gives the prim, or None."""
+    return _positive(_source_value(prim.GetAttribute(name))) if source_applies(prim, "PhysicsMassAPI") else None
 
 
 def _positive(value) -> float | None:
@@ -859,12 +858,13 @@ def _mesh_time(prim: Usd.Prim, time: Usd.TimeCode) -> Usd.TimeCode:
 
 
 
-def tag_candidates(scene: str) -> list[dict]:
+def tag_candidates(scene: str | Usd.Stage) -> list[dict]:
     """Where a scene nobody tagged could be tagged: per visible rendered Mesh (with faces) or implicit solid, its
     outermost taggable ancestor of kind component, else its nearest taggable ancestor; with all the meshes, their
-    faces and the shapes under it (what tagging it would fracture), in stage order. Geometry with no taggable ancestor comes
-    last, each with the `problem` that keeps it from being tagged and what to change."""
-    stage = open_stage(scene)
+    faces and the shapes under it (what tagging it would fracture), in stage order. Geometry with no taggable
+    ancestor comes last, each with the `problem` that keeps it from being tagged and what to change. `scene`: a
+    path, or a stage already open."""
+    stage = scene if isinstance(scene, Usd.Stage) else open_stage(scene)
     holders: list[str] = []
     geometry: list[tuple[str, int | None]] = []  # (path, faces; None for an implicit shape)
     blocked = []
