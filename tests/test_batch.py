@@ -7,6 +7,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from pxr import Sdf, Usd, UsdGeom
@@ -147,6 +148,82 @@ def test_no_cache_and_force(tmp_path, cube_arrays):
     assert (forced.prims[0].status, forced.prims[0].cache) == ("done", "miss")
     planned = usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir, dry_run=True)
     assert (planned.prims[0].status, planned.prims[0].cache) == ("planned", "hit")
+
+
+def test_fracture_modes_are_cached_for_other_parameters_of_the_same_pieces(tmp_path, cube_arrays, monkeypatch,
+                                                                          caplog):
+    """`impacts` solves the pieces' fracture modes (most of the default clustering's time): another groupCount or
+    more seeds miss the payload cache but reuse the modes, and write the bytes of a run without any cache. A
+    damaged modes file is computed again; --force computes them again too."""
+    from usdfrac import modes
+
+    scene = tmp_path / "scene.usda"
+    stage = cube_scene(scene, cube_arrays, names=("A",), cells=24, clustering="impacts")
+    cache_dir = tmp_path / "cache"
+    assert usdfrac.process(scene, cache_dir=cache_dir).exit_code == EXIT_OK
+    stored = sorted((cache_dir / "modes").rglob("*.npz"))
+    assert len(stored) == 1
+    prop = stage.GetPrimAtPath("/World/A")
+    prop.GetAttribute("usdfrac:groupCount").Set(3)
+    prop.GetAttribute("usdfrac:seeds").Set([0, 1, 2])
+    stage.Save()
+    solved = []
+    real_guesses = modes.starting_guesses  # the first step of solving a graph's modes
+    monkeypatch.setattr(modes, "starting_guesses", lambda *a, **k: solved.append(1) or real_guesses(*a, **k))
+
+    def payloads(output):
+        return folder_bytes(tmp_path / f"{output}_payloads")
+
+    def processed(output, **options):
+        solved.clear()
+        report = usdfrac.process(scene, output=tmp_path / f"{output}.usda", **options)
+        assert report.exit_code == EXIT_OK and [p.cache for p in report.prims] == ["miss" if options.get("cache", True)
+                                                                                  else "off"]
+        return payloads(output), len(solved)
+
+    reference, solves = processed("fresh", cache=False)
+    assert solves == 1
+    assert processed("cached", cache_dir=cache_dir) == (reference, 0)  # the modes came from the cache
+    data = bytearray(stored[0].read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    stored[0].write_bytes(bytes(data))
+    prop.GetAttribute("usdfrac:groupCount").Set(4)
+    stage.Save()
+    reference, _ = processed("fresh4", cache=False)
+    assert processed("damaged", cache_dir=cache_dir) == (reference, 1)
+    assert "cached fracture modes" in caplog.text
+    prop.GetAttribute("usdfrac:groupCount").Set(5)
+    stage.Save()
+    reference, _ = processed("fresh5", cache=False)
+    assert processed("again", cache_dir=cache_dir) == (reference, 0)  # the damaged file was replaced
+    assert processed("forced", cache_dir=cache_dir, force=True) == (reference, 1)
+
+
+def test_worker_processes_share_the_modes_cache(tmp_path, cube_arrays):
+    cube_scene(tmp_path / "scene.usda", cube_arrays, cells=24, clustering="impacts")
+    report = usdfrac.process(tmp_path / "scene.usda", cache_dir=tmp_path / "cache", jobs=2)
+    assert report.exit_code == EXIT_OK
+    assert len(list((tmp_path / "cache" / "modes").rglob("*.npz"))) == 2  # one per prop, from the workers
+
+
+def test_only_a_whole_set_of_modes_is_cached_and_a_wrong_one_is_a_miss(tmp_path):
+    from usdfrac.modes import PieceGraphModes
+
+    rng = np.random.default_rng(0)
+    n = 30
+    pairs = np.array([[i, i + 1] for i in range(n - 1)] + [[i, i + 5] for i in range(n - 5)])
+    graph = (rng.uniform(0.5, 1.5, n), pairs, rng.uniform(0.2, 1.0, len(pairs)), rng.standard_normal((n, 3)))
+    with cache.modes_cache_in(tmp_path):
+        PieceGraphModes(*graph, count=6).leading(3)  # a prefix (`modes`): a run going on from it could differ
+        assert not list(tmp_path.rglob("*.npz"))
+        whole = PieceGraphModes(*graph, count=6).leading(6)
+        (stored,) = tmp_path.rglob("*.npz")
+        np.testing.assert_array_equal(PieceGraphModes(*graph, count=6).leading(6), whole)
+        key = stored.stem
+        assert cache.load_modes(key, n + 1) is None  # another graph's size
+        assert cache.load_modes(key, n).shape == (6, n)
+        assert PieceGraphModes(*graph, count=7)._key is None  # nothing looked up before a mode is asked
+    assert cache.modes_key([graph[0]], {}) is None  # outside modes_cache_in: no cache
 
 
 # ----------------------------------------------------------------------------------------------------- libraries

@@ -424,3 +424,64 @@ def test_a_solid_is_meshed_once_whatever_its_tessellation(bar):
     assert len(volume_impacts(fewer).mesh.volume) < len(volume_impacts(bar).mesh.volume)
     other = Solid(*manifold_arrays(Manifold.cube([3, 1, 1])))
     assert volume_impacts(fracture(other, sample_sites(other, 12, seed=5))) is not volume_impacts(bar)
+
+
+def _grid_graph(shape=(6, 4, 3), seed=0):
+    """Cells of a box grid with random volumes and shared-face areas (no symmetric ties between cuts)."""
+    rng = np.random.default_rng(seed)
+    index = np.arange(np.prod(shape)).reshape(shape)
+    pairs = np.concatenate([np.stack([np.take(index, range(s - 1), axis=a).ravel(),
+                                      np.take(index, range(1, s), axis=a).ravel()], 1)
+                            for a, s in enumerate(shape)])
+    centroid = np.stack(np.unravel_index(np.arange(index.size), shape), 1).astype(float)
+    return rng.uniform(0.5, 1.5, index.size), pairs, rng.uniform(0.2, 1.0, len(pairs)), centroid
+
+
+def _cold_optimum(volume, pairs, weight, basis, guess):
+    """The LP of one mode solve from scratch, as usdfrac 0.6.3 solved it (scipy's HiGHS dual simplex)."""
+    from scipy.optimize import linprog
+    from scipy.sparse import csr_matrix, eye, hstack, vstack
+
+    n, m = len(volume), len(pairs)
+    diff = coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
+                                                        np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
+    rows = np.vstack([basis * volume, (guess * volume)[None]])
+    a_eq = vstack([hstack([diff, -eye(m), eye(m)]), hstack([csr_matrix(rows), csr_matrix((len(rows), 2 * m))])])
+    res = linprog(np.r_[np.zeros(n), weight, weight], A_eq=a_eq.tocsc(),
+                  b_eq=np.r_[np.zeros(m + len(basis)), volume.sum()],
+                  bounds=[(None, None)] * n + [(0, None)] * (2 * m), method="highs-ds")
+    assert res.status == 0
+    return res.fun
+
+
+def test_each_warm_started_mode_solve_reaches_the_cold_optimum():
+    from usdfrac.modes import _ModeProgram
+
+    volume, pairs, weight, centroid = _grid_graph()
+    program = _ModeProgram(volume, pairs, weight)
+    modes = [np.ones(len(volume))]
+    program.add_mode(modes[0])
+    rng = np.random.default_rng(1)
+    for _ in range(5):  # later solves start from the earlier ones' basis, with rows added and replaced
+        basis = np.array(modes)
+        for _ in range(2):
+            guess = rng.standard_normal(len(volume))
+            guess -= basis.T @ ((basis @ (volume * guess)) / (basis ** 2 @ volume))
+            u = program.solve(guess)
+            energy = np.abs(u[pairs[:, 0]] - u[pairs[:, 1]]) @ weight
+            np.testing.assert_allclose(energy, _cold_optimum(volume, pairs, weight, basis, guess), rtol=1e-9)
+            np.testing.assert_allclose(basis @ (volume * u), 0.0, atol=1e-9 * volume.sum())
+            np.testing.assert_allclose(guess @ (volume * u), volume.sum(), rtol=1e-9)
+        modes.append(u)
+        program.add_mode(u)
+
+
+def test_modes_fall_back_to_interior_point_where_the_warm_solve_fails(monkeypatch):
+    from usdfrac import modes
+
+    volume, pairs, weight, centroid = _grid_graph(seed=2)
+    expected = modes.fracture_modes(volume, pairs, weight, centroid, count=4)
+    monkeypatch.setattr(modes._ModeProgram, "solve", lambda self, guess: None)
+    fallen = modes.fracture_modes(volume, pairs, weight, centroid, count=4)
+    assert fallen.failures == 0  # interior point solved every LP
+    np.testing.assert_allclose(fallen.energy, expected.energy, rtol=1e-6)

@@ -10,6 +10,11 @@ Layout (content-addressed: one asset placed in many scenes or files is cut once)
     <cache dir>/payloads/<key[:2]>/<key>.usdc   the payload layer, byte for byte as written to the output
     <cache dir>/payloads/<key[:2]>/<key>.json   its record: sha256 and size of the .usdc, pieces, groups,
                                                 the prim's compute issues (replayed on a hit)
+    <cache dir>/modes/<key[:2]>/<key>.npz       the fracture modes of one cell graph (a prim's pieces, or its
+                                                volume mesh), with the SHA-256 of their bytes
+
+A payload misses whenever a parameter changes, but the fracture modes (most of the default clustering's time)
+depend on the graph alone: another groupCount, more seeds or a new minFragmentSize reuse them.
 
 The record is written last, each file atomically (temporary name, then rename), so a record
 only exists beside a whole payload. `verify` is the one check a record passes before use; an
@@ -19,11 +24,15 @@ This module imports neither pxr nor torch itself.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import hashlib
+import io
 import json
 import logging
 import os
+import zipfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -38,7 +47,7 @@ log = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1  # bump when the layout or the record changes
 SITE_SEED = 0  # the fine tessellation is fixed per prim content; seeds vary the grouping
-DEPENDENCIES = ("usd-core", "manifold3d", "libigl", "numpy", "scipy", "torch")
+DEPENDENCIES = ("usd-core", "manifold3d", "libigl", "numpy", "scipy", "highspy", "torch")
 
 
 def default_cache_dir() -> Path:
@@ -189,3 +198,68 @@ def restore(entry: Entry, target: Path) -> None:
         return
     target.parent.mkdir(parents=True, exist_ok=True)
     files.copy_atomically(entry.payload, target)
+
+
+# The folder of the modes cache while a prim is computed (`modes_cache_in`), None: no cache.
+_MODES_FOLDER: contextvars.ContextVar[Path | None] = contextvars.ContextVar("usdfrac_modes_folder", default=None)
+
+
+@contextlib.contextmanager
+def modes_cache_in(cache_dir: Path | None):
+    """Within the block, fracture modes are looked up in and stored to `cache_dir` (None: neither)."""
+    token = _MODES_FOLDER.set(None if cache_dir is None else Path(cache_dir) / "modes")
+    try:
+        yield
+    finally:
+        _MODES_FOLDER.reset(token)
+
+
+def modes_key(arrays, settings: dict) -> str | None:
+    """The modes cache key of a cell graph (its arrays and the solver's settings), None outside `modes_cache_in`."""
+    if _MODES_FOLDER.get() is None:
+        return None
+    digest = hashlib.sha256(json.dumps({"format": CACHE_FORMAT, "usdfrac": __version__, **settings,
+                                        "dependencies": dependency_versions()}, sort_keys=True).encode())
+    for array in arrays:
+        array = np.ascontiguousarray(array)
+        digest.update(f"{array.dtype.str}{array.shape}".encode() + array.tobytes())
+    return digest.hexdigest()
+
+
+def _modes_path(key: str) -> Path:
+    return _MODES_FOLDER.get() / key[:2] / f"{key}.npz"
+
+
+def load_modes(key: str | None, cells: int) -> np.ndarray | None:
+    """The cached (k, cells) modes of `key`, or None (no cache, absent, unreadable or corrupt: a miss)."""
+    if key is None:
+        return None
+    path = _modes_path(key)
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            values, digest = stored["values"], str(stored["sha256"])
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+        log.warning("cached fracture modes %s are unreadable (%s); computing them again", key[:12], error)
+        return None
+    if values.dtype != np.float64 or values.ndim != 2 or values.shape[1] != cells \
+            or hashlib.sha256(values.tobytes()).hexdigest() != digest:
+        log.warning("cached fracture modes %s are corrupt; computing them again", key[:12])
+        return None
+    return values
+
+
+def store_modes(key: str | None, values: np.ndarray) -> None:
+    """Cache `values` under `key` (nothing without one); a cache that cannot be written only costs the next run."""
+    if key is None:
+        return
+    path = _modes_path(key)
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    buffer = io.BytesIO()
+    np.savez(buffer, values=values, sha256=np.array(hashlib.sha256(values.tobytes()).hexdigest()))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        files.write_atomically(path, buffer.getvalue())
+    except OSError as error:
+        log.warning("could not store fracture modes in the cache %s: %s", path.parent.parent.parent, error)

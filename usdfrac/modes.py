@@ -30,6 +30,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Iterator
 
+import highspy
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
@@ -37,6 +38,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import eigsh, splu
 from scipy.spatial import cKDTree
 
+from . import cache
 from .cluster import connected_parts  # numpy: a scipy sparse matrix per impact costs more than the search
 from .features import face_weights
 
@@ -80,31 +82,68 @@ def _rms_normalise(u: np.ndarray, volume: np.ndarray) -> np.ndarray:
     return u * np.sqrt(volume.sum() / float(u @ (volume * u)))
 
 
-def _solve(objective, a_eq, b_eq, n) -> np.ndarray | None:
-    bounds = [(None, None)] * n + [(0, None)] * (len(objective) - n)
-    for method in ("highs-ds", "highs-ipm"):
-        res = linprog(objective, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method=method)
-        if res.status == 0:
-            return res.x[:n]
-        # dual simplex now and then reports a numerical failure that interior point then solves: not the user's
-        # business; both failing is (the caller keeps the previous iterate or drops the guess)
-        log.debug("fracture-mode LP failed with %s (status %d: %s)", method, res.status, res.message)
-    log.warning("fracture-mode LP failed with dual simplex and interior point (status %d: %s)", res.status,
-                res.message)
-    return None
+class _ModeProgram:
+    """The LP of one mode sequence, kept in one HiGHS instance so that each solve starts from the last one's optimal
+    basis: one row per mode found (u^T M u_j = 0) and one normalisation row (u^T M c = 1) change between solves, the
+    rest stays. That halves the simplex iterations of `iter_modes` (~2x on ~1,000 cells); the modes it finds are the
+    cold solves' within 1e-10 (benchmarks/impacts.py). Columns: u (n, free), s+ and s- (m each, >= 0); rows: the m
+    jumps D u - s+ + s- = 0, then the orthogonality rows, then the normalisation row."""
+
+    def __init__(self, volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray):
+        n, m = len(volume), len(pairs)
+        self.volume, self.n = volume, n
+        self.highs = highs = highspy.Highs()
+        for option, value in (("output_flag", False), ("threads", 1), ("solver", "simplex"),
+                              ("simplex_strategy", 1)):  # serial dual simplex: a vertex, and deterministic
+            highs.setOptionValue(option, value)
+        inf = highspy.kHighsInf
+        highs.addVars(n + 2 * m, np.r_[np.full(n, -inf), np.zeros(2 * m)], np.full(n + 2 * m, inf))
+        highs.changeColsCost(n + 2 * m, np.arange(n + 2 * m, dtype=np.int32), np.r_[np.zeros(n), weight, weight])
+        rows = np.arange(m)
+        jumps = sp.csr_matrix((np.r_[np.ones(m), -np.ones(m), -np.ones(m), np.ones(m)],
+                               (np.r_[rows, rows, rows, rows],
+                                np.r_[pairs[:, 0], pairs[:, 1], n + rows, n + m + rows])), shape=(m, n + 2 * m))
+        highs.addRows(m, np.zeros(m), np.zeros(m), jumps.nnz, jumps.indptr[:-1].astype(np.int32),
+                      jumps.indices.astype(np.int32), jumps.data)
+        self._columns = np.arange(n, dtype=np.int32)
+        self._normalised = False
+
+    def _add_row(self, coefficients: np.ndarray, value: float) -> None:
+        self.highs.addRow(value, value, self.n, self._columns, coefficients)
+
+    def _drop_normalisation(self) -> None:
+        if self._normalised:
+            self.highs.deleteRows(1, np.array([self.highs.getNumRow() - 1], np.int32))
+            self._normalised = False
+
+    def add_mode(self, mode: np.ndarray) -> None:
+        """Later solves are M-orthogonal to `mode`."""
+        self._drop_normalisation()
+        self._add_row(mode * self.volume, 0.0)
+
+    def solve(self, guess: np.ndarray) -> np.ndarray | None:
+        """(n,) the field of least energy with u^T M guess = sum M, orthogonal to the modes added; None when HiGHS
+        finds no optimum."""
+        self._drop_normalisation()
+        self._add_row(guess * self.volume, float(self.volume.sum()))
+        self._normalised = True
+        self.highs.run()
+        status = self.highs.getModelStatus()
+        if status != highspy.HighsModelStatus.kOptimal:
+            log.debug("fracture-mode LP: HiGHS' dual simplex ended with %s", self.highs.modelStatusToString(status))
+            return None
+        return np.array(self.highs.getSolution().col_value[:self.n])
 
 
 def iter_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray, *,
                count: int = 20, iterations: int = 3, tolerance: float = 1e-6) -> Iterator[tuple[np.ndarray, int]]:
     """The scalar fracture modes of a cell graph one at a time, as (mode (n,), LP failures while computing it),
     the constant first; at most `count` (fewer when starting guesses run out). Arguments as `fracture_modes`."""
-    n, m = len(volume), len(pairs)
-    diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
-                                                           np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
-    jumps = sp.hstack([diff, -sp.eye(m), sp.eye(m)])  # D u - s+ + s- = 0
-    objective = np.r_[np.zeros(n), weight, weight]
+    n = len(volume)
+    program = _ModeProgram(volume, pairs, weight)
     guesses = starting_guesses(volume, pairs, weight, centroid, min(n - 1, count + 6))
     modes = [np.ones(n)]
+    program.add_mode(modes[0])
     yield modes[0], 0
     failures = 0
     for guess in guesses[1:]:
@@ -115,10 +154,9 @@ def iter_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centro
         c = _rms_normalise(c, volume)
         u = None
         for _ in range(iterations):
-            rows = np.vstack([basis * volume, (c * volume)[None]])
-            a_eq = sp.vstack([jumps, sp.hstack([sp.csr_matrix(rows), sp.csr_matrix((len(rows), 2 * m))])]).tocsc()
-            b_eq = np.r_[np.zeros(m + len(basis)), volume.sum()]
-            x = _solve(objective, a_eq, b_eq, n)
+            x = program.solve(c)
+            if x is None:
+                x = _solve_cold(program, basis, c, pairs, weight)
             if x is None:
                 failures += 1
                 break
@@ -130,8 +168,30 @@ def iter_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centro
             log.warning("dropping a starting guess whose first LP failed")
             continue
         modes.append(u)
+        program.add_mode(u)
         yield u, failures
         failures = 0
+
+
+def _solve_cold(program: _ModeProgram, basis: np.ndarray, guess: np.ndarray, pairs: np.ndarray,
+                weight: np.ndarray) -> np.ndarray | None:
+    """The LP of `_ModeProgram.solve` by interior point from scratch, for the rare solve the warm dual simplex
+    fails (not the user's business); None when that fails too (the caller keeps the previous iterate or drops the
+    guess)."""
+    volume, n, m = program.volume, program.n, len(pairs)
+    diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
+                                                           np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
+    rows = np.vstack([basis * volume, (guess * volume)[None]])
+    a_eq = sp.vstack([sp.hstack([diff, -sp.eye(m), sp.eye(m)]),
+                      sp.hstack([sp.csr_matrix(rows), sp.csr_matrix((len(rows), 2 * m))])]).tocsc()
+    b_eq = np.r_[np.zeros(m + len(basis)), volume.sum()]
+    bounds = [(None, None)] * n + [(0, None)] * (2 * m)
+    res = linprog(np.r_[np.zeros(n), weight, weight], A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ipm")
+    if res.status == 0:
+        return res.x[:n]
+    log.warning("fracture-mode LP failed with dual simplex and interior point (status %d: %s)", res.status,
+                res.message)
+    return None
 
 
 def fracture_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centroid: np.ndarray, *,
@@ -176,19 +236,31 @@ class PieceGraphModes:
     iterations: int = 2
     _modes: Iterator | None = field(default=None, repr=False)
     _values: list = field(default_factory=list, repr=False)
+    _key: str | None = field(default=None, repr=False)  # in the modes cache (None: no cache)
+    _complete: bool = field(default=False, repr=False)  # every mode is in _values
 
     def leading(self, count: int) -> np.ndarray:
-        """(<= count, n) the first `count` modes, the constant first (fewer when the starting guesses run out)."""
+        """(<= count, n) the first `count` modes, the constant first (fewer when the starting guesses run out).
+        Inside `usdfrac.cache.modes_cache_in`, a graph's whole set of modes is read from the cache when there,
+        and stored once computed (a prefix is not: modes computed on from a cached prefix would start from
+        another basis than a fresh run's, and could differ from them)."""
         if len(self.volume) < 3:  # too few cells for a starting guess
             return np.ones((1, len(self.volume)))
         if self._modes is None:
+            self._key = cache.modes_key((self.volume, self.pairs, self.area, self.centroid),
+                                        {"count": self.count, "iterations": self.iterations})
+            stored = cache.load_modes(self._key, len(self.volume))
+            if stored is not None:
+                self._values, self._complete = list(stored), True
             self._modes = iter_modes(self.volume, self.pairs, self.area, self.centroid, count=self.count,
-                                     iterations=self.iterations)
-        while len(self._values) < count:
+                                     iterations=self.iterations)  # a generator: nothing solved until asked
+        while len(self._values) < count and not self._complete:
             mode = next(self._modes, None)
-            if mode is None:
-                break
-            self._values.append(mode[0])
+            if mode is not None:
+                self._values.append(mode[0])
+            if mode is None or len(self._values) == self.count:  # the whole set: worth keeping
+                self._complete = True
+                cache.store_modes(self._key, np.array(self._values))
         return np.array(self._values[:count])
 
     def prefix_atoms(self, k: int) -> np.ndarray:

@@ -474,6 +474,8 @@ class Scheduler:
         self.remaining: dict[int, int] = {}  # id(plan) -> its prims not yet authored
         # Twice the workers: none waits for its next prim, and few results wait in memory.
         self.window = 2 * getattr(executor, "usdfrac_slots", jobs)
+        # Fracture modes are cached beside the payloads, unless --force asks to compute everything again.
+        self.modes_cache = None if settings.force else settings.cache_dir
 
     def add(self, plan: ScenePlan) -> None:
         tasks = sorted(pending_prims(plan), key=lambda prim: -_triangle_count(prim))  # long jobs first
@@ -487,7 +489,7 @@ class Scheduler:
         else:
             for prim in tasks:
                 self.settings.say(f"fracturing {prim.path}")
-                _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run), self.settings)
+                _author(plan, prim, compute_prim(prim, plan.info, plan.dry_run, self.modes_cache), self.settings)
             finish_scene(plan, self.settings)
         if not self.own_pool:  # ours hands finished prims out through next_done only, each once
             for future in [future for future in self.futures if future.done()]:
@@ -495,6 +497,7 @@ class Scheduler:
 
     def _submit(self, plan: ScenePlan, prim) -> None:
         if not self.own_pool:
+            # a foreign executor's workers may run elsewhere, where this cache folder is not theirs
             self.futures[self.executor.submit(compute_prim, prim, plan.info, plan.dry_run)] = (plan, prim)
             return
         if self.executor is None:
@@ -502,7 +505,7 @@ class Scheduler:
             threads = max(1, (os.cpu_count() or 1) // count)
             self.executor = workers.WorkerPool(compute_prim, jobs=count, on_death=_worker_died,
                                                starting=lambda: _clean_spawn(threads=threads))
-        self.futures[self.executor.submit(prim, plan.info, plan.dry_run)] = (plan, prim)
+        self.futures[self.executor.submit(prim, plan.info, plan.dry_run, self.modes_cache)] = (plan, prim)
 
     def _next_done(self):
         """The next finished prim's future: from our workers, or from a foreign executor."""
@@ -627,9 +630,10 @@ class Computed:
     merged_groups: dict = field(default_factory=dict)  # seed -> groups the clustering merged for being too small
 
 
-def compute_prim(prim, info, dry_run: bool) -> Computed:
+def compute_prim(prim, info, dry_run: bool, modes_cache: Path | None = None) -> Computed:
     """Extract, fracture, cluster and build the collections of one tagged prim (the worker entry:
-    plain arrays in, plain arrays out, no USD). A dry run stops after extract. Never raises but
+    plain arrays in, plain arrays out, no USD). A dry run stops after extract. The clustering's fracture
+    modes are looked up in and stored to the cache folder `modes_cache` (None: not cached). Never raises but
     InputError (unusable model weights: the whole run stops with exit code 2)."""
     from .cluster import cluster_groupings, group_count_shortfall
     from .collection import build_collection, intact_body, object_volume, piece_colliders
@@ -652,8 +656,9 @@ def compute_prim(prim, info, dry_run: bool) -> Computed:
         pieces = fracture(solid, sample_sites(solid, params.cell_count, seed=SITE_SEED))
         timings["fracture"] = clock.perf_counter() - started
         started = clock.perf_counter()
-        groupings = cluster_groupings(pieces, params.group_count, method=params.clustering, seeds=params.seeds,
-                                      min_fragment_size=params.min_fragment_size)
+        with cache.modes_cache_in(modes_cache):
+            groupings = cluster_groupings(pieces, params.group_count, method=params.clustering, seeds=params.seeds,
+                                          min_fragment_size=params.min_fragment_size)
         labels = {seed: grouping.labels for seed, grouping in groupings.items()}
         timings["cluster"] = clock.perf_counter() - started
         started = clock.perf_counter()
