@@ -226,6 +226,51 @@ def test_only_a_whole_set_of_modes_is_cached_and_a_wrong_one_is_a_miss(tmp_path)
     assert cache.modes_key([graph[0]], {}) is None  # outside modes_cache_in: no cache
 
 
+def test_prune_removes_the_entries_used_longest_ago_and_a_hit_counts_as_use(tmp_path, cube_arrays):
+    cache_dir = tmp_path / "cache"
+    points, triangles = cube_arrays
+    for scale, name in enumerate(("old", "hit", "new")):  # three solids: three sets of entries
+        cube_scene(tmp_path / f"{name}.usda", (points * (1 + scale), triangles), names=("A",))
+    day = 86400.0
+    for age, name in ((30, "old"), (20, "hit"), (10, "new")):  # processed 30, 20 and 10 days ago
+        before = set(cache_dir.rglob("*"))
+        assert usdfrac.process(tmp_path / f"{name}.usda", cache_dir=cache_dir).exit_code == EXIT_OK
+        for path in set(cache_dir.rglob("*")) - before:
+            if path.is_file():
+                os.utime(path, (path.stat().st_atime - age * day, path.stat().st_mtime - age * day))
+    assert cache.usage(cache_dir).entries == 6  # per prim a seed payload and an intact one, each with its record
+    again = usdfrac.process(tmp_path / "hit.usda", cache_dir=cache_dir)  # a hit today
+    assert [p.cache for p in again.prims] == ["hit"]
+    size = cache.usage(cache_dir).size
+    planned = cache.prune(cache_dir, unused_for=15 * day, dry_run=True)
+    assert planned.entries == 2 and cache.usage(cache_dir).size == size  # "old" only; a dry run removes nothing
+    assert cache.prune(cache_dir, unused_for=15 * day) == planned
+    left = cache.usage(cache_dir)
+    assert left == cache.CacheUse(4, size - planned.size)
+    # One byte under: one entry goes, one of "new"'s (written 10 days ago), not "hit"'s (hit today).
+    assert cache.prune(cache_dir, max_size=left.size - 1).entries == 1
+    assert [p.cache for p in usdfrac.process(tmp_path / "hit.usda", cache_dir=cache_dir).prims] == ["hit"]
+    assert [p.cache for p in usdfrac.process(tmp_path / "new.usda", cache_dir=cache_dir).prims] == ["miss"]
+    for record in cache_dir.rglob("*.json"):  # no record outlives its payload
+        assert record.with_suffix(".usdc").is_file()
+
+
+def test_cli_cache_says_what_it_holds_and_prunes(tmp_path, cube_arrays):
+    cache_dir = tmp_path / "cache"
+    assert "no cache yet" in run("cache", "--cache-dir", cache_dir).output
+    cube_scene(tmp_path / "scene.usda", cube_arrays, names=("A",))
+    usdfrac.process(tmp_path / "scene.usda", cache_dir=cache_dir)
+    held = run("cache", "--cache-dir", cache_dir)
+    assert held.exit_code == 0 and "2 entries" in held.output
+    dry = run("cache", "--cache-dir", cache_dir, "--max-size", "0", "--dry-run")
+    assert "would remove 2 entries" in dry.output and cache.usage(cache_dir).entries == 2
+    pruned = run("cache", "--cache-dir", cache_dir, "--unused-for", "0s")
+    assert "removed 2 entries" in pruned.output and cache.usage(cache_dir).entries == 0
+    for option, value in (("--max-size", "5 apples"), ("--unused-for", "30")):
+        bad = run("cache", "--cache-dir", cache_dir, option, value)
+        assert bad.exit_code == 2 and "give" in bad.output
+
+
 # ----------------------------------------------------------------------------------------------------- libraries
 
 

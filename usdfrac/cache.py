@@ -32,6 +32,7 @@ import io
 import json
 import logging
 import os
+import time
 import zipfile
 from dataclasses import dataclass
 from importlib import resources
@@ -148,7 +149,16 @@ def lookup(cache_dir: Path, key: str) -> Entry | None:
         if record_path.exists():
             log.warning("cache entry %s is corrupt; rebuilding it", key[:12])
         return None
+    _mark_used(record_path)
     return Entry(payload, record)
+
+
+def _mark_used(path: Path) -> None:
+    """Note a hit in the file's modification time: `prune` removes the entries used longest ago first."""
+    try:
+        os.utime(path)
+    except OSError:  # a read-only cache still serves hits
+        pass
 
 
 def _well_formed(record, key: str) -> bool:
@@ -247,6 +257,7 @@ def load_modes(key: str | None, cells: int) -> np.ndarray | None:
             or hashlib.sha256(values.tobytes()).hexdigest() != digest:
         log.warning("cached fracture modes %s are corrupt; computing them again", key[:12])
         return None
+    _mark_used(path)
     return values
 
 
@@ -263,3 +274,61 @@ def store_modes(key: str | None, values: np.ndarray) -> None:
         files.write_atomically(path, buffer.getvalue())
     except OSError as error:
         log.warning("could not store fracture modes in the cache %s: %s", path.parent.parent.parent, error)
+
+
+@dataclass(frozen=True)
+class CacheUse:
+    """What a cache folder holds (`usage`) or what `prune` removed from it: entries (a payload with its record,
+    or one graph's modes) and their bytes."""
+
+    entries: int
+    size: int
+
+
+def _entries(cache_dir: Path) -> list[tuple[float, int, list[Path]]]:
+    """Every entry of the cache as (last use, bytes, its files): a payload and its record, a modes file, or the
+    leftovers of an interrupted write (a payload without its record, a temporary) as one entry each."""
+    found = []
+    payloads = Path(cache_dir) / "payloads"
+    for record in payloads.glob("*/*.json"):
+        found.append([record, record.with_suffix(".usdc")])
+    recorded = {p for pair in found for p in pair}
+    found += [[p] for p in payloads.glob("*/*") if p not in recorded]
+    found += [[p] for p in (Path(cache_dir) / "modes").glob("*/*")]
+    entries = []
+    for paths in found:
+        stats = [(path, path.stat()) for path in paths if path.is_file()]
+        if stats:
+            entries.append((max(st.st_mtime for _, st in stats), sum(st.st_size for _, st in stats),
+                            [path for path, _ in stats]))
+    return sorted(entries, key=lambda entry: (entry[0], str(entry[2][0])))
+
+
+def usage(cache_dir: Path) -> CacheUse:
+    """The entries and bytes the cache folder holds."""
+    entries = _entries(cache_dir)
+    return CacheUse(len(entries), sum(size for _, size, _ in entries))
+
+
+def prune(cache_dir: Path, *, max_size: int | None = None, unused_for: float | None = None,
+          dry_run: bool = False, now: float | None = None) -> CacheUse:
+    """Remove the entries not used (written or hit) for `unused_for` seconds, then the least recently used until
+    the folder holds at most `max_size` bytes; what was (`dry_run`: would be) removed. A record goes before its
+    payload, so no record is ever left without one. For between builds: one that restores an entry as it is
+    removed fails that prim (write-failed)."""
+    entries = _entries(cache_dir)
+    now = time.time() if now is None else now
+    total = sum(size for _, size, _ in entries)
+    removed = removed_size = 0
+    for used, size, paths in entries:  # the least recently used first
+        stale = unused_for is not None and now - used > unused_for
+        if not stale and (max_size is None or total <= max_size):
+            break
+        if not dry_run:
+            for path in sorted(paths, key=lambda path: path.suffix != ".json"):
+                path.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):  # its key-prefix folder, once empty
+                paths[0].parent.rmdir()
+        total -= size
+        removed, removed_size = removed + 1, removed_size + size
+    return CacheUse(removed, removed_size)

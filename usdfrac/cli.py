@@ -112,10 +112,10 @@ def main(verbose: int) -> None:
 @click.option("-j", "--jobs", type=click.IntRange(1, 256), default=os.cpu_count() or 1,
               show_default="the number of cores", help="Prims processed in parallel (output is identical for any value).")
 @click.option("--time", "time_code", type=float, help="Time code for animated points (default: the default time).")
-@click.option("--force", is_flag=True, help="Rebuild payloads even when the cache has them.")
+@click.option("--force", is_flag=True, help="Rebuild payloads (and solve their fracture modes) even when the cache has them.")
 @click.option("--cache-dir", type=click.Path(file_okay=False),
-              help="Payload cache (default: $XDG_CACHE_HOME/usdfrac or ~/.cache/usdfrac).")
-@click.option("--no-cache", is_flag=True, help="Neither read nor write the payload cache.")
+              help="Cache of payloads and fracture modes (default: $XDG_CACHE_HOME/usdfrac or ~/.cache/usdfrac).")
+@click.option("--no-cache", is_flag=True, help="Neither read nor write the cache.")
 @click.option("--dask", "dask_address", metavar="ADDRESS", help="Run the prims on a Dask cluster (e.g. "
               "tcp://host:8786; the distributed extra) instead of local worker processes.")
 @click.option("--strict", is_flag=True, help="No mesh repair: any defect is an error (as usdfrac:repair = strict).")
@@ -323,6 +323,61 @@ def preview(scene, prim_path, out):
     if not previews:
         _fail("no tagged prims found", EXIT_PRIM_FAILED)
     sys.exit(EXIT_PRIM_FAILED if any(item.problem for item in previews) else 0)
+
+
+_SIZE_UNITS = {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
+_DURATION_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
+
+
+def _size(ctx, param, value):
+    if value is None:
+        return None
+    match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([kmgt]?)i?b?", value.strip().lower())
+    if not match:
+        raise click.BadParameter(f"{value!r}: give bytes with an optional unit, e.g. 500M or 5G")
+    return int(float(match.group(1)) * _SIZE_UNITS[match.group(2)])
+
+
+def _duration(ctx, param, value):
+    if value is None:
+        return None
+    match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([smhdw])", value.strip().lower())
+    if not match:
+        raise click.BadParameter(f"{value!r}: give a number and a unit (s, m, h, d or w), e.g. 30d")
+    return float(match.group(1)) * _DURATION_UNITS[match.group(2)]
+
+
+def _bytes(size: int) -> str:
+    return f"{size / 2**20:,.1f} MiB" if size < 2**30 else f"{size / 2**30:,.2f} GiB"
+
+
+@main.command("cache")
+@click.option("--cache-dir", type=click.Path(file_okay=False),
+              help="The cache (default: $XDG_CACHE_HOME/usdfrac or ~/.cache/usdfrac).")
+@click.option("--max-size", callback=_size, metavar="SIZE",
+              help="Remove the entries used longest ago until the cache holds at most SIZE (e.g. 5G).")
+@click.option("--unused-for", callback=_duration, metavar="AGE",
+              help="Remove the entries neither written nor hit for AGE (e.g. 30d).")
+@click.option("--dry-run", is_flag=True, help="Say what would be removed; remove nothing.")
+def cache_command(cache_dir, max_size, unused_for, dry_run):
+    """Say what the cache holds; with --max-size or --unused-for, prune it (between builds: one that restores an
+    entry as it is removed fails that prim)."""
+    from .cache import default_cache_dir, prune, usage
+
+    folder = Path(cache_dir) if cache_dir else default_cache_dir()
+    if not folder.is_dir():
+        click.echo(f"{folder}: no cache yet")
+        return
+    held = usage(folder)
+    click.echo(f"{folder}: {held.entries} entries, {_bytes(held.size)}")
+    if max_size is None and unused_for is None:
+        return
+    try:
+        gone = prune(folder, max_size=max_size, unused_for=unused_for, dry_run=dry_run)
+    except OSError as error:
+        _fail(f"could not prune {folder}: {error}")
+    click.echo(f"{'would remove' if dry_run else 'removed'} {gone.entries} entries, {_bytes(gone.size)}; "
+               f"{held.entries - gone.entries} entries, {_bytes(held.size - gone.size)} left")
 
 
 @main.command("plugin-path")
