@@ -1,11 +1,12 @@
 """What warm-starting the fracture-mode linear programs saves: `usdfrac.modes.fracture_modes` (one HiGHS instance per
 mode sequence, each solve from the last one's basis) against the same modes solved cold, one `scipy.optimize.linprog`
 dual simplex per LP (usdfrac 0.6.3 and before), on the ~1,000-cell volume mesh that the default `physics` builds for
-each prim (usdfrac.voxels), one core. Per prop: both wall times (CPU seconds agree), their ratio, the largest
-difference between the two sets of modes and whether their atoms agree (the LPs of a symmetric prop have several
-optimal vertices: there they may differ, each as cheap), and the peak memory (max RSS) of the whole run.
+each prim (usdfrac.voxels), and on the piece contact graphs of the sample creature (`impacts`), one core. Per graph:
+both wall times (CPU seconds agree), their ratio, the largest difference between the two sets of modes and whether
+their atoms agree (the LPs of a symmetric prop have several optimal vertices: there they may differ, each as cheap),
+and the peak memory (max RSS) of the whole run.
 
-    python benchmarks/modes.py [--props cube,sphere,bottle,creature,mug] [--repeats 1]
+    python benchmarks/modes.py [--props cube,sphere,bottle,creature,mug] [--pieces 64,256] [--repeats 1]
 """
 from __future__ import annotations
 
@@ -20,7 +21,6 @@ import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy.sparse as sp  # noqa: E402
 from manifold3d import Manifold  # noqa: E402
 from scipy.optimize import linprog  # noqa: E402
 
@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
 import build_samples  # noqa: E402
 
 from usdfrac import modes  # noqa: E402
-from usdfrac.cluster import VOLUME_CELLS, VOLUME_KEEP_SHARE, VOLUME_REFINE  # noqa: E402
+from usdfrac.cluster import VOLUME_CELLS, VOLUME_KEEP_SHARE, VOLUME_REFINE, piece_graph_modes  # noqa: E402
+from usdfrac.fracture import fracture, sample_sites  # noqa: E402
 from usdfrac.solid import Solid  # noqa: E402
 from usdfrac.voxels import voxelise  # noqa: E402
 from timing import timed  # noqa: E402  (benchmarks/timing.py: the script's folder is on sys.path)
@@ -39,11 +40,7 @@ PROPS = {"cube": lambda: Manifold.cube([1, 1, 1], True), "sphere": lambda: Manif
 
 def cold_modes(volume, pairs, weight, centroid, *, count=20, iterations=3, tolerance=1e-6) -> np.ndarray:
     """The baseline: `iter_modes`' iteration with each LP built and solved from scratch."""
-    n, m = len(volume), len(pairs)
-    diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
-                                                           np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
-    jumps = sp.hstack([diff, -sp.eye(m), sp.eye(m)])
-    objective, bounds = np.r_[np.zeros(n), weight, weight], [(None, None)] * n + [(0, None)] * (2 * m)
+    n = len(volume)
     found = [np.ones(n)]
     for guess in modes.starting_guesses(volume, pairs, weight, centroid, min(n - 1, count + 6))[1:]:
         if len(found) == count:
@@ -52,10 +49,8 @@ def cold_modes(volume, pairs, weight, centroid, *, count=20, iterations=3, toler
         c = modes._rms_normalise(guess - basis.T @ ((basis @ (volume * guess)) / (basis ** 2 @ volume)), volume)
         u = None
         for _ in range(iterations):
-            rows = np.vstack([basis * volume, (c * volume)[None]])
-            a_eq = sp.vstack([jumps, sp.hstack([sp.csr_matrix(rows), sp.csr_matrix((len(rows), 2 * m))])]).tocsc()
-            res = linprog(objective, A_eq=a_eq, b_eq=np.r_[np.zeros(m + len(basis)), volume.sum()], bounds=bounds,
-                          method="highs-ds")
+            objective, a_eq, b_eq, bounds = modes.mode_lp(volume, pairs, weight, basis, c)
+            res = linprog(objective, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ds")
             if res.status != 0:
                 break
             u = modes._rms_normalise(res.x[:n], volume)
@@ -70,22 +65,32 @@ def cold_modes(volume, pairs, weight, centroid, *, count=20, iterations=3, toler
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--props", default=",".join(PROPS))
+    parser.add_argument("--pieces", default="64,256", help="cell counts of the creature's piece graphs")
     parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args()
-    print(f"{'prop':>9} | cells | cold s | warm s | cold / warm | max |mode diff| | atoms agree")
+    graphs = {}
     for name in args.props.split(","):
         mesh = PROPS[name]().to_mesh64()
         solid = Solid(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts, dtype=np.int64))
         cells = voxelise(solid, target_cells=VOLUME_CELLS, refine=VOLUME_REFINE, keep_share=VOLUME_KEEP_SHARE)
-        graph = (cells.volume, cells.pairs, cells.face_area, cells.centroid)
+        graphs[f"{name} volume mesh"] = (cells.volume, cells.pairs, cells.face_area, cells.centroid)
+    mesh = build_samples.creature().to_mesh64()
+    solid = Solid(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts, dtype=np.int64))
+    for count in filter(None, args.pieces.split(",")):
+        piece_graph = piece_graph_modes(fracture(solid, sample_sites(solid, int(count), seed=0)))  # as `impacts`'
+        graphs[f"creature, {count} pieces"] = (piece_graph.volume, piece_graph.pairs, piece_graph.area,
+                                               piece_graph.centroid)
+    print(f"{'graph':>22} | cells | cold s | warm s | cold / warm | max |mode diff| | atoms agree")
+    for name, graph in graphs.items():
+        pairs = graph[1]
         result = {}
         cold, _ = timed(lambda: result.update(cold=cold_modes(*graph)), args.repeats)
         warm, _ = timed(lambda: result.update(warm=modes.fracture_modes(*graph).values), args.repeats)
         a, b = result["cold"], result["warm"]
         same = len(a) == len(b)
         gap = float(np.abs(a - b).max()) if same else float("nan")
-        atoms = same and bool((modes.segment(a, cells.pairs) == modes.segment(b, cells.pairs)).all())
-        print(f"{name:>9} | {len(cells.volume):5d} | {cold:6.2f} | {warm:6.2f} | {cold / warm:10.2f}x | "
+        atoms = same and bool((modes.segment(a, pairs) == modes.segment(b, pairs)).all())
+        print(f"{name:>22} | {len(graph[0]):5d} | {cold:6.2f} | {warm:6.2f} | {cold / warm:10.2f}x | "
               f"{gap:18.1e} | {'yes' if atoms else 'no'}", flush=True)
     print(f"peak memory (max RSS): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 

@@ -440,16 +440,11 @@ def _grid_graph(shape=(6, 4, 3), seed=0):
 def _cold_optimum(volume, pairs, weight, basis, guess):
     """The LP of one mode solve from scratch, as usdfrac 0.6.3 solved it (scipy's HiGHS dual simplex)."""
     from scipy.optimize import linprog
-    from scipy.sparse import csr_matrix, eye, hstack, vstack
 
-    n, m = len(volume), len(pairs)
-    diff = coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
-                                                        np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
-    rows = np.vstack([basis * volume, (guess * volume)[None]])
-    a_eq = vstack([hstack([diff, -eye(m), eye(m)]), hstack([csr_matrix(rows), csr_matrix((len(rows), 2 * m))])])
-    res = linprog(np.r_[np.zeros(n), weight, weight], A_eq=a_eq.tocsc(),
-                  b_eq=np.r_[np.zeros(m + len(basis)), volume.sum()],
-                  bounds=[(None, None)] * n + [(0, None)] * (2 * m), method="highs-ds")
+    from usdfrac.modes import mode_lp
+
+    objective, a_eq, b_eq, bounds = mode_lp(volume, pairs, weight, basis, guess)
+    res = linprog(objective, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ds")
     assert res.status == 0
     return res.fun
 

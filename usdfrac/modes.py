@@ -173,22 +173,28 @@ def iter_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centro
         failures = 0
 
 
-def _solve_cold(program: _ModeProgram, basis: np.ndarray, guess: np.ndarray, pairs: np.ndarray,
-                weight: np.ndarray) -> np.ndarray | None:
-    """The LP of `_ModeProgram.solve` by interior point from scratch, for the rare solve the warm dual simplex
-    fails (not the user's business); None when that fails too (the caller keeps the previous iterate or drops the
-    guess)."""
-    volume, n, m = program.volume, program.n, len(pairs)
+def mode_lp(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, basis: np.ndarray, guess: np.ndarray):
+    """One mode solve as a standalone LP for `scipy.optimize.linprog`: (objective, A_eq, b_eq, bounds) over
+    [u, s+, s-], the fields M-orthogonal to the rows of `basis` with u^T M guess = sum M."""
+    n, m = len(volume), len(pairs)
     diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
                                                            np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
     rows = np.vstack([basis * volume, (guess * volume)[None]])
     a_eq = sp.vstack([sp.hstack([diff, -sp.eye(m), sp.eye(m)]),
                       sp.hstack([sp.csr_matrix(rows), sp.csr_matrix((len(rows), 2 * m))])]).tocsc()
     b_eq = np.r_[np.zeros(m + len(basis)), volume.sum()]
-    bounds = [(None, None)] * n + [(0, None)] * (2 * m)
-    res = linprog(np.r_[np.zeros(n), weight, weight], A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ipm")
+    return np.r_[np.zeros(n), weight, weight], a_eq, b_eq, [(None, None)] * n + [(0, None)] * (2 * m)
+
+
+def _solve_cold(program: _ModeProgram, basis: np.ndarray, guess: np.ndarray, pairs: np.ndarray,
+                weight: np.ndarray) -> np.ndarray | None:
+    """The LP of `_ModeProgram.solve` by interior point from scratch, for the rare solve the warm dual simplex
+    fails (not the user's business); None when that fails too (the caller keeps the previous iterate or drops the
+    guess)."""
+    objective, a_eq, b_eq, bounds = mode_lp(program.volume, pairs, weight, basis, guess)
+    res = linprog(objective, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ipm")
     if res.status == 0:
-        return res.x[:n]
+        return res.x[:program.n]
     log.warning("fracture-mode LP failed with dual simplex and interior point (status %d: %s)", res.status,
                 res.message)
     return None
