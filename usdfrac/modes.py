@@ -85,7 +85,7 @@ def _rms_normalise(u: np.ndarray, volume: np.ndarray) -> np.ndarray:
 class _ModeProgram:
     """The LP of one mode sequence, kept in one HiGHS instance so that each solve starts from the last one's optimal
     basis: one row per mode found (u^T M u_j = 0) is added and the normalisation row (u^T M c = sum M) replaced
-    between solves, the rest stays. `iter_modes` takes 1.3-4x less time than with a fresh LP per solve; where the
+    between solves, the rest stays. `iter_modes` takes 1.5-4.7x less time than with a fresh LP per solve; where the
     optimum is unique its modes are those within 1e-9, where it is not (a symmetric prop) another optimal vertex may
     come out (benchmarks/modes.py). Columns: u (n, free), s+ and s- (m each, >= 0); rows: the m jumps
     D u - s+ + s- = 0, then the orthogonality rows, then the normalisation row."""
