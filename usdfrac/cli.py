@@ -329,22 +329,23 @@ _SIZE_UNITS = {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
 _DURATION_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
 
 
-def _size(ctx, param, value):
+def _amount(value: str | None, units: dict, hint: str, suffix: str = "") -> float | None:
+    """A number with one of `units`' keys after it (5G, 30d) as the number times that unit; BadParameter else."""
     if value is None:
         return None
-    match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([kmgt]?)i?b?", value.strip().lower())
+    match = re.fullmatch(rf"(\d+(?:\.\d+)?)\s*({'|'.join(units)}){suffix}", value.strip().lower())
     if not match:
-        raise click.BadParameter(f"{value!r}: give bytes with an optional unit, e.g. 500M or 5G")
-    return int(float(match.group(1)) * _SIZE_UNITS[match.group(2)])
+        raise click.BadParameter(f"{value!r}: {hint}")
+    return float(match.group(1)) * units[match.group(2)]
+
+
+def _size(ctx, param, value):
+    size = _amount(value, _SIZE_UNITS, "give bytes with an optional unit, e.g. 500M or 5G", suffix="(?:i?b)?")
+    return None if size is None else int(size)
 
 
 def _duration(ctx, param, value):
-    if value is None:
-        return None
-    match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([smhdw])", value.strip().lower())
-    if not match:
-        raise click.BadParameter(f"{value!r}: give a number and a unit (s, m, h, d or w), e.g. 30d")
-    return float(match.group(1)) * _DURATION_UNITS[match.group(2)]
+    return _amount(value, _DURATION_UNITS, "give a number and a unit (s, m, h, d or w), e.g. 30d")
 
 
 def _bytes(size: int) -> str:
