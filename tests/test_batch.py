@@ -219,11 +219,13 @@ def test_only_a_whole_set_of_modes_is_cached_and_a_wrong_one_is_a_miss(tmp_path)
         whole = PieceGraphModes(*graph, count=6).leading(6)
         (stored,) = tmp_path.rglob("*.npz")
         np.testing.assert_array_equal(PieceGraphModes(*graph, count=6).leading(6), whole)
-        key = stored.stem
-        assert cache.load_modes(key, n + 1) is None  # another graph's size
-        assert cache.load_modes(key, n).shape == (6, n)
-        assert PieceGraphModes(*graph, count=7)._key is None  # nothing looked up before a mode is asked
-    assert cache.modes_key([graph[0]], {}) is None  # outside modes_cache_in: no cache
+        assert cache.load_modes(stored, n + 1) is None  # another graph's size
+        assert cache.load_modes(stored, n).shape == (6, n)
+        outlived = PieceGraphModes(*graph, count=7)
+        outlived.leading(2)
+    assert cache.modes_file([graph[0]], {}) is None  # outside modes_cache_in: no cache
+    outlived.leading(7)  # a graph that outlives the block stores in the folder it was opened in
+    assert len(list(tmp_path.rglob("*.npz"))) == 2
 
 
 def test_prune_removes_the_entries_used_longest_ago_and_a_hit_counts_as_use(tmp_path, cube_arrays):

@@ -224,48 +224,45 @@ def modes_cache_in(cache_dir: Path | None):
         _MODES_FOLDER.reset(token)
 
 
-def modes_key(arrays, settings: dict) -> str | None:
-    """The modes cache key of a cell graph (its arrays and the solver's settings), None outside `modes_cache_in`."""
-    if _MODES_FOLDER.get() is None:
+def modes_file(arrays, settings: dict) -> Path | None:
+    """The modes cache's file for a cell graph (its arrays and the solver's settings), keyed by their SHA-256 and
+    the versions; None outside `modes_cache_in`."""
+    folder = _MODES_FOLDER.get()
+    if folder is None:
         return None
     digest = hashlib.sha256(json.dumps({"format": CACHE_FORMAT, "usdfrac": __version__, **settings,
                                         "dependencies": dependency_versions()}, sort_keys=True).encode())
     for array in arrays:
         array = np.ascontiguousarray(array)
         digest.update(f"{array.dtype.str}{array.shape}".encode() + array.tobytes())
-    return digest.hexdigest()
+    key = digest.hexdigest()
+    return folder / key[:2] / f"{key}.npz"
 
 
-def _modes_path(key: str) -> Path:
-    return _MODES_FOLDER.get() / key[:2] / f"{key}.npz"
-
-
-def load_modes(key: str | None, cells: int) -> np.ndarray | None:
-    """The cached (k, cells) modes of `key`, or None (no cache, absent, unreadable or corrupt: a miss)."""
-    if key is None:
+def load_modes(path: Path | None, cells: int) -> np.ndarray | None:
+    """The cached (k, cells) modes in `path`, or None (no cache, absent, unreadable or corrupt: a miss)."""
+    if path is None:
         return None
-    path = _modes_path(key)
     try:
         with np.load(path, allow_pickle=False) as stored:
             values, digest = stored["values"], str(stored["sha256"])
     except FileNotFoundError:
         return None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
-        log.warning("cached fracture modes %s are unreadable (%s); computing them again", key[:12], error)
+        log.warning("cached fracture modes %s are unreadable (%s); computing them again", path.stem[:12], error)
         return None
     if values.dtype != np.float64 or values.ndim != 2 or values.shape[1] != cells \
             or hashlib.sha256(values.tobytes()).hexdigest() != digest:
-        log.warning("cached fracture modes %s are corrupt; computing them again", key[:12])
+        log.warning("cached fracture modes %s are corrupt; computing them again", path.stem[:12])
         return None
     _mark_used(path)
     return values
 
 
-def store_modes(key: str | None, values: np.ndarray) -> None:
-    """Cache `values` under `key` (nothing without one); a cache that cannot be written only costs the next run."""
-    if key is None:
+def store_modes(path: Path | None, values: np.ndarray) -> None:
+    """Cache `values` in `path` (nothing without one); a cache that cannot be written only costs the next run."""
+    if path is None:
         return
-    path = _modes_path(key)
     values = np.ascontiguousarray(values, dtype=np.float64)
     buffer = io.BytesIO()
     np.savez(buffer, values=values, sha256=np.array(hashlib.sha256(values.tobytes()).hexdigest()))

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterator
 
 import highspy
@@ -243,7 +244,7 @@ class PieceGraphModes:
     iterations: int = 2
     _modes: Iterator | None = field(default=None, repr=False)
     _values: list = field(default_factory=list, repr=False)
-    _key: str | None = field(default=None, repr=False)  # in the modes cache (None: no cache)
+    _file: Path | None = field(default=None, repr=False)  # in the modes cache (None: no cache)
     _complete: bool = field(default=False, repr=False)  # every mode is in _values
 
     def leading(self, count: int) -> np.ndarray:
@@ -254,9 +255,9 @@ class PieceGraphModes:
         if len(self.volume) < 3:  # too few cells for a starting guess
             return np.ones((1, len(self.volume)))
         if self._modes is None:
-            self._key = cache.modes_key((self.volume, self.pairs, self.area, self.centroid),
-                                        {"count": self.count, "iterations": self.iterations})
-            stored = cache.load_modes(self._key, len(self.volume))
+            self._file = cache.modes_file((self.volume, self.pairs, self.area, self.centroid),
+                                          {"count": self.count, "iterations": self.iterations})
+            stored = cache.load_modes(self._file, len(self.volume))
             if stored is not None:
                 self._values, self._complete = list(stored), True
             self._modes = iter_modes(self.volume, self.pairs, self.area, self.centroid, count=self.count,
@@ -267,7 +268,7 @@ class PieceGraphModes:
                 self._values.append(mode[0])
             if mode is None or len(self._values) == self.count:  # the whole set: worth keeping
                 self._complete = True
-                cache.store_modes(self._key, np.array(self._values))
+                cache.store_modes(self._file, np.array(self._values))
         return np.array(self._values[:count])
 
     def prefix_atoms(self, k: int) -> np.ndarray:
