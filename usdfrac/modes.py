@@ -101,10 +101,7 @@ class _ModeProgram:
         inf = highspy.kHighsInf
         highs.addVars(n + 2 * m, np.r_[np.full(n, -inf), np.zeros(2 * m)], np.full(n + 2 * m, inf))
         highs.changeColsCost(n + 2 * m, np.arange(n + 2 * m, dtype=np.int32), np.r_[np.zeros(n), weight, weight])
-        rows = np.arange(m)
-        jumps = sp.csr_matrix((np.r_[np.ones(m), -np.ones(m), -np.ones(m), np.ones(m)],
-                               (np.r_[rows, rows, rows, rows],
-                                np.r_[pairs[:, 0], pairs[:, 1], n + rows, n + m + rows])), shape=(m, n + 2 * m))
+        jumps = _jump_rows(pairs, n)
         highs.addRows(m, np.zeros(m), np.zeros(m), jumps.nnz, jumps.indptr[:-1].astype(np.int32),
                       jumps.indices.astype(np.int32), jumps.data)
         self._columns = np.arange(n, dtype=np.int32)
@@ -175,14 +172,20 @@ def iter_modes(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, centro
         failures = 0
 
 
+def _jump_rows(pairs: np.ndarray, n: int) -> sp.csr_matrix:
+    """(m, n + 2m) the rows D u - s+ + s- = 0 over [u, s+, s-]: u's jump across each shared face, split in two."""
+    m, rows = len(pairs), np.arange(len(pairs))
+    return sp.csr_matrix((np.r_[np.ones(m), -np.ones(m), -np.ones(m), np.ones(m)],
+                          (np.tile(rows, 4), np.r_[pairs[:, 0], pairs[:, 1], n + rows, n + m + rows])),
+                         shape=(m, n + 2 * m))
+
+
 def mode_lp(volume: np.ndarray, pairs: np.ndarray, weight: np.ndarray, basis: np.ndarray, guess: np.ndarray):
     """One mode solve as a standalone LP for `scipy.optimize.linprog`: (objective, A_eq, b_eq, bounds) over
     [u, s+, s-], the fields M-orthogonal to the rows of `basis` with u^T M guess = sum M."""
     n, m = len(volume), len(pairs)
-    diff = sp.coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[np.arange(m), np.arange(m)],
-                                                           np.r_[pairs[:, 0], pairs[:, 1]])), shape=(m, n))
     rows = np.vstack([basis * volume, (guess * volume)[None]])
-    a_eq = sp.vstack([sp.hstack([diff, -sp.eye(m), sp.eye(m)]),
+    a_eq = sp.vstack([_jump_rows(pairs, n),
                       sp.hstack([sp.csr_matrix(rows), sp.csr_matrix((len(rows), 2 * m))])]).tocsc()
     b_eq = np.r_[np.zeros(m + len(basis)), volume.sum()]
     return np.r_[np.zeros(n), weight, weight], a_eq, b_eq, [(None, None)] * n + [(0, None)] * (2 * m)
