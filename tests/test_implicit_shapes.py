@@ -127,16 +127,19 @@ def test_newtons_palletizer_crate_is_a_candidate_and_fractures():
     assert repairs == [] and solid.volume == pytest.approx(0.484 * 0.332 * 0.274)  # the Cube of size 2, scaled
 
 
-def physics_crate(tmp_path, *, local_enabled=False, kilograms_per_unit=1.0):
-    """A physics-ready crate as Newton's palletizer has them: an Xform rigid body of 12 (mass units) holding a
-    collider Cube, in a stage of `kilograms_per_unit`."""
+def physics_crate(tmp_path, *, local_enabled=False, kilograms_per_unit=1.0, density=None):
+    """A physics-ready crate as Newton's palletizer has them: an Xform rigid body of 12 (mass units), or of
+    `density`, holding a collider Cube, in a stage of `kilograms_per_unit`."""
     from pxr import UsdPhysics
 
     stage = new_stage(tmp_path / "crate.usda")
     UsdPhysics.SetStageKilogramsPerUnit(stage, kilograms_per_unit)
     crate = UsdGeom.Xform.Define(stage, "/World/Crate").GetPrim()
     UsdPhysics.RigidBodyAPI.Apply(crate)
-    UsdPhysics.MassAPI.Apply(crate).CreateMassAttr(12.0)
+    if density is None:
+        UsdPhysics.MassAPI.Apply(crate).CreateMassAttr(12.0)
+    else:
+        UsdPhysics.MassAPI.Apply(crate).CreateDensityAttr(density)
     if local_enabled:
         UsdPhysics.RigidBodyAPI(crate).CreateRigidBodyEnabledAttr(True)
     cube = UsdGeom.Cube.Define(stage, "/World/Crate/collision")
@@ -283,18 +286,89 @@ def test_a_processed_scene_processed_again_has_no_source_physics_of_usdfrac_s_ow
     assert again.prims[0].parameters["mass"] is None
 
 
-def test_a_source_rigid_body_that_joints_name_says_they_hold_the_still_body(tmp_path):
-    """A robot's link (Newton's ant: four joints name its torso): the joints are not carried onto the fragments."""
+def test_a_source_rigid_body_that_joints_name_is_the_fragment_they_hold_in_the_seed_variants(tmp_path):
+    """A robot's link (Newton's ant: joints name its legs): the joints lie outside the variant's reach, so the link
+    stays the body and becomes the fragment at the joint's anchor; before, the seed variants kept it still and the
+    joint held an empty, immovable body (Newton's importer refused the ant)."""
+    from pxr import Sdf, UsdPhysics
+    from usdfrac.author import held_group
+
+    corner = Gf.Vec3f(0.2, 0.15, 0.12)  # inside the crate's box (0.242 x 0.166 x 0.137 half-extents)
+    scene = hinged_crate(tmp_path, corner, density=500.0)
+    report = usdfrac.process(scene, cache=False)
+    assert report.exit_code == EXIT_OK, report.to_json()
+    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
+    assert "and 1 joint names it (/World/Hinge): in its seed variants it is the fragment where they hold it" \
+        in note.message
+    stage = Usd.Stage.Open(str(tmp_path / "crate.fractured.usda"))
+    crate = stage.GetPrimAtPath("/World/Crate")
+    crate.GetVariantSets().SetSelection("fracture", "seed_0")
+    body = UsdPhysics.RigidBodyAPI(crate)
+    assert body.GetRigidBodyEnabledAttr().Get() and not body.GetKinematicEnabledAttr().Get()
+    payload = Sdf.Layer.FindOrOpen(str(next((tmp_path / "crate.fractured_payloads").glob("*.seed_0.usdc"))))
+    held = f"/World/Crate/Fracture/Group_{held_group(payload, np.array(corner, dtype=float)):03d}"
+    groups = [g for g in stage.GetPrimAtPath("/World/Crate/Fracture").GetChildren() if g.GetName().startswith("Group_")]
+    assert len(groups) == 3
+    held_prim = stage.GetPrimAtPath(held)
+    assert not held_prim.HasAPI(UsdPhysics.RigidBodyAPI) and not held_prim.HasAPI(UsdPhysics.MassAPI)
+    # the held group's hulls hold the corner: every face plane has it on its inner side
+    hulls = [UsdGeom.Mesh(p) for p in Usd.PrimRange(held_prim) if p.IsA(UsdGeom.Mesh) and "Hull_" in p.GetName()]
+    def inside(mesh):
+        points = np.array(mesh.GetPointsAttr().Get(), dtype=float)
+        corners = points[np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)]
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        return bool((np.einsum("ij,ij->i", normal, np.array(corner) - corners[:, 0]) <= 1e-9).all())
+    assert any(inside(hull) for hull in hulls)
+    mass = UsdPhysics.MassAPI(crate).GetMassAttr().Get()
+    held_spec = payload.GetPrimAtPath(held.replace("/World/Crate", ""))
+    assert mass == pytest.approx(held_spec.attributes["physics:mass"].default)
+    others = [g for g in groups if g.GetPath() != held]
+    assert all(g.HasAPI(UsdPhysics.RigidBodyAPI) for g in others)
+    volume = 0.484 * 0.332 * 0.274
+    assert mass + sum(UsdPhysics.MassAPI(g).GetMassAttr().Get() for g in others) == pytest.approx(500 * volume, rel=1e-5)
+    named = [target for joint in stage.GetPrimAtPath("/World/Crate/Fracture/Bonds").GetChildren()
+             for target in (*UsdPhysics.Joint(joint).GetBody0Rel().GetTargets(),
+                            *UsdPhysics.Joint(joint).GetBody1Rel().GetTargets())]
+    assert Sdf.Path(held) not in named and Sdf.Path("/World/Crate") in named
+    # UsdPhysics' own parser: the crate is a body again, the held group none, the others bodies of their own;
+    # the fragments do not collide with the post (whose collider overlaps the link where the hinge joins them).
+    parsed = UsdPhysics.UsdPhysicsLoadStageFromPrimRange(stage, ["/World"])
+    bodies = {str(path) for kind, (paths, _) in parsed.items() if kind == UsdPhysics.ObjectType.RigidBody
+              for path in paths}
+    assert "/World/Crate" in bodies and held not in bodies and {str(g.GetPath()) for g in others} <= bodies
+    table = UsdPhysics.CollisionGroup.ComputeCollisionGroupTable(stage)
+    assert not table.IsCollisionEnabled(Sdf.Path("/World/Crate/Fracture/LinkFragments"),
+                                        Sdf.Path("/World/Crate/Fracture/JointNeighbours"))
+    neighbours = UsdPhysics.CollisionGroup(stage.GetPrimAtPath("/World/Crate/Fracture/JointNeighbours"))
+    assert neighbours.GetCollidersCollectionAPI().ComputeMembershipQuery().IsPathIncluded("/World/Post/Collider")
+    crate.GetVariantSets().SetSelection("fracture", "intact")  # the intact variant is as before
+    assert not stage.GetPrimAtPath("/World/Crate/Fracture/LinkFragments")
+
+
+def test_a_jointed_source_rigid_body_with_its_own_mass_is_reported_as_beyond_the_variants(tmp_path):
+    """A link that authors physics:mass on itself (URDF importers do) keeps it in the seed variants: said, with the
+    way out."""
+    report = usdfrac.process(hinged_crate(tmp_path, Gf.Vec3f(0, 0, 0)), cache=False)
+    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
+    assert "1 joint names it (/World/Hinge), and it authors physics:mass itself, which the seed variants cannot " \
+        "override" in note.message
+
+
+def hinged_crate(tmp_path, anchor, **crate):
+    """physics_crate on a revolute joint from a post, which holds it at `anchor` (in the crate's frame)."""
     from pxr import UsdPhysics
 
-    scene = physics_crate(tmp_path)
+    scene = physics_crate(tmp_path, **crate)
     stage = Usd.Stage.Open(str(scene))
+    post = UsdGeom.Xform.Define(stage, "/World/Post").GetPrim()
+    UsdPhysics.RigidBodyAPI.Apply(post)
+    UsdPhysics.CollisionAPI.Apply(UsdGeom.Cube.Define(stage, "/World/Post/Collider").GetPrim())
     hinge = UsdPhysics.RevoluteJoint.Define(stage, "/World/Hinge")
+    hinge.CreateBody0Rel().SetTargets(["/World/Post"])
     hinge.CreateBody1Rel().SetTargets(["/World/Crate"])
+    hinge.CreateLocalPos1Attr(anchor)
     stage.Save()
-    report = usdfrac.process(scene, cache=False)
-    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
-    assert "; 1 joint names it (/World/Hinge), holding the still body in the seed variants" in note.message
+    return scene
 
 
 def test_shapes_of_no_size_fail_their_prim_alone_naming_the_attribute(tmp_path):

@@ -380,3 +380,75 @@ def test_newtons_cube_cylinder_bottle_weighs_what_newton_gives_its_source(tmp_pa
         masses = prop.model.body_mass.numpy()[prop.bodies]
         assert len(prop.bodies) == (1 if variant == "intact" else 4)  # seed_0: the still body and 3 fragments
         assert masses.sum() == pytest.approx(expected, rel=1e-5)
+
+
+def _ant_link_drift(scene, link: str, variant: str) -> tuple[float, float, np.ndarray]:
+    """Newton's importer on the ant with `variant` selected on `link` (bodies_follow_joint_ordering=False: by
+    default Newton 1.8 drops the bodies that an excludeFromArticulation joint alone ties to an articulation's link,
+    and makes that joint's other end the world), 1 s of XPBD on a ground plane. Returns how far any fragment moved
+    relative to its link (m), how far the torso fell, and the final body poses (all finite or not)."""
+    import newton
+    import warp as wp
+
+    stage = sim_helpers.open_variant(str(scene), link, variant)
+    builder = newton.ModelBuilder()
+    builder.add_usd(stage, apply_up_axis_from_stage=True, bodies_follow_joint_ordering=False)
+    builder.add_ground_plane()
+    model = builder.finalize(device="cpu", skip_validation_joints=True)
+    state, after = model.state(), model.state()
+    newton.eval_fk(model, model.joint_q, model.joint_qd, state)
+    start = state.body_q.numpy().copy()
+    solver, control = sim_helpers.make_solver(model), model.control()
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    for _ in range(1200):
+        state.clear_forces()
+        pipeline.collide(state, contacts)
+        solver.step(state, after, control, contacts, 1.0 / 1200.0)
+        state, after = after, state
+    end = state.body_q.numpy()
+    labels = list(model.body_label)
+
+    def relative(poses, body, to):
+        frame = wp.transform_inverse(wp.transform(wp.vec3(*poses[to, :3]), wp.quat(*poses[to, 3:])))
+        return np.array(wp.transform_point(frame, wp.vec3(*poses[body, :3])))
+
+    drift = max((np.linalg.norm(relative(end, b, labels.index(link)) - relative(start, b, labels.index(link)))
+                 for b, label in enumerate(labels) if label.startswith(link + "/Fracture/")), default=0.0)
+    torso = labels.index("/ant/torso")
+    return float(drift), float(start[torso, 2] - end[torso, 2]), end
+
+
+@pytest.mark.slow  # ~55 s: Newton compiles its articulation kernels, and 2 s of XPBD for the ant
+def test_newtons_ant_with_a_fractured_leg_stands_on_it(tmp_path):
+    """NVIDIA Newton's ant, its front left leg (a rigid body that two revolute joints name) tagged. Before, the seed
+    variant kept the leg still (disabled, kinematic) and Newton's importer refused the scene ("both bodies
+    unresolved" for the knee). Now the fragment at the hip joint is the leg's body and the other fragments hang on
+    their bonds: the ant falls and lands as the intact one does, its leg whole."""
+    from pathlib import Path
+
+    import newton
+    import usdfrac
+    from pxr import Usd, UsdPhysics
+    from usdfrac.author import tag
+
+    scene = Path(newton.__file__).parent / "examples/assets/ant.usda"
+    link = "/ant/front_left_leg"
+    tagged = tmp_path / "ant.usda"
+    tag(str(scene), [link], output=str(tagged), cell_count=16, group_count=4, seeds=[0], clustering="impacts")
+    output = tmp_path / "ant.fractured.usda"
+    report = usdfrac.process(str(tagged), output=str(output), cache=False)
+    assert report.exit_code == 0 and [i.code for i in report.all_issues] == ["source-rigid-body"], report.to_json()
+    stage = Usd.Stage.Open(str(output))
+    stage.GetPrimAtPath(link).GetVariantSets().SetSelection("fracture", "seed_0")
+    parsed = UsdPhysics.UsdPhysicsLoadStageFromPrimRange(stage, ["/ant"])
+    bodies = [str(path) for kind, (paths, _) in parsed.items() if kind == UsdPhysics.ObjectType.RigidBody
+              for path in paths]
+    assert link in bodies and sum(path.startswith(link + "/Fracture/Group_") for path in bodies) == 3
+    falls = {}
+    for variant in ("intact", "seed_0"):
+        drift, falls[variant], poses = _ant_link_drift(output, link, variant)
+        print(f"ant {variant}: fragments moved {drift * 1e3:.3f} mm against the leg, the torso fell "
+              f"{falls[variant] * 1e3:.1f} mm")
+        assert np.isfinite(poses).all() and drift < 1e-4
+    assert falls["seed_0"] == pytest.approx(falls["intact"], abs=0.005)

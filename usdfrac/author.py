@@ -25,13 +25,17 @@ from .report import sha256_file
 
 if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
     from .collection import GeometryCollection, Hull, IntactBody, Joints, MassProperties
-    from .discover import FractureParams, StageInfo
+    from .discover import FractureParams, HeldBody, StageInfo
     from .fracture import Contacts, Fracture, Piece
 
 # What a seed variant sets on a tagged prim that the source makes a rigid body, so that only its fragments simulate:
 # disabled is UsdPhysics' own word for it, but NVIDIA Newton 1.8 imports disabled bodies too (by default), where
 # kinematic keeps the empty body still instead of falling forever.
 STILL_BODY = {"physics:rigidBodyEnabled": False, "physics:kinematicEnabled": True}
+# A source body that joints name (a robot's link) stays the body in a seed variant: the fragment where the joints
+# hold it gives it these, in place of the whole link's, and joins it (see _hold_by_joints).
+LINK_FRAGMENTS, JOINT_NEIGHBOURS = "LinkFragments", "JointNeighbours"  # its collision groups, filtered
+HELD_BODY_MASS = ("physics:mass", "physics:centerOfMass", "physics:diagonalInertia", "physics:principalAxes")
 
 VARIANT_SET = "fracture"
 INTACT = "intact"
@@ -467,6 +471,7 @@ class PrimOutput:
     intact: Path | None = None  # the intact payload (rigid body and colliders of the whole object)
     display_color: tuple[float, float, float] | None = None  # the source's displayColor, for want of a material
     rigid_body: bool = False  # the source makes the prim a rigid body: the seed variants keep it still
+    held: HeldBody | None = None  # that body is a robot's link: how source joints hold it
 
 
 PHYSICS_SCENE = "/PhysicsScene"
@@ -508,7 +513,9 @@ def write_output_layer(input_layer: Sdf.Layer, output: Path, prims: Sequence[Pri
             fracture_spec.typeName = "Xform"
             fracture_spec.payloadList.prependedItems.append(Sdf.Payload(_relative(str(payload_path), output.parent)))
             _deactivate(layer, variant, prim_path, source_geometry)
-            if item.rigid_body:
+            if item.rigid_body and item.held is not None:
+                _hold_by_joints(layer, variant, payload_path, item.held)
+            elif item.rigid_body:
                 body = Sdf.CreatePrimInLayer(layer, variant)
                 for name, value in STILL_BODY.items():
                     Sdf.AttributeSpec(body, name, Sdf.ValueTypeNames.Bool).default = value
@@ -555,6 +562,70 @@ def geometry_to_deactivate(stage: Usd.Stage, prim_path: str, fractured: Sequence
         if prim and not any(prim.GetPath().HasPrefix(outer) for outer in found):
             found.append(prim.GetPath())
     return sorted(str(path) for path in found)
+
+
+def _hold_by_joints(layer: Sdf.Layer, variant: Sdf.Path, payload: Path, held: HeldBody) -> None:
+    """A seed variant of a body that source joints name (a robot's link), whose joints lie outside the variant's
+    reach: the tagged prim stays that body, and the fragment (group) at the joints' anchor becomes it. The group's
+    mass goes onto the prim, the group is no body of its own (its colliders and mesh then move with the prim, their
+    nearest rigid-body ancestor), and its bonds name the prim; the group frames are the prim's, so the bonds' frames
+    hold. The other fragments hang on the bonds and break away as any, and do not collide with the bodies the
+    joints join the link to: those overlap the link where they join it (engines filter a joint's own two bodies)."""
+    source = Sdf.Layer.OpenAsAnonymous(str(payload))  # not FindOrOpen: a registry copy may predate the file
+    fracture = source.GetPrimAtPath(f"/{FRACTURE_PRIM}")
+    held_name = group_name(held_group(source, np.asarray(held.anchor, dtype=float)))
+    body = Sdf.CreatePrimInLayer(layer, variant)
+    body.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=["PhysicsMassAPI"]))
+    for name in HELD_BODY_MASS:
+        value = fracture.nameChildren[held_name].attributes[name]
+        Sdf.AttributeSpec(body, name, value.typeName).default = value.default
+    over = Sdf.CreatePrimInLayer(layer, variant.AppendChild(FRACTURE_PRIM).AppendChild(held_name))
+    over.SetInfo("apiSchemas", Sdf.TokenListOp.Create(deletedItems=["PhysicsRigidBodyAPI", "PhysicsMassAPI"]))
+    if held.neighbours:  # whole subtrees: a neighbour's fragments too, in whichever variant it shows
+        prim_path = variant.StripAllVariantSelections()
+        filtered = variant.AppendChild(FRACTURE_PRIM).AppendChild(JOINT_NEIGHBOURS)
+        _collision_group(layer, variant.AppendChild(FRACTURE_PRIM).AppendChild(LINK_FRAGMENTS),
+                         [prim_path.AppendChild(FRACTURE_PRIM)], filtered=filtered.StripAllVariantSelections())
+        _collision_group(layer, filtered, [Sdf.Path(path) for path in held.neighbours])
+    bonds = fracture.nameChildren.get(BONDS)
+    held_path = fracture.path.AppendChild(held_name)
+    for bond in (bonds.nameChildren if bonds else []):
+        for name in ("physics:body0", "physics:body1"):
+            if list(bond.relationships[name].targetPathList.explicitItems) == [held_path]:
+                path = variant.AppendChild(FRACTURE_PRIM).AppendChild(BONDS).AppendChild(bond.name)
+                relationship = Sdf.RelationshipSpec(Sdf.CreatePrimInLayer(layer, path), name, custom=False)
+                relationship.targetPathList.explicitItems = [variant.StripAllVariantSelections()]
+
+
+def _collision_group(layer: Sdf.Layer, path: Sdf.Path, colliders: list[Sdf.Path], *,
+                     filtered: Sdf.Path | None = None) -> None:
+    """A PhysicsCollisionGroup of the colliders under `colliders` that collides with nothing in group `filtered`."""
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = "PhysicsCollisionGroup"
+    spec.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=["CollectionAPI:colliders"]))
+    Sdf.RelationshipSpec(spec, "collection:colliders:includes", custom=False).targetPathList.explicitItems = colliders
+    if filtered is not None:
+        Sdf.RelationshipSpec(spec, "physics:filteredGroups", custom=False).targetPathList.explicitItems = [filtered]
+
+
+def held_group(payload: Sdf.Layer, anchor: np.ndarray) -> int:
+    """The group of a seed payload whose colliders hold `anchor` (a point in the tagged prim's frame), or else come
+    nearest to it: by the largest signed distance to a hull's face planes (exact inside a hull, a lower bound
+    outside), the lowest index on ties."""
+    fracture = payload.GetPrimAtPath(f"/{FRACTURE_PRIM}")
+    best, best_distance = 0, np.inf
+    for g in range(sum(child.name.startswith("Group_") for child in fracture.nameChildren)):
+        collision = fracture.nameChildren[group_name(g)].nameChildren.get(COLLISION)
+        for hull in (collision.nameChildren if collision else []):
+            points = np.asarray(hull.attributes["points"].default, dtype=float)
+            corners = points[np.asarray(hull.attributes["faceVertexIndices"].default).reshape(-1, 3)]
+            normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+            distance = float(np.max(np.einsum("ij,ij->i", normal, anchor - corners[:, 0])))
+            if distance < best_distance:
+                best, best_distance = g, distance
+    return best
 
 
 def _deactivate(layer: Sdf.Layer, variant: Sdf.Path, prim_path: Sdf.Path, paths: Sequence[str]) -> None:

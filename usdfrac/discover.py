@@ -106,6 +106,7 @@ class TaggedPrim:
     exterior_material: str | None = None  # the material bound to the source meshes, if one
     display_color: tuple[float, float, float] | None = None  # their primvars:displayColor (mean), if any
     rigid_body: bool = False  # the source applies PhysicsRigidBodyAPI to the prim itself
+    held: HeldBody | None = None  # that body is a robot's link: source joints name it
 
 
 @dataclass(frozen=True)
@@ -741,39 +742,88 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
             issues += _unreadable_material(material, path, composition)
         issues += missing_textures(stage, prim, meshes) + _uncarried_uv_sets(stage, path, meshes)
         rigid_body = source_applies(prim, "PhysicsRigidBodyAPI")
+        holds = []
         if rigid_body:
             if joints is None:
                 joints = _joints_by_body(stage)
-            issues.append(_source_rigid_body(stage, prim, params, joints.get(prim.GetPath(), [])))
+            holds = joints.get(prim.GetPath(), [])
+            issues.append(_source_rigid_body(stage, prim, params, [hold.joint for hold in holds]))
         tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time),
-                                 rigid_body))
+                                 rigid_body, held_body(holds)))
     return tagged, issues
 
 
-def _joints_by_body(stage: Usd.Stage) -> dict[Sdf.Path, list[str]]:
-    found: dict[Sdf.Path, list[str]] = {}
+@dataclass(frozen=True)
+class JointHold:
+    """One side of a source joint: the joint names a body as body0 (side 0) or body1 and holds it at `anchor`
+    (its localPos on that side, in the body's frame); `other` is the body on the other side ("" for the world)."""
+
+    joint: str
+    side: int
+    anchor: tuple[float, float, float]
+    other: str
+
+
+@dataclass(frozen=True)
+class HeldBody:
+    """How source joints hold a tagged rigid body (a robot's link), for its seed variants (author._hold_by_joints).
+    `anchor` (in the prim's frame) is the mean anchor of the joints that make it the child (body1: a link hangs
+    from its parent joint), else of all of them; `neighbours` are the bodies those joints join it to."""
+
+    anchor: tuple[float, float, float]
+    neighbours: tuple[str, ...]
+
+
+def _joints_by_body(stage: Usd.Stage) -> dict[Sdf.Path, list[JointHold]]:
+    found: dict[Sdf.Path, list[JointHold]] = {}
     for prim in stage.Traverse():
         if prim.IsA(UsdPhysics.Joint):
             joint = UsdPhysics.Joint(prim)
-            for body in (*joint.GetBody0Rel().GetTargets(), *joint.GetBody1Rel().GetTargets()):
-                found.setdefault(body, []).append(str(prim.GetPath()))
+            bodies = (joint.GetBody0Rel().GetTargets(), joint.GetBody1Rel().GetTargets())
+            positions = (joint.GetLocalPos0Attr().Get(), joint.GetLocalPos1Attr().Get())
+            for side in (0, 1):
+                anchor = tuple(float(x) for x in (positions[side] or (0.0, 0.0, 0.0)))
+                other = str(bodies[1 - side][0]) if bodies[1 - side] else ""
+                for body in bodies[side]:
+                    found.setdefault(body, []).append(JointHold(str(prim.GetPath()), side, anchor, other))
     return found
 
 
+def held_body(holds: list[JointHold]) -> HeldBody | None:
+    """How `holds` hold a body; None without joints."""
+    if not holds:
+        return None
+    parents = [hold for hold in holds if hold.side == 1] or holds
+    anchor = tuple(float(x) for x in np.mean([hold.anchor for hold in parents], axis=0))
+    return HeldBody(anchor, tuple(sorted({hold.other for hold in holds if hold.other})))
+
+
 def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams, joints: list[str]) -> Issue:
-    """The warning for a tagged prim that is a rigid body in the source (physics-ready assets: Newton's crates)."""
-    from .author import STILL_BODY
+    """The warning for a tagged prim that is a rigid body in the source (physics-ready assets: Newton's crates, a
+    robot's links)."""
+    from .author import HELD_BODY_MASS, STILL_BODY
 
     path = str(prim.GetPath())
     more = f", and its fragments weigh its physics:mass of {params.mass:g} kg together" if params.mass else ""
-    if joints:  # a robot's link (Newton's ant): the joints are not carried onto the fragments
-        more += (f"; {len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({joints[0]}), "
-                   "holding the still body in the seed variants, not its fragments")
     local = {layer.identifier for layer in stage.GetLayerStack()}
     # An opinion on the prim itself in the scene's own layers is stronger than any variant's.
-    stuck = [name for name in STILL_BODY
+    overridden = HELD_BODY_MASS if joints else STILL_BODY
+    stuck = [name for name in overridden
              if any(spec.layer.identifier in local and spec.path.GetPrimPath() == prim.GetPath()
                     for spec in prim.GetAttribute(name).GetPropertyStack(Usd.TimeCode.Default()))]
+    if joints:  # a robot's link (Newton's ant): the fragment where the joints hold it becomes the link
+        listed = joints[0] + (", …" if len(joints) > 1 else "")
+        names = f"{len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({listed})"
+        if stuck:
+            return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI), "
+                         f"{names}, and it authors {' and '.join(stuck)} itself, which the seed variants cannot "
+                         "override: in them it is the fragment where its joints hold it, with the whole link's "
+                         f"{' and '.join(stuck)}; author them in a weaker layer (a reference) or use "
+                         f"physics:density{more}")
+        return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI) and "
+                     f"{names}: in its seed variants it is the fragment where they hold it, with that fragment's "
+                     "mass, and the other fragments are bonded to it and do not collide with the bodies the joints "
+                     f"join it to{more}")
     if stuck:
         return Issue(WARNING, "source-rigid-body", path, f"is a rigid body in the source (PhysicsRigidBodyAPI) and "
                      f"authors {' and '.join(stuck)} itself, which the seed variants cannot override: remove "

@@ -770,7 +770,7 @@ def complete_prim(plan: ScenePlan, first, result: PrimResult, settings: Settings
         output = author.PrimOutput(first.path, [(seed, payloads[seed]) for seed in first.params.seeds],
                                    [mesh.path for mesh in first.meshes], first.exterior_material,
                                    first.params.interior_material, payloads[None], first.display_color,
-                                   first.rigid_body)
+                                   first.rigid_body, first.held)
     members = plan.same[first.path]
     # All shares from the first's own result, before each gets its discovery issues: a member took the first's too.
     for member, (member_result, member_output) in zip(members, [_share(result, output, first, m) for m in members]):
@@ -844,7 +844,7 @@ def _share(result: PrimResult, output, first, member):
         return shared, None
     return shared, replace(output, prim=member.path, hidden=[mesh.path for mesh in member.meshes],
                            exterior_material=member.exterior_material, display_color=member.display_color,
-                           rigid_body=member.rigid_body,
+                           rigid_body=member.rigid_body, held=member.held,
                            interior_material=member.params.interior_material)
 
 
