@@ -257,6 +257,28 @@ def test_prune_removes_the_entries_used_longest_ago_and_a_hit_counts_as_use(tmp_
         assert record.with_suffix(".usdc").is_file()
 
 
+def test_an_entry_pruned_while_a_build_restores_it_is_fractured_afresh(tmp_path, cube_arrays, monkeypatch):
+    """`usdfrac cache` beside a build: the entry found at lookup is gone when it is copied. That prim failed
+    (write-failed, exit 1); it is now a miss, fractured again, with the bytes of a build without a cache."""
+    cache_dir = tmp_path / "cache"
+    scene = cube_scene(tmp_path / "scene.usda", cube_arrays, names=("A",))
+    assert usdfrac.process(scene.GetRootLayer().realPath, cache_dir=cache_dir).exit_code == EXIT_OK
+    fresh = folder_bytes(tmp_path / "scene.fractured_payloads")
+    for path in (tmp_path / "scene.fractured_payloads").iterdir():
+        path.unlink()  # so that restoring must copy
+    restore = cache.restore
+
+    def pruned_meanwhile(entry, target):
+        cache.prune(cache_dir, max_size=0)
+        restore(entry, target)
+
+    monkeypatch.setattr(cache, "restore", pruned_meanwhile)
+    report = usdfrac.process(scene.GetRootLayer().realPath, cache_dir=cache_dir)
+    assert report.exit_code == EXIT_OK and [(p.status, p.cache) for p in report.prims] == [("done", "miss")], \
+        report.to_json()
+    assert folder_bytes(tmp_path / "scene.fractured_payloads") == fresh
+
+
 def test_cli_cache_says_what_it_holds_and_prunes(tmp_path, cube_arrays):
     cache_dir = tmp_path / "cache"
     assert "no cache yet" in run("cache", "--cache-dir", cache_dir).output

@@ -421,6 +421,13 @@ def _restore_cached(plan: ScenePlan, prim, result: PrimResult, settings: Setting
     try:
         for seed, entry in entries.items():
             cache.restore(entry, payloads[seed])
+    except FileNotFoundError:
+        if all(entry.payload.exists() for entry in entries.values()):
+            raise
+        # pruned since the lookup (`usdfrac cache` beside this build): a miss, fractured afresh
+        log.info("%s: its cache entry was removed while it was restored; fracturing it", prim.path)
+        result.cache = "miss"
+        return False
     except OSError as error:
         result.status = "failed"
         result.issues.append(Issue(ERROR, "write-failed", prim.path, f"could not write its payloads: {error}"))
