@@ -34,8 +34,8 @@ if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
 STILL_BODY = {"physics:rigidBodyEnabled": False, "physics:kinematicEnabled": True}
 # A source body that joints name (a robot's link) stays the body in a seed variant: the fragment where the joints
 # hold it gives it these, in place of the whole link's, and joins it (see _hold_by_joints).
-LINK_FRAGMENTS, JOINT_NEIGHBOURS = "LinkFragments", "JointNeighbours"  # its collision groups, filtered
 HELD_BODY_MASS = ("physics:mass", "physics:centerOfMass", "physics:diagonalInertia", "physics:principalAxes")
+LINK_FRAGMENTS, JOINT_NEIGHBOURS = "LinkFragments", "JointNeighbours"  # that link's collision groups, filtered
 
 VARIANT_SET = "fracture"
 INTACT = "intact"
@@ -470,7 +470,7 @@ class PrimOutput:
     interior_material: str | None
     intact: Path | None = None  # the intact payload (rigid body and colliders of the whole object)
     display_color: tuple[float, float, float] | None = None  # the source's displayColor, for want of a material
-    rigid_body: bool = False  # the source makes the prim a rigid body: the seed variants keep it still
+    rigid_body: bool = False  # the source makes the prim a rigid body: the seed variants keep it still, unless held
     held: HeldBody | None = None  # that body is a robot's link: how source joints hold it
 
 
@@ -581,8 +581,8 @@ def _hold_by_joints(layer: Sdf.Layer, variant: Sdf.Path, payload: Path, held: He
         Sdf.AttributeSpec(body, name, value.typeName).default = value.default
     over = Sdf.CreatePrimInLayer(layer, variant.AppendChild(FRACTURE_PRIM).AppendChild(held_name))
     over.SetInfo("apiSchemas", Sdf.TokenListOp.Create(deletedItems=["PhysicsRigidBodyAPI", "PhysicsMassAPI"]))
+    prim_path = variant.StripAllVariantSelections()
     if held.neighbours:  # whole subtrees: a neighbour's fragments too, in whichever variant it shows
-        prim_path = variant.StripAllVariantSelections()
         filtered = variant.AppendChild(FRACTURE_PRIM).AppendChild(JOINT_NEIGHBOURS)
         _collision_group(layer, variant.AppendChild(FRACTURE_PRIM).AppendChild(LINK_FRAGMENTS),
                          [prim_path.AppendChild(FRACTURE_PRIM)], filtered=filtered.StripAllVariantSelections())
@@ -594,7 +594,7 @@ def _hold_by_joints(layer: Sdf.Layer, variant: Sdf.Path, payload: Path, held: He
             if list(bond.relationships[name].targetPathList.explicitItems) == [held_path]:
                 path = variant.AppendChild(FRACTURE_PRIM).AppendChild(BONDS).AppendChild(bond.name)
                 relationship = Sdf.RelationshipSpec(Sdf.CreatePrimInLayer(layer, path), name, custom=False)
-                relationship.targetPathList.explicitItems = [variant.StripAllVariantSelections()]
+                relationship.targetPathList.explicitItems = [prim_path]
 
 
 def _collision_group(layer: Sdf.Layer, path: Sdf.Path, colliders: list[Sdf.Path], *,
