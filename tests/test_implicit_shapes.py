@@ -354,6 +354,23 @@ def test_a_jointed_source_rigid_body_with_its_own_mass_is_reported_as_beyond_the
         "override" in note.message
 
 
+def test_a_held_link_processed_again_with_a_seed_variant_selected_counts_only_the_source_joints(tmp_path):
+    """Its selected variant's bonds name the link too: they are usdfrac's own, not joints that hold it."""
+    from pxr import Sdf
+
+    scene = hinged_crate(tmp_path, Gf.Vec3f(0, 0, 0), density=500.0)
+    assert usdfrac.process(scene, cache=False).exit_code == EXIT_OK
+    selected = Sdf.Layer.CreateNew(str(tmp_path / "selected.usda"))
+    selected.subLayerPaths.append("./crate.fractured.usda")
+    Sdf.CreatePrimInLayer(selected, "/World/Crate").variantSelections["fracture"] = "seed_0"
+    selected.Save()
+    stage = Usd.Stage.Open(selected)
+    assert any("/Fracture/Bonds/" in str(p.GetPath()) for p in stage.Traverse())  # bonds that name the link
+    report = usdfrac.process(tmp_path / "selected.usda", output=tmp_path / "again.usda", cache=False)
+    (note,) = [i for i in report.all_issues if i.code == "source-rigid-body"]
+    assert "and 1 joint names it (/World/Hinge)" in note.message, note.message
+
+
 def hinged_crate(tmp_path, anchor, **crate):
     """physics_crate on a revolute joint from a post, which holds it at `anchor` (in the crate's frame)."""
     from pxr import UsdPhysics

@@ -746,7 +746,8 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         if rigid_body:
             if joints is None:
                 joints = _joints_by_body(stage)
-            holds = joints.get(prim.GetPath(), [])
+            own = prim.GetPath().AppendChild("Fracture")  # a seed variant's own bonds, where one is selected
+            holds = [hold for hold in joints.get(prim.GetPath(), []) if not Sdf.Path(hold.joint).HasPrefix(own)]
             issues.append(_source_rigid_body(stage, prim, params, [hold.joint for hold in holds]))
         tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time),
                                  rigid_body, held_body(holds)))
@@ -806,11 +807,12 @@ def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams,
     path = str(prim.GetPath())
     more = f", and its fragments weigh its physics:mass of {params.mass:g} kg together" if params.mass else ""
     local = {layer.identifier for layer in stage.GetLayerStack()}
-    # An opinion on the prim itself in the scene's own layers is stronger than any variant's.
+    # An opinion on the prim itself in the scene's own layers is stronger than any variant's (one inside a variant,
+    # as a processed output's selected seed variant has, is not).
     overridden = HELD_BODY_MASS if joints else STILL_BODY
     stuck = [name for name in overridden
              if any(spec.layer.identifier in local and spec.path.GetPrimPath() == prim.GetPath()
-                    for spec in prim.GetAttribute(name).GetPropertyStack(Usd.TimeCode.Default()))]
+                    and not spec.path.ContainsPrimVariantSelection() for spec in prim.GetAttribute(name).GetPropertyStack(Usd.TimeCode.Default()))]
     if joints:  # a robot's link (Newton's ant): the fragment where the joints hold it becomes the link
         listed = joints[0] + (", …" if len(joints) > 1 else "")
         names = f"{len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({listed})"
