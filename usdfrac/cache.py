@@ -311,8 +311,8 @@ def prune(cache_dir: Path, *, max_size: int | None = None, unused_for: float | N
           dry_run: bool = False, now: float | None = None) -> CacheUse:
     """Remove the entries not used (written or hit) for `unused_for` seconds, then the least recently used until
     the folder holds at most `max_size` bytes; what was (`dry_run`: would be) removed. A record goes before its
-    payload, so no record is ever left without one. For between builds: one that restores an entry as it is
-    removed fails that prim (write-failed)."""
+    payload, so no record is ever left without one; a build restoring an entry as it is removed takes it for a
+    miss (pipeline._restore_cached)."""
     entries = _entries(cache_dir)
     now = time.time() if now is None else now
     total = sum(size for _, size, _ in entries)

@@ -361,8 +361,8 @@ def _bytes(size: int) -> str:
               help="Remove the entries neither written nor hit for AGE (e.g. 30d).")
 @click.option("--dry-run", is_flag=True, help="Say what would be removed; remove nothing.")
 def cache_command(cache_dir, max_size, unused_for, dry_run):
-    """Say what the cache holds; with --max-size or --unused-for, prune it (between builds: one that restores an
-    entry as it is removed fails that prim)."""
+    """Say what the cache holds; with --max-size or --unused-for, prune it (a build restoring an entry as it is
+    removed fractures that prim afresh)."""
     from .cache import default_cache_dir, prune, usage
 
     folder = Path(cache_dir) if cache_dir else default_cache_dir()

@@ -746,7 +746,9 @@ def _discover(stage: Usd.Stage, time: Usd.TimeCode, seeds) -> tuple[list[TaggedP
         if rigid_body:
             if joints is None:
                 joints = _joints_by_body(stage)
-            own = prim.GetPath().AppendChild("Fracture")  # a seed variant's own bonds, where one is selected
+            from .author import FRACTURE_PRIM
+
+            own = prim.GetPath().AppendChild(FRACTURE_PRIM)  # a seed variant's own bonds, where one is selected
             holds = [hold for hold in joints.get(prim.GetPath(), []) if not Sdf.Path(hold.joint).HasPrefix(own)]
             issues.append(_source_rigid_body(stage, prim, params, [hold.joint for hold in holds]))
         tagged.append(TaggedPrim(path, params, tuple(meshes), material, _display_color(stage, meshes, prim_time),
