@@ -7,10 +7,12 @@ displacement, 0.05 m/s of speed and no bond broken (tests/sim_helpers.py). Print
 `sim` extra (NVIDIA Newton). `--newton-defaults` steps XPBD with Newton's own settings (2 iterations) instead of
 the tests' 16 iterations: what a user who does not tune the solver gets. `--hits` runs test_sim's hit check
 instead: a steel ball dropped from above and one thrown from the side, each counted when it breaks bonds and moves
-fragments apart. `--reuse` simulates FOLDER's fractured scene again without fracturing.
+fragments apart. `--mujoco` runs either check in Newton's SolverMuJoCo (MuJoCo's C solver) instead of XPBD.
+`--reuse` simulates FOLDER's fractured scene again without fracturing.
 
     python samples/rest_survey.py impacts build/rest_impacts --seeds 6
     python samples/rest_survey.py impacts build/rest_impacts --seeds 6 --reuse --hits
+    python samples/rest_survey.py physics build/rest_physics --seeds 6 --mujoco
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ def main() -> None:
     parser.add_argument("--newton-defaults", action="store_true", help="Newton's own XPBD settings")
     parser.add_argument("--reuse", action="store_true", help="simulate FOLDER's fractured scene as it is")
     parser.add_argument("--hits", action="store_true", help="the hit check instead of the rest check")
+    parser.add_argument("--mujoco", action="store_true", help="Newton's SolverMuJoCo instead of XPBD")
     args = parser.parse_args()
     from pxr import Usd
 
@@ -51,14 +54,15 @@ def main() -> None:
         if report.exit_code:
             raise SystemExit(f"usdfrac process exited {report.exit_code}")
     if args.hits:
-        hits(output, seeds, args.clustering, stock=args.newton_defaults)
+        hits(output, seeds, args.clustering, stock=args.newton_defaults, engine="mujoco" if args.mujoco else "xpbd")
         return
     failed = 0
     for name in SAMPLES:
         for seed in seeds:
             prop, state = sim_helpers.load_prop(sim_helpers.open_variant(output, f"/World/{name}", f"seed_{seed}"),
-                                                f"/World/{name}")
-            run = sim_helpers.simulate(prop, state, REST_SECONDS, stock=args.newton_defaults)
+                                                f"/World/{name}", mujoco=args.mujoco)
+            run = (sim_helpers.simulate_in_mujoco(prop, state, REST_SECONDS) if args.mujoco
+                   else sim_helpers.simulate(prop, state, REST_SECONDS, stock=args.newton_defaults))
             rests = sim_helpers.rests(run)
             failed += not rests
             print(f"{args.clustering} {name} seed_{seed}: {'rests' if rests else 'FAILS'}, "
@@ -67,13 +71,14 @@ def main() -> None:
     print(f"{failed} of {len(SAMPLES) * len(seeds)} variants fail the rest check")
 
 
-def hits(output: Path, seeds: list[int], clustering: str, *, stock: bool) -> None:
+def hits(output: Path, seeds: list[int], clustering: str, *, stock: bool, engine: str) -> None:
     broke = {"above": 0, "side": 0, "either": 0}
     for name in SAMPLES:
         for seed in seeds:
             results = []
             for ball_from in ("above", "side"):
-                prop, run = sim_helpers.hit(output, f"/World/{name}", f"seed_{seed}", ball_from, stock=stock)
+                prop, run = sim_helpers.hit(output, f"/World/{name}", f"seed_{seed}", ball_from, stock=stock,
+                                            engine=engine)
                 broke[ball_from] += sim_helpers.came_apart(run)
                 results.append((ball_from, run, len(prop.bonds)))
             broke["either"] += any(sim_helpers.came_apart(run) for _, run, _ in results)

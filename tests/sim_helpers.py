@@ -11,22 +11,24 @@ What Newton's USD importer (`ModelBuilder.add_usd`) does with the output, and wh
   plane degrades to a single point (see `si_stage`): the creature's feet rocked and it crept 1.04 mm in 1 s.
 - It imports `PhysicsFixedJoint` but has no breakForce or breakTorque: its joints never break. `simulate` breaks
   a bond itself (turns its joint off) once the constraint wrench the solver applied to it passes the authored limit.
-- Joint graphs: under a `PhysicsArticulationRootAPI` it makes the joints an articulation tree ("Reversed joints
-  are not supported" for the bonds, which name their lower group body0) unless they carry
-  `physics:excludeFromArticulation = true`, as authored; then they are loop joints. Without an articulation root (as
-  usdfrac authors it) the joints become orphans that `finalize` refuses ("joint(s) not belonging to any
-  articulation"), and with the default Z-up builder their parent frames get the Y-up correction twice. So the
-  bonds are not imported: `load_prop` builds them with Newton's Python API (`add_joint_fixed`) from the authored
-  joints — body0, body1, localPos/localRot, breakForce, breakTorque read from the file — between the fragments the
-  importer gave free joints, and the model keeps the stage's own up axis (`apply_up_axis_from_stage`).
+- Joint graphs: each bond carries MuJoCo's `MjcEqualityWeldAPI` (as MuJoCo's own USD exporter writes a weld), so
+  the importer makes it a loop joint (`add_joint_fixed`, which also stops the two bodies colliding, as PhysX does
+  for jointed bodies) between the fragments, each given a free joint, plus the weld row that SolverMuJoCo enforces
+  with the bond's `mjc:solref`; `finalize` takes the model as it is. (Bare `PhysicsFixedJoint`s, as usdfrac wrote
+  them before 0.8.0, became orphans that `finalize` refused, "joint(s) not belonging to any articulation", and
+  SolverMuJoCo refused their bodies, "outside articulations and have no standalone joint to world".) So
+  `load_prop` imports the bonds exactly as a user's `add_usd` does, and finds each by its path among the joints.
 - Solver: XPBD. It integrates free rigid bodies in maximal coordinates, so fixed joints among them are plain
   constraints (a tree since 0.5.0: with a joint per bond the cycles overshot and flew apart at Newton's default
   relaxation, see collection.joint_tree); `Model.joint_enabled` turns a
   joint off mid-run; and it accumulates the constraint impulse of every joint. (Featherstone works in reduced
   coordinates, a tree with no loop closures, and does not support joint_enabled; SemiImplicit's joints and contacts
-  are explicit penalty springs that need steps small enough for their stiffness; MuJoCo needs newton[sim]'s mujoco
-  packages, not tried here.) Its public report, `ObservableKind.BODY_PARENT_F`, sums those impulses per child body;
-  a fragment is the child of several bonds, so `bond_wrenches` reads the per-joint impulses before that sum.
+  are explicit penalty springs that need steps small enough for their stiffness.) Its public report,
+  `ObservableKind.BODY_PARENT_F`, sums those impulses per child body; a fragment is the child of several bonds, so
+  `bond_wrenches` reads the per-joint impulses before that sum.
+- Or SolverMuJoCo (`simulate_in_mujoco`, MuJoCo's C solver or MuJoCo Warp): generalized coordinates, its own
+  collisions, each bond the weld row the importer made with the authored `mjc:solref`; a weld is turned off once
+  its constraint force or torque passes the bond's limit.
 """
 from __future__ import annotations
 
@@ -173,13 +175,14 @@ SIDE_HIT_HEIGHT = 0.85
 
 
 def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_density: float = 7800.0,
-              ball_speed: float = 5.0, ball_from: str = "above") -> tuple[Prop, object]:
+              ball_speed: float = 5.0, ball_from: str = "above", mujoco: bool = False) -> tuple[Prop, object]:
     """Import the prop at `prim_path` (its variant already selected), converted to SI (`si_stage`), with Newton's
     USD importer, build its bonds with Newton's API, stand it on a ground plane at its lowest collider point and,
     with `ball_radius` (in `stage`'s units), start a ball of `ball_density` (kg/m^3) moving at `ball_speed` (m/s):
     `ball_from` "above" just over its top centre, moving down; "side" just beside it along +x at
-    SIDE_HIT_HEIGHT of its height, moving along -x. Returns the prop (in metres, kilograms and seconds) and its
-    initial state."""
+    SIDE_HIT_HEIGHT of its height, moving along -x. With `mujoco` the builder first registers SolverMuJoCo's
+    attributes, so that the import reads the authored `mjc:` softness (`rest_in_mujoco`). Returns the prop (in
+    metres, kilograms and seconds) and its initial state."""
     import newton
     from pxr import UsdGeom, UsdPhysics
 
@@ -190,21 +193,22 @@ def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_d
     kilograms = UsdPhysics.GetStageKilogramsPerUnit(stage)
     up = "XYZ".index(UsdGeom.GetStageUpAxis(stage))
     builder = newton.ModelBuilder()
+    if mujoco:
+        newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
     builder.rigid_gap = 0.01 / meters  # contact detection distance: 1 cm (Newton's default is 0.1 m)
     bonds = read_bonds(stage, prim_path)
-    builder.add_usd(stage, apply_up_axis_from_stage=True, ignore_paths=[bond.path for bond in bonds])
+    builder.add_usd(stage, apply_up_axis_from_stage=True)
     label_body = {label: b for b, label in enumerate(builder.body_label)}
     bodies = np.array(sorted(b for label, b in label_body.items() if label == prim_path
                              or label.startswith(prim_path + "/")))
     lower, upper = collider_bounds(stage, prim_path)
     builder.add_ground_plane(height=float(lower[up]))
     corners = np.stack([_body_corners(stage, builder.body_label[b]) for b in bodies])
-    # Jointed fragments do not collide (add_joint_fixed filters the pair, as PhysX does for jointed bodies), so the
-    # joints carry compression too; the filter is fixed at finalize, so a pair whose joint broke stays filtered.
-    # Touching fragments whose bond was folded into a cut (no joint of their own) collide like any bodies.
-    bond_joints = [builder.add_joint_fixed(label_body[bond.body0], label_body[bond.body1],
-                                           parent_xform=_transform(bond.pose0), child_xform=_transform(bond.pose1),
-                                           label=bond.path) for bond in bonds]
+    # Jointed fragments do not collide (the importer's add_joint_fixed filters the pair), so the joints carry
+    # compression too; the filter is fixed at finalize, so a pair whose joint broke stays filtered. Touching
+    # fragments whose bond was folded into a cut (no joint of their own) collide like any bodies.
+    label_joint = {label: j for j, label in enumerate(builder.joint_label)}
+    bond_joints = [label_joint[bond.path] for bond in bonds]
     ball = None
     if ball_radius is not None:
         center = (lower + upper) / 2
@@ -239,12 +243,16 @@ def ball_radius(scene: str, prim_path: str) -> float:
     return min(float(np.min(np.delete(upper - lower, up)) / 2), BALL_MAX_RADIUS / UsdGeom.GetStageMetersPerUnit(stage))
 
 
-def hit(scene: str, prim_path: str, variant: str, ball_from: str, *, stock: bool = False) -> tuple[Prop, Run]:
-    """The hit check on one variant: the ball from `ball_from` ("above" or "side"), simulated BALL_SECONDS."""
+def hit(scene: str, prim_path: str, variant: str, ball_from: str, *, stock: bool = False,
+        engine: str = "xpbd") -> tuple[Prop, Run]:
+    """The hit check on one variant: the ball from `ball_from` ("above" or "side"), simulated BALL_SECONDS with
+    `engine`: "xpbd" (`simulate`), or "mujoco" or "mujoco-warp" (`simulate_in_mujoco`)."""
     prop, state = load_prop(open_variant(scene, prim_path, variant), prim_path,
                             ball_radius=ball_radius(scene, prim_path), ball_density=BALL_DENSITY,
-                            ball_speed=BALL_SPEED, ball_from=ball_from)
-    return prop, simulate(prop, state, BALL_SECONDS, stock=stock)
+                            ball_speed=BALL_SPEED, ball_from=ball_from, mujoco=engine != "xpbd")
+    if engine == "xpbd":
+        return prop, simulate(prop, state, BALL_SECONDS, stock=stock)
+    return prop, simulate_in_mujoco(prop, state, BALL_SECONDS, warp=engine == "mujoco-warp")
 
 
 def came_apart(run: Run) -> bool:
@@ -357,6 +365,75 @@ def simulate(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, ite
     return Run(max_displacement * m, max_speed * m, broken, peak, wall, final * m)
 
 
+def simulate_in_mujoco(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, warp: bool = False) -> Run:
+    """Step Newton's SolverMuJoCo (MuJoCo's C solver, or with `warp` MuJoCo Warp on the CPU; MuJoCo's own
+    collisions, Newton's settings) for `seconds`, the prop loaded with `load_prop(..., mujoco=True)`, and break a
+    bond (turn its weld off) in the step after the weld's constraint force or torque passes the authored
+    breakForce or breakTorque: MuJoCo's welds do not break by themselves."""
+    import mujoco
+    import newton
+
+    model = prop.model
+    solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=not warp)
+    mj_model = solver.mj_model
+    # Each bond's weld row in MuJoCo, through Newton's equality constraint of the same label (the bond's path).
+    labels = list(model.mujoco.equality_constraint_label)
+    newton_eq = solver.mjc_eq_to_newton_eq.numpy()[0]
+    weld_of_bond = {labels[e]: w for w, e in enumerate(newton_eq) if e >= 0}
+    welds = np.array([weld_of_bond[bond.path] for bond in prop.bonds], dtype=int)
+    limits = np.array([[bond.break_force, bond.break_torque] for bond in prop.bonds]).reshape(-1, 2)
+    peak = np.zeros(len(prop.bonds))
+    holding = np.ones(len(prop.bonds), dtype=bool)
+    broken = []
+    enabled = model.mujoco.equality_constraint_enabled.numpy()
+    control, following = model.control(), model.state()
+    # MuJoCo steps joint coordinates: the ball's start velocity (load_prop sets body_qd) goes into its free joint.
+    newton.eval_ik(model, state, state.joint_q, state.joint_qd)
+    body_q = state.body_q.numpy()
+    start, start_com = _corner_positions(prop, body_q), _com_positions(prop, body_q)
+    max_displacement = max_speed = 0.0
+    began = time.perf_counter()
+    for _ in range(int(round(seconds / dt))):
+        state.clear_forces()
+        solver.step(state, following, control, None, dt)
+        state, following = following, state
+        body_q, body_qd = state.body_q.numpy(), state.body_qd.numpy()
+        displacement = np.linalg.norm(_corner_positions(prop, body_q) - start, axis=-1).max()
+        max_displacement = max(max_displacement, float(displacement))
+        max_speed = max(max_speed, float(_corner_speeds(prop, body_q, body_qd).max()))
+        # A weld's six constraint rows: three of force at its anchor, three of torque (torquescale 1).
+        kind, owner, force = _constraint_rows(solver, warp)
+        rows = np.flatnonzero(kind == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+        wrench = np.zeros((mj_model.neq, 6))
+        for weld in np.unique(owner[rows]):
+            wrench[weld] = force[rows[owner[rows] == weld]][:6]
+        load = np.stack([np.linalg.norm(wrench[welds, :3], axis=1), np.linalg.norm(wrench[welds, 3:], axis=1)],
+                        axis=1) / limits
+        load = load.max(axis=1, initial=0.0)
+        peak = np.where(holding, np.maximum(peak, load), peak)
+        breaking = holding & (load > 1.0)
+        if breaking.any():
+            holding &= ~breaking
+            broken += [prop.bonds[k].path for k in np.flatnonzero(breaking)]
+            enabled[newton_eq[welds[breaking]]] = False
+            model.mujoco.equality_constraint_enabled.assign(enabled)
+            solver.notify_model_changed(newton.ModelFlags.CONSTRAINT_PROPERTIES)
+    wall = time.perf_counter() - began
+    final = np.linalg.norm(_com_positions(prop, state.body_q.numpy()) - start_com, axis=1)
+    m = prop.meters_per_unit
+    return Run(max_displacement * m, max_speed * m, broken, peak, wall, final * m)
+
+
+def _constraint_rows(solver, warp: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MuJoCo's constraint rows of the last step (world 0): type, the id of what each row constrains, and force."""
+    if not warp:
+        data = solver.mj_data
+        return data.efc_type[:data.nefc], data.efc_id[:data.nefc], data.efc_force[:data.nefc]
+    data = solver.mjw_data
+    count = int(data.nefc.numpy()[0])
+    return (data.efc.type.numpy()[0, :count], data.efc.id.numpy()[0, :count], data.efc.force.numpy()[0, :count])
+
+
 def _anchor_wrench(prop: Prop, body_q: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """|force| and |torque about the joint's anchor| of per-joint wrenches given about the child's centre of mass."""
     model = prop.model
@@ -423,6 +500,3 @@ def _corner_speeds(prop: Prop, body_q: np.ndarray, body_qd: np.ndarray) -> np.nd
     arm = _corner_positions(prop, body_q) - _com_positions(prop, body_q)[:, None, :]
     return np.linalg.norm(velocity + np.cross(omega, arm), axis=-1)
 
-
-def _transform(pose: tuple):
-    return wp.transform(wp.vec3(*pose[0]), wp.quat(*pose[1]))

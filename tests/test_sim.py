@@ -199,8 +199,8 @@ def ball_radius(fractured, name):
     return sim_helpers.ball_radius(fractured, f"/World/{name}")
 
 
-def hit(fractured, name, seed, ball_from, record_property):
-    prop, run = sim_helpers.hit(fractured, f"/World/{name}", f"seed_{seed}", ball_from)
+def hit(fractured, name, seed, ball_from, record_property, engine="xpbd"):
+    prop, run = sim_helpers.hit(fractured, f"/World/{name}", f"seed_{seed}", ball_from, engine=engine)
     assert_earth_gravity(prop)
     record_property("bonds_broken", len(run.broken))
     record_property("sim_wall_s", run.wall_time)
@@ -271,40 +271,115 @@ def test_bond_wrenches_are_newtons_own_report_per_joint(fractured):
 
 def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     """What Newton 1.8's own USD import does with the mug's bonds (a tree over its fragments), as the README states
-    it; the first point is why the harness builds the bonds with Newton's API instead."""
+    it: as authored (MjcEqualityWeldAPI on each), loop joints at the authored frames plus MuJoCo welds with the
+    authored softness, which `finalize` and SolverMuJoCo take as they are; without that schema, orphans."""
     import newton
     from newton import JointType
     from pxr import Usd, UsdPhysics
 
+    from usdfrac.author import MJC_SOLREF, MJC_WELD_API
+
+    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
     prim = "/World/Mug"
     stage = sim_helpers.open_variant(fractured, prim, "seed_0")
     bonds = sim_helpers.read_bonds(stage, prim)
     assert len(bonds) == 7  # a tree over the 8 fragments (collection.joint_tree)
-    # As authored (no articulation root): the bonds import as orphan joints, which finalize refuses.
     builder = newton.ModelBuilder()
-    builder.add_usd(stage, apply_up_axis_from_stage=True)
-    with pytest.raises(ValueError, match="not belonging to any articulation"):
-        builder.finalize(device="cpu")
-    # Under a PhysicsArticulationRootAPI, excludeFromArticulation = true (as authored) keeps the bonds out of the
-    # articulation tree: every fragment gets a free joint and the bonds become loop joints at the authored frames.
-    with Usd.EditContext(stage, stage.GetSessionLayer()):
-        UsdPhysics.ArticulationRootAPI.Apply(stage.GetPrimAtPath(f"{prim}/Fracture"))
-    builder = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
     builder.add_usd(stage, apply_up_axis_from_stage=True)
     model = builder.finalize(device="cpu")
     types = model.joint_type.numpy()
     fixed = np.flatnonzero(types == JointType.FIXED)
     assert len(fixed) == len(bonds) and np.count_nonzero(types == JointType.FREE) == 8
-    frames = {builder.joint_label[j]: model.joint_X_p.numpy()[j][:3] for j in fixed}
+    # The loop joint holds the anchor (localPos1 on body1) where body0's frame has it (localPos0).
+    child_frames = {builder.joint_label[j]: model.joint_X_c.numpy()[j][:3] for j in fixed}
     for bond in bonds:
-        np.testing.assert_allclose(frames[bond.path], bond.pose0[0], atol=1e-4)
-    # Without excludeFromArticulation the importer makes the bonds an articulation tree, which wants every body0 the
-    # parent from one root; bonds name their lower group body0, so some point the other way and it refuses them.
+        np.testing.assert_allclose(child_frames[bond.path], bond.pose1[0], atol=1e-4)
+    solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=True)
+    welds = np.flatnonzero(solver.mjc_eq_to_newton_eq.numpy()[0] >= 0)
+    assert len(welds) == len(bonds)
+    np.testing.assert_allclose(solver.mj_model.eq_solref[welds], [MJC_SOLREF] * len(bonds))
+    # Bare PhysicsFixedJoints (usdfrac before 0.8.0): orphan joints, which finalize refuses.
     with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for bond in bonds:
+            stage.GetPrimAtPath(bond.path).RemoveAppliedSchema(MJC_WELD_API)
+    builder = newton.ModelBuilder()
+    builder.add_usd(stage, apply_up_axis_from_stage=True)
+    with pytest.raises(ValueError, match="not belonging to any articulation"):
+        builder.finalize(device="cpu")
+    # Without excludeFromArticulation, under an articulation root, the importer makes the bonds an articulation
+    # tree, which wants every body0 the parent from one root; bonds name their lower group body0, so some point the
+    # other way and it refuses them.
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        UsdPhysics.ArticulationRootAPI.Apply(stage.GetPrimAtPath(f"{prim}/Fracture"))
         for bond in bonds:
             UsdPhysics.Joint(stage.GetPrimAtPath(bond.path)).GetExcludeFromArticulationAttr().Set(False)
     with pytest.raises(ValueError, match="Reversed joints are not supported"):
         newton.ModelBuilder().add_usd(stage, apply_up_axis_from_stage=True)
+
+
+# Newton's SolverMuJoCo (MuJoCo's C solver; newton[sim]'s mujoco packages, in usdfrac's `sim` extra). Its welds and
+# contacts are soft, mass-normalised springs: at MuJoCo's default softness (0.02 s) a heavy group held on a light one
+# sags by the load's acceleration on the light one times 0.02 s squared, and the table's seed_0 flew 0.64 m apart
+# at rest (the hourglass's and creature's seed_0 0.49 m). The bonds and colliders author MuJoCo's schema with the
+# stiffest softness the step allows (author.MJC_SOLREF).
+MUJOCO_BALL_KNOWN = {("Mug", 1): "the mug's seed_1 keeps 0.83 of its mass in one fragment: peak load 0.77"}
+
+
+def load_in_mujoco(fractured, name, variant):
+    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    prop, state = sim_helpers.load_prop(sim_helpers.open_variant(fractured, f"/World/{name}", variant),
+                                        f"/World/{name}", mujoco=True)
+    assert_earth_gravity(prop)
+    return prop, state
+
+
+@pytest.mark.parametrize(("name", "seed"), variants({}))
+def test_seed_variant_stands_whole_at_rest_in_newtons_mujoco_solver(fractured, name, seed, record_property):
+    prop, state = load_in_mujoco(fractured, name, f"seed_{seed}")
+    run = sim_helpers.simulate_in_mujoco(prop, state, REST_SECONDS)
+    assert_rests(run, f"{name} seed_{seed} in MuJoCo", record_property)
+    assert 0 < run.peak_load.max() < 0.5  # the welds carry the prop
+
+
+@pytest.mark.parametrize("name", PROPS)
+def test_intact_variant_rests_in_newtons_mujoco_solver(fractured, name, record_property):
+    prop, state = load_in_mujoco(fractured, name, "intact")
+    assert_rests(sim_helpers.simulate_in_mujoco(prop, state, REST_SECONDS), f"{name} intact in MuJoCo",
+                 record_property)
+
+
+def test_at_mujocos_default_softness_the_table_comes_apart_at_rest(fractured):
+    """The authored mjc:solref is what holds the table's seed_0 in MuJoCo: blocked (MuJoCo's 0.02 s), the top
+    sinks on its cut legs and the prop moves centimetres in its second at rest."""
+    from pxr import Usd
+
+    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    stage = sim_helpers.open_variant(fractured, "/World/Table", "seed_0")
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for prim in Usd.PrimRange(stage.GetPrimAtPath("/World/Table")):
+            if prim.HasAttribute("mjc:solref"):
+                prim.GetAttribute("mjc:solref").Block()
+    prop, state = sim_helpers.load_prop(stage, "/World/Table", mujoco=True)
+    run = sim_helpers.simulate_in_mujoco(prop, state, REST_SECONDS)
+    print(f"Table seed_0 at MuJoCo's default softness: {run.max_displacement * 1e3:.1f} mm")
+    assert run.max_displacement > 10 * MAX_REST_DISPLACEMENT
+
+
+@pytest.mark.parametrize("ball_from", ("above", "side"))
+@pytest.mark.parametrize(("name", "seed"), variants(MUJOCO_BALL_KNOWN))
+def test_heavy_ball_breaks_bonds_in_newtons_mujoco_solver(fractured, name, seed, ball_from, record_property):
+    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    hit(fractured, name, seed, ball_from, record_property, engine="mujoco")
+
+
+@pytest.mark.slow  # ~50 s: MuJoCo Warp compiles its kernels for the CPU
+def test_the_table_rests_and_breaks_in_mujoco_warp_on_the_cpu(fractured, record_property):
+    """The same with MuJoCo Warp (SolverMuJoCo's default backend) on the CPU: the numbers of the C solver's."""
+    prop, state = load_in_mujoco(fractured, "Table", "seed_0")
+    run = sim_helpers.simulate_in_mujoco(prop, state, REST_SECONDS, warp=True)
+    assert_rests(run, "Table seed_0 in MuJoCo Warp", record_property)
+    hit(fractured, "Table", 0, "above", record_property, engine="mujoco-warp")
 
 
 def test_newtons_own_palletizer_crate_rests_whole_and_as_fragments(tmp_path):

@@ -37,6 +37,18 @@ STILL_BODY = {"physics:rigidBodyEnabled": False, "physics:kinematicEnabled": Tru
 HELD_BODY_MASS = ("physics:mass", "physics:centerOfMass", "physics:diagonalInertia", "physics:principalAxes")
 LINK_FRAGMENTS, JOINT_NEIGHBOURS = "LinkFragments", "JointNeighbours"  # that link's collision groups, filtered
 
+# MuJoCo's own USD schema (mjcPhysics), which NVIDIA Newton's importer reads for its SolverMuJoCo: MuJoCo's welds and
+# contacts are soft, mass-normalised springs (solref: time constant, damping ratio; 0.02 s by default), so a bond
+# holding a heavy group on a light one sags by about the load's acceleration on the light one times the time
+# constant squared (the sample table's top on a leg cut in two: 0.3 m, and it flies apart). The shortest time
+# constant asks for the stiffest the solver's step allows (MuJoCo raises it to two steps). MjcEqualityWeldAPI also
+# makes Newton import each bond as a loop joint with its weld, where it refuses the bodies of bare fixed joints.
+MJC_WELD_API = "MjcEqualityWeldAPI"
+MJC_COLLISION_API = "MjcCollisionAPI"
+MJC_SOLREF = (0.001, 1.0)
+# A contact's solref is the solmix-weighted mean of its two geoms': a fragment's contacts keep its own, as stiff as
+# its bonds (a light foot carrying the body through a bond sank into the default contact).
+MJC_SOLMIX = 1000.0
 VARIANT_SET = "fracture"
 INTACT = "intact"
 FRACTURE_PRIM = "Fracture"
@@ -276,6 +288,8 @@ def _write_colliders(stage: Usd.Stage, path: Sdf.Path, hulls: Sequence[Hull], ap
         _set(prim, "usdfrac:piece", Sdf.ValueTypeNames.Int, hull.piece)
         UsdPhysics.CollisionAPI.Apply(prim)
         UsdPhysics.MeshCollisionAPI.Apply(prim).CreateApproximationAttr(approximation)
+        _mujoco_softness(prim, MJC_COLLISION_API)
+        _set_uniform(prim, "mjc:solmix", Sdf.ValueTypeNames.Double, MJC_SOLMIX)
 
 
 def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints) -> None:
@@ -300,6 +314,7 @@ def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints) -> None:
         joint.CreateBreakTorqueAttr(float(joints.break_torque[k]))
         joint.CreateExcludeFromArticulationAttr(True)
         prim = joint.GetPrim()
+        _mujoco_softness(prim, MJC_WELD_API)
         _set(prim, "usdfrac:area", Sdf.ValueTypeNames.Float, float(bonds.area[k]))
         _set(prim, "usdfrac:bond", Sdf.ValueTypeNames.Int, int(joints.rows[k]))  # row in usdfrac:bonds:*
         _set(prim, "usdfrac:cutBonds", Sdf.ValueTypeNames.IntArray, Vt.IntArray(joints.cuts[k].tolist()))
@@ -318,6 +333,18 @@ def fragment_name(prop: str, group: int) -> str:
 def piece_name(prop: str, piece: int) -> str:
     """A fine piece's mesh at usdfrac:levels = 2: `Vase_Piece_0012` (piece indices are per prim)."""
     return f"{prop}_Piece_{piece:04d}"
+
+
+def _mujoco_softness(prim: Usd.Prim, api: str) -> None:
+    """Apply mjcPhysics' `api` (not registered with usd-core: listed by name, as MuJoCo's own exporter writes it)
+    with the stiff MJC_SOLREF."""
+    prim.AddAppliedSchema(api)
+    _set_uniform(prim, "mjc:solref", Sdf.ValueTypeNames.DoubleArray, Vt.DoubleArray(MJC_SOLREF))
+
+
+def _set_uniform(prim: Usd.Prim, name: str, type_name, value) -> None:
+    """A schema's own (not custom) uniform attribute, as its schema declares it."""
+    prim.CreateAttribute(name, type_name, False, Sdf.VariabilityUniform).Set(value)
 
 
 def _set(prim: Usd.Prim, name: str, type_name, value) -> None:
