@@ -457,28 +457,35 @@ def test_newtons_cube_cylinder_bottle_weighs_what_newton_gives_its_source(tmp_pa
         assert masses.sum() == pytest.approx(expected, rel=1e-5)
 
 
-def _ant_link_drift(scene, link: str, variant: str) -> tuple[float, float, np.ndarray]:
+def _ant_link_drift(scene, link: str, variant: str, engine: str = "xpbd") -> tuple[float, float, np.ndarray]:
     """Newton's importer on the ant with `variant` selected on `link` (bodies_follow_joint_ordering=False: by
     default Newton 1.8 drops the bodies that an excludeFromArticulation joint alone ties to an articulation's link,
-    and makes that joint's other end the world), 1 s of XPBD on a ground plane. Returns how far any fragment moved
-    relative to its link (m), how far the torso fell, and the final body poses (all finite or not)."""
+    and makes that joint's other end the world), 1 s of XPBD (or with `engine` "mujoco" SolverMuJoCo) on a ground
+    plane. Returns how far any fragment moved relative to its link (m), how far the torso fell, and the final body
+    poses (all finite or not)."""
     import newton
     import warp as wp
 
     stage = sim_helpers.open_variant(str(scene), link, variant)
     builder = newton.ModelBuilder()
+    if engine == "mujoco":
+        newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
     builder.add_usd(stage, apply_up_axis_from_stage=True, bodies_follow_joint_ordering=False)
     builder.add_ground_plane()
-    model = builder.finalize(device="cpu", skip_validation_joints=True)
+    model = builder.finalize(device="cpu")
     state, after = model.state(), model.state()
     newton.eval_fk(model, model.joint_q, model.joint_qd, state)
     start = state.body_q.numpy().copy()
-    solver, control = sim_helpers.make_solver(model), model.control()
-    pipeline = newton.CollisionPipeline(model)
-    contacts = pipeline.contacts()
+    control = model.control()
+    if engine == "mujoco":
+        solver, pipeline, contacts = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=True), None, None
+    else:
+        solver, pipeline = sim_helpers.make_solver(model), newton.CollisionPipeline(model)
+        contacts = pipeline.contacts()
     for _ in range(1200):
         state.clear_forces()
-        pipeline.collide(state, contacts)
+        if pipeline is not None:
+            pipeline.collide(state, contacts)
         solver.step(state, after, control, contacts, 1.0 / 1200.0)
         state, after = after, state
     end = state.body_q.numpy()
@@ -494,12 +501,13 @@ def _ant_link_drift(scene, link: str, variant: str) -> tuple[float, float, np.nd
     return float(drift), float(start[torso, 2] - end[torso, 2]), end
 
 
-@pytest.mark.slow  # ~55 s: Newton compiles its articulation kernels, and 2 s of XPBD for the ant
+@pytest.mark.slow  # ~65 s: Newton compiles its articulation kernels, 2 s of XPBD and 2 s of MuJoCo for the ant
 def test_newtons_ant_with_a_fractured_leg_stands_on_it(tmp_path):
     """NVIDIA Newton's ant, its front left leg (a rigid body that two revolute joints name) tagged. Before, the seed
     variant kept the leg still (disabled, kinematic) and Newton's importer refused the scene ("both bodies
     unresolved" for the knee). Now the fragment at the hip joint is the leg's body and the other fragments hang on
     their bonds: the ant falls and lands as the intact one does, its leg whole."""
+    import importlib.util
     from pathlib import Path
 
     import newton
@@ -520,10 +528,12 @@ def test_newtons_ant_with_a_fractured_leg_stands_on_it(tmp_path):
     bodies = [str(path) for kind, (paths, _) in parsed.items() if kind == UsdPhysics.ObjectType.RigidBody
               for path in paths]
     assert link in bodies and sum(path.startswith(link + "/Fracture/Group_") for path in bodies) == 3
-    falls = {}
-    for variant in ("intact", "seed_0"):
-        drift, falls[variant], poses = _ant_link_drift(output, link, variant)
-        print(f"ant {variant}: fragments moved {drift * 1e3:.3f} mm against the leg, the torso fell "
-              f"{falls[variant] * 1e3:.1f} mm")
-        assert np.isfinite(poses).all() and drift < 1e-4
-    assert falls["seed_0"] == pytest.approx(falls["intact"], abs=0.005)
+    engines = ("xpbd", "mujoco") if importlib.util.find_spec("mujoco") else ("xpbd",)
+    for engine in engines:  # and the same in Newton's SolverMuJoCo, where installed
+        falls = {}
+        for variant in ("intact", "seed_0"):
+            drift, falls[variant], poses = _ant_link_drift(output, link, variant, engine)
+            print(f"ant {variant} ({engine}): fragments moved {drift * 1e3:.3f} mm against the leg, the torso fell "
+                  f"{falls[variant] * 1e3:.1f} mm")
+            assert np.isfinite(poses).all() and drift < 1e-4
+        assert falls["seed_0"] == pytest.approx(falls["intact"], abs=0.005)
