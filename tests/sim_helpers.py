@@ -177,11 +177,11 @@ SIDE_HIT_HEIGHT = 0.85
 def load_prop(stage, prim_path: str, *, ball_radius: float | None = None, ball_density: float = 7800.0,
               ball_speed: float = 5.0, ball_from: str = "above", mujoco: bool = False) -> tuple[Prop, object]:
     """Import the prop at `prim_path` (its variant already selected), converted to SI (`si_stage`), with Newton's
-    USD importer, build its bonds with Newton's API, stand it on a ground plane at its lowest collider point and,
-    with `ball_radius` (in `stage`'s units), start a ball of `ball_density` (kg/m^3) moving at `ball_speed` (m/s):
+    USD importer (the bonds too: see the module docstring), stand it on a ground plane at its lowest collider point
+    and, with `ball_radius` (in `stage`'s units), start a ball of `ball_density` (kg/m^3) moving at `ball_speed` (m/s):
     `ball_from` "above" just over its top centre, moving down; "side" just beside it along +x at
     SIDE_HIT_HEIGHT of its height, moving along -x. With `mujoco` the builder first registers SolverMuJoCo's
-    attributes, so that the import reads the authored `mjc:` softness (`rest_in_mujoco`). Returns the prop (in
+    attributes, so that the import reads the authored `mjc:` softness (`simulate_in_mujoco`). Returns the prop (in
     metres, kilograms and seconds) and its initial state."""
     import newton
     from pxr import UsdGeom, UsdPhysics

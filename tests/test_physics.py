@@ -9,6 +9,7 @@ from manifold3d import Manifold, Mesh64
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 import usdfrac
+from usdfrac.author import MJC_COLLISION_API, MJC_SOLMIX, MJC_SOLREF, MJC_WELD_API
 from usdfrac.collection import (BOND_AREA_FLOOR, break_limits, build_collection, cut_joints, cut_lever, joint_tree,
                                 merge_small_groups, piece_colliders)
 from usdfrac.fracture import Contacts
@@ -181,6 +182,9 @@ def test_fragment_layout_colliders_and_joints(props):
                 assert joint.GetLocalPos1Attr().Get() == joint.GetLocalPos0Attr().Get()
                 assert joint.GetLocalRot0Attr().Get() == Gf.Quatf(1, 0, 0, 0) == joint.GetLocalRot1Attr().Get()
                 assert joint.GetExcludeFromArticulationAttr().Get() is True
+                # MuJoCo's weld schema, as its exporter writes it, with the stiffest softness (see author.py)
+                assert MJC_WELD_API in joint_prim.GetPrimTypeInfo().GetAppliedAPISchemas()
+                assert tuple(joint_prim.GetAttribute("mjc:solref").Get()) == MJC_SOLREF
                 # strength 1e6 Pa over area cm^2 = 1e-4 m^2 -> 100 N per cm^2; stage force unit kg cm / s^2
                 newtons = joint.GetBreakForceAttr().Get() * 1.0 * 0.01
                 assert newtons == pytest.approx(1e6 * cut_area * 1e-4, rel=1e-5)
@@ -217,6 +221,11 @@ def test_intact_variant_is_one_rigid_body_with_the_whole_mass(props):
         hulls = prim.GetPrimAtPath("Fracture/Collision").GetChildren()
         assert len(hulls) == hull_count
         assert all(h.HasAPI(UsdPhysics.CollisionAPI) for h in hulls)
+        # MuJoCo's contact softness on every hull, the bonds' (see author.py), weighted over the other geom's
+        for hull in hulls:
+            assert MJC_COLLISION_API in hull.GetPrimTypeInfo().GetAppliedAPISchemas()
+            assert tuple(hull.GetAttribute("mjc:solref").Get()) == MJC_SOLREF
+            assert hull.GetAttribute("mjc:solmix").Get() == MJC_SOLMIX
         # nothing else in the prop collides or is a body: one body, its compound collider
         others = [p for p in Usd.PrimRange(prim) if p != prim and p.GetParent().GetName() != "Collision"]
         assert not any(p.HasAPI(UsdPhysics.RigidBodyAPI) or p.HasAPI(UsdPhysics.CollisionAPI) for p in others)
