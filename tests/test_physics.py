@@ -9,7 +9,7 @@ from manifold3d import Manifold, Mesh64
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 import usdfrac
-from usdfrac.author import MJC_COLLISION_API, MJC_SOLMIX, MJC_SOLREF, MJC_WELD_API
+from usdfrac.author import MJC_COLLISION_API, MJC_SOLMIX, MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
 from usdfrac.collection import (BOND_AREA_FLOOR, break_limits, build_collection, cut_joints, cut_lever, joint_tree,
                                 merge_small_groups, piece_colliders)
 from usdfrac.fracture import Contacts
@@ -185,6 +185,7 @@ def test_fragment_layout_colliders_and_joints(props):
                 # MuJoCo's weld schema, as its exporter writes it, with the stiffest softness (see author.py)
                 assert MJC_WELD_API in joint_prim.GetPrimTypeInfo().GetAppliedAPISchemas()
                 assert tuple(joint_prim.GetAttribute("mjc:solref").Get()) == MJC_SOLREF
+                assert tuple(joint_prim.GetAttribute("mjc:solimp").Get()) == MJC_WELD_SOLIMP
                 # strength 1e6 Pa over area cm^2 = 1e-4 m^2 -> 100 N per cm^2; stage force unit kg cm / s^2
                 newtons = joint.GetBreakForceAttr().Get() * 1.0 * 0.01
                 assert newtons == pytest.approx(1e6 * cut_area * 1e-4, rel=1e-5)

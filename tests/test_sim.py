@@ -277,7 +277,7 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     from newton import JointType
     from pxr import Usd, UsdPhysics
 
-    from usdfrac.author import MJC_SOLREF, MJC_WELD_API
+    from usdfrac.author import MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
 
     pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
     prim = "/World/Mug"
@@ -299,6 +299,7 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     welds = np.flatnonzero(solver.mjc_eq_to_newton_eq.numpy()[0] >= 0)
     assert len(welds) == len(bonds)
     np.testing.assert_allclose(solver.mj_model.eq_solref[welds], [MJC_SOLREF] * len(bonds))
+    np.testing.assert_allclose(solver.mj_model.eq_solimp[welds], [MJC_WELD_SOLIMP] * len(bonds), rtol=1e-6)
     # Bare PhysicsFixedJoints (usdfrac before 0.8.0): orphan joints, which finalize refuses.
     with Usd.EditContext(stage, stage.GetSessionLayer()):
         for bond in bonds:
@@ -322,8 +323,9 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
 # contacts are soft, mass-normalised springs: at MuJoCo's default softness (0.02 s) a heavy group held on a light one
 # sags by the load's acceleration on the light one times 0.02 s squared, and the table's seed_0 flew 0.64 m apart
 # at rest (the hourglass's and creature's seed_0 0.49 m). The bonds and colliders author MuJoCo's schema with the
-# stiffest softness the step allows (author.MJC_SOLREF).
-MUJOCO_BALL_KNOWN = {("Mug", 1): "the mug's seed_1 keeps 0.83 of its mass in one fragment: peak load 0.77"}
+# stiffest softness the step allows (author.MJC_SOLREF, MJC_WELD_SOLIMP).
+MUJOCO_BALL_SIDE_KNOWN = {("Mug", 1): "from the side the ball knocks the mug's seed_1 (0.83 of it one fragment) away "
+                                      "whole: peak load 0.35"}
 
 
 def load_in_mujoco(fractured, name, variant):
@@ -350,27 +352,34 @@ def test_intact_variant_rests_in_newtons_mujoco_solver(fractured, name, record_p
 
 
 def test_at_mujocos_default_softness_the_table_comes_apart_at_rest(fractured):
-    """The authored mjc:solref is what holds the table's seed_0 in MuJoCo: blocked (MuJoCo's 0.02 s), the top
-    sinks on its cut legs and the prop moves centimetres in its second at rest."""
+    """The authored softness is what holds the table's seed_0 in MuJoCo: with the bonds' and colliders' mjc:solref
+    and mjc:solimp blocked (MuJoCo's 0.02 s and 0.9-0.95), the top sinks on its cut legs and the prop moves
+    centimetres in its second at rest."""
     from pxr import Usd
 
     pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
     stage = sim_helpers.open_variant(fractured, "/World/Table", "seed_0")
     with Usd.EditContext(stage, stage.GetSessionLayer()):
         for prim in Usd.PrimRange(stage.GetPrimAtPath("/World/Table")):
-            if prim.HasAttribute("mjc:solref"):
-                prim.GetAttribute("mjc:solref").Block()
+            for name in ("mjc:solref", "mjc:solimp"):
+                if prim.HasAttribute(name):
+                    prim.GetAttribute(name).Block()
     prop, state = sim_helpers.load_prop(stage, "/World/Table", mujoco=True)
     run = sim_helpers.simulate_in_mujoco(prop, state, REST_SECONDS)
     print(f"Table seed_0 at MuJoCo's default softness: {run.max_displacement * 1e3:.1f} mm")
     assert run.max_displacement > 10 * MAX_REST_DISPLACEMENT
 
 
-@pytest.mark.parametrize("ball_from", ("above", "side"))
-@pytest.mark.parametrize(("name", "seed"), variants(MUJOCO_BALL_KNOWN))
-def test_heavy_ball_breaks_bonds_in_newtons_mujoco_solver(fractured, name, seed, ball_from, record_property):
+@pytest.mark.parametrize(("name", "seed"), variants({}))
+def test_heavy_ball_from_above_breaks_bonds_in_newtons_mujoco_solver(fractured, name, seed, record_property):
     pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
-    hit(fractured, name, seed, ball_from, record_property, engine="mujoco")
+    hit(fractured, name, seed, "above", record_property, engine="mujoco")
+
+
+@pytest.mark.parametrize(("name", "seed"), variants(MUJOCO_BALL_SIDE_KNOWN))
+def test_heavy_ball_from_the_side_breaks_bonds_in_newtons_mujoco_solver(fractured, name, seed, record_property):
+    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    hit(fractured, name, seed, "side", record_property, engine="mujoco")
 
 
 @pytest.mark.slow  # ~50 s: MuJoCo Warp compiles its kernels for the CPU

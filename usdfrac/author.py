@@ -46,6 +46,10 @@ LINK_FRAGMENTS, JOINT_NEIGHBOURS = "LinkFragments", "JointNeighbours"  # that li
 MJC_WELD_API = "MjcEqualityWeldAPI"
 MJC_COLLISION_API = "MjcCollisionAPI"
 MJC_SOLREF = (0.001, 1.0)
+# A weld's impedance (solimp: dmin, dmax, width, midpoint, power; MuJoCo's default 0.9, 0.95): nearer 1 it gives less
+# under load (the sample props' worst rest 0.87 -> 0.20 mm at 1,200 Hz, 24 -> 1.4 mm at 240 Hz; Newton's cartpole
+# rail, 8 m held at its middle, 372 -> 6.5 mm).
+MJC_WELD_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 # A contact's solref is the solmix-weighted mean of its two geoms': a fragment's contacts keep its own, as stiff as
 # its bonds (a light foot carrying the body through a bond sank into the default contact).
 MJC_SOLMIX = 1000.0
@@ -315,6 +319,7 @@ def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints) -> None:
         joint.CreateExcludeFromArticulationAttr(True)
         prim = joint.GetPrim()
         _mujoco_softness(prim, MJC_WELD_API)
+        _set_uniform(prim, "mjc:solimp", Sdf.ValueTypeNames.DoubleArray, Vt.DoubleArray(MJC_WELD_SOLIMP))
         _set(prim, "usdfrac:area", Sdf.ValueTypeNames.Float, float(bonds.area[k]))
         _set(prim, "usdfrac:bond", Sdf.ValueTypeNames.Int, int(joints.rows[k]))  # row in usdfrac:bonds:*
         _set(prim, "usdfrac:cutBonds", Sdf.ValueTypeNames.IntArray, Vt.IntArray(joints.cuts[k].tolist()))
