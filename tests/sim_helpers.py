@@ -317,6 +317,44 @@ class Run:
     final_displacement: np.ndarray  # per prop body: how far its centre of mass ended from where it started
 
 
+class _Watch:
+    """What `simulate` and `simulate_in_mujoco` measure over a run: how far and fast the prop's collider corners
+    move, and each bond's load against its authored limits (a bond breaks in the step after its load passes 1).
+    Made just before the stepping loop, whose wall-clock time it takes."""
+
+    def __init__(self, prop: Prop, state):
+        body_q = state.body_q.numpy()
+        self.prop = prop
+        self.start, self.start_com = _corner_positions(prop, body_q), _com_positions(prop, body_q)
+        self.limits = np.array([[bond.break_force, bond.break_torque] for bond in prop.bonds]).reshape(-1, 2)
+        self.holding = np.ones(len(prop.bonds), dtype=bool)
+        self.peak = np.zeros(len(prop.bonds))
+        self.broken = []
+        self.max_displacement = self.max_speed = 0.0
+        self.began = time.perf_counter()
+
+    def moved(self, body_q: np.ndarray, body_qd: np.ndarray) -> None:
+        displacement = np.linalg.norm(_corner_positions(self.prop, body_q) - self.start, axis=-1).max()
+        self.max_displacement = max(self.max_displacement, float(displacement))
+        self.max_speed = max(self.max_speed, float(_corner_speeds(self.prop, body_q, body_qd).max()))
+
+    def breaking(self, force: np.ndarray, torque: np.ndarray) -> np.ndarray:
+        """The holding bonds whose |force| / breakForce or |torque| / breakTorque passed 1 in this step: they
+        break (the caller turns their joints off)."""
+        load = (np.stack([force, torque], axis=1) / self.limits).max(axis=1)
+        self.peak = np.where(self.holding, np.maximum(self.peak, load), self.peak)
+        breaking = self.holding & (load > 1.0)
+        self.holding &= ~breaking
+        self.broken += [self.prop.bonds[k].path for k in np.flatnonzero(breaking)]
+        return breaking
+
+    def run(self, state) -> Run:
+        wall = time.perf_counter() - self.began
+        final = np.linalg.norm(_com_positions(self.prop, state.body_q.numpy()) - self.start_com, axis=1)
+        m = self.prop.meters_per_unit
+        return Run(self.max_displacement * m, self.max_speed * m, self.broken, self.peak, wall, final * m)
+
+
 def simulate(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, iterations: int = ITERATIONS,
              stock: bool = False) -> Run:
     """Step XPBD for `seconds` and break a bond (turn its joint off) in the step after the wrench the solver
@@ -328,41 +366,24 @@ def simulate(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, ite
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
     following = model.state()
-    limits = np.array([[bond.break_force, bond.break_torque] for bond in prop.bonds]).reshape(-1, 2)
-    holding = np.ones(len(prop.bonds), dtype=bool)
-    peak = np.zeros(len(prop.bonds))
-    broken = []
-    body_q = state.body_q.numpy()
-    start, start_com = _corner_positions(prop, body_q), _com_positions(prop, body_q)
-    max_displacement = max_speed = 0.0
-    began = time.perf_counter()
+    watch = _Watch(prop, state)
     with bond_wrenches(solver) as observables:
         for _ in range(int(round(seconds / dt))):
             state.clear_forces()
             pipeline.collide(state, contacts)
             solver.step(state, following, None, contacts, dt, observables=observables)
             state, following = following, state
-            body_q, body_qd = state.body_q.numpy(), state.body_qd.numpy()
-            displacement = np.linalg.norm(_corner_positions(prop, body_q) - start, axis=-1).max()
-            max_displacement = max(max_displacement, float(displacement))
-            max_speed = max(max_speed, float(_corner_speeds(prop, body_q, body_qd).max()))
+            body_q = state.body_q.numpy()
+            watch.moved(body_q, state.body_qd.numpy())
             if not len(prop.bonds):
                 continue
             wrench = observables.body_parent_f.numpy()[prop.bond_joints]
-            force, torque = _anchor_wrench(prop, body_q, wrench)
-            load = (np.stack([force, torque], axis=1) / limits).max(axis=1)
-            peak = np.where(holding, np.maximum(peak, load), peak)
-            breaking = holding & (load > 1.0)
+            breaking = watch.breaking(*_anchor_wrench(prop, body_q, wrench))
             if breaking.any():
-                holding &= ~breaking
-                broken += [prop.bonds[k].path for k in np.flatnonzero(breaking)]
                 enabled = model.joint_enabled.numpy()
                 enabled[prop.bond_joints[breaking]] = False
                 model.joint_enabled.assign(enabled)
-    wall = time.perf_counter() - began
-    final = np.linalg.norm(_com_positions(prop, state.body_q.numpy()) - start_com, axis=1)
-    m = prop.meters_per_unit
-    return Run(max_displacement * m, max_speed * m, broken, peak, wall, final * m)
+    return watch.run(state)
 
 
 def simulate_in_mujoco(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1200.0, warp: bool = False) -> Run:
@@ -375,53 +396,33 @@ def simulate_in_mujoco(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1
 
     model = prop.model
     solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=not warp)
-    mj_model = solver.mj_model
     # Each bond's weld row in MuJoCo, through Newton's equality constraint of the same label (the bond's path).
     labels = list(model.mujoco.equality_constraint_label)
     newton_eq = solver.mjc_eq_to_newton_eq.numpy()[0]
     weld_of_bond = {labels[e]: w for w, e in enumerate(newton_eq) if e >= 0}
     welds = np.array([weld_of_bond[bond.path] for bond in prop.bonds], dtype=int)
-    limits = np.array([[bond.break_force, bond.break_torque] for bond in prop.bonds]).reshape(-1, 2)
-    peak = np.zeros(len(prop.bonds))
-    holding = np.ones(len(prop.bonds), dtype=bool)
-    broken = []
     enabled = model.mujoco.equality_constraint_enabled.numpy()
     control, following = model.control(), model.state()
     # MuJoCo steps joint coordinates: the ball's start velocity (load_prop sets body_qd) goes into its free joint.
     newton.eval_ik(model, state, state.joint_q, state.joint_qd)
-    body_q = state.body_q.numpy()
-    start, start_com = _corner_positions(prop, body_q), _com_positions(prop, body_q)
-    max_displacement = max_speed = 0.0
-    began = time.perf_counter()
+    watch = _Watch(prop, state)
     for _ in range(int(round(seconds / dt))):
         state.clear_forces()
         solver.step(state, following, control, None, dt)
         state, following = following, state
-        body_q, body_qd = state.body_q.numpy(), state.body_qd.numpy()
-        displacement = np.linalg.norm(_corner_positions(prop, body_q) - start, axis=-1).max()
-        max_displacement = max(max_displacement, float(displacement))
-        max_speed = max(max_speed, float(_corner_speeds(prop, body_q, body_qd).max()))
+        watch.moved(state.body_q.numpy(), state.body_qd.numpy())
         # A weld's six constraint rows: three of force at its anchor, three of torque (torquescale 1).
         kind, owner, force = _constraint_rows(solver, warp)
         rows = np.flatnonzero(kind == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-        wrench = np.zeros((mj_model.neq, 6))
+        wrench = np.zeros((solver.mj_model.neq, 6))
         for weld in np.unique(owner[rows]):
             wrench[weld] = force[rows[owner[rows] == weld]][:6]
-        load = np.stack([np.linalg.norm(wrench[welds, :3], axis=1), np.linalg.norm(wrench[welds, 3:], axis=1)],
-                        axis=1) / limits
-        load = load.max(axis=1, initial=0.0)
-        peak = np.where(holding, np.maximum(peak, load), peak)
-        breaking = holding & (load > 1.0)
+        breaking = watch.breaking(np.linalg.norm(wrench[welds, :3], axis=1), np.linalg.norm(wrench[welds, 3:], axis=1))
         if breaking.any():
-            holding &= ~breaking
-            broken += [prop.bonds[k].path for k in np.flatnonzero(breaking)]
             enabled[newton_eq[welds[breaking]]] = False
             model.mujoco.equality_constraint_enabled.assign(enabled)
             solver.notify_model_changed(newton.ModelFlags.CONSTRAINT_PROPERTIES)
-    wall = time.perf_counter() - began
-    final = np.linalg.norm(_com_positions(prop, state.body_q.numpy()) - start_com, axis=1)
-    m = prop.meters_per_unit
-    return Run(max_displacement * m, max_speed * m, broken, peak, wall, final * m)
+    return watch.run(state)
 
 
 def _constraint_rows(solver, warp: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -43,6 +43,10 @@ def load(fractured, name, variant, **ball):
     return prop, state
 
 
+def require_mujoco():
+    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+
+
 def assert_earth_gravity(prop):
     """The PhysicsScene's Earth gravity (981 in the stage's centimetres) reached Newton, converted to metres."""
     np.testing.assert_allclose(prop.gravity, [0, -9.81 / prop.meters_per_unit, 0], rtol=1e-6)
@@ -279,7 +283,7 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
 
     from usdfrac.author import MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
 
-    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    require_mujoco()
     prim = "/World/Mug"
     stage = sim_helpers.open_variant(fractured, prim, "seed_0")
     bonds = sim_helpers.read_bonds(stage, prim)
@@ -329,7 +333,7 @@ MUJOCO_BALL_SIDE_KNOWN = {("Mug", 1): "from the side the ball knocks the mug's s
 
 
 def load_in_mujoco(fractured, name, variant):
-    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    require_mujoco()
     prop, state = sim_helpers.load_prop(sim_helpers.open_variant(fractured, f"/World/{name}", variant),
                                         f"/World/{name}", mujoco=True)
     assert_earth_gravity(prop)
@@ -357,7 +361,7 @@ def test_at_mujocos_default_softness_the_table_comes_apart_at_rest(fractured):
     centimetres in its second at rest."""
     from pxr import Usd
 
-    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    require_mujoco()
     stage = sim_helpers.open_variant(fractured, "/World/Table", "seed_0")
     with Usd.EditContext(stage, stage.GetSessionLayer()):
         for prim in Usd.PrimRange(stage.GetPrimAtPath("/World/Table")):
@@ -372,13 +376,13 @@ def test_at_mujocos_default_softness_the_table_comes_apart_at_rest(fractured):
 
 @pytest.mark.parametrize(("name", "seed"), variants({}))
 def test_heavy_ball_from_above_breaks_bonds_in_newtons_mujoco_solver(fractured, name, seed, record_property):
-    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    require_mujoco()
     hit(fractured, name, seed, "above", record_property, engine="mujoco")
 
 
 @pytest.mark.parametrize(("name", "seed"), variants(MUJOCO_BALL_SIDE_KNOWN))
 def test_heavy_ball_from_the_side_breaks_bonds_in_newtons_mujoco_solver(fractured, name, seed, record_property):
-    pytest.importorskip("mujoco", reason="MuJoCo is not installed: pip install -e '.[sim]' (make test does)")
+    require_mujoco()
     hit(fractured, name, seed, "side", record_property, engine="mujoco")
 
 

@@ -814,7 +814,8 @@ def _source_rigid_body(stage: Usd.Stage, prim: Usd.Prim, params: FractureParams,
     overridden = HELD_BODY_MASS if joints else STILL_BODY
     stuck = [name for name in overridden
              if any(spec.layer.identifier in local and spec.path.GetPrimPath() == prim.GetPath()
-                    and not spec.path.ContainsPrimVariantSelection() for spec in prim.GetAttribute(name).GetPropertyStack(Usd.TimeCode.Default()))]
+                    and not spec.path.ContainsPrimVariantSelection()
+                    for spec in prim.GetAttribute(name).GetPropertyStack(Usd.TimeCode.Default()))]
     if joints:  # a robot's link (Newton's ant): the fragment where the joints hold it becomes the link
         listed = joints[0] + (", …" if len(joints) > 1 else "")
         names = f"{len(joints)} {'joint names' if len(joints) == 1 else 'joints name'} it ({listed})"
