@@ -1,4 +1,4 @@
-"""Load usdfrac's output into NVIDIA Newton 1.8 (CPU, through Warp) and simulate it: plain functions for the sim tests.
+"""Load usdfrac's output into NVIDIA Newton 1.9 (CPU, through Warp) and simulate it: plain functions for the sim tests.
 
 What Newton's USD importer (`ModelBuilder.add_usd`) does with the output, and what these helpers do about it:
 

@@ -9,7 +9,7 @@ from manifold3d import Manifold, Mesh64
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 import usdfrac
-from usdfrac.author import MJC_COLLISION_API, MJC_SOLMIX, MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
+from usdfrac.author import MJC_COLLISION_API, MJC_PRIORITY, MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
 from usdfrac.collection import (BOND_AREA_FLOOR, break_limits, build_collection, cut_joints, cut_lever, joint_tree,
                                 merge_small_groups, piece_colliders)
 from usdfrac.fracture import Contacts
@@ -222,11 +222,11 @@ def test_intact_variant_is_one_rigid_body_with_the_whole_mass(props):
         hulls = prim.GetPrimAtPath("Fracture/Collision").GetChildren()
         assert len(hulls) == hull_count
         assert all(h.HasAPI(UsdPhysics.CollisionAPI) for h in hulls)
-        # MuJoCo's contact softness on every hull, the bonds' (see author.py), weighted over the other geom's
+        # MuJoCo's contact softness on every hull, the bonds' (see author.py), winning over the other geom's
         for hull in hulls:
             assert MJC_COLLISION_API in hull.GetPrimTypeInfo().GetAppliedAPISchemas()
             assert tuple(hull.GetAttribute("mjc:solref").Get()) == MJC_SOLREF
-            assert hull.GetAttribute("mjc:solmix").Get() == MJC_SOLMIX
+            assert hull.GetAttribute("mjc:priority").Get() == MJC_PRIORITY
         # nothing else in the prop collides or is a body: one body, its compound collider
         others = [p for p in Usd.PrimRange(prim) if p != prim and p.GetParent().GetName() != "Collision"]
         assert not any(p.HasAPI(UsdPhysics.RigidBodyAPI) or p.HasAPI(UsdPhysics.CollisionAPI) for p in others)

@@ -1,4 +1,4 @@
-"""The output in a real physics engine: NVIDIA Newton 1.8 on CPU (through Warp) loads every fractured sample prop.
+"""The output in a real physics engine: NVIDIA Newton 1.9 on CPU (through Warp) loads every fractured sample prop.
 
 Each seed variant, with its bond joints, on a ground plane under the authored PhysicsScene, stands whole and still
 for 1 s; so does the intact variant; a heavy ball dropped on a prop breaks bonds through their authored break
@@ -73,8 +73,8 @@ def variants(known: dict[tuple[str, int], str]) -> list:
 # and the whole prop slides at a steady speed proportional to the step (XPBD leaves the feet a residual slip each
 # step). Over seeds 0-5 of the four props (samples/rest_survey.py) it is the only one of 24 `impacts` variants; with
 # `physics` the creature's seed_0 (`volume-impacts`: a hind leg in three, the foot on two joints) creeps too.
-AT_REST_KNOWN = {("Creature", 0): "XPBD joint chains: the creature's seed_0 creeps 1.99 mm in 1 s",
-                 ("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.13 mm in 1 s"}
+AT_REST_KNOWN = {("Creature", 0): "XPBD joint chains: the creature's seed_0 creeps 2.60 mm in 1 s (Newton 1.8: 1.99)",
+                 ("Creature", 1): "XPBD joint chains: the creature's seed_1 creeps 1.42 mm in 1 s (Newton 1.8: 1.13)"}
 # The bonds are a tree whose joints hold whole cuts (collection.joint_tree), so a hit breaks one only where the load
 # across a whole cut passes its limit (before 0.5.0 a joint per bond broke small bonds in cycles, which took a
 # cycle's strain whatever their area). Over seeds 0-5 of the four props the ball breaks 20 of 24 `physics` variants
@@ -82,8 +82,8 @@ AT_REST_KNOWN = {("Creature", 0): "XPBD joint chains: the creature's seed_0 cree
 # seed 1 hold.
 BALL_ABOVE_KNOWN = {("Hourglass", 0): "from above the ball loads the hourglass's neck in compression: peak 0.53",
                     ("Mug", 1): "the mug's seed_1 keeps 0.83 of its mass in one fragment: peak load 0.23"}
-BALL_SIDE_KNOWN = {("Hourglass", 0): "from the side the hourglass's seed_0 neck reaches 0.97 of its limit",
-                   ("Mug", 1): "the ball knocks the mug's seed_1 (0.83 of it one fragment) away whole"}
+# From the side the hourglass's seed_0 neck reached 0.97 of its limit in Newton 1.8 and breaks in 1.9 (peak 1.03).
+BALL_SIDE_KNOWN = {("Mug", 1): "the ball knocks the mug's seed_1 (0.83 of it one fragment) away whole"}
 
 
 @pytest.mark.parametrize(("name", "seed"), variants(AT_REST_KNOWN))
@@ -274,7 +274,7 @@ def test_bond_wrenches_are_newtons_own_report_per_joint(fractured):
 
 
 def test_newtons_usd_importer_and_the_authored_bonds(fractured):
-    """What Newton 1.8's own USD import does with the mug's bonds (a tree over its fragments), as the README states
+    """What Newton 1.9's own USD import does with the mug's bonds (a tree over its fragments), as the README states
     it: as authored (MjcEqualityWeldAPI on each), loop joints at the authored frames plus MuJoCo welds with the
     authored softness, which `finalize` and SolverMuJoCo take as they are; without that schema, orphans."""
     import newton
@@ -466,16 +466,18 @@ def test_newtons_cube_cylinder_bottle_weighs_what_newton_gives_its_source(tmp_pa
     for variant in ("intact", "seed_0"):
         prop, _ = sim_helpers.load_prop(sim_helpers.open_variant(str(output), prim, variant), prim)
         masses = prop.model.body_mass.numpy()[prop.bodies]
-        assert len(prop.bodies) == (1 if variant == "intact" else 4)  # seed_0: the still body and 3 fragments
+        # seed_0: 3 fragments. Newton 1.9 on OpenUSD 26.11 skips the source body that the variant disables (1.8
+        # loaded it too, kept still by the variant's kinematicEnabled: author.STILL_BODY)
+        assert len(prop.bodies) == (1 if variant == "intact" else 3)
         assert masses.sum() == pytest.approx(expected, rel=1e-5)
 
 
 def _ant_link_drift(scene, link: str, variant: str, engine: str = "xpbd") -> tuple[float, float, np.ndarray]:
-    """Newton's importer on the ant with `variant` selected on `link` (bodies_follow_joint_ordering=False: by
-    default Newton 1.8 drops the bodies that an excludeFromArticulation joint alone ties to an articulation's link,
-    and makes that joint's other end the world), 1 s of XPBD (or with `engine` "mujoco" SolverMuJoCo) on a ground
-    plane. Returns how far any fragment moved relative to its link (m), how far the torso fell, and the final body
-    poses (all finite or not)."""
+    """Newton's importer on the ant with `variant` selected on `link`, as a user calls it (Newton 1.8 needed
+    bodies_follow_joint_ordering=False: by default it dropped the bodies that an excludeFromArticulation joint
+    alone ties to an articulation's link, and made that joint's other end the world; 1.9 keeps them), 1 s of XPBD
+    (or with `engine` "mujoco" SolverMuJoCo) on a ground plane. Returns how far any fragment moved relative to its
+    link (m), how far the torso fell, and the final body poses (all finite or not)."""
     import newton
     import warp as wp
 
@@ -483,7 +485,7 @@ def _ant_link_drift(scene, link: str, variant: str, engine: str = "xpbd") -> tup
     builder = newton.ModelBuilder()
     if engine == "mujoco":
         newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
-    builder.add_usd(stage, apply_up_axis_from_stage=True, bodies_follow_joint_ordering=False)
+    builder.add_usd(stage, apply_up_axis_from_stage=True)
     builder.add_ground_plane()
     model = builder.finalize(device="cpu")
     state, after = model.state(), model.state()

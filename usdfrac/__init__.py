@@ -7,7 +7,7 @@ Importing usdfrac registers the UsdFracFractureAPI schema, so import it before o
     print(report.exit_code, report.to_json())
     batch = usdfrac.process_many(["assets/"], output="build/fractured", jobs=4)   # a library of files
 """
-__version__ = "0.8.1"
+__version__ = "0.8.2"
 
 from .schema import register as _register_schema
 

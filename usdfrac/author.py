@@ -29,8 +29,8 @@ if TYPE_CHECKING:  # type names only: importing usdfrac stays cheap
     from .fracture import Contacts, Fracture, Piece
 
 # What a seed variant sets on a tagged prim that the source makes a rigid body, so that only its fragments simulate:
-# disabled is UsdPhysics' own word for it, but NVIDIA Newton 1.8 imports disabled bodies too (by default), where
-# kinematic keeps the empty body still instead of falling forever.
+# disabled is UsdPhysics' own word for it (NVIDIA Newton 1.9 skips the body), and where an engine loads disabled
+# bodies anyway (Newton 1.8 did), kinematic keeps the empty body still instead of falling forever.
 STILL_BODY = {"physics:rigidBodyEnabled": False, "physics:kinematicEnabled": True}
 # A source body that joints name (a robot's link) stays the body in a seed variant: the fragment where the joints
 # hold it gives it these, in place of the whole link's, and joins it (see _hold_by_joints).
@@ -50,9 +50,10 @@ MJC_SOLREF = (0.001, 1.0)
 # under load (the sample props' worst rest 0.87 -> 0.20 mm at 1,200 Hz, 24 -> 1.4 mm at 240 Hz; Newton's cartpole
 # rail, 8 m held at its middle, 372 -> 6.5 mm).
 MJC_WELD_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
-# A contact's solref is the solmix-weighted mean of its two geoms': a fragment's contacts keep its own, as stiff as
-# its bonds (a light foot carrying the body through a bond sank into the default contact).
-MJC_SOLMIX = 1000.0
+# A contact takes the solref (and friction) of its geom of higher priority, and mixes them where the priorities are
+# equal: a fragment's contacts with the rest of the scene keep its own, as stiff as its bonds (a light foot carrying
+# the body through a bond sank into the default contact). MuJoCo 4.1 dropped per-geom solmix, which did this before.
+MJC_PRIORITY = 1
 VARIANT_SET = "fracture"
 INTACT = "intact"
 FRACTURE_PRIM = "Fracture"
@@ -293,7 +294,7 @@ def _write_colliders(stage: Usd.Stage, path: Sdf.Path, hulls: Sequence[Hull], ap
         UsdPhysics.CollisionAPI.Apply(prim)
         UsdPhysics.MeshCollisionAPI.Apply(prim).CreateApproximationAttr(approximation)
         _mujoco_softness(prim, MJC_COLLISION_API)
-        _set_uniform(prim, "mjc:solmix", Sdf.ValueTypeNames.Double, MJC_SOLMIX)
+        _set_uniform(prim, "mjc:priority", Sdf.ValueTypeNames.Int, MJC_PRIORITY)
 
 
 def _write_joints(stage: Usd.Stage, path: Sdf.Path, joints: Joints) -> None:
