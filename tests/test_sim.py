@@ -6,6 +6,8 @@ limits. Newton imports fixed joints but ignores physics:breakForce and physics:b
 (tests/sim_helpers.py) breaks a bond itself when the constraint wrench the solver applied to it passes the limit
 read from the file. Needs the `sim` extra, which `make test` installs; skipped (with the reason) without it.
 """
+import warnings
+
 import numpy as np
 import pytest
 
@@ -281,17 +283,26 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     from newton import JointType
     from pxr import Usd, UsdPhysics
 
-    from usdfrac.author import MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
+    from usdfrac.author import MJC_PRIORITY, MJC_SOLREF, MJC_WELD_API, MJC_WELD_SOLIMP
 
     require_mujoco()
     prim = "/World/Mug"
     stage = sim_helpers.open_variant(fractured, prim, "seed_0")
     bonds = sim_helpers.read_bonds(stage, prim)
     assert len(bonds) == 7  # a tree over the 8 fragments (collection.joint_tree)
-    builder = newton.ModelBuilder()
-    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
-    builder.add_usd(stage, apply_up_axis_from_stage=True)
-    model = builder.finalize(device="cpu")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        builder = newton.ModelBuilder()
+        newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+        builder.add_usd(stage, apply_up_axis_from_stage=True)
+        model = builder.finalize(device="cpu")
+        solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=True)
+    # Nothing authored is deprecated or ignored: MuJoCo 4.1 dropped per-geom solmix, which the hulls authored up to
+    # 0.8.1 (Newton 1.9 warned that it ignored it, and a creature's light feet sank into the ground's softness).
+    assert not [str(w.message) for w in caught if issubclass(w.category, newton.NewtonDeprecationWarning)]
+    # Every geom is a hull of the prop (no ground here): each contact takes its solref, over the scene's.
+    np.testing.assert_array_equal(solver.mj_model.geom_priority, MJC_PRIORITY)
+    np.testing.assert_allclose(solver.mj_model.geom_solref, [MJC_SOLREF] * solver.mj_model.ngeom)
     types = model.joint_type.numpy()
     fixed = np.flatnonzero(types == JointType.FIXED)
     assert len(fixed) == len(bonds) and np.count_nonzero(types == JointType.FREE) == 8
@@ -299,7 +310,6 @@ def test_newtons_usd_importer_and_the_authored_bonds(fractured):
     child_frames = {builder.joint_label[j]: model.joint_X_c.numpy()[j][:3] for j in fixed}
     for bond in bonds:
         np.testing.assert_allclose(child_frames[bond.path], bond.pose1[0], atol=1e-4)
-    solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=True)
     welds = np.flatnonzero(solver.mjc_eq_to_newton_eq.numpy()[0] >= 0)
     assert len(welds) == len(bonds)
     np.testing.assert_allclose(solver.mj_model.eq_solref[welds], [MJC_SOLREF] * len(bonds))
