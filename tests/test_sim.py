@@ -80,8 +80,8 @@ AT_REST_KNOWN = {("Creature", 0): "XPBD joint chains: the creature's seed_0 cree
 # The bonds are a tree whose joints hold whole cuts (collection.joint_tree), so a hit breaks one only where the load
 # across a whole cut passes its limit (before 0.5.0 a joint per bond broke small bonds in cycles, which took a
 # cycle's strain whatever their area). Over seeds 0-5 of the four props the ball breaks 20 of 24 `physics` variants
-# from above and 21 from the side (0.6.1), 21 from one or the other; the hourglass's seeds 0 and 4 and the mug's
-# seed 1 hold.
+# from above and 21 from the side, 22 from one or the other (Newton 1.9; 1.8: 21); the hourglass's seed 4 and the
+# mug's seed 1 hold.
 BALL_ABOVE_KNOWN = {("Hourglass", 0): "from above the ball loads the hourglass's neck in compression: peak 0.53",
                     ("Mug", 1): "the mug's seed_1 keeps 0.83 of its mass in one fragment: peak load 0.23"}
 # From the side the hourglass's seed_0 neck reached 0.97 of its limit in Newton 1.8 and breaks in 1.9 (peak 1.03).
