@@ -73,21 +73,26 @@ def main() -> None:
 
 def hits(output: Path, seeds: list[int], clustering: str, *, stock: bool, engine: str) -> None:
     broke = {"above": 0, "side": 0, "either": 0}
+    unstable = 0
     for name in SAMPLES:
         for seed in seeds:
             results = []
             for ball_from in ("above", "side"):
-                prop, run = sim_helpers.hit(output, f"/World/{name}", f"seed_{seed}", ball_from, stock=stock,
-                                            engine=engine)
-                broke[ball_from] += sim_helpers.came_apart(run)
-                results.append((ball_from, run, len(prop.bonds)))
-            broke["either"] += any(sim_helpers.came_apart(run) for _, run, _ in results)
-            print(f"{clustering} {name} seed_{seed}: " + "; ".join(
-                f"from {ball_from} {len(run.broken)} of {bonds} bonds broke, peak load {run.peak_load.max():.2f}"
-                for ball_from, run, bonds in results), flush=True)
+                try:
+                    prop, run = sim_helpers.hit(output, f"/World/{name}", f"seed_{seed}", ball_from, stock=stock,
+                                                engine=engine)
+                except RuntimeError as error:  # the solver blew up (simulate_in_mujoco): counted, not a break
+                    unstable += 1
+                    results.append((f"from {ball_from} {error}", False))
+                    continue
+                results.append((f"from {ball_from} {len(run.broken)} of {len(prop.bonds)} bonds broke, peak load "
+                                f"{run.peak_load.max():.2f}", sim_helpers.came_apart(run)))
+                broke[ball_from] += results[-1][1]
+            broke["either"] += any(apart for _, apart in results)
+            print(f"{clustering} {name} seed_{seed}: " + "; ".join(text for text, _ in results), flush=True)
     total = len(SAMPLES) * len(seeds)
     print(f"the ball breaks {broke['above']} of {total} variants from above, {broke['side']} from the side, "
-          f"{broke['either']} one way or the other")
+          f"{broke['either']} one way or the other; {unstable} hits blew the solver up")
 
 
 if __name__ == "__main__":

@@ -422,6 +422,11 @@ def simulate_in_mujoco(prop: Prop, state, seconds: float, *, dt: float = 1.0 / 1
             enabled[newton_eq[welds[breaking]]] = False
             model.mujoco.equality_constraint_enabled.assign(enabled)
             solver.notify_model_changed(newton.ModelFlags.CONSTRAINT_PROPERTIES)
+    # MuJoCo's C solver resets its state when an acceleration blows up, which would read as a calm run.
+    blown = None if warp else solver.mj_data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+    if blown is not None and blown.number:
+        raise RuntimeError(f"MuJoCo went unstable (acceleration not finite at DOF {blown.lastinfo}) and reset its "
+                           f"state {blown.number} time(s)")
     return watch.run(state)
 
 
